@@ -1,0 +1,297 @@
+"""The ``pwmctl`` command: a thin layer over the Python API. Units appear only here, in the option names."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any, NoReturn
+
+from .params import BAR, MM, RPM, ParameterError, ValveParams, iter_parameters, preset, with_overrides
+
+
+class CliError(Exception):
+    """A user error that the CLI reports in one line."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # one line, not usage + message
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _float_list(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers") from None
+    if not values:
+        raise argparse.ArgumentTypeError("the list is empty")
+    return values
+
+
+def _assignment(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"{text!r} is not of the form dotted.name=value")
+    try:
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name.strip()} = {value!r} is not a number") from None
+
+
+def _plant_options(p: argparse.ArgumentParser, *, operating: bool = True) -> None:
+    p.add_argument("--preset", default="omara1992", help="parameter preset (default: omara1992)")
+    if operating:
+        p.add_argument("--sleeve-factor", type=float, help="sleeve (modulation) factor X = 2x/d")
+        p.add_argument("--load-pressure-bar", type=float, help="load pressure PL [bar]")
+        p.add_argument("--shaft-rpm", type=float, help="valve shaft speed [rpm]; the pump flow stays as preset")
+    p.add_argument("--compliance-scale", type=float, help="multiplies the compliance C = V/beta")
+    p.add_argument("--shaft-diameter-mm", type=float, help="valve shaft diameter D [mm]")
+    p.add_argument("--set", dest="overrides", action="append", type=_assignment, default=[], metavar="NAME=VALUE",
+                   help="override any parameter by its listed name, e.g. circuit.pump_flow_lpm=13.32")
+    p.add_argument("--rtol", type=float, help="integrator relative tolerance (default 1e-2)")
+
+
+def _params_from(args: argparse.Namespace) -> ValveParams:
+    overrides: dict[str, float] = dict(args.overrides)
+    named = {
+        "operating.sleeve_factor": getattr(args, "sleeve_factor", None),
+        "operating.load_pressure_bar": getattr(args, "load_pressure_bar", None),
+        "operating.shaft_speed_rpm": getattr(args, "shaft_rpm", None),
+        "circuit.compliance_scale": args.compliance_scale,
+        "geometry.shaft_diameter_mm": args.shaft_diameter_mm,
+    }
+    overrides.update({k: v for k, v in named.items() if v is not None})
+    return with_overrides(preset(args.preset), overrides)
+
+
+def _options_from(args: argparse.Namespace) -> Any:
+    from .simulate import SolverOptions
+
+    return SolverOptions() if args.rtol is None else SolverOptions(rtol=args.rtol)
+
+
+def _print_json(obj: Any) -> None:
+    print(json.dumps(obj, indent=2, allow_nan=False))
+
+
+def _operating_dict(params: ValveParams) -> dict[str, float]:
+    o, g = params.operating, params.geometry
+    return {
+        "sleeve_factor": o.sleeve_factor,
+        "load_pressure_bar": o.load_pressure / BAR,
+        "shaft_speed_rpm": o.shaft_speed / RPM,
+        "compliance_mm3_per_bar": params.circuit.compliance * BAR * 1e9,
+        "shaft_diameter_mm": g.shaft_diameter / MM,
+        "porting_travel_per_cycle_mm": g.porting_travel_per_cycle / MM,
+        "max_sleeve_factor": g.max_sleeve_factor,
+    }
+
+
+def _cmd_cycle(args: argparse.Namespace) -> None:
+    from .simulate import periodic_steady_state
+
+    params = _params_from(args)
+    stats = periodic_steady_state(params, _options_from(args))
+    if args.json:
+        _print_json({**stats.to_dict(), "operating_point": _operating_dict(params)})
+        return
+    d = stats.to_dict()
+    o = params.operating
+    print(f"Periodic steady state at X = {o.sleeve_factor:g}, PL = {o.load_pressure / BAR:g} bar, "
+          f"{o.shaft_speed / RPM:g} rpm ({args.preset}):")
+    print(f"  load flow      QL/QP = {100 * d['load_flow_ratio']:.2f} %  ({d['mean_load_flow_lpm']:.3f} L/min)")
+    print(f"  efficiency     eta   = {100 * d['efficiency']:.2f} %  (Eq. 3.23)")
+    print(f"  pump pressure  mean {d['mean_pump_pressure_bar']:.2f} bar, "
+          f"{d['min_pump_pressure_bar']:.3f} to {d['max_pump_pressure_bar']:.2f} bar")
+    print(f"  dissipation    valve {d['valve_dissipation_w']:.1f} W, check valve {d['check_valve_dissipation_w']:.1f} W")
+    print(f"  solver         {d['steps']} steps, periodic after {d['periodic_iterations']} cycle map(s)")
+
+
+def _cmd_simulate(args: argparse.Namespace) -> None:
+    from .output import write_outputs
+    from .simulate import simulate
+
+    if (args.out is None) == (not args.json):
+        raise CliError("give exactly one of --out DIR or --json")
+    params = _params_from(args)
+    traj = simulate(params, args.duration, initial_pressure=args.initial_pressure_bar * BAR,
+                    options=_options_from(args))
+    summary = {**traj.summary(), "operating_point": _operating_dict(params)}
+    if args.json:
+        _print_json(summary)
+        return
+    from .report import save_figure
+
+    def write_summary(path: str) -> None:
+        with open(path, "w") as fh:
+            json.dump(summary, fh, indent=2)
+
+    files = write_outputs(args.out, {
+        "timeseries.csv": traj.write_csv,
+        "timeseries.png": lambda path: save_figure(traj.plot(), path),
+        "summary.json": write_summary,
+    })
+    print(f"QL/QP = {100 * summary['load_flow_ratio']:.2f} %, efficiency = {100 * summary['efficiency']:.2f} % "
+          f"over cycles {summary['averaged_cycles']}; wrote {', '.join(str(f) for f in files)}")
+
+
+class _Progress:
+    """A progress bar on stderr: redrawn in place on a terminal, one closing line otherwise."""
+
+    def __init__(self, label: str, enabled: bool = True) -> None:
+        self.label = label
+        self.enabled = enabled
+        self.start = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        if self.tty or done == total:
+            width = 30
+            filled = int(width * done / total)
+            elapsed = time.perf_counter() - self.start
+            end = "\n" if done == total else ""
+            sys.stderr.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} "
+                             f"points, {elapsed:.1f} s{end}")
+            sys.stderr.flush()
+
+
+def _cmd_map(args: argparse.Namespace) -> None:
+    from .output import write_outputs
+    from .report import save_figure, study_figure
+    from .studies import map_studies
+
+    params = _params_from(args)
+    results = map_studies(
+        params,
+        positions=args.positions,
+        load_pressures=[v * BAR for v in args.load_pressures_bar],
+        shaft_speeds=[v * RPM for v in args.shaft_speeds_rpm],
+        shaft_diameters=[v * MM for v in args.shaft_diameters_mm],
+        relief_pressure=None if args.relief_pressure_bar is None else args.relief_pressure_bar * BAR,
+        options=_options_from(args),
+        progress=_Progress("map", enabled=not args.quiet),
+    )
+    writers = {}
+    for name, result in results.items():
+        writers[f"{name}.csv"] = result.write_csv
+        writers[f"{name}.png"] = (lambda r: lambda path: save_figure(study_figure(r), path))(result)
+    files = write_outputs(args.out, writers)
+    print(f"wrote {len(files)} files to {args.out}")
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> None:
+    import dataclasses
+
+    from .calibrate import calibrate_porting_travel
+
+    base = _params_from_unchecked_factor(args)
+    result = calibrate_porting_travel(base, args.load_flow_ratio)
+    out = {
+        "porting_travel_factor": result.porting_travel_factor,
+        "porting_travel_per_cycle_mm": result.porting_travel_per_cycle / MM,
+        "literal_travel_per_cycle_mm": result.literal_travel_per_cycle / MM,
+        "target_load_flow_ratio": result.target_load_flow_ratio,
+        "achieved_load_flow_ratio": result.achieved_load_flow_ratio,
+        "efficiency": result.efficiency,
+        "evaluations": result.evaluations,
+        "operating_point": _operating_dict(dataclasses.replace(result.params)),
+    }
+    if args.json:
+        _print_json(out)
+        return
+    print(f"porting_travel_factor = {out['porting_travel_factor']:.7g}: v*T = "
+          f"{out['porting_travel_per_cycle_mm']:.4f} mm per cycle against the literal pi*D/2 = "
+          f"{out['literal_travel_per_cycle_mm']:.4f} mm")
+    print(f"QL/QP = {100 * out['achieved_load_flow_ratio']:.4f} % (target {100 * args.load_flow_ratio:.4f} %), "
+          f"efficiency {100 * out['efficiency']:.2f} %; use it with "
+          f"--set geometry.porting_travel_factor={out['porting_travel_factor']:.7g}")
+
+
+def _params_from_unchecked_factor(args: argparse.Namespace) -> ValveParams:
+    """Parameters for calibration: the factor is what is fitted, so start from one that admits the sleeve factor."""
+    args.overrides = [*args.overrides, ("geometry.porting_travel_factor", 20.0)]
+    return _params_from(args)
+
+
+def _cmd_params(args: argparse.Namespace) -> None:
+    params = _params_from(args)
+    rows = list(iter_parameters(params))
+    if args.json:
+        _print_json({name: {"value": value, "unit": unit, "doc": doc} for name, value, unit, doc in rows})
+        return
+    width = max(len(r[0]) for r in rows)
+    for name, value, unit, doc in rows:
+        print(f"{name:<{width}}  {value:<12.7g} {unit:<12} {doc}")
+    g = params.geometry
+    print(f"# derived: compliance {params.circuit.compliance * BAR * 1e9:.4g} mm^3/bar, porting travel per cycle "
+          f"{g.porting_travel_per_cycle / MM:.4g} mm, max sleeve factor {g.max_sleeve_factor:.4g}, "
+          f"cycle period {params.cycle_period * 1e3:.4g} ms")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``pwmctl``."""
+    parser = _Parser(prog="pwmctl", description="PWM flow-control valve toolkit (Omara 1992).")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("cycle", help="periodic steady state of one operating point")
+    _plant_options(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_cycle)
+
+    p = sub.add_parser("simulate", help="transient run from t = 0: time series CSV and a Fig. 3.3 plot")
+    _plant_options(p)
+    p.add_argument("--duration", type=float, default=0.05, help="simulated time [s] (default 0.05)")
+    p.add_argument("--initial-pressure-bar", type=float, default=0.0, help="pump pressure at t = 0 [bar]")
+    p.add_argument("--out", help="output folder for timeseries.csv, timeseries.png, summary.json")
+    p.add_argument("--json", action="store_true", help="write no files; print a JSON summary")
+    p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("map", help="the studies of Figs. 3.4, 3.5, 3.6, 3.9 and 3.10 as CSV and PNG")
+    _plant_options(p, operating=False)
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--positions", type=int, default=21, help="normalized sleeve positions per curve (default 21)")
+    p.add_argument("--load-pressures-bar", type=_float_list, default=[5, 20, 65, 100, 140],
+                   help="comma-separated load pressures [bar]")
+    p.add_argument("--shaft-speeds-rpm", type=_float_list, default=[900, 1800, 3600, 7200, 14400],
+                   help="comma-separated shaft speeds for Fig. 3.9 [rpm]")
+    p.add_argument("--shaft-diameters-mm", type=_float_list, default=[19.05, 38.1],
+                   help="comma-separated shaft diameters for Fig. 3.10 [mm]")
+    p.add_argument("--relief-pressure-bar", type=float,
+                   help="pump pressure of the meter-in and pressure-centering baselines (default: top load + 10)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_map)
+
+    p = sub.add_parser("calibrate", help="fit the porting travel per cycle to a reported QL/QP")
+    _plant_options(p)
+    p.add_argument("--load-flow-ratio", type=float, required=True, help="reported QL/QP as a fraction")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_calibrate)
+
+    p = sub.add_parser("params", help="list every parameter with its value and unit")
+    _plant_options(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_params)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``pwmctl``; return the exit code."""
+    from .simulate import SimulationError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except (ParameterError, CliError, SimulationError, OSError) as exc:
+        print(f"pwmctl {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,45 @@
+"""Writing result files all-or-nothing: every file goes to a temporary name first and is renamed at the end."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+
+def write_outputs(directory: str | Path, writers: Mapping[str, Callable[[str], None]]) -> list[Path]:
+    """Write each file of ``writers`` into ``directory``; on any failure, leave none of them behind.
+
+    Parameters
+    ----------
+    directory
+        Output folder; created if missing.
+    writers
+        ``{file name: function(path)}``; each function writes its file at the path it is given.
+
+    Returns
+    -------
+    list of Path
+        The files written.
+    """
+    out = Path(directory)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {str(out)!r} exists and is not a directory")
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    staged: list[tuple[Path, Path]] = []
+    try:
+        for name, write in writers.items():
+            final = out / name
+            temp = out / f".{name}.partial"
+            staged.append((temp, final))
+            write(str(temp))
+        for temp, final in staged:
+            os.replace(temp, final)
+    except BaseException:
+        for temp, _ in staged:
+            temp.unlink(missing_ok=True)
+        if created and not any(out.iterdir()):
+            out.rmdir()
+        raise
+    return [final for _, final in staged]

@@ -1,0 +1,105 @@
+"""Figures: the time history of Fig. 3.3 and the study plots of Figs. 3.4-3.10 (matplotlib, no display needed)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from .params import BAR, LPM, RPM  # noqa: E402
+
+if TYPE_CHECKING:
+    from .simulate import Trajectory
+    from .studies import StudyResult
+
+
+def trajectory_figure(traj: Trajectory, fig: Any = None) -> Any:
+    """Porting area, pump pressure, valve flow and load flow against time, as Fig. 3.3 shows them."""
+    fig = fig or plt.figure(figsize=(8, 9))
+    axes = fig.subplots(4, 1, sharex=True)
+    t_ms = traj.t * 1e3
+    o = traj.params.operating
+    series = (
+        (traj.porting_area * 1e6, "porting area [mm²]"),
+        (traj.pump_pressure / BAR, "pump pressure [bar]"),
+        (traj.valve_flow / LPM, "valve flow [L/min]"),
+        (traj.load_flow / LPM, "load flow [L/min]"),
+    )
+    for ax, (y, label) in zip(axes, series):
+        ax.plot(t_ms, y, lw=1.0)
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.3)
+    axes[1].axhline(o.load_pressure / BAR, color="k", ls=":", lw=0.8, label="load pressure")
+    axes[1].legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("time [ms]")
+    s = traj.summary()
+    fig.suptitle(
+        f"X = {o.sleeve_factor:g}, PL = {o.load_pressure / BAR:g} bar, "
+        f"C = {traj.params.circuit.compliance * BAR * 1e9:.3g} mm³/bar, {o.shaft_speed / RPM:g} rpm, "
+        f"D = {traj.params.geometry.shaft_diameter * 1e3:g} mm: QL/QP = {100 * s['load_flow_ratio']:.2f} %, "
+        f"η = {100 * s['efficiency']:.1f} %",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    return fig
+
+
+def _series_label(series: str, value: float) -> str:
+    units = {"load_pressure_bar": "bar", "compliance_scale": "× C", "shaft_speed_rpm": "rpm",
+             "shaft_diameter_mm": "mm"}
+    return f"{value:g} {units.get(series, '')}".strip()
+
+
+def study_figure(result: StudyResult) -> Any:
+    """Plot one study of :func:`pwmctl.studies.map_studies`."""
+    fig, ax = plt.subplots(figsize=(7, 5))
+    curves = result.curves()
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    if result.name == "fig3_4_load_flow":
+        for i, (value, rows) in enumerate(curves.items()):
+            ax.plot([r["normalized_sleeve_position"] for r in rows], [r["load_flow_ratio"] for r in rows],
+                    "o-", ms=3, color=colors[i % len(colors)], label=_series_label(result.series, value))
+        ax.set_xlabel("normalized sleeve position X/X_max")
+        ax.set_ylabel("normalized load flow QL/QP")
+    else:
+        if result.name in ("fig3_6_compliance", "fig3_10_shaft_diameter"):
+            styles = ["-", "--", ":", "-."]
+            for i, (value, rows) in enumerate(curves.items()):
+                for j, pl in enumerate(dict.fromkeys(r["load_pressure_bar"] for r in rows)):
+                    sel = [r for r in rows if r["load_pressure_bar"] == pl]
+                    ax.plot([r["load_flow_ratio"] for r in sel], [r["efficiency"] for r in sel],
+                            styles[i % len(styles)], color=colors[j % len(colors)],
+                            label=f"{pl:g} bar, {_series_label(result.series, value)}")
+        else:
+            for i, (value, rows) in enumerate(curves.items()):
+                color = colors[i % len(colors)]
+                ax.plot([r["load_flow_ratio"] for r in rows], [r["efficiency"] for r in rows], "o-", ms=3,
+                        color=color, label=f"PWM, {_series_label(result.series, value)}")
+                if result.name == "fig3_5_efficiency":
+                    ax.plot([r["load_flow_ratio"] for r in rows], [r["meter_in_efficiency"] for r in rows], ":",
+                            color=color, lw=1)
+                    ax.axhline(rows[0]["pressure_centering_efficiency"], color=color, ls="-.", lw=0.8)
+        ax.plot([0, 1], [0, 1], "k--", lw=1.2, label="bleed-off (Eq. 2.5)" +
+                (", the high-speed asymptote" if result.name == "fig3_9_shaft_speed" else ""))
+        if result.name == "fig3_5_efficiency":
+            relief = result.rows[0]["relief_pressure_bar"]
+            ax.plot([], [], "k:", lw=1, label=f"meter-in (Eq. 2.2), PP = {relief:g} bar")
+            ax.plot([], [], "k-.", lw=0.8, label=f"pressure-centering (Eq. 2.6), PP = {relief:g} bar")
+        ax.set_xlabel("QL/QP")
+        ax.set_ylabel("efficiency η (Eq. 3.23)")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title(result.title, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def save_figure(fig: Any, path: str) -> None:
+    """Save a figure as PNG and close it."""
+    fig.savefig(path, dpi=120, format="png")
+    plt.close(fig)
