@@ -60,11 +60,14 @@ def calibrate_porting_travel(
         The reported QL/QP, as a fraction in (0, 1).
     max_factor
         Upper end of the search bracket.
+    options
+        Solver tolerances of each periodic steady state (tight by default).
 
     Raises
     ------
     ParameterError
         If the target is not in (0, 1) or cannot be reached within the bracket.
+
     """
     if not (isinstance(target_load_flow_ratio, (int, float)) and 0.0 < target_load_flow_ratio < 1.0):
         raise ParameterError(f"load_flow_ratio = {target_load_flow_ratio!r} is outside the allowed range (0, 1)")

@@ -106,7 +106,8 @@ def _cmd_cycle(args: argparse.Namespace) -> None:
     print(f"  efficiency     eta   = {100 * d['efficiency']:.2f} %  (Eq. 3.23)")
     print(f"  pump pressure  mean {d['mean_pump_pressure_bar']:.2f} bar, "
           f"{d['min_pump_pressure_bar']:.3f} to {d['max_pump_pressure_bar']:.2f} bar")
-    print(f"  dissipation    valve {d['valve_dissipation_w']:.1f} W, check valve {d['check_valve_dissipation_w']:.1f} W")
+    print(f"  dissipation    valve {d['valve_dissipation_w']:.1f} W, "
+          f"check valve {d['check_valve_dissipation_w']:.1f} W")
     print(f"  solver         {d['steps']} steps, periodic after {d['periodic_iterations']} cycle map(s)")
 
 
@@ -234,7 +235,7 @@ def _cmd_params(args: argparse.Namespace) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``pwmctl``."""
+    """Build the argument parser of ``pwmctl``."""
     parser = _Parser(prog="pwmctl", description="PWM flow-control valve toolkit (Omara 1992).")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 

@@ -134,6 +134,7 @@ def integrate(
     tuple
         (status, p_end, check_open_end, stats[n_cycles, N_STATS], t, p, area, valve_flow, load_flow, n_rec).
         Row i of ``stats`` covers the part of cycle floor(t0/period) + i inside [t0, t_end].
+
     """
     v = travel / period
     inv_c = 1.0 / compliance
@@ -314,6 +315,7 @@ def periodic_cycle(
     -------
     tuple
         (status, iterations, residual [Pa], stats row of the periodic cycle).
+
     """
     pa = pl + qp / gc  # the check valve's equilibrium at the end of the closed phase
     out = integrate(pa, 0.0, period, period, travel, x, w, qp, kv, gc, pl, compliance, rtol, atol, False, 10**7)

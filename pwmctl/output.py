@@ -21,6 +21,7 @@ def write_outputs(directory: str | Path, writers: Mapping[str, Callable[[str], N
     -------
     list of Path
         The files written.
+
     """
     out = Path(directory)
     if out.exists() and not out.is_dir():

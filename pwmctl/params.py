@@ -237,6 +237,7 @@ def preset(name: str) -> ValveParams:
     ----------
     name
         One of ``PRESETS``.
+
     """
     try:
         return PRESETS[name]
@@ -270,6 +271,7 @@ def with_overrides(params: ValveParams, overrides: Mapping[str, float]) -> Valve
     ------
     ParameterError
         For an unknown name or a value outside its range.
+
     """
     known = {name for name, *_ in iter_parameters(params)}
     grouped: dict[str, dict[str, float]] = {}

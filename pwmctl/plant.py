@@ -49,6 +49,7 @@ def pump_pressure_rate(
     -------
     tuple
         (dPp/dt [Pa/s], d(dPp/dt)/dPp [1/s], Qvalve [m^3/s], QL [m^3/s]).
+
     """
     p = pump_pressure if pump_pressure > 0.0 else 0.0
     root = math.sqrt(p)

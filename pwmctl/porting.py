@@ -38,6 +38,7 @@ def porting_area(s: ArrayLike, x: ArrayLike, diamond_side: float) -> NDArray[np.
         Sleeve position [m] (x = X*d/2).
     diamond_side
         Side W of a diamond hole [m].
+
     """
     s = np.asarray(s, dtype=float)
     x = np.asarray(x, dtype=float)

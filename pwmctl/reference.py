@@ -60,6 +60,7 @@ def reference_cycle(
         on ``max_step`` and the error control (False).
     max_step
         Largest step [s].
+
     """
     g, c, o = params.geometry, params.circuit, params.operating
     period = params.cycle_period

@@ -42,6 +42,7 @@ class SolverOptions:
         Most one-cycle maps tried in the periodic-steady-state search.
     max_steps
         Most accepted steps in one run.
+
     """
 
     rtol: float = 1e-2
@@ -62,7 +63,7 @@ class SolverOptions:
 
 
 def kernel_arguments(params: ValveParams) -> tuple[float, ...]:
-    """The scalars the compiled kernels take, in SI: (T, S, x, W, Qp, Cd*sqrt(2/rho), 1/Rc0, PL, C)."""
+    """Return the scalars the compiled kernels take, in SI: (T, S, x, W, Qp, Cd*sqrt(2/rho), 1/Rc0, PL, C)."""
     g, c, o = params.geometry, params.circuit, params.operating
     return (
         params.cycle_period,
@@ -105,6 +106,7 @@ def periodic_steady_state(params: ValveParams, options: SolverOptions | None = N
     ------
     SimulationError
         If the integrator fails or the search does not converge.
+
     """
     options = options or SolverOptions()
     status, iterations, residual, row = kernel.periodic_cycle(
@@ -143,6 +145,7 @@ def periodic_sweep(
     ------
     SimulationError
         If any point fails; the message names it.
+
     """
     options = options or SolverOptions()
     n = len(points)
@@ -184,6 +187,7 @@ class Trajectory:
         Statistics of each cycle touched by the run; the last may be partial (see ``CycleStats.duration``).
     params
         The parameters of the run.
+
     """
 
     t: np.ndarray
@@ -196,7 +200,7 @@ class Trajectory:
     options: SolverOptions = field(default_factory=SolverOptions)
 
     def complete_cycles(self) -> list[int]:
-        """Indices of the cycles the run covers completely."""
+        """Return the indices of the cycles the run covers completely."""
         period = self.params.cycle_period
         return [i for i, c in enumerate(self.cycles) if c.duration >= period * (1.0 - 1e-9)]
 
@@ -248,7 +252,7 @@ class Trajectory:
         return float((pumped - out - stored) / pumped)
 
     def columns(self) -> dict[str, np.ndarray]:
-        """The time series in display units, keyed by CSV column name."""
+        """Return the time series in display units, keyed by CSV column name."""
         return {
             "t_s": self.t,
             "porting_area_mm2": self.porting_area * 1e6,
@@ -292,6 +296,7 @@ def simulate(
         Pump pressure at t = 0 [Pa], >= 0.
     options
         Solver tolerances.
+
     """
     options = options or SolverOptions()
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):

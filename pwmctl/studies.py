@@ -7,7 +7,6 @@ import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -36,6 +35,7 @@ class StudyResult:
         The column that distinguishes the curves.
     rows
         The table.
+
     """
 
     name: str
@@ -143,6 +143,7 @@ def map_studies(
     dict
         ``fig3_4_load_flow``, ``fig3_5_efficiency``, ``fig3_6_compliance``, ``fig3_9_shaft_speed``,
         ``fig3_10_shaft_diameter``.
+
     """
     if not isinstance(positions, int) or positions < 2:
         raise ParameterError(f"positions = {positions!r} is not allowed; it must be a whole number >= 2")
@@ -210,11 +211,3 @@ def map_studies(
             "shaft_diameter_mm", rows("diameter")),
     }
 
-
-def study_summary(results: dict[str, StudyResult]) -> dict[str, Any]:
-    """A small JSON-friendly summary: points per study and the range of efficiency."""
-    return {
-        name: {"points": len(r.rows), "efficiency_min": float(r.column("efficiency").min()),
-               "efficiency_max": float(r.column("efficiency").max())}
-        for name, r in results.items()
-    }

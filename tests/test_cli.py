@@ -1,0 +1,106 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from pwmctl.cli import main
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_cycle_json_is_one_object_with_the_stable_names(capsys):
+    code, out, _ = run(capsys, "cycle", "--sleeve-factor", "3.5", "--load-pressure-bar", "65", "--shaft-rpm",
+                       "1800", "--json")
+    assert code == 0
+    data = json.loads(out)  # exactly one object: json.loads rejects trailing text
+    assert abs(100 * data["load_flow_ratio"] - 36.23) <= 0.1
+    assert 0 < data["efficiency"] < 1 and data["mean_pump_pressure_bar"] > 0
+
+
+def test_cycle_options_change_the_plant(capsys):
+    base = json.loads(run(capsys, "cycle", "--json")[1])
+    for option, value in (("--compliance-scale", "2"), ("--shaft-diameter-mm", "38.1"), ("--shaft-rpm", "3600")):
+        other = json.loads(run(capsys, "cycle", option, value, "--json")[1])
+        assert other["efficiency"] != base["efficiency"], option
+    assert json.loads(run(capsys, "cycle", "--shaft-rpm", "3600", "--json")[1])["pump_flow_lpm"] == 12.0
+
+
+def test_cycle_human_summary(capsys):
+    code, out, _ = run(capsys, "cycle")
+    assert code == 0 and "QL/QP = 36.2" in out
+
+
+@pytest.mark.parametrize("argv, names", [
+    (["cycle", "--sleeve-factor", "9"], "operating.sleeve_factor = 9"),
+    (["cycle", "--load-pressure-bar", "-1"], "operating.load_pressure_bar = -1"),
+    (["cycle", "--compliance-scale", "0"], "circuit.compliance_scale = 0"),
+    (["cycle", "--set", "circuit.nope=1"], "circuit.nope"),
+    (["cycle", "--preset", "x"], "preset = 'x'"),
+])
+def test_bad_input_is_one_line_naming_it(capsys, argv, names):
+    code, out, err = run(capsys, *argv)
+    assert code == 2 and out == ""
+    assert names in err and len(err.strip().splitlines()) == 1
+
+
+def test_simulate_writes_series_and_plot(tmp_path, capsys):
+    code, out, _ = run(capsys, "simulate", "--duration", "0.05", "--out", str(tmp_path / "run"))
+    assert code == 0
+    lines = (tmp_path / "run" / "timeseries.csv").read_text().splitlines()
+    assert lines[0] == "t_s,porting_area_mm2,pump_pressure_bar,valve_flow_lpm,load_flow_lpm"
+    assert float(lines[-1].split(",")[0]) == pytest.approx(0.05)
+    assert (tmp_path / "run" / "timeseries.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list((tmp_path / "run").glob(".*partial"))
+
+
+def test_simulate_json_writes_nothing(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, out, _ = run(capsys, "simulate", "--duration", "0.05", "--json")
+    data = json.loads(out)
+    assert code == 0 and list(tmp_path.iterdir()) == []
+    assert data["averaged_cycles"] == [2, 3] and abs(data["volume_balance_error"]) < 1e-9
+    assert {"mean_load_flow_lpm", "mean_valve_flow_lpm", "mean_pump_pressure_bar", "efficiency"} <= set(data)
+
+
+def test_bad_input_leaves_no_output(tmp_path, capsys):
+    code, _, err = run(capsys, "simulate", "--duration", "-1", "--out", str(tmp_path / "run"))
+    assert code == 2 and "duration" in err and not (tmp_path / "run").exists()
+    code, _, err = run(capsys, "map", "--out", str(tmp_path / "m"), "--positions", "1")
+    assert code == 2 and "positions" in err and not (tmp_path / "m").exists()
+
+
+def test_map_writes_every_study(tmp_path, capsys):
+    code, _, err = run(capsys, "map", "--out", str(tmp_path), "--positions", "5", "--load-pressures-bar", "20,65",
+                       "--shaft-speeds-rpm", "1800,3600")
+    assert code == 0 and "10/10" not in err  # progress counted points, not files
+    names = sorted(p.name for p in tmp_path.iterdir())
+    for fig in ("fig3_4_load_flow", "fig3_5_efficiency", "fig3_6_compliance", "fig3_9_shaft_speed",
+                "fig3_10_shaft_diameter"):
+        assert f"{fig}.csv" in names and f"{fig}.png" in names
+    assert "points" in err
+
+
+def test_calibrate_recovers_the_preset(capsys):
+    code, out, _ = run(capsys, "calibrate", "--sleeve-factor", "3.5", "--load-pressure-bar", "65", "--shaft-rpm",
+                       "1800", "--load-flow-ratio", "0.3623", "--json")
+    data = json.loads(out)
+    assert code == 0 and data["porting_travel_factor"] == pytest.approx(1.555788, rel=1e-6)
+    assert data["porting_travel_per_cycle_mm"] == pytest.approx(data["literal_travel_per_cycle_mm"] * 1.555788,
+                                                                rel=1e-6)
+
+
+def test_params_lists_names_with_units(capsys):
+    code, out, _ = run(capsys, "params", "--preset", "omara1992", "--set", "circuit.pump_flow_lpm=13.32")
+    assert code == 0 and "geometry.shaft_diameter_mm" in out and "13.32" in out
+
+
+def test_console_script_runs_as_a_process():
+    proc = subprocess.run([sys.executable, "-m", "pwmctl", "cycle", "--json"], capture_output=True, text=True,
+                          check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["converged"] is True
