@@ -177,6 +177,9 @@ def integrate(
     total_steps = 0
     b1 = 1.0 - GAMMA
     b2 = GAMMA
+    # Every cycle has the same segments: start each one with the first step accepted there a cycle earlier,
+    # rather than with the (often far too long) step left over from the previous segment.
+    first_step = np.zeros(bps.shape[0])
 
     for k in range(k0, k1):
         st = stats[k - k0]
@@ -197,6 +200,9 @@ def integrate(
                 continue
             s_a = (ta - t_cyc) * v
             t = ta
+            if first_step[j] > 0.0:
+                h_prop = first_step[j]
+            first_in_segment = True
             while t < tb:
                 remaining = tb - t
                 clipped = h_prop >= remaining
@@ -252,7 +258,7 @@ def integrate(
                             if side == -1:
                                 ghi *= 0.5
                             side = -1
-                        if abs(ghi) <= 1.0e-12 * pscale or hi - lo <= 1.0e-15 * period:
+                        if abs(ghi) <= 1.0e-3 * (atol + rtol * pl) or hi - lo <= 1.0e-15 * period:
                             break
                     h = hi
                     clipped = False
@@ -261,6 +267,9 @@ def integrate(
                     )
                     st[EVENTS] += 1
                 # Accept the step.
+                if first_in_segment:
+                    first_step[j] = h
+                    first_in_segment = False
                 st[DURATION] += h
                 st[INT_VALVE_FLOW] += h * (b1 * qv1 + b2 * qv2)
                 st[INT_LOAD_FLOW] += h * (b1 * ql1 + b2 * ql2)

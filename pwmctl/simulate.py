@@ -7,6 +7,7 @@ Eqs. 3.12-3.21. A cycle starts where the porting window begins to open (s = 0).
 from __future__ import annotations
 
 import csv
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -183,8 +184,9 @@ class Trajectory:
     ----------
     t, porting_area, pump_pressure, valve_flow, load_flow
         Arrays in SI (s, m^2, Pa, m^3/s, m^3/s).
-    cycles
-        Statistics of each cycle touched by the run; the last may be partial (see ``CycleStats.duration``).
+    cycle_table
+        The integrator's per-cycle statistics (one row per cycle touched by the run), from which
+        :attr:`cycles` is built on first use.
     params
         The parameters of the run.
 
@@ -195,9 +197,14 @@ class Trajectory:
     pump_pressure: np.ndarray
     valve_flow: np.ndarray
     load_flow: np.ndarray
-    cycles: list[CycleStats]
+    cycle_table: np.ndarray
     params: ValveParams
     options: SolverOptions = field(default_factory=SolverOptions)
+
+    @functools.cached_property
+    def cycles(self) -> list[CycleStats]:
+        """Statistics of each cycle touched by the run; the last may be partial (see ``CycleStats.duration``)."""
+        return [CycleStats.from_row(row, self.params) for row in self.cycle_table]
 
     def complete_cycles(self) -> list[int]:
         """Return the indices of the cycles the run covers completely."""
@@ -309,14 +316,13 @@ def simulate(
     )
     if status != kernel.OK:
         raise SimulationError(f"{_STATUS_TEXT[status]} (operating point {params.operating})")
-    cycles = [CycleStats.from_row(row, params) for row in stats if row[kernel.DURATION] > 0]
     return Trajectory(
         t=t[:n].copy(),
         porting_area=area[:n].copy(),
         pump_pressure=p[:n].copy(),
         valve_flow=qv[:n].copy(),
         load_flow=ql[:n].copy(),
-        cycles=cycles,
+        cycle_table=stats[stats[:, kernel.DURATION] > 0],
         params=params,
         options=options,
     )
