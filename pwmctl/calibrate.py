@@ -71,6 +71,11 @@ def calibrate_porting_travel(
     """
     if not (isinstance(target_load_flow_ratio, (int, float)) and 0.0 < target_load_flow_ratio < 1.0):
         raise ParameterError(f"load_flow_ratio = {target_load_flow_ratio!r} is outside the allowed range (0, 1)")
+    if params.operating.sleeve_factor <= 0.0:
+        raise ParameterError(
+            f"operating.sleeve_factor = {params.operating.sleeve_factor:g}: calibration needs a porting window, "
+            "so the sleeve factor must be > 0"
+        )
     g = params.geometry
     low = params.operating.sleeve_factor * g.diamond_diagonal / g.literal_travel_per_cycle
     evaluations = 0

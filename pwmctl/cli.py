@@ -128,7 +128,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
 
     def write_summary(path: str) -> None:
         with open(path, "w") as fh:
-            json.dump(summary, fh, indent=2)
+            json.dump(summary, fh, indent=2, allow_nan=False)
 
     files = write_outputs(args.out, {
         "timeseries.csv": traj.write_csv,
@@ -186,8 +186,6 @@ def _cmd_map(args: argparse.Namespace) -> None:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> None:
-    import dataclasses
-
     from .calibrate import calibrate_porting_travel
 
     base = _params_from_unchecked_factor(args)
@@ -200,7 +198,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
         "achieved_load_flow_ratio": result.achieved_load_flow_ratio,
         "efficiency": result.efficiency,
         "evaluations": result.evaluations,
-        "operating_point": _operating_dict(dataclasses.replace(result.params)),
+        "operating_point": _operating_dict(result.params),
     }
     if args.json:
         _print_json(out)

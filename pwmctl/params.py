@@ -284,6 +284,8 @@ def with_overrides(params: ValveParams, overrides: Mapping[str, float]) -> Valve
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ParameterError(f"{key} = {value!r} is not a number")
         si = value * UNITS[fld.metadata["unit"]][1]
+        if not math.isfinite(si):
+            _check_value(group, fld.name, si, fld.metadata)  # raises: names the field, the value and the range
         grouped.setdefault(group, {})[fld.name] = int(si) if fld.metadata["integer"] and si == int(si) else si
     changes = {group: dataclasses.replace(getattr(params, group), **fields) for group, fields in grouped.items()}
     return dataclasses.replace(params, **changes)

@@ -18,7 +18,10 @@ import numpy as np
 
 from . import integrator as kernel
 from .cycles import CycleStats
-from .params import BAR, LPM, ParameterError, ValveParams
+from .params import BAR, LPM, RPM, ParameterError, ValveParams
+
+#: Longest transient run, in cycles: about 160 recorded steps a cycle, so some 130 MB of samples at most.
+MAX_RECORDED_CYCLES = 20_000
 
 
 class SimulationError(RuntimeError):
@@ -86,6 +89,12 @@ _STATUS_TEXT = {
 }
 
 
+def _describe(params: ValveParams) -> str:
+    o = params.operating
+    return (f"operating point X = {o.sleeve_factor:g}, PL = {o.load_pressure / BAR:g} bar, "
+            f"{o.shaft_speed / RPM:g} rpm")
+
+
 def _periodic_tolerance(params: ValveParams, options: SolverOptions) -> float:
     return options.periodic_tol * max(params.operating.load_pressure, BAR)
 
@@ -118,7 +127,7 @@ def periodic_steady_state(params: ValveParams, options: SolverOptions | None = N
         options.max_iterations,
     )
     if status != kernel.OK:
-        raise SimulationError(f"{_STATUS_TEXT[status]} (operating point {params.operating})")
+        raise SimulationError(f"{_STATUS_TEXT[status]} ({_describe(params)})")
     return CycleStats.from_row(row, params, iterations=iterations, residual=residual)
 
 
@@ -164,7 +173,7 @@ def periodic_sweep(
         )
         for i in range(stop - start):
             if status[i] != kernel.OK:
-                raise SimulationError(f"{_STATUS_TEXT[int(status[i])]} (operating point {points[start + i].operating})")
+                raise SimulationError(f"{_STATUS_TEXT[int(status[i])]} ({_describe(points[start + i])})")
             results.append(
                 CycleStats.from_row(rows[i], points[start + i], iterations=iterations[i], residual=residual[i])
             )
@@ -308,6 +317,12 @@ def simulate(
     options = options or SolverOptions()
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
         raise ParameterError(f"duration = {duration!r} s is not allowed; it must be a finite number > 0")
+    cycles = duration / params.cycle_period
+    if cycles > MAX_RECORDED_CYCLES:
+        raise ParameterError(
+            f"duration = {duration:g} s is {cycles:.3g} cycles; a recorded run allows at most "
+            f"{MAX_RECORDED_CYCLES} cycles ({MAX_RECORDED_CYCLES * params.cycle_period:g} s here)"
+        )
     if not (isinstance(initial_pressure, (int, float)) and math.isfinite(initial_pressure) and initial_pressure >= 0):
         raise ParameterError(f"initial_pressure_bar = {initial_pressure / BAR!r} is not allowed; it must be >= 0")
     status, _, _, stats, t, p, area, qv, ql, n = kernel.integrate(
@@ -315,7 +330,7 @@ def simulate(
         options.max_steps,
     )
     if status != kernel.OK:
-        raise SimulationError(f"{_STATUS_TEXT[status]} (operating point {params.operating})")
+        raise SimulationError(f"{_STATUS_TEXT[status]} ({_describe(params)})")
     return Trajectory(
         t=t[:n].copy(),
         porting_area=area[:n].copy(),

@@ -24,9 +24,15 @@ def test_cycle_json_is_one_object_with_the_stable_names(capsys):
 
 def test_cycle_options_change_the_plant(capsys):
     base = json.loads(run(capsys, "cycle", "--json")[1])
-    for option, value in (("--compliance-scale", "2"), ("--shaft-diameter-mm", "38.1"), ("--shaft-rpm", "3600")):
+    # §3.2: more compliance and a faster shaft lower the efficiency; a larger shaft raises it.
+    for option, value, sign in (("--compliance-scale", "2", -1), ("--shaft-diameter-mm", "38.1", 1),
+                                ("--shaft-rpm", "3600", -1)):
         other = json.loads(run(capsys, "cycle", option, value, "--json")[1])
-        assert other["efficiency"] != base["efficiency"], option
+        assert sign * (other["efficiency"] - base["efficiency"]) > 0.005, option
+    # Time scaling: twice the compliance is the same experiment as twice the speed (within solver accuracy).
+    c2 = json.loads(run(capsys, "cycle", "--compliance-scale", "2", "--json")[1])
+    n2 = json.loads(run(capsys, "cycle", "--shaft-rpm", "3600", "--json")[1])
+    assert abs(c2["load_flow_ratio"] - n2["load_flow_ratio"]) <= 2e-5
     assert json.loads(run(capsys, "cycle", "--shaft-rpm", "3600", "--json")[1])["pump_flow_lpm"] == 12.0
 
 
@@ -41,6 +47,10 @@ def test_cycle_human_summary(capsys):
     (["cycle", "--compliance-scale", "0"], "circuit.compliance_scale = 0"),
     (["cycle", "--set", "circuit.nope=1"], "circuit.nope"),
     (["cycle", "--preset", "x"], "preset = 'x'"),
+    (["cycle", "--set", "geometry.cycles_per_revolution=inf"], "geometry.cycles_per_revolution = inf"),
+    (["cycle", "--set", "geometry.cycles_per_revolution=nan"], "geometry.cycles_per_revolution = nan"),
+    (["simulate", "--duration", "1e20", "--json"], "duration = 1e+20 s"),
+    (["calibrate", "--sleeve-factor", "0", "--load-flow-ratio", "0.3"], "operating.sleeve_factor = 0"),
 ])
 def test_bad_input_is_one_line_naming_it(capsys, argv, names):
     code, out, err = run(capsys, *argv)

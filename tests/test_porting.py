@@ -62,6 +62,14 @@ def test_regime_shapes():
     assert float(porting_area(np.linspace(0, 2 * x05, 101), x05, W).max()) < W * W
 
 
+def test_compiled_breakpoints_agree_with_the_python_ones():
+    from pwmctl.integrator import _breakpoints
+
+    for X in (0.0, 0.5, 1.0, 1.5, 2.0, 3.5, 5.0, TRAVEL / D):
+        x = X * D / 2
+        assert np.array_equal(_breakpoints(x, W, TRAVEL), porting_breakpoints(x, W, TRAVEL))
+
+
 def test_breakpoints_split_the_area_into_polynomials():
     for X in (0.5, 1.0, 1.5, 2.0, 3.5, 5.0):
         x = X * D / 2
