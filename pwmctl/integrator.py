@@ -1,10 +1,11 @@
 """Compiled integrator for the switched model (Eq. 3.22): breakpoint- and event-aware, L-stable, conservative.
 
 Method. Alexander's two-stage, second-order, L-stable and stiffly accurate SDIRK (gamma = 1 - 1/sqrt(2)), with
-each implicit stage solved by a safeguarded scalar Newton iteration, and an embedded first-order estimate
-h*(1-gamma)*(f1 - f2) for step-size control. The model is stiff (the pump-volume time constant is about a
-microsecond with the bleed port open, in a 16.7 ms cycle) and one-dimensional, so an implicit scalar solve is
-cheap and an L-stable method may take long steps wherever the pressure is in quasi-equilibrium.
+an embedded first-order estimate h*(1-gamma)*(f1 - f2) for step-size control. Each implicit stage of Eq. 3.22
+is a quadratic in sqrt(Pp) and is solved in closed form (see :func:`_stage`). The model is stiff (the
+pump-volume time constant is about a microsecond with the bleed port open, in a 16.7 ms cycle) and
+one-dimensional, so an implicit stage is cheap and an L-stable method may take long steps wherever the
+pressure is in quasi-equilibrium.
 
 Non-smooth points. The porting area is a polynomial in time between breakpoints known in closed form
 (:func:`pwmctl.porting.porting_breakpoints`); the integrator never steps across one. The check valve is a mode;
@@ -50,44 +51,49 @@ OK = 0
 STEP_TOO_SMALL = 1
 TOO_MANY_STEPS = 2
 NOT_CONVERGED = 3
+RECORD_FULL = 4  # the sample buffers are full: run again with a larger capacity
 
 
-@njit(cache=True)
-def _stage(base, hg, area, mode, guess, qp, kv, gc, pl, inv_c, pscale, ntol):  # pragma: no cover - compiled
-    """Solve Y = base + hg*f(Y) for one implicit stage to |dY| <= ntol; return Y and f, df, qv, ql at Y.
+@njit(cache=True, inline="always")
+def _stage(base, hg, area, mode, qp, kv, gc, pl, inv_c):  # pragma: no cover - compiled
+    """Solve one implicit stage Y = base + hg*f(Y) of Eq. 3.22 exactly; return Y, f, df/dP, Qvalve, QL at Y.
 
-    The tolerance only sets how close the stage is to the method's exact stage: the new pressure is formed
-    from the stage rates, so conservation holds to round-off however loose it is.
+    With u = sqrt(Y) the stage equation is a quadratic, a*u^2 + b*u - c = 0, in either check-valve mode:
+    a = 1 + hg*m/(Rc0*C), b = hg*Cd*A*sqrt(2/rho)/C, c = base + hg*(Qp + m*PL/Rc0)/C. Its root u >= 0 is
+    unique when c > 0, so no Newton iteration is needed and Y = u^2 >= 0: the pump pressure cannot go below
+    zero. When c <= 0 no non-negative stage exists (the step is too long) and Y = -1 tells the caller so.
     """
-    y = guess if guess > 0.0 else (base if base > 0.0 else 1.0e-6 * pscale)
-    for _ in range(80):
-        f, df, qv, ql = pump_pressure_rate(y, area, mode, qp, kv, gc, pl, inv_c)
-        g = y - base - hg * f
-        dg = 1.0 - hg * df
-        y_new = y - g / dg
-        if y_new <= 0.0:
-            y_new = 0.1 * y  # the root is positive: G(0) < 0 and G is increasing
-        done = abs(y_new - y) <= ntol
-        y = y_new
-        if done:
-            break
-    f, df, qv, ql = pump_pressure_rate(y, area, mode, qp, kv, gc, pl, inv_c)
-    return y, f, df, qv, ql
+    a = 1.0 + hg * mode * gc * inv_c
+    b = hg * kv * area * inv_c
+    c = base + hg * (qp + mode * gc * pl) * inv_c
+    if not (c > 0.0):
+        return -1.0, 0.0, 0.0, 0.0, 0.0
+    u = 2.0 * c / (b + math.sqrt(b * b + 4.0 * a * c))  # the stable form of the positive root
+    y = u * u
+    valve_flow = kv * area * u
+    load_flow = mode * gc * (y - pl)
+    rate = (qp - valve_flow - load_flow) * inv_c
+    drate = -(0.5 * kv * area / u + mode * gc) * inv_c
+    return y, rate, drate, valve_flow, load_flow
 
 
-@njit(cache=True)
-def _step(t, p, h, mode, s_origin, t_origin, v, x, w, qp, kv, gc, pl, inv_c, pscale, rtol, atol):  # pragma: no cover
-    """One SDIRK step from (t, p) of size h; travel s = s_origin + (t - t_origin)*v."""
+@njit(cache=True, inline="always")
+def _step(t, p, h, mode, s_origin, t_origin, v, x, w, qp, kv, gc, pl, inv_c, rtol, atol):  # pragma: no cover
+    """One SDIRK step from (t, p) of size h; travel s = s_origin + (t - t_origin)*v.
+
+    Returns the new pressure, the error ratio (> 1: reject; inf: no valid stage), the stage pressures, and the
+    stage valve and load flows.
+    """
     gh = GAMMA * h
-    ntol = max(1.0e-5 * (atol + rtol * abs(p)), 1.0e-13 * pscale)
     a1 = porting_area_scalar(s_origin + (t + gh - t_origin) * v, x, w)
-    y1, f1, _, qv1, ql1 = _stage(p, gh, a1, mode, p, qp, kv, gc, pl, inv_c, pscale, ntol)
+    y1, f1, _, qv1, ql1 = _stage(p, gh, a1, mode, qp, kv, gc, pl, inv_c)
     a2 = porting_area_scalar(s_origin + (t + h - t_origin) * v, x, w)
+    if y1 < 0.0:
+        return p, math.inf, y1, y1, 0.0, 0.0, 0.0, 0.0, a2
     base2 = p + (1.0 - GAMMA) * h * f1
-    guess2 = p + (y1 - p) / GAMMA  # linear extrapolation from t + gamma*h to t + h
-    if guess2 <= 0.0:
-        guess2 = y1
-    y2, f2, df2, qv2, ql2 = _stage(base2, gh, a2, mode, guess2, qp, kv, gc, pl, inv_c, pscale, ntol)
+    y2, f2, df2, qv2, ql2 = _stage(base2, gh, a2, mode, qp, kv, gc, pl, inv_c)
+    if y2 < 0.0:
+        return p, math.inf, y1, y2, 0.0, 0.0, 0.0, 0.0, a2
     p_new = p + h * ((1.0 - GAMMA) * f1 + GAMMA * f2)
     err = h * (1.0 - GAMMA) * (f1 - f2)
     # The flows are what the cycle statistics integrate: a pressure error e moves them by (total
@@ -115,19 +121,14 @@ def _breakpoints(x, w, travel):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _grow(a, n):  # pragma: no cover - compiled
-    b = np.empty(2 * a.shape[0])
-    b[:n] = a[:n]
-    return b
-
-
-@njit(cache=True)
 def integrate(
-    p0, t0, t_end, period, travel, x, w, qp, kv, gc, pl, compliance, rtol, atol, record, max_steps
+    p0, t0, t_end, period, travel, x, w, qp, kv, gc, pl, compliance, rtol, atol, capacity, max_steps
 ):  # pragma: no cover - compiled
     """Integrate Eq. 3.22 from (t0, p0) to t_end with the sleeve still at x.
 
-    Cycles start at t = k*period, where the window begins to open (s = 0).
+    Cycles start at t = k*period, where the window begins to open (s = 0). Step ends are recorded into buffers
+    of ``capacity`` samples (0: record nothing); when they fill, the run stops with RECORD_FULL. (Growing the
+    buffers inside the loop would cost the whole loop about half its speed.)
 
     Returns
     -------
@@ -138,14 +139,14 @@ def integrate(
     """
     v = travel / period
     inv_c = 1.0 / compliance
-    pscale = max(pl, 1.0e5)
     bps = _breakpoints(x, w, travel)
     k0 = int(math.floor(t0 / period * (1.0 + 1e-14)))
     k1 = int(math.ceil(t_end / period * (1.0 - 1e-14)))
     if k1 <= k0:
         k1 = k0 + 1
     stats = np.zeros((k1 - k0, N_STATS))
-    cap = 4096 if record else 1
+    record = capacity > 0
+    cap = capacity if record else 1
     rt = np.empty(cap)
     rp = np.empty(cap)
     ra = np.empty(cap)
@@ -208,7 +209,7 @@ def integrate(
                 clipped = h_prop >= remaining
                 h = remaining if clipped else h_prop
                 p_new, ratio, y1, y2, qv1, qv2, ql1, ql2, a_end = _step(
-                    t, p, h, mode, s_a, ta, v, x, w, qp, kv, gc, pl, inv_c, pscale, rtol, atol
+                    t, p, h, mode, s_a, ta, v, x, w, qp, kv, gc, pl, inv_c, rtol, atol
                 )
                 if not (ratio <= 1.0) or not math.isfinite(p_new):
                     fac = 0.2 if not math.isfinite(ratio) else max(0.2, 0.9 / math.sqrt(ratio))
@@ -244,7 +245,7 @@ def integrate(
                             hm = hi - ghi * (hi - lo) / (ghi - glo)
                         if not (lo < hm < hi):
                             hm = 0.5 * (lo + hi)
-                        pm = _step(t, p, hm, mode, s_a, ta, v, x, w, qp, kv, gc, pl, inv_c, pscale, rtol, atol)[0]
+                        pm = _step(t, p, hm, mode, s_a, ta, v, x, w, qp, kv, gc, pl, inv_c, rtol, atol)[0]
                         gm = pm - pl
                         if (gm > 0.0) == (ghi > 0.0) and gm != 0.0:
                             hi = hm
@@ -263,7 +264,7 @@ def integrate(
                     h = hi
                     clipped = False
                     p_new, ratio, y1, y2, qv1, qv2, ql1, ql2, a_end = _step(
-                        t, p, h, mode, s_a, ta, v, x, w, qp, kv, gc, pl, inv_c, pscale, rtol, atol
+                        t, p, h, mode, s_a, ta, v, x, w, qp, kv, gc, pl, inv_c, rtol, atol
                     )
                     st[EVENTS] += 1
                 # Accept the step.
@@ -293,12 +294,8 @@ def integrate(
                     mode = 1.0 - mode
                 h_prop = h_next
                 if record:
-                    if n_rec == rt.shape[0]:
-                        rt = _grow(rt, n_rec)
-                        rp = _grow(rp, n_rec)
-                        ra = _grow(ra, n_rec)
-                        rqv = _grow(rqv, n_rec)
-                        rql = _grow(rql, n_rec)
+                    if n_rec == cap:
+                        return (RECORD_FULL, p, mode, stats, rt, rp, ra, rqv, rql, n_rec)
                     rt[n_rec] = t
                     rp[n_rec] = p
                     ra[n_rec] = a_end
@@ -327,7 +324,7 @@ def periodic_cycle(
 
     """
     pa = pl + qp / gc  # the check valve's equilibrium at the end of the closed phase
-    out = integrate(pa, 0.0, period, period, travel, x, w, qp, kv, gc, pl, compliance, rtol, atol, False, 10**7)
+    out = integrate(pa, 0.0, period, period, travel, x, w, qp, kv, gc, pl, compliance, rtol, atol, 0, 10**7)
     if out[0] != OK:
         return out[0], 1, math.inf, out[3][0]
     ga = out[1] - pa
@@ -336,7 +333,7 @@ def periodic_cycle(
         return OK, 1, ga, row
     pb = pa + ga
     for it in range(2, max_iter + 1):
-        out = integrate(pb, 0.0, period, period, travel, x, w, qp, kv, gc, pl, compliance, rtol, atol, False, 10**7)
+        out = integrate(pb, 0.0, period, period, travel, x, w, qp, kv, gc, pl, compliance, rtol, atol, 0, 10**7)
         if out[0] != OK:
             return out[0], it, math.inf, out[3][0]
         gb = out[1] - pb

@@ -20,6 +20,9 @@ from . import integrator as kernel
 from .cycles import CycleStats
 from .params import BAR, LPM, RPM, ParameterError, ValveParams
 
+#: Sample buffer to allocate per cycle of a recorded run; a run that needs more is repeated with twice as much.
+STEPS_PER_CYCLE_ESTIMATE = 400
+
 #: Longest transient run, in cycles: about 160 recorded steps a cycle, so some 130 MB of samples at most.
 MAX_RECORDED_CYCLES = 20_000
 
@@ -325,10 +328,15 @@ def simulate(
         )
     if not (isinstance(initial_pressure, (int, float)) and math.isfinite(initial_pressure) and initial_pressure >= 0):
         raise ParameterError(f"initial_pressure_bar = {initial_pressure / BAR!r} is not allowed; it must be >= 0")
-    status, _, _, stats, t, p, area, qv, ql, n = kernel.integrate(
-        float(initial_pressure), 0.0, float(duration), *kernel_arguments(params), options.rtol, options.atol, True,
-        options.max_steps,
-    )
+    capacity = int(STEPS_PER_CYCLE_ESTIMATE * (cycles + 1))
+    while True:
+        status, _, _, stats, t, p, area, qv, ql, n = kernel.integrate(
+            float(initial_pressure), 0.0, float(duration), *kernel_arguments(params), options.rtol, options.atol,
+            capacity, options.max_steps,
+        )
+        if status != kernel.RECORD_FULL:
+            break
+        capacity *= 2
     if status != kernel.OK:
         raise SimulationError(f"{_STATUS_TEXT[status]} ({_describe(params)})")
     return Trajectory(
