@@ -30,8 +30,12 @@ def meter_in_efficiency(load_flow_ratio: ArrayLike, load_pressure: ArrayLike,
 
 def bleed_off_load_flow(area: ArrayLike, pump_flow: float, pump_pressure: ArrayLike,
                         discharge_coefficient: float, density: float) -> NDArray[np.float64]:
-    """Eqs. 2.3-2.4: QL = QP - Cd*A*sqrt(2*PP/rho), with PP = PL for a bleed-off system."""
-    return pump_flow - orifice_flow(area, pump_pressure, discharge_coefficient, density)
+    """Eqs. 2.3-2.4: QL = QP - Cd*A*sqrt(2*PP/rho), with PP = PL for a bleed-off system.
+
+    Where the valve alone would pass more than the pump delivers, the pump pressure falls below PL and no flow
+    reaches the load: QL is clipped at zero.
+    """
+    return np.maximum(pump_flow - orifice_flow(area, pump_pressure, discharge_coefficient, density), 0.0)
 
 
 def bleed_off_efficiency(load_flow_ratio: ArrayLike) -> NDArray[np.float64]:

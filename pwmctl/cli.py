@@ -188,7 +188,9 @@ def _cmd_map(args: argparse.Namespace) -> None:
 def _cmd_calibrate(args: argparse.Namespace) -> None:
     from .calibrate import calibrate_porting_travel
 
-    base = _params_from_unchecked_factor(args)
+    # The factor is what is fitted: start from one long enough to admit the requested sleeve factor.
+    overrides = [*args.overrides, ("geometry.porting_travel_factor", 20.0)]
+    base = _params_from(argparse.Namespace(**{**vars(args), "overrides": overrides}))
     result = calibrate_porting_travel(base, args.load_flow_ratio)
     out = {
         "porting_travel_factor": result.porting_travel_factor,
@@ -209,12 +211,6 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
     print(f"QL/QP = {100 * out['achieved_load_flow_ratio']:.4f} % (target {100 * args.load_flow_ratio:.4f} %), "
           f"efficiency {100 * out['efficiency']:.2f} %; use it with "
           f"--set geometry.porting_travel_factor={out['porting_travel_factor']:.7g}")
-
-
-def _params_from_unchecked_factor(args: argparse.Namespace) -> ValveParams:
-    """Parameters for calibration: the factor is what is fitted, so start from one that admits the sleeve factor."""
-    args.overrides = [*args.overrides, ("geometry.porting_travel_factor", 20.0)]
-    return _params_from(args)
 
 
 def _cmd_params(args: argparse.Namespace) -> None:

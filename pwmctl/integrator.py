@@ -155,17 +155,15 @@ def integrate(
     n_rec = 0
 
     p = p0
+    a0 = porting_area_scalar((t0 - k0 * period) * v, x, w)
     if p > pl:
         mode = 1.0
     elif p < pl:
         mode = 0.0
-    else:
-        s0 = (t0 - k0 * period) * v
-        f0, _, _, _ = pump_pressure_rate(p, porting_area_scalar(s0, x, w), 0.0, qp, kv, gc, pl, inv_c)
+    else:  # on the switching surface: open if the pressure is about to rise
+        f0, _, _, _ = pump_pressure_rate(p, a0, 0.0, qp, kv, gc, pl, inv_c)
         mode = 1.0 if f0 > 0.0 else 0.0
     if record:
-        s0 = (t0 - k0 * period) * v
-        a0 = porting_area_scalar(s0, x, w)
         _, _, qv0, ql0 = pump_pressure_rate(p, a0, mode, qp, kv, gc, pl, inv_c)
         rt[0] = t0
         rp[0] = p

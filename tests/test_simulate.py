@@ -120,6 +120,14 @@ def test_window_filling_the_cycle_starves_a_high_load(thesis):
     assert s.load_flow_ratio == 0.0 and s.max_pump_pressure < 140 * BAR
 
 
+def test_recorded_samples_cover_the_run_in_order(thesis):
+    # A tight tolerance needs more samples than the first buffer holds: the run is repeated, not cut short.
+    traj = simulate(at(thesis, 3.5, 65.0), 0.05, options=SolverOptions(rtol=1e-7))
+    assert traj.t[0] == 0.0 and traj.t[-1] == pytest.approx(0.05, rel=1e-12)
+    assert np.all(np.diff(traj.t) > 0) and traj.t.size > 400 * 3
+    assert len(traj.cycles) == 3 and sum(c.steps for c in traj.cycles) == traj.t.size - 1
+
+
 def test_simulate_rejects_bad_run_settings(thesis):
     with pytest.raises(ParameterError, match="duration"):
         simulate(thesis, -1.0)
