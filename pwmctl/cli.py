@@ -67,6 +67,16 @@ def _params_from(args: argparse.Namespace) -> ValveParams:
     return with_overrides(preset(args.preset), overrides)
 
 
+def _thesis_params(args: argparse.Namespace) -> ValveParams:
+    """Parameters for the commands that use the thesis model (Eq. 3.22 alone): refuse extended presets."""
+    params = _params_from(args)
+    if params.extended:
+        names = [n for n in ("sleeve", "load", "drive") if getattr(params, n) is not None]
+        raise CliError(f"preset {args.preset!r} has the extensions {', '.join(names)}; `pwmctl {args.command}` "
+                       "uses the thesis model, so run the full plant with `pwmctl simulate` instead")
+    return params
+
+
 def _options_from(args: argparse.Namespace) -> Any:
     from .simulate import SolverOptions
 
@@ -93,7 +103,7 @@ def _operating_dict(params: ValveParams) -> dict[str, float]:
 def _cmd_cycle(args: argparse.Namespace) -> None:
     from .simulate import periodic_steady_state
 
-    params = _params_from(args)
+    params = _thesis_params(args)
     stats = periodic_steady_state(params, _options_from(args))
     if args.json:
         _print_json({**stats.to_dict(), "operating_point": _operating_dict(params)})
@@ -118,9 +128,17 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     if (args.out is None) == (not args.json):
         raise CliError("give exactly one of --out DIR or --json")
     params = _params_from(args)
-    traj = simulate(params, args.duration, initial_pressure=args.initial_pressure_bar * BAR,
-                    options=_options_from(args))
-    summary = {**traj.summary(), "operating_point": _operating_dict(params)}
+    if params.extended:
+        from .plant_model import simulate_full
+
+        traj = simulate_full(params, args.duration, initial_pressure=args.initial_pressure_bar * BAR,
+                             options=_options_from(args))
+        window = 1.0 if args.duration >= 1.5 else None
+        summary = {**traj.summary(window=window), "operating_point": _operating_dict(params)}
+    else:
+        traj = simulate(params, args.duration, initial_pressure=args.initial_pressure_bar * BAR,
+                        options=_options_from(args))
+        summary = {**traj.summary(), "operating_point": _operating_dict(params)}
     if args.json:
         _print_json(summary)
         return
@@ -135,8 +153,8 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
         "timeseries.png": lambda path: save_figure(traj.plot(), path),
         "summary.json": write_summary,
     })
-    print(f"QL/QP = {100 * summary['load_flow_ratio']:.2f} %, efficiency = {100 * summary['efficiency']:.2f} % "
-          f"over cycles {summary['averaged_cycles']}; wrote {', '.join(str(f) for f in files)}")
+    print(f"QL/QP = {100 * summary['load_flow_ratio']:.2f} %, efficiency = {100 * summary['efficiency']:.2f} %; "
+          f"wrote {', '.join(str(f) for f in files)}")
 
 
 class _Progress:
@@ -166,7 +184,7 @@ def _cmd_map(args: argparse.Namespace) -> None:
     from .report import save_figure, study_figure
     from .studies import map_studies
 
-    params = _params_from(args)
+    params = _thesis_params(args)
     results = map_studies(
         params,
         positions=args.positions,
@@ -190,7 +208,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
 
     # The factor is what is fitted: start from one long enough to admit the requested sleeve factor.
     overrides = [*args.overrides, ("geometry.porting_travel_factor", 20.0)]
-    base = _params_from(argparse.Namespace(**{**vars(args), "overrides": overrides}))
+    base = _thesis_params(argparse.Namespace(**{**vars(args), "overrides": overrides}))
     result = calibrate_porting_travel(base, args.load_flow_ratio)
     out = {
         "porting_travel_factor": result.porting_travel_factor,
@@ -211,6 +229,34 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
     print(f"QL/QP = {100 * out['achieved_load_flow_ratio']:.4f} % (target {100 * args.load_flow_ratio:.4f} %), "
           f"efficiency {100 * out['efficiency']:.2f} %; use it with "
           f"--set geometry.porting_travel_factor={out['porting_travel_factor']:.7g}")
+
+
+def _cmd_study(args: argparse.Namespace) -> None:
+    from .plant_model import accumulator_study
+
+    if not args.json and args.out is None:
+        raise CliError("give --json to print the rows, or --out DIR for CSV and PNG")
+    params = _params_from(args)
+    volumes = [v * 1e-6 for v in args.volumes_cc]
+    rows = accumulator_study(params, volumes, settle=args.settle_s, window=args.window_s, options=_options_from(args),
+                             progress=_Progress("accumulator study", enabled=not args.quiet and not args.json))
+    if args.json:
+        _print_json(rows)
+        return
+    import csv
+
+    from .output import write_outputs
+    from .report import accumulator_figure, save_figure
+
+    def write_csv(path: str) -> None:
+        with open(path, "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+
+    files = write_outputs(args.out, {"accumulator.csv": write_csv,
+                                     "accumulator.png": lambda path: save_figure(accumulator_figure(rows), path)})
+    print(f"wrote {', '.join(str(f) for f in files)}")
 
 
 def _cmd_params(args: argparse.Namespace) -> None:
@@ -266,6 +312,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--load-flow-ratio", type=float, required=True, help="reported QL/QP as a fraction")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_calibrate)
+
+    p = sub.add_parser("study", help="studies of the full plant: `study accumulator`")
+    p.add_argument("name", choices=["accumulator"], help="which study")
+    _plant_options(p, operating=True)
+    p.add_argument("--volumes-cc", type=_float_list, default=[50, 100, 125, 250, 500, 1000, 2000],
+                   help="comma-separated accumulator volumes [cc]")
+    p.add_argument("--settle-s", type=float, default=1.0, help="settling time before measuring [s]")
+    p.add_argument("--window-s", type=float, default=1.0, help="measuring window [s]")
+    p.add_argument("--out", help="output folder for accumulator.csv and accumulator.png")
+    p.add_argument("--json", action="store_true", help="print the rows as one JSON list; write nothing")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_study)
 
     p = sub.add_parser("params", help="list every parameter with its value and unit")
     _plant_options(p)

@@ -2,7 +2,7 @@
 
 Method. Alexander's two-stage, second-order, L-stable and stiffly accurate SDIRK (gamma = 1 - 1/sqrt(2)), with
 an embedded first-order estimate h*(1-gamma)*(f1 - f2) for step-size control. Each implicit stage of Eq. 3.22
-is a quadratic in sqrt(Pp) and is solved in closed form (see :func:`_stage`). The model is stiff (the
+is a quadratic in sqrt(Pp) and is solved in closed form (see :func:`pump_stage`). The model is stiff (the
 pump-volume time constant is about a microsecond with the bleed port open, in a 16.7 ms cycle) and
 one-dimensional, so an implicit stage is cheap and an L-stable method may take long steps wherever the
 pressure is in quasi-equilibrium.
@@ -55,26 +55,28 @@ RECORD_FULL = 4  # the sample buffers are full: run again with a larger capacity
 
 
 @njit(cache=True, inline="always")
-def _stage(base, hg, area, mode, qp, kv, gc, pl, inv_c):  # pragma: no cover - compiled
-    """Solve one implicit stage Y = base + hg*f(Y) of Eq. 3.22 exactly; return Y, f, df/dP, Qvalve, QL at Y.
+def pump_stage(base, hg, area, mode, qp, leak, kv, gc, pl, inv_c):  # pragma: no cover - compiled
+    """Solve one implicit stage Y = base + hg*f(Y) of Eq. 3.22 exactly; return Y, f, df/dP, Qvalve, QL, u.
 
-    With u = sqrt(Y) the stage equation is a quadratic, a*u^2 + b*u - c = 0, in either check-valve mode:
-    a = 1 + hg*m/(Rc0*C), b = hg*Cd*A*sqrt(2/rho)/C, c = base + hg*(Qp + m*PL/Rc0)/C. Its root u >= 0 is
-    unique when c > 0, so no Newton iteration is needed and Y = u^2 >= 0: the pump pressure cannot go below
-    zero. When c <= 0 no non-negative stage exists (the step is too long) and Y = -1 tells the caller so.
+    f = (Qp - leak*Y - Cd*A*sqrt(2*Y/rho) - m*(Y - PL)/Rc0)/C, with the check valve open (m = 1) or closed
+    (m = 0) and an optional laminar pump leakage (0 in the thesis). With u = sqrt(Y) the stage equation is a
+    quadratic, a*u^2 + b*u - c = 0: a = 1 + hg*(m/Rc0 + leak)/C, b = hg*Cd*A*sqrt(2/rho)/C,
+    c = base + hg*(Qp + m*PL/Rc0)/C. Its root u >= 0 is unique when c > 0, so no Newton iteration is needed
+    and Y = u^2 >= 0: the pump pressure cannot go below zero. When c <= 0 no non-negative stage exists (the
+    step is too long) and Y = -1 tells the caller so. The last value, 2*u/(2*a*u + b), is dY/dc.
     """
-    a = 1.0 + hg * mode * gc * inv_c
+    a = 1.0 + hg * (mode * gc + leak) * inv_c
     b = hg * kv * area * inv_c
     c = base + hg * (qp + mode * gc * pl) * inv_c
     if not (c > 0.0):
-        return -1.0, 0.0, 0.0, 0.0, 0.0
+        return -1.0, 0.0, 0.0, 0.0, 0.0, 0.0
     u = 2.0 * c / (b + math.sqrt(b * b + 4.0 * a * c))  # the stable form of the positive root
     y = u * u
     valve_flow = kv * area * u
     load_flow = mode * gc * (y - pl)
-    rate = (qp - valve_flow - load_flow) * inv_c
-    drate = -(0.5 * kv * area / u + mode * gc) * inv_c
-    return y, rate, drate, valve_flow, load_flow
+    rate = (qp - leak * y - valve_flow - load_flow) * inv_c
+    drate = -(0.5 * kv * area / u + mode * gc + leak) * inv_c
+    return y, rate, drate, valve_flow, load_flow, 2.0 * u / (2.0 * a * u + b)
 
 
 @njit(cache=True, inline="always")
@@ -86,12 +88,12 @@ def _step(t, p, h, mode, s_origin, t_origin, v, x, w, qp, kv, gc, pl, inv_c, rto
     """
     gh = GAMMA * h
     a1 = porting_area_scalar(s_origin + (t + gh - t_origin) * v, x, w)
-    y1, f1, _, qv1, ql1 = _stage(p, gh, a1, mode, qp, kv, gc, pl, inv_c)
+    y1, f1, _, qv1, ql1, _ = pump_stage(p, gh, a1, mode, qp, 0.0, kv, gc, pl, inv_c)
     a2 = porting_area_scalar(s_origin + (t + h - t_origin) * v, x, w)
     if y1 < 0.0:
         return p, math.inf, y1, y1, 0.0, 0.0, 0.0, 0.0, a2
     base2 = p + (1.0 - GAMMA) * h * f1
-    y2, f2, df2, qv2, ql2 = _stage(base2, gh, a2, mode, qp, kv, gc, pl, inv_c)
+    y2, f2, df2, qv2, ql2, _ = pump_stage(base2, gh, a2, mode, qp, 0.0, kv, gc, pl, inv_c)
     if y2 < 0.0:
         return p, math.inf, y1, y2, 0.0, 0.0, 0.0, 0.0, a2
     p_new = p + h * ((1.0 - GAMMA) * f1 + GAMMA * f2)

@@ -32,6 +32,14 @@ UNITS: dict[str, tuple[str, float]] = {
     "pa": ("Pa", 1.0),
     "kg_m3": ("kg/m^3", 1.0),
     "bar_per_lpm": ("bar/(L/min)", BAR_PER_LPM),
+    "kg": ("kg", 1.0),
+    "n": ("N", 1.0),
+    "n_per_mm": ("N/mm", 1.0e3),
+    "n_s_per_m": ("N s/m", 1.0),
+    "hz": ("Hz", 1.0),
+    "cc_per_rev": ("cc/rev", CC / (2.0 * math.pi)),  # stored per radian
+    "lpm_per_bar": ("(L/min)/bar", LPM / BAR),
+    "mm2": ("mm^2", 1.0e-6),
     "": ("-", 1.0),
 }
 
@@ -194,26 +202,129 @@ class OperatingPoint:
 
 
 @dataclass(frozen=True)
+class Sleeve:
+    """Axial dynamics of the modulation sleeve and its actuator (an extension of the thesis model).
+
+    The actuator is a force actuator under a local position loop: it applies
+    F = clip(m*w^2*(x_c - x) - (2*zeta*w*m - b)*v, -F_max, F_max), where x_c is the position command saturated
+    to the stroke [0, x_max] and x_max = S/2 is the porting range (the window fills the cycle). With the force
+    limit off the sleeve is a second-order servo of natural frequency ``servo_frequency`` and damping
+    ``servo_damping``; the force limit bounds its acceleration and so its speed over a stroke. End stops at 0 and
+    x_max are stiff spring-dampers that act only in contact. Flow forces on the sleeve are neglected.
+    All values are assumed (the thesis gives none; see README).
+    """
+
+    mass: float = _param(0.1, "kg", "sleeve mass m (steel sleeve of Fig. 4.2, about 30 x 20 x 30 mm; assumed)")
+    viscous_damping: float = _param(2.0, "n_s_per_m", "viscous damping b of the sleeve in its bore (assumed)",
+                                    low_open=False)
+    servo_frequency: float = _param(40.0, "hz", "natural frequency of the position loop (assumed)")
+    servo_damping: float = _param(0.7, "", "damping ratio of the position loop (assumed)")
+    force_limit: float = _param(60.0, "n", "actuator force limit F_max (assumed)")
+    stop_stiffness: float = _param(2.0e6, "n_per_mm", "end-stop contact stiffness (assumed)")
+    stop_damping: float = _param(400.0, "n_s_per_m", "end-stop contact damping (assumed)", low_open=False)
+
+    def __post_init__(self) -> None:
+        _validate_fields(self, "sleeve")
+
+
+@dataclass(frozen=True)
+class LoadLine:
+    """The load side of the check valve, whose pressure is a state (Fig. 4.5).
+
+    A gas-charged accumulator and the line's compliance at the load node, the line's fluid inertance, and a
+    needle-valve orifice to tank.
+
+    The accumulator's gas follows p*V^n = const; below its precharge the bladder rests on the port and the node
+    has only the line's compliance.
+    """
+
+    accumulator_volume: float = _param(250.0 * CC, "cc", "accumulator (gas) volume V0 (Fig. 4.5: 250 cc)",
+                                       low_open=False)
+    precharge_pressure: float = _param(40.0 * BAR, "bar", "accumulator precharge p0 (assumed)")
+    polytropic_exponent: float = _param(1.4, "", "polytropic exponent n of the gas (adiabatic nitrogen)",
+                                        low=1.0, low_open=False, high=1.7)
+    line_volume: float = _param(40.0 * CC, "cc", "oil volume of the load line (1/2 in tube, about 0.5 m; assumed)")
+    line_length: float = _param(0.5, "m", "length of the line from the accumulator to the needle valve (assumed)")
+    line_diameter: float = _param(10.0 * MM, "mm", "inner diameter of that line (1/2 in tube)")
+    needle_valve_area: float = _param(0.8 * 1.0e-6, "mm2", "needle valve opening area (assumed; about 65 bar at "
+                                      "a third of the pump flow)")
+    needle_discharge_coefficient: float = _param(0.7, "", "needle valve flow coefficient", high=1.0)
+
+    def __post_init__(self) -> None:
+        _validate_fields(self, "load")
+
+    def line_inertance(self, density: float) -> float:
+        """Fluid inertance rho*L/A of the line [kg/m^4]."""
+        return density * self.line_length / (math.pi * self.line_diameter**2 / 4.0)
+
+
+@dataclass(frozen=True)
+class PumpDrive:
+    """Fixed-displacement pump on a shaft whose speed is an input (an extension of the thesis model).
+
+    With ``valve_on_pump_shaft`` = 1 the valve shaft turns with the pump (two cycles per revolution); with 0 it
+    has its own motor (as on the rig) at ``operating.shaft_speed_rpm``.
+    """
+
+    displacement: float = _param(6.6 * CC / (2.0 * math.pi), "cc_per_rev", "pump displacement (§3.1: 6.6 cc/rev)")
+    pump_speed: float = _param(1800.0 * RPM, "rpm", "pump shaft speed")
+    leakage_coefficient: float = _param(0.0, "lpm_per_bar", "laminar leakage, Q_leak = k*Pp", low_open=False)
+    valve_on_pump_shaft: int = _param(0, "", "1: valve shaft on the pump shaft; 0: its own motor", low_open=False,
+                                      high=1, integer=True)
+
+    def __post_init__(self) -> None:
+        _validate_fields(self, "drive")
+
+    def pump_flow(self, pressure: float = 0.0) -> float:
+        """Delivered flow D*n - k*Pp [m^3/s]."""
+        return self.displacement * self.pump_speed - self.leakage_coefficient * pressure
+
+
+@dataclass(frozen=True)
 class ValveParams:
     """A complete parameter set of the thesis model (Eq. 3.22) at one operating point."""
 
     geometry: ValveGeometry = field(default_factory=ValveGeometry)
     circuit: Circuit = field(default_factory=Circuit)
     operating: OperatingPoint = field(default_factory=OperatingPoint)
+    sleeve: Sleeve | None = None
+    load: LoadLine | None = None
+    drive: PumpDrive | None = None
 
     def __post_init__(self) -> None:
         for name, kind in (("geometry", ValveGeometry), ("circuit", Circuit), ("operating", OperatingPoint)):
             if not isinstance(getattr(self, name), kind):
                 raise ParameterError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
+        for name, kind in (("sleeve", Sleeve), ("load", LoadLine), ("drive", PumpDrive)):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, kind):
+                raise ParameterError(f"{name} must be a {kind.__name__} or None, got {type(value).__name__}")
         meta = next(f for f in dataclasses.fields(OperatingPoint) if f.name == "sleeve_factor").metadata
         _check_value(
             "operating", "sleeve_factor", self.operating.sleeve_factor, meta, high=self.geometry.max_sleeve_factor
         )
 
     @property
+    def extended(self) -> bool:
+        """True when any extension of the thesis model (sleeve, load line, pump drive) is present."""
+        return self.sleeve is not None or self.load is not None or self.drive is not None
+
+    @property
+    def valve_shaft_speed(self) -> float:
+        """Speed of the valve shaft [rad/s]: the pump's when it drives the valve, else the operating speed."""
+        if self.drive is not None and self.drive.valve_on_pump_shaft:
+            return self.drive.pump_speed
+        return self.operating.shaft_speed
+
+    @property
     def cycle_period(self) -> float:
-        """Porting cycle period T = 2*pi/(n*cycles_per_revolution) [s]."""
-        return 2.0 * math.pi / (self.operating.shaft_speed * self.geometry.cycles_per_revolution)
+        """Porting cycle period T = 2*pi/(n*cycles_per_revolution) [s] at the valve shaft speed."""
+        return 2.0 * math.pi / (self.valve_shaft_speed * self.geometry.cycles_per_revolution)
+
+    @property
+    def pump_flow(self) -> float:
+        """Pump flow at zero pressure [m^3/s]: the circuit's constant Qp, or D*n with a pump drive."""
+        return self.circuit.pump_flow if self.drive is None else self.drive.pump_flow(0.0)
 
     @property
     def sleeve_position(self) -> float:
@@ -225,8 +336,20 @@ class ValveParams:
         return dataclasses.replace(self, operating=dataclasses.replace(self.operating, **changes))
 
 
+# The rig of Fig. 4.5. Given there: a 13.32 L/min gear pump, a 250 cc accumulator at the load, a needle valve,
+# the valve shaft on its own variable-speed motor. Assumed (no values in the thesis): the pump's 1800 rpm and
+# so its 7.4 cc/rev, the accumulator precharge, the line, the needle opening, the sleeve and its actuator.
+# The rig's geometry, compliance and check valve are those of the analysed system (§3).
+OMARA_RIG = ValveParams(
+    circuit=Circuit(pump_flow=13.32 * LPM),
+    sleeve=Sleeve(),
+    load=LoadLine(),
+    drive=PumpDrive(displacement=13.32 * LPM / (1800.0 * RPM), pump_speed=1800.0 * RPM, valve_on_pump_shaft=0),
+)
+
 PRESETS: dict[str, ValveParams] = {
     "omara1992": ValveParams(),
+    "omara-rig": OMARA_RIG,
 }
 
 
@@ -249,6 +372,8 @@ def iter_parameters(params: Any, prefix: str = "") -> Iterator[tuple[str, float,
     """Yield (display name, value in display unit, unit, doc) for every field, recursively."""
     for f in dataclasses.fields(params):
         value = getattr(params, f.name)
+        if value is None:
+            continue
         if dataclasses.is_dataclass(value):
             yield from iter_parameters(value, f"{prefix}{f.name}.")
             continue
@@ -277,6 +402,10 @@ def with_overrides(params: ValveParams, overrides: Mapping[str, float]) -> Valve
     grouped: dict[str, dict[str, float]] = {}
     for key, value in overrides.items():
         if key not in known:
+            group = key.split(".", 1)[0]
+            if group in ("sleeve", "load", "drive") and getattr(params, group, None) is None:
+                raise ParameterError(f"parameter {key!r} is unknown: this preset has no {group} extension "
+                                     "(the omara-rig preset has them all)")
             raise ParameterError(f"parameter {key!r} is unknown; see `pwmctl params` for the names")
         group, name = key.split(".", 1)
         sub = getattr(params, group)

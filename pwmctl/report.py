@@ -47,6 +47,55 @@ def trajectory_figure(traj: Trajectory, fig: Any = None) -> Any:
     return fig
 
 
+def full_trajectory_figure(traj: Any, fig: Any = None) -> Any:
+    """Time history of the full plant: porting area, pressures, flows and the sleeve position."""
+    from .fullplant import R_AREA, R_P, R_PA, R_Q, R_QC, R_QV, R_X
+
+    fig = fig or plt.figure(figsize=(8, 11))
+    axes = fig.subplots(5, 1, sharex=True)
+    t_ms = traj.t * 1e3
+    axes[0].plot(t_ms, traj.column(R_AREA) * 1e6, lw=0.8)
+    axes[0].set_ylabel("porting area [mm²]")
+    axes[1].plot(t_ms, traj.column(R_P) / BAR, lw=0.8, label="pump")
+    axes[1].plot(t_ms, traj.column(R_PA) / BAR, lw=1.2, label="load")
+    axes[1].set_ylabel("pressure [bar]")
+    axes[1].legend(loc="upper right", fontsize=8)
+    axes[2].plot(t_ms, traj.column(R_QV) / LPM, lw=0.8, label="valve (bleed)")
+    axes[2].plot(t_ms, traj.column(R_QC) / LPM, lw=0.8, label="check valve")
+    axes[2].set_ylabel("flow [L/min]")
+    axes[2].legend(loc="upper right", fontsize=8)
+    axes[3].plot(t_ms, traj.column(R_Q) / LPM, lw=1.0)
+    axes[3].set_ylabel("load flow [L/min]")
+    axes[4].plot(t_ms, traj.column(R_X) * 1e3, lw=1.0)
+    axes[4].set_ylabel("sleeve position [mm]")
+    axes[-1].set_xlabel("time [ms]")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    s = traj.summary()
+    fig.suptitle(f"mean load flow {s['mean_load_flow_lpm']:.3f} L/min, ripple {s['load_flow_ripple_lpm']:.3f} L/min, "
+                 f"load pressure {s['mean_load_pressure_bar']:.1f} bar, η = {100 * s['efficiency']:.1f} %", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def accumulator_figure(rows: list[dict[str, float]]) -> Any:
+    """Plot the §2.4 trade-off: load-flow ripple and natural frequency against accumulator volume."""
+    fig, axes = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
+    v = [r["accumulator_volume_cc"] for r in rows]
+    axes[0].loglog(v, [r["load_flow_ripple_lpm"] for r in rows], "o-")
+    axes[0].set_ylabel("load flow ripple [L/min p-p]")
+    axes[1].semilogx(v, [r["hydraulic_natural_frequency_hz"] for r in rows], "s-", color="C1")
+    axes[1].set_ylabel("hydraulic natural\nfrequency [Hz]")
+    axes[2].semilogx(v, [100 * r["efficiency"] for r in rows], "^-", color="C2")
+    axes[2].set_ylabel("efficiency [%]")
+    axes[2].set_xlabel("accumulator volume [cc]")
+    for ax in axes:
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_title("Accumulator size: smoother load flow against a lower natural frequency (§2.4)", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
 def _series_label(series: str, value: float) -> str:
     units = {"load_pressure_bar": "bar", "compliance_scale": "× C", "shaft_speed_rpm": "rpm",
              "shaft_diameter_mm": "mm"}

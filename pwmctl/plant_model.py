@@ -1,0 +1,414 @@
+"""Python side of the full plant (:mod:`pwmctl.fullplant`): constants, state, runs with held inputs.
+
+A run is a sequence of intervals over which the sleeve command and the shaft speeds are held; that is how a
+sampled controller drives the plant, and how a speed step enters as a disturbance.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import fullplant as fp
+from . import integrator as kernel
+from .params import BAR, LPM, ParameterError, ValveParams
+
+
+def plant_constants(params: ValveParams, *, valve_speed: float | None = None,
+                    pump_speed: float | None = None) -> np.ndarray:
+    """Return the constants vector of :func:`pwmctl.fullplant.integrate_full` (SI)."""
+    g, c, o = params.geometry, params.circuit, params.operating
+    k = np.zeros(fp.N_CONST)
+    k[fp.TRAVEL] = g.porting_travel_per_cycle
+    k[fp.DIAMOND] = g.diamond_side
+    k[fp.CYCLES_PER_REV] = g.cycles_per_revolution
+    k[fp.ORIFICE_GAIN] = c.discharge_coefficient * math.sqrt(2.0 / c.oil_density)
+    k[fp.INV_C] = 1.0 / c.compliance
+    k[fp.CHECK_G] = 1.0 / c.check_valve_resistance
+    k[fp.LOAD_P] = o.load_pressure
+    drive = params.drive
+    if drive is None:
+        k[fp.PUMP_FLOW] = c.pump_flow
+        k[fp.VALVE_SPEED] = o.shaft_speed if valve_speed is None else valve_speed
+    else:
+        n_pump = drive.pump_speed if pump_speed is None else pump_speed
+        k[fp.PUMP_FLOW] = drive.displacement * n_pump
+        k[fp.LEAK] = drive.leakage_coefficient
+        if drive.valve_on_pump_shaft:
+            k[fp.VALVE_SPEED] = n_pump
+        else:
+            k[fp.VALVE_SPEED] = o.shaft_speed if valve_speed is None else valve_speed
+    s = params.sleeve
+    k[fp.X_MAX] = 0.5 * g.porting_travel_per_cycle
+    if s is not None:
+        w = 2.0 * math.pi * s.servo_frequency
+        k[fp.HAS_SLEEVE] = 1.0
+        k[fp.MASS] = s.mass
+        k[fp.DAMPING] = s.viscous_damping
+        k[fp.KP] = s.mass * w * w
+        k[fp.KD] = 2.0 * s.servo_damping * w * s.mass - s.viscous_damping
+        k[fp.FORCE_MAX] = s.force_limit
+        k[fp.K_STOP] = s.stop_stiffness
+        k[fp.C_STOP] = s.stop_damping
+    load = params.load
+    if load is not None:
+        k[fp.HAS_LOAD] = 1.0
+        k[fp.ACC_V0] = load.accumulator_volume
+        k[fp.ACC_P0] = load.precharge_pressure
+        k[fp.ACC_N] = load.polytropic_exponent
+        k[fp.C_LINE] = load.line_volume / c.bulk_modulus
+        k[fp.INERTANCE] = load.line_inertance(c.oil_density)
+        k[fp.NEEDLE_GAIN] = load.needle_discharge_coefficient * load.needle_valve_area * math.sqrt(
+            2.0 / c.oil_density)
+    return k
+
+
+def initial_state(params: ValveParams, *, pump_pressure: float = 0.0) -> np.ndarray:
+    """Start of a run: the sleeve at rest at its commanded position, the load line in steady flow at PL."""
+    k = plant_constants(params)
+    st = np.zeros(fp.N_STATE)
+    st[fp.S_P] = pump_pressure
+    st[fp.S_X] = params.sleeve_position
+    st[fp.S_MODE] = -1.0  # chosen from the pressures by the kernel
+    st[fp.S_PA] = params.operating.load_pressure
+    if params.load is not None:
+        pl = params.operating.load_pressure
+        st[fp.S_VA] = fp.node_volume(pl, k)
+        st[fp.S_Q] = k[fp.NEEDLE_GAIN] * math.sqrt(pl)
+    return st
+
+
+@dataclass(frozen=True)
+class Hold:
+    """One interval of a run: until ``until`` [s] the sleeve command and speeds are held (None: as preset)."""
+
+    until: float
+    sleeve_position: float | None = None
+    valve_speed: float | None = None
+    pump_speed: float | None = None
+
+
+@dataclass(frozen=True)
+class FullTrajectory:
+    """A run of the full plant: step-end samples (SI) and per-cycle statistics."""
+
+    records: np.ndarray
+    cycle_table: np.ndarray
+    params: ValveParams
+    final_state: np.ndarray
+
+    @property
+    def t(self) -> np.ndarray:
+        """Sample times [s]."""
+        return self.records[:, fp.R_T]
+
+    def column(self, index: int) -> np.ndarray:
+        """One recorded column (see ``fullplant.R_*``)."""
+        return self.records[:, index]
+
+    @functools.cached_property
+    def cycles(self) -> np.ndarray:
+        """Statistics rows merged by cycle index (fragments of one cycle from several holds add up)."""
+        table = self.cycle_table
+        if table.size == 0:
+            return table
+        out: list[np.ndarray] = []
+        for row in table:
+            if out and out[-1][fp.F_CYCLE] == row[fp.F_CYCLE]:
+                merged = out[-1]
+                for col in range(fp.N_FULL_STATS):
+                    if col in (fp.F_P_START, fp.F_VA_START, fp.F_CYCLE):
+                        continue
+                    if col in (fp.F_P_END, fp.F_VA_END):
+                        merged[col] = row[col]
+                    elif col in (fp.F_P_MAX, fp.F_PA_MAX, fp.F_Q_MAX):
+                        merged[col] = max(merged[col], row[col])
+                    elif col in (fp.F_P_MIN, fp.F_PA_MIN, fp.F_Q_MIN):
+                        merged[col] = min(merged[col], row[col])
+                    else:
+                        merged[col] += row[col]
+            else:
+                out.append(row.copy())
+        return np.array(out)
+
+    def volume_balance_error(self) -> float:
+        """(int Qpump - int Qleak - int Qvalve - C dP - dV_A - int Q) / int Qpump over the run."""
+        tab = self.cycle_table
+        pumped = tab[:, fp.F_PUMP_VOLUME].sum()
+        out = tab[:, fp.F_LEAK_VOLUME].sum() + tab[:, fp.F_VALVE_VOLUME].sum()
+        c = self.params.circuit.compliance
+        stored = c * (self.final_state[fp.S_P] - self.records[0, fp.R_P])
+        if self.params.load is not None:
+            stored += self.final_state[fp.S_VA] - tab[0, fp.F_VA_START]
+            out += tab[:, fp.F_LOAD_VOLUME].sum()
+        else:
+            out += tab[:, fp.F_CHECK_VOLUME].sum()
+        return float((pumped - out - stored) / pumped)
+
+    def summary(self, *, window: float | None = None) -> dict[str, Any]:
+        """Means over the last ``window`` seconds (default: the complete cycles after the first), display units.
+
+        ``load_flow_ripple_lpm`` is the peak-to-peak load flow in that window.
+        """
+        t = self.t
+        cyc = self.cycles
+        period = cyc[:, fp.F_DURATION].max()
+        if window is None:
+            complete = np.nonzero(cyc[:, fp.F_DURATION] >= period * (1 - 1e-9))[0]
+            chosen = complete[1:] if complete.size >= 2 else (complete if complete.size else np.arange(len(cyc)))
+        else:
+            ends = np.cumsum(cyc[:, fp.F_DURATION]) + t[0]
+            chosen = np.nonzero(ends > t[-1] - window + 1e-9 * window)[0]
+        sel = cyc[chosen]
+        dur = sel[:, fp.F_DURATION].sum()
+        start = t[-1] - dur
+        in_window = t >= start - 1e-12
+        q = self.column(fp.R_Q)[in_window]
+        pump_energy = sel[:, fp.F_PUMP_ENERGY].sum()
+        return {
+            "duration_s": float(t[-1] - t[0]),
+            "averaged_over_s": float(dur),
+            "mean_load_flow_lpm": float(sel[:, fp.F_LOAD_VOLUME].sum() / dur / LPM),
+            "load_flow_ripple_lpm": float((q.max() - q.min()) / LPM),
+            "mean_load_pressure_bar": float(sel[:, fp.F_INT_PA].sum() / dur / BAR),
+            "mean_pump_pressure_bar": float(sel[:, fp.F_INT_P].sum() / dur / BAR),
+            "mean_valve_flow_lpm": float(sel[:, fp.F_VALVE_VOLUME].sum() / dur / LPM),
+            "pump_flow_lpm": float(sel[:, fp.F_PUMP_VOLUME].sum() / dur / LPM),
+            "load_flow_ratio": float(sel[:, fp.F_LOAD_VOLUME].sum() / sel[:, fp.F_PUMP_VOLUME].sum()),
+            "efficiency": float(sel[:, fp.F_LOAD_ENERGY].sum() / pump_energy) if pump_energy > 0 else 0.0,
+            "mean_sleeve_position_mm": float(sel[:, fp.F_INT_X].sum() / dur * 1e3),
+            "valve_dissipation_w": float(sel[:, fp.F_VALVE_ENERGY].sum() / dur),
+            "check_valve_dissipation_w": float(sel[:, fp.F_CHECK_ENERGY].sum() / dur),
+            "volume_balance_error": self.volume_balance_error(),
+            "steps": int(self.cycle_table[:, fp.F_STEPS].sum()),
+        }
+
+    def plot(self, fig: Any = None) -> Any:
+        """Plot the run (see :func:`pwmctl.report.full_trajectory_figure`)."""
+        from .report import full_trajectory_figure
+
+        return full_trajectory_figure(self, fig)
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """Return the time series in display units, keyed by CSV column name."""
+        r = self.records
+        return {
+            "t_s": r[:, fp.R_T],
+            "porting_area_mm2": r[:, fp.R_AREA] * 1e6,
+            "pump_pressure_bar": r[:, fp.R_P] / BAR,
+            "valve_flow_lpm": r[:, fp.R_QV] / LPM,
+            "check_valve_flow_lpm": r[:, fp.R_QC] / LPM,
+            "load_flow_lpm": r[:, fp.R_Q] / LPM,
+            "load_pressure_bar": r[:, fp.R_PA] / BAR,
+            "sleeve_position_mm": r[:, fp.R_X] * 1e3,
+        }
+
+    def write_csv(self, path: str | Path) -> None:
+        """Write :meth:`columns` as CSV."""
+        cols = self.columns()
+        with open(path, "w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(list(cols))
+            for row in zip(*cols.values()):
+                writer.writerow([f"{v:.10g}" for v in row])
+
+
+_STATUS = {
+    kernel.STEP_TOO_SMALL: "the step size fell below 1e-15 of the cycle period",
+    kernel.TOO_MANY_STEPS: "the run took more steps than solver.max_steps",
+}
+
+
+def run_full(params: ValveParams, holds: Sequence[Hold], *, initial_pressure: float = 0.0,
+             options: Any = None, state: np.ndarray | None = None, record: bool = True) -> FullTrajectory:
+    """Run the full plant through consecutive holds from t = 0 (or from ``state``).
+
+    Parameters
+    ----------
+    params
+        Plant; its extensions that are None behave as in the thesis (ideal sleeve, constant load pressure,
+        constant pump flow).
+    holds
+        Intervals, in increasing ``until``; each holds a sleeve position command [m] and shaft speeds [rad/s].
+    initial_pressure
+        Pump pressure at t = 0 [Pa].
+    options
+        :class:`pwmctl.simulate.SolverOptions`.
+    state
+        Start from this state instead of :func:`initial_state`.
+    record
+        Keep step-end samples.
+
+    """
+    from .simulate import SimulationError, SolverOptions
+
+    options = options or SolverOptions()
+    st = initial_state(params, pump_pressure=initial_pressure) if state is None else state.copy()
+    x_max = 0.5 * params.geometry.porting_travel_per_cycle
+    t0 = 0.0
+    tables, recs = [], []
+    for i, hold in enumerate(holds):
+        if not (math.isfinite(hold.until) and hold.until > t0):
+            raise ParameterError(f"holds[{i}].until = {hold.until!r} s must be after {t0:g} s")
+        xc = params.sleeve_position if hold.sleeve_position is None else hold.sleeve_position
+        if not math.isfinite(xc):
+            raise ParameterError(f"holds[{i}].sleeve_position = {xc!r} is not finite")
+        xc = min(max(xc, 0.0), x_max)  # the actuator's command saturation
+        if params.sleeve is None:
+            st[fp.S_X] = xc  # an ideal sleeve follows its command at once
+        k = plant_constants(params, valve_speed=hold.valve_speed, pump_speed=hold.pump_speed)
+        cycles = (hold.until - t0) * k[fp.VALVE_SPEED] * k[fp.CYCLES_PER_REV] / (2 * math.pi)
+        capacity = int(400 * (cycles + 2)) if record else 0
+        while True:
+            status, end, table, rec, n = fp.integrate_full(st, t0, hold.until, xc, k, options.rtol, options.atol,
+                                                           capacity, options.max_steps)
+            if status != kernel.RECORD_FULL:
+                break
+            capacity *= 2
+        if status != kernel.OK:
+            raise SimulationError(f"{_STATUS[status]} (hold {i}, t = {t0:g} to {hold.until:g} s)")
+        tables.append(table)
+        if record:
+            recs.append(rec[:n] if not recs else rec[1:n])
+        st = end
+        t0 = hold.until
+    records = np.concatenate(recs) if record else np.empty((0, fp.N_REC))
+    return FullTrajectory(records=records, cycle_table=np.concatenate(tables), params=params, final_state=st)
+
+
+def hydraulic_natural_frequency(params: ValveParams, load_pressure: float | None = None) -> float:
+    """Natural frequency [Hz] of the load line: its inertance on the load node's compliance, 1/(2*pi*sqrt(I*C)).
+
+    This is the hydraulic natural frequency that §2.4 trades against smoothing: a larger accumulator lowers it.
+    """
+    if params.load is None:
+        raise ParameterError("hydraulic natural frequency needs a load line (the omara-rig preset has one)")
+    k = plant_constants(params)
+    pl = params.operating.load_pressure if load_pressure is None else load_pressure
+    return 1.0 / (2.0 * math.pi * math.sqrt(k[fp.INERTANCE] * fp.node_compliance(pl, k)))
+
+
+def with_group(params: ValveParams, group: str, **changes: float) -> ValveParams:
+    """Return ``params`` with fields of one extension group replaced (SI names)."""
+    return dataclasses.replace(params, **{group: dataclasses.replace(getattr(params, group), **changes)})
+
+
+
+
+def simulate_full(params: ValveParams, duration: float, *, initial_pressure: float = 0.0,
+                  options: Any = None) -> FullTrajectory:
+    """Run the full plant for ``duration`` seconds at the preset's sleeve command and speeds.
+
+    Parameters
+    ----------
+    params
+        Plant and operating point; ``operating.load_pressure`` is the initial load pressure when the plant has
+        a load line.
+    duration
+        Simulated time [s].
+    initial_pressure
+        Pump pressure at t = 0 [Pa].
+    options
+        Solver tolerances.
+
+    """
+    from .simulate import MAX_RECORDED_CYCLES
+
+    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+        raise ParameterError(f"duration = {duration!r} s is not allowed; it must be a finite number > 0")
+    cycles = duration / params.cycle_period
+    if cycles > MAX_RECORDED_CYCLES:
+        raise ParameterError(f"duration = {duration:g} s is {cycles:.3g} cycles; a recorded run allows at most "
+                             f"{MAX_RECORDED_CYCLES} cycles ({MAX_RECORDED_CYCLES * params.cycle_period:g} s here)")
+    if not (math.isfinite(initial_pressure) and initial_pressure >= 0):
+        raise ParameterError(f"initial_pressure_bar = {initial_pressure / BAR!r} is not allowed; it must be >= 0")
+    return run_full(params, [Hold(until=float(duration))], initial_pressure=initial_pressure, options=options)
+
+
+def steady_load_pressure(params: ValveParams) -> float:
+    """Load pressure [Pa] at which the valve's mean delivered flow equals the needle valve's flow.
+
+    The delivered flow is the thesis model's periodic QL at a constant load pressure, with the plant's pump flow
+    and sleeve position; an accumulator keeps the real load pressure within a small ripple of it. Found with
+    Brent's method on [1 bar, the pressure at which the needle would pass the whole pump flow].
+    """
+    from scipy.optimize import brentq
+
+    from .params import Circuit, OperatingPoint
+    from .simulate import periodic_steady_state
+
+    if params.load is None:
+        raise ParameterError("a steady load pressure needs a load line (the omara-rig preset has one)")
+    k = plant_constants(params)
+    qp = k[fp.PUMP_FLOW]
+    circuit = dataclasses.replace(params.circuit, pump_flow=qp)
+    operating = params.operating
+
+    def mismatch(pl: float) -> float:
+        thesis = ValveParams(geometry=params.geometry, circuit=Circuit(**dataclasses.asdict(circuit)),
+                             operating=OperatingPoint(sleeve_factor=operating.sleeve_factor, load_pressure=pl,
+                                                      shaft_speed=k[fp.VALVE_SPEED]))
+        return periodic_steady_state(thesis).mean_load_flow - k[fp.NEEDLE_GAIN] * math.sqrt(pl)
+
+    top = (qp / k[fp.NEEDLE_GAIN]) ** 2
+    return float(brentq(mismatch, 1.0 * BAR, top, xtol=1e-6 * BAR))
+
+
+def accumulator_study(params: ValveParams, volumes: Sequence[float], *, settle: float = 1.0, window: float = 1.0,
+                      options: Any = None, progress: Any = None) -> list[dict[str, float]]:
+    """Trade-off of §2.4: load-flow ripple, hydraulic natural frequency and efficiency against accumulator volume.
+
+    Each volume is run on the full plant from the steady load pressure (:func:`steady_load_pressure`) for
+    ``settle`` + ``window`` seconds; ripple, efficiency and means are taken over the last ``window`` seconds.
+
+    Parameters
+    ----------
+    params
+        A plant with a load line.
+    volumes
+        Accumulator gas volumes [m^3], each > 0.
+    settle, window
+        Durations [s].
+    options
+        Solver tolerances.
+    progress
+        ``progress(done, total)`` callback.
+
+    """
+    if params.load is None:
+        raise ParameterError("the accumulator study needs a load line (the omara-rig preset has one)")
+    if len(volumes) == 0:
+        raise ParameterError("accumulator volumes: give at least one")
+    for v in volumes:
+        if not (math.isfinite(v) and v > 0):
+            raise ParameterError(f"accumulator_volume_cc = {v * 1e6!r} is not allowed; it must be > 0")
+    for name, value in (("settle", settle), ("window", window)):
+        if not (math.isfinite(value) and value > 0):
+            raise ParameterError(f"{name} = {value!r} s is not allowed; it must be > 0")
+    pl = steady_load_pressure(params)
+    start = dataclasses.replace(params, operating=dataclasses.replace(params.operating, load_pressure=pl))
+    rows = []
+    for i, volume in enumerate(volumes):
+        p = with_group(start, "load", accumulator_volume=volume)
+        traj = run_full(p, [Hold(until=settle + window)], options=options)
+        s = traj.summary(window=window)
+        rows.append({
+            "accumulator_volume_cc": volume * 1e6,
+            "load_flow_ripple_lpm": s["load_flow_ripple_lpm"],
+            "hydraulic_natural_frequency_hz": hydraulic_natural_frequency(p, s["mean_load_pressure_bar"] * BAR),
+            "efficiency": s["efficiency"],
+            "mean_load_flow_lpm": s["mean_load_flow_lpm"],
+            "mean_load_pressure_bar": s["mean_load_pressure_bar"],
+            "load_pressure_ripple_bar": float(np.ptp(traj.column(fp.R_PA)[traj.t >= traj.t[-1] - window]) / BAR),
+        })
+        if progress is not None:
+            progress(i + 1, len(volumes))
+    return rows

@@ -1,0 +1,200 @@
+"""The full plant (issue 3): reduction to the thesis model, conservation, sleeve, load line, drive, sensors."""
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from pwmctl import fullplant as fp
+from pwmctl.cli import main
+from pwmctl.params import BAR, LPM, RPM, PumpDrive, ValveParams, preset
+from pwmctl.plant_model import (
+    Hold,
+    accumulator_study,
+    hydraulic_natural_frequency,
+    plant_constants,
+    run_full,
+    steady_load_pressure,
+    with_group,
+)
+from pwmctl.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER, measure
+from pwmctl.simulate import SolverOptions, simulate
+
+TIGHT = SolverOptions(rtol=1e-7, atol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return preset("omara-rig")
+
+
+@pytest.mark.parametrize("X, pl_bar", [(0.5, 65.0), (2.5, 140.0), (3.5, 65.0), (5.0, 5.0)])
+def test_full_model_reduces_to_the_thesis_model(thesis, X, pl_bar):
+    params = thesis.with_operating(sleeve_factor=X, load_pressure=pl_bar * BAR)
+    duration = 4 * params.cycle_period
+    reduced = run_full(params, [Hold(duration)]).summary()
+    original = simulate(params, duration).summary()
+    for key in ("load_flow_ratio", "efficiency", "mean_pump_pressure_bar", "mean_valve_flow_lpm"):
+        assert reduced[key] == pytest.approx(original[key], rel=1e-9, abs=1e-12), key
+
+
+def test_volume_is_conserved_in_every_compliance(rig):
+    leaky = with_group(rig, "drive", leakage_coefficient=0.02 * LPM / BAR)
+    x0 = rig.sleeve_position
+    holds = [Hold(0.1), Hold(0.2, sleeve_position=0.6 * x0), Hold(0.3, sleeve_position=1.3 * x0)]
+    traj = run_full(leaky, holds)
+    assert traj.cycle_table[:, fp.F_LEAK_VOLUME].sum() > 0
+    assert traj.cycle_table[:, fp.F_EVENTS].sum() > 40  # check valve and moving porting kinks
+    assert abs(traj.volume_balance_error()) <= 1e-9
+
+
+def test_sleeve_is_a_second_order_servo(rig):
+    params = with_group(rig, "sleeve", force_limit=1e6)  # no force limit: linear servo
+    s = params.sleeve
+    x0 = params.sleeve_position
+    step = 2e-3
+    traj = run_full(params, [Hold(0.2, sleeve_position=x0 + step)], options=TIGHT)
+    x = traj.column(fp.R_X)
+    t = traj.t
+    zeta, wn = s.servo_damping, 2 * math.pi * s.servo_frequency
+    overshoot = math.exp(-math.pi * zeta / math.sqrt(1 - zeta**2))
+    peak = int(np.argmax(x))
+    assert (x[peak] - x0 - step) / step == pytest.approx(overshoot, rel=0.02)
+    assert t[peak] == pytest.approx(math.pi / (wn * math.sqrt(1 - zeta**2)), rel=0.02)
+    assert x[-1] == pytest.approx(x0 + step, abs=1e-6 * step)
+
+
+def test_force_limit_slows_a_large_stroke(rig):
+    params = with_group(rig, "sleeve", force_limit=0.5)
+    x0 = params.sleeve_position
+    dx = 8e-3
+    traj = run_full(params, [Hold(0.4, sleeve_position=x0 - dx)], options=TIGHT)
+    x = traj.column(fp.R_X)
+    reached = traj.t[np.argmax(x <= x0 - 0.99 * dx)]
+    # The first passage can be no earlier than with full acceleration F/m all the way (damping only slows it).
+    fastest = math.sqrt(2 * 0.99 * dx / (0.5 / params.sleeve.mass))
+    assert reached >= fastest
+    assert reached < 3 * fastest  # and the actuator does use its force
+
+
+def test_command_saturates_at_the_stroke_and_stops_hold(rig):
+    x_max = 0.5 * rig.geometry.porting_travel_per_cycle
+    traj = run_full(rig, [Hold(0.3, sleeve_position=2 * x_max)], options=TIGHT)
+    x = traj.column(fp.R_X)
+    assert x.max() <= x_max + rig.sleeve.force_limit / rig.sleeve.stop_stiffness * 1.01
+    assert x[-1] == pytest.approx(x_max, abs=1e-6)
+
+
+@pytest.fixture(scope="module")
+def settled(rig):
+    pl = steady_load_pressure(rig)
+    start = dataclasses.replace(rig, operating=dataclasses.replace(rig.operating, load_pressure=pl))
+    return pl, run_full(start, [Hold(3.0)])
+
+
+def test_load_line_settles_on_the_needle_valve_law(rig, settled):
+    pl, traj = settled
+    s = traj.summary(window=1.0)
+    k = plant_constants(rig)
+    q_needle = k[fp.NEEDLE_GAIN] * math.sqrt(s["mean_load_pressure_bar"] * BAR)
+    assert s["mean_load_flow_lpm"] * LPM == pytest.approx(q_needle, rel=2e-3)
+    assert s["mean_load_pressure_bar"] * BAR == pytest.approx(pl, rel=1e-2)
+    window = traj.cycles[-60:]
+    assert window[:, fp.F_CHECK_VOLUME].sum() == pytest.approx(window[:, fp.F_LOAD_VOLUME].sum(), rel=2e-3)
+
+
+def test_accumulator_smooths_the_load_flow_and_lowers_the_natural_frequency(rig):
+    rows = accumulator_study(rig, [50e-6, 250e-6, 1e-3, 2e-3], settle=0.5, window=0.5)
+    ripple = [r["load_flow_ripple_lpm"] for r in rows]
+    freq = [r["hydraulic_natural_frequency_hz"] for r in rows]
+    assert all(a > b for a, b in zip(ripple, ripple[1:]))
+    assert all(a > b for a, b in zip(freq, freq[1:]))
+    # The ripple of a filtered square wave falls as 1/C: 40x the volume, at least 20x less ripple.
+    assert ripple[0] / ripple[-1] > 20
+    assert all(0.5 < r["efficiency"] < 1 for r in rows)
+
+
+def test_natural_frequency_is_inertance_on_compliance(rig):
+    f = hydraulic_natural_frequency(rig, 80 * BAR)
+    k = plant_constants(rig)
+    assert f == pytest.approx(1 / (2 * math.pi * math.sqrt(k[fp.INERTANCE] * fp.node_compliance(80 * BAR, k))))
+    bigger = with_group(rig, "load", accumulator_volume=4 * rig.load.accumulator_volume)
+    assert hydraulic_natural_frequency(bigger, 80 * BAR) < f
+
+
+def test_pump_drive_sets_the_flow_and_speed_steps_change_the_cycle(rig):
+    traj = run_full(rig, [Hold(0.1), Hold(0.2, valve_speed=3600 * RPM)])
+    cycles = traj.cycles
+    assert cycles[:, fp.F_PUMP_VOLUME].sum() / cycles[:, fp.F_DURATION].sum() == pytest.approx(13.32 * LPM)
+    full = cycles[np.isclose(cycles[:, fp.F_DURATION], cycles[:, fp.F_DURATION].max(), rtol=1e-9)]
+    assert full[0, fp.F_DURATION] == pytest.approx(1 / 60)
+    assert cycles[-1, fp.F_DURATION] == pytest.approx(1 / 120)
+    coupled = dataclasses.replace(rig, drive=dataclasses.replace(rig.drive, valve_on_pump_shaft=1))
+    fast = run_full(coupled, [Hold(0.05, pump_speed=2400 * RPM)])
+    assert fast.cycles[-1, fp.F_DURATION] == pytest.approx(1 / 80)
+    assert fast.cycles[:, fp.F_PUMP_VOLUME].sum() / 0.05 == pytest.approx(13.32 * LPM * 2400 / 1800)
+
+
+def test_leakage_takes_k_times_mean_pressure(rig):
+    k_leak = 0.05 * LPM / BAR
+    traj = run_full(with_group(rig, "drive", leakage_coefficient=k_leak), [Hold(0.2)], options=TIGHT)
+    c = traj.cycle_table
+    assert c[:, fp.F_LEAK_VOLUME].sum() == pytest.approx(k_leak * c[:, fp.F_INT_P].sum(), rel=1e-12)
+
+
+def test_sensors_see_the_plant_through_their_own_dynamics(settled):
+    _, traj = settled
+    keep = traj.t >= 1.0
+    t = traj.t[keep]
+    flow = measure(TURBINE_FLOW_METER, t, traj.column(fp.R_Q)[keep], seed=1, t_start=2.0)
+    pressure = measure(PUMP_PRESSURE_TRANSDUCER, t, traj.column(fp.R_P)[keep], seed=2, t_start=2.0)
+    assert flow.t.size == pytest.approx(60, abs=1) and pressure.t.size == flow.t.size
+    true_mean = traj.summary(window=1.0)["mean_load_flow_lpm"] * LPM
+    assert np.mean(flow.value) == pytest.approx(true_mean, abs=4 * TURBINE_FLOW_METER.noise_std / math.sqrt(60))
+    assert not np.array_equal(flow.value, flow.filtered)  # the controller sees noise and quantization
+
+
+def test_rig_simulate_json_has_the_issue_fields(capsys):
+    assert main(["simulate", "--preset", "omara-rig", "--duration", "2", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert {"mean_load_flow_lpm", "load_flow_ripple_lpm", "mean_load_pressure_bar"} <= set(data)
+    assert data["averaged_over_s"] == pytest.approx(1.0, abs=0.02)
+    assert 0 < data["load_flow_ripple_lpm"] < data["mean_load_flow_lpm"]
+
+
+def test_params_lists_the_extensions_and_set_reaches_them(capsys):
+    assert main(["params", "--preset", "omara-rig", "--set", "load.accumulator_volume_cc=500"]) == 0
+    out = capsys.readouterr().out
+    for name in ("sleeve.servo_frequency_hz", "load.precharge_pressure_bar", "drive.displacement_cc_per_rev"):
+        assert name in out
+    assert "500" in out
+    assert main(["params", "--preset", "omara-rig", "--set", "sleeve.nope=1"]) == 2
+    assert "sleeve.nope" in capsys.readouterr().err
+    assert main(["params", "--preset", "omara-rig", "--set", "load.polytropic_exponent=3"]) == 2
+    assert "load.polytropic_exponent = 3" in capsys.readouterr().err
+
+
+def test_accumulator_study_cli(capsys, tmp_path):
+    assert main(["study", "accumulator", "--preset", "omara-rig", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert len(rows) >= 6
+    assert min(r["accumulator_volume_cc"] for r in rows) <= 50 and max(r["accumulator_volume_cc"] for r in rows) >= 2000
+    for row in rows:
+        keys = {"accumulator_volume_cc", "load_flow_ripple_lpm", "hydraulic_natural_frequency_hz", "efficiency"}
+        assert keys <= set(row)
+    assert main(["study", "accumulator", "--preset", "omara-rig", "--out", str(tmp_path), "--quiet"]) == 0
+    assert (tmp_path / "accumulator.png").exists() and (tmp_path / "accumulator.csv").exists()
+    assert main(["study", "accumulator", "--preset", "omara1992", "--json"]) == 2
+
+
+def test_thesis_commands_refuse_extended_presets(capsys):
+    assert main(["cycle", "--preset", "omara-rig"]) == 2
+    assert "simulate" in capsys.readouterr().err
+
+
+def test_drive_validates_its_fields():
+    with pytest.raises(Exception, match="drive.valve_on_pump_shaft"):
+        PumpDrive(valve_on_pump_shaft=2)
+    assert ValveParams().extended is False and preset("omara-rig").extended is True
