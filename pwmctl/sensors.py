@@ -45,9 +45,8 @@ __all__ = [
     "response",
 ]
 
-# Frequencies are shown in Hz when pwmctl.params knows that unit; otherwise the field keeps its SI name without
-# a unit suffix (the value is in Hz either way). Time constants have no unit entry: they are in seconds.
-_HZ = "hz" if "hz" in UNITS else ""
+# Frequencies are shown in Hz; time constants have no unit entry and are in seconds.
+_HZ = "hz"
 
 
 @dataclass(frozen=True)
