@@ -19,6 +19,7 @@ from pwmctl.plant_model import (
     steady_load_pressure,
     with_group,
 )
+from pwmctl.reference import reference_full_run
 from pwmctl.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER, measure
 from pwmctl.simulate import SolverOptions, simulate
 
@@ -38,6 +39,23 @@ def test_full_model_reduces_to_the_thesis_model(thesis, X, pl_bar):
     original = simulate(params, duration).summary()
     for key in ("load_flow_ratio", "efficiency", "mean_pump_pressure_bar", "mean_valve_flow_lpm"):
         assert reduced[key] == pytest.approx(original[key], rel=1e-9, abs=1e-12), key
+
+
+@pytest.mark.parametrize("command_scale", [1.0, 0.8])
+def test_full_kernel_agrees_with_an_independent_radau_model(rig, command_scale):
+    # The reference writes the load node in pressure, C(P_A) dP_A/dt = Qcheck - Q, and the sleeve, line and
+    # needle from their definitions; a commanded sleeve step moves the porting kinks during the run.
+    command = command_scale * rig.sleeve_position
+    ref = reference_full_run(rig, 0.05, sleeve_command=command, rtol=1e-9)
+    tight = run_full(rig, [Hold(0.05, sleeve_position=command)], options=SolverOptions(rtol=1e-8, atol=1e-3))
+    default = run_full(rig, [Hold(0.05, sleeve_position=command)])
+    pairs = [(fp.F_LOAD_VOLUME, ref.load_volume), (fp.F_CHECK_VOLUME, ref.check_volume),
+             (fp.F_VALVE_VOLUME, ref.valve_volume), (fp.F_INT_P, ref.pressure_integral),
+             (fp.F_INT_PA, ref.load_pressure_integral)]
+    for col, expected in pairs:
+        assert tight.cycle_table[:, col].sum() == pytest.approx(expected, rel=1e-8), col
+        assert default.cycle_table[:, col].sum() == pytest.approx(expected, rel=2e-5), col
+    assert tight.final_state[fp.S_X] == pytest.approx(ref.final_state[3], abs=1e-9 * rig.sleeve_position)
 
 
 def test_volume_is_conserved_in_every_compliance(rig):
