@@ -32,21 +32,27 @@ from .porting import SQRT2, porting_area_scalar
 TRAVEL, DIAMOND, CYCLES_PER_REV, ORIFICE_GAIN, INV_C, CHECK_G, LOAD_P, PUMP_FLOW, LEAK, VALVE_SPEED = range(10)
 HAS_SLEEVE, MASS, DAMPING, KP, KD, FORCE_MAX, K_STOP, C_STOP, X_MAX = range(10, 19)
 HAS_LOAD, ACC_V0, ACC_P0, ACC_N, C_LINE, INERTANCE, NEEDLE_GAIN = range(19, 26)
-N_CONST = 26
+HAS_END, END_V0, END_P0, C_END = range(26, 30)  # the optional accumulator node at the needle valve's end
+N_CONST = 30
 
 # State vector.
-S_P, S_VA, S_Q, S_X, S_V, S_ANGLE, S_MODE, S_PA = range(8)  # S_PA: load pressure belonging to S_VA
-N_STATE = 8
+# S_PA and S_PB: the node pressures belonging to the stored volumes S_VA and S_VB.
+S_P, S_VA, S_Q, S_X, S_V, S_ANGLE, S_MODE, S_PA, S_VB, S_PB = range(10)
+N_STATE = 10
 
 # Per-cycle statistics.
 (F_DURATION, F_VALVE_VOLUME, F_CHECK_VOLUME, F_LOAD_VOLUME, F_LEAK_VOLUME, F_PUMP_VOLUME, F_INT_P, F_VALVE_ENERGY,
  F_CHECK_ENERGY, F_LOAD_ENERGY, F_PUMP_ENERGY, F_INT_PA, F_INT_X, F_P_START, F_P_END, F_VA_START, F_VA_END,
- F_P_MAX, F_P_MIN, F_PA_MAX, F_PA_MIN, F_Q_MAX, F_Q_MIN, F_STEPS, F_REJECTED, F_EVENTS, F_CYCLE) = range(27)
-N_FULL_STATS = 27
+ F_P_MAX, F_P_MIN, F_PA_MAX, F_PA_MIN, F_Q_MAX, F_Q_MIN, F_STEPS, F_REJECTED, F_EVENTS, F_CYCLE,
+ F_INT_PLOAD, F_VB_START, F_VB_END) = range(30)
+N_FULL_STATS = 30
+# F_LOAD_VOLUME, F_Q_MAX/MIN, F_LOAD_ENERGY and F_INT_PLOAD are taken at the load itself: the needle valve (its
+# flow and inlet pressure), or with a constant load pressure the check valve's flow at PL. F_INT_PA is the
+# pressure just downstream of the check valve.
 
 # Recorded columns.
-R_T, R_P, R_AREA, R_QV, R_QC, R_Q, R_PA, R_X = range(8)
-N_REC = 8
+R_T, R_P, R_AREA, R_QV, R_QC, R_Q, R_PA, R_X, R_PLOAD = range(9)  # R_Q: load flow; R_PLOAD: load pressure
+N_REC = 9
 
 
 @njit(cache=True, inline="always")
@@ -59,15 +65,27 @@ def node_volume(pa, k):  # pragma: no cover - compiled
 
 
 @njit(cache=True, inline="always")
-def node_volume_compliance(pa, k):  # pragma: no cover - compiled
-    """Both :func:`node_volume` and :func:`node_compliance`, with one power evaluation."""
-    v = k[C_LINE] * pa
-    c = k[C_LINE]
-    if pa > k[ACC_P0] and k[ACC_V0] > 0.0:
-        ratio = (k[ACC_P0] / pa) ** (1.0 / k[ACC_N])
-        v += k[ACC_V0] * (1.0 - ratio)
-        c += k[ACC_V0] / (k[ACC_N] * pa) * ratio
+def gas_node(p, v0, p0, n, c_fixed):  # pragma: no cover - compiled
+    """Return the stored oil and compliance of a node: fixed compliance plus an accumulator (p*V^n = const)."""
+    v = c_fixed * p
+    c = c_fixed
+    if p > p0 and v0 > 0.0:
+        ratio = (p0 / p) ** (1.0 / n)
+        v += v0 * (1.0 - ratio)
+        c += v0 / (n * p) * ratio
     return v, c
+
+
+@njit(cache=True, inline="always")
+def node_volume_compliance(pa, k):  # pragma: no cover - compiled
+    """Both :func:`node_volume` and :func:`node_compliance` of the check valve's node, with one power."""
+    return gas_node(pa, k[ACC_V0], k[ACC_P0], k[ACC_N], k[C_LINE])
+
+
+@njit(cache=True, inline="always")
+def end_volume_compliance(pb, k):  # pragma: no cover - compiled
+    """Return the stored oil and compliance of the node at the needle valve's end of the line."""
+    return gas_node(pb, k[END_V0], k[END_P0], k[ACC_N], k[C_END])
 
 
 @njit(cache=True, inline="always")
@@ -82,15 +100,21 @@ def node_compliance(pa, k):  # pragma: no cover - compiled
 @njit(cache=True)
 def node_pressure(volume, k, guess):  # pragma: no cover - compiled
     """Invert :func:`node_volume` (monotone) by safeguarded Newton."""
-    if volume <= k[C_LINE] * k[ACC_P0] or k[ACC_V0] <= 0.0:
-        return volume / k[C_LINE]
-    lo = k[ACC_P0]
+    return gas_node_pressure(volume, k[ACC_V0], k[ACC_P0], k[ACC_N], k[C_LINE], guess)
+
+
+@njit(cache=True)
+def gas_node_pressure(volume, v0, p0, n, c_fixed, guess):  # pragma: no cover - compiled
+    """Invert :func:`gas_node` (monotone in p) by safeguarded Newton."""
+    if volume <= c_fixed * p0 or v0 <= 0.0:
+        return volume / c_fixed
+    lo = p0
     hi = max(guess, lo) * 1.01 + 1.0
-    while node_volume(hi, k) < volume:
+    while gas_node(hi, v0, p0, n, c_fixed)[0] < volume:
         hi *= 2.0
     p = min(max(guess, lo), hi)
     for _ in range(100):
-        vol, comp = node_volume_compliance(p, k)
+        vol, comp = gas_node(p, v0, p0, n, c_fixed)
         r = vol - volume
         if r > 0.0:
             hi = p
@@ -169,18 +193,26 @@ def sleeve_step(x0, v0, h, xc, k):  # pragma: no cover - compiled
     return x1, x2, x_new, v_new, ex, ev, v2
 
 
-@njit(cache=True)
-def load_stage(pb, vab, qb, hg, area, mode, pa_guess, q_guess, k, ptol, qtol):  # pragma: no cover - compiled
-    """Stage of (P, P_A, Q) with the load line: Newton on (P_A, Q), P from the closed-form pump stage.
+@njit(cache=True, inline="always")
+def load_stage(pb, vab, qb, vbb, hg, area, mode, pa_guess, q_guess, pe_guess, k, ptol, qtol):  # pragma: no cover
+    """Stage of the pump and the load line: Newton on the load-side unknowns, P from the closed-form pump stage.
 
-    Converged to |dP_A| <= ptol and |dQ| <= qtol; the new state is formed from the stage rates, so this only
-    sets how close the stage is to the method's exact stage, not the volume balance.
+    Unknowns: the check valve's node pressure P_A and the line flow Q, and with an end node its pressure P_B.
+    The residuals are the stage equations of the node volumes and of the line's momentum
+    I dQ/dt = P_A - (P_B, or the needle's drop Q|Q|/kn^2 without an end node); their Jacobian is tridiagonal.
+    Converged to |dP| <= ptol and |dQ| <= qtol; the new state is formed from the stage rates, so this only sets
+    how close the stage is to the method's exact stage, not the volume balance.
+
+    Returns (ok, y, f, df, qv, qc, pa, dV_A/dt, q, dQ/dt, p_end, dV_B/dt, load flow).
     """
     qp, leak, kv, gc, inv_c = k[PUMP_FLOW], k[LEAK], k[ORIFICE_GAIN], k[CHECK_G], k[INV_C]
     inv_i = 1.0 / k[INERTANCE]
-    kn2 = k[NEEDLE_GAIN] * k[NEEDLE_GAIN]
+    kn = k[NEEDLE_GAIN]
+    kn2 = kn * kn
+    end = k[HAS_END] != 0.0
     pa = max(pa_guess, 1.0)
     q = q_guess
+    pe = max(pe_guess, 1.0)
     ok = True
     for _ in range(60):
         y, f, df, qv, qc, dydc = pump_stage(pb, hg, area, mode, qp, leak, kv, gc, pa, inv_c)
@@ -190,39 +222,74 @@ def load_stage(pb, vab, qb, hg, area, mode, pa_guess, q_guess, k, ptol, qtol):  
         dqc_dpa = mode * gc * (dydc * hg * mode * gc * inv_c - 1.0)
         vol, comp = node_volume_compliance(pa, k)
         r1 = vol - vab - hg * (qc - q)
-        r2 = q - qb - hg * (pa - q * abs(q) / kn2) * inv_i
-        j11 = comp - hg * dqc_dpa
-        j12 = hg
-        j21 = -hg * inv_i
-        j22 = 1.0 + hg * 2.0 * abs(q) / kn2 * inv_i
-        det = j11 * j22 - j12 * j21
-        dpa = -(r1 * j22 - j12 * r2) / det
-        dq = -(j11 * r2 - j21 * r1) / det
-        pa_new = pa + dpa
+        a1 = comp - hg * dqc_dpa
+        b1 = hg
+        if end:
+            root = math.sqrt(max(pe, 0.0))
+            vol_e, comp_e = end_volume_compliance(pe, k)
+            r2 = q - qb - hg * (pa - pe) * inv_i
+            c2 = -hg * inv_i
+            a2 = 1.0
+            b2 = hg * inv_i
+            r3 = vol_e - vbb - hg * (q - kn * root)
+            c3 = -hg
+            a3 = comp_e + hg * 0.5 * kn / max(root, 1e-3)
+            # Thomas elimination of J*delta = -r.
+            w = c2 / a1
+            a2p = a2 - w * b1
+            r2p = -r2 + w * r1
+            w3 = c3 / a2p
+            a3p = a3 - w3 * b2
+            r3p = -r3 - w3 * r2p
+            d_pe = r3p / a3p
+            d_q = (r2p - b2 * d_pe) / a2p
+            d_pa = (-r1 - b1 * d_q) / a1
+        else:
+            r2 = q - qb - hg * (pa - q * abs(q) / kn2) * inv_i
+            j21 = -hg * inv_i
+            j22 = 1.0 + hg * 2.0 * abs(q) / kn2 * inv_i
+            det = a1 * j22 - b1 * j21
+            d_pa = -(r1 * j22 - b1 * r2) / det
+            d_q = -(a1 * r2 - j21 * r1) / det
+            d_pe = 0.0
+        pa_new = pa + d_pa
         if pa_new <= 0.0:
             pa_new = 0.5 * pa
-        q += dq
-        done = abs(pa_new - pa) <= ptol and abs(dq) <= qtol
+        pe_new = pe + d_pe
+        if pe_new <= 0.0:
+            pe_new = 0.5 * pe
+        q += d_q
+        done = abs(pa_new - pa) <= ptol and abs(d_q) <= qtol and abs(pe_new - pe) <= ptol
         pa = pa_new
+        pe = pe_new
         if done:
             break
     y, f, df, qv, qc, _ = pump_stage(pb, hg, area, mode, qp, leak, kv, gc, pa, inv_c)
     if y < 0.0:
         ok = False
     dva = qc - q
-    dq_dt = (pa - q * abs(q) / kn2) * inv_i
-    return ok, y, f, df, qv, qc, pa, dva, q, dq_dt
+    if end:
+        load_flow = kn * math.sqrt(max(pe, 0.0))
+        dq_dt = (pa - pe) * inv_i
+        dvb = q - load_flow
+    else:
+        load_flow = q
+        pe = q * abs(q) / kn2  # the needle valve's inlet pressure: its drop to tank
+        dq_dt = (pa - q * abs(q) / kn2) * inv_i
+        dvb = 0.0
+    return ok, y, f, df, qv, qc, pa, dva, q, dq_dt, pe, dvb, load_flow
 
 
 @njit(cache=True)
 def full_step(t, st, h, s_origin, t_origin, v_shaft, xc, k, rtol, atol):  # pragma: no cover - compiled
     """One step of the full plant from state ``st`` at time t.
 
-    Returns (P, V_A, Q, x, v, error ratio, stage values (y1, y2, qv1, qv2, qc1, qc2, q1, q2, pa1, pa2, area)).
+    Returns (P, V_A, Q, V_B, x, v, error ratio, stage values (y1, y2, qv1, qv2, qc1, qc2, ql1, ql2, pa1, pa2,
+    area at the end, pl1, pl2)), where ql is the load flow and pl the load pressure.
     """
     gh = GAMMA * h
     b1 = 1.0 - GAMMA
-    p, va, q, x, v, mode = st[S_P], st[S_VA], st[S_Q], st[S_X], st[S_V], st[S_MODE]
+    p, va, q, vb, x, v, mode = st[S_P], st[S_VA], st[S_Q], st[S_VB], st[S_X], st[S_V], st[S_MODE]
     x1, x2, x_new, v_new, ex, ev, _ = sleeve_step(x, v, h, xc, k)
     if k[HAS_SLEEVE] == 0.0:
         x_new = x
@@ -230,7 +297,8 @@ def full_step(t, st, h, s_origin, t_origin, v_shaft, xc, k, rtol, atol):  # prag
     xcap = 0.5 * k[TRAVEL]
     a1 = porting_area_scalar(s_origin + (t + gh - t_origin) * v_shaft, min(max(x1, 0.0), xcap), k[DIAMOND])
     a2 = porting_area_scalar(s_origin + (t + h - t_origin) * v_shaft, min(max(x2, 0.0), xcap), k[DIAMOND])
-    bad = (p, va, q, x, v, math.inf, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    bad = (p, va, q, vb, x, v, math.inf, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    vb_new = vb
     if k[HAS_LOAD] == 0.0:
         pl = k[LOAD_P]
         y1, f1, _, qv1, qc1, _ = pump_stage(p, gh, a1, mode, k[PUMP_FLOW], k[LEAK], k[ORIFICE_GAIN], k[CHECK_G],
@@ -243,20 +311,24 @@ def full_step(t, st, h, s_origin, t_origin, v_shaft, xc, k, rtol, atol):  # prag
             return bad
         pa1 = pl
         pa2 = pl
-        q1 = qc1
-        q2 = qc2
+        pl1 = pl
+        pl2 = pl
+        ql1 = qc1
+        ql2 = qc2
         va_new = va
         q_new = qc2
         ratio_load = 0.0
     else:
         pa0 = st[S_PA]
-        ptol = 1e-5 * (atol + rtol * pa0)
-        qtol = 1e-5 * rtol * (abs(q) + k[PUMP_FLOW])
-        ok, y1, f1, _, qv1, qc1, pa1, dva1, q1, dq1 = load_stage(p, va, q, gh, a1, mode, pa0, q, k, ptol, qtol)
+        ptol = 1e-3 * (atol + rtol * pa0)
+        qtol = 1e-3 * rtol * (abs(q) + k[PUMP_FLOW])
+        ok, y1, f1, _, qv1, qc1, pa1, dva1, q1, dq1, pl1, dvb1, ql1 = load_stage(
+            p, va, q, vb, gh, a1, mode, pa0, q, st[S_PB], k, ptol, qtol)
         if not ok:
             return bad
-        ok, y2, f2, df2, qv2, qc2, pa2, dva2, q2, dq2 = load_stage(
-            p + b1 * h * f1, va + b1 * h * dva1, q + b1 * h * dq1, gh, a2, mode, pa1, q1, k, ptol, qtol)
+        ok, y2, f2, df2, qv2, qc2, pa2, dva2, q2, dq2, pl2, dvb2, ql2 = load_stage(
+            p + b1 * h * f1, va + b1 * h * dva1, q + b1 * h * dq1, vb + b1 * h * dvb1, gh, a2, mode, pa1, q1, pl1,
+            k, ptol, qtol)
         if not ok:
             return bad
         va_new = va + h * (b1 * dva1 + GAMMA * dva2)
@@ -265,6 +337,10 @@ def full_step(t, st, h, s_origin, t_origin, v_shaft, xc, k, rtol, atol):  # prag
         e_q = h * b1 * (dq1 - dq2)
         ratio_load = max(abs(e_va) / (node_compliance(pa2, k) * (atol + rtol * pa2)),
                          abs(e_q) / (rtol * (abs(q_new) + k[PUMP_FLOW])))
+        if k[HAS_END] != 0.0:
+            vb_new = vb + h * (b1 * dvb1 + GAMMA * dvb2)
+            e_vb = h * b1 * (dvb1 - dvb2)
+            ratio_load = max(ratio_load, abs(e_vb) / (end_volume_compliance(pl2, k)[1] * (atol + rtol * pl2)))
     p_new = p + h * (b1 * f1 + GAMMA * f2)
     err = h * b1 * (f1 - f2)
     flow_scale = rtol * k[PUMP_FLOW] * k[INV_C] / max(-df2, 1.0e-300)
@@ -276,7 +352,8 @@ def full_step(t, st, h, s_origin, t_origin, v_shaft, xc, k, rtol, atol):  # prag
         r_sleeve = max(abs(ex) / xs, abs(ev) / (xs * math.sqrt(k[KP] / k[MASS]) + 1e-300))
         if r_sleeve > ratio:
             ratio = r_sleeve
-    return p_new, va_new, q_new, x_new, v_new, ratio, (y1, y2, qv1, qv2, qc1, qc2, q1, q2, pa1, pa2, a2)
+    stage = (y1, y2, qv1, qv2, qc1, qc2, ql1, ql2, pa1, pa2, a2, pl1, pl2)
+    return p_new, va_new, q_new, vb_new, x_new, v_new, ratio, stage
 
 
 @njit(cache=True, inline="always")
@@ -316,6 +393,8 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
     total = 0
     ideal_sleeve = k[HAS_SLEEVE] == 0.0
     st[S_PA] = k[LOAD_P] if k[HAS_LOAD] == 0.0 else node_pressure(st[S_VA], k, max(st[S_PA], k[ACC_P0]))
+    if k[HAS_END] != 0.0:
+        st[S_PB] = gas_node_pressure(st[S_VB], k[END_V0], k[END_P0], k[ACC_N], k[C_END], max(st[S_PB], k[END_P0]))
     if st[S_MODE] < 0.0:  # choose the check valve's mode from the pressures
         pa = st[S_PA]
         st[S_MODE] = 1.0 if st[S_P] > pa else 0.0
@@ -326,7 +405,15 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
         rec[0, R_AREA] = porting_area_scalar((phase0 - c0) * k[TRAVEL], st[S_X], k[DIAMOND])
         rec[0, R_QV] = k[ORIFICE_GAIN] * rec[0, R_AREA] * math.sqrt(max(st[S_P], 0.0))
         rec[0, R_QC] = st[S_MODE] * k[CHECK_G] * (st[S_P] - pa)
-        rec[0, R_Q] = st[S_Q] if k[HAS_LOAD] != 0.0 else rec[0, R_QC]
+        if k[HAS_LOAD] == 0.0:
+            rec[0, R_Q] = rec[0, R_QC]
+            rec[0, R_PLOAD] = pa
+        elif k[HAS_END] != 0.0:
+            rec[0, R_Q] = k[NEEDLE_GAIN] * math.sqrt(max(st[S_PB], 0.0))
+            rec[0, R_PLOAD] = st[S_PB]
+        else:
+            rec[0, R_Q] = st[S_Q]
+            rec[0, R_PLOAD] = st[S_Q] * abs(st[S_Q]) / (k[NEEDLE_GAIN] * k[NEEDLE_GAIN])
         rec[0, R_PA] = pa
         rec[0, R_X] = st[S_X]
         n_rec = 1
@@ -341,6 +428,7 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
         fs[F_CYCLE] = cyc
         fs[F_P_START] = st[S_P]
         fs[F_VA_START] = st[S_VA]
+        fs[F_VB_START] = st[S_VB]
         fs[F_P_MAX] = -1e300
         fs[F_P_MIN] = 1e300
         fs[F_PA_MAX] = -1e300
@@ -370,7 +458,7 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
                 remaining = tb - t
                 clipped = h_prop >= remaining
                 h = remaining if clipped else h_prop
-                n_p, n_va, n_q, n_x, n_v, ratio, stage = full_step(t, st, h, s_a, ta, v_shaft, xc, k, rtol, atol)
+                n_p, n_va, n_q, n_vb, n_x, n_v, ratio, stage = full_step(t, st, h, s_a, ta, v_shaft, xc, k, rtol, atol)
                 if not (ratio <= 1.0):
                     fac = 0.2 if not math.isfinite(ratio) else max(0.2, 0.9 / math.sqrt(ratio))
                     h_prop = h * fac
@@ -407,7 +495,7 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
                                 break
                         h = hi
                         clipped = False
-                        n_p, n_va, n_q, n_x, n_v, ratio, stage = full_step(
+                        n_p, n_va, n_q, n_vb, n_x, n_v, ratio, stage = full_step(
                             t, st, h, s_a, ta, v_shaft, xc, k, rtol, atol)
                         if not math.isfinite(ratio):
                             h_prop = 0.5 * h
@@ -432,7 +520,7 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
                         hm = 0.5 * (lo + hi) if ghi == glo else hi - ghi * (hi - lo) / (ghi - glo)
                         if not (lo < hm < hi):
                             hm = 0.5 * (lo + hi)
-                        m_p, _, _, _, _, r_m, stage_m = full_step(t, st, hm, s_a, ta, v_shaft, xc, k, rtol, atol)
+                        m_p, _, _, _, _, _, r_m, stage_m = full_step(t, st, hm, s_a, ta, v_shaft, xc, k, rtol, atol)
                         gm = m_p - stage_m[9] if math.isfinite(r_m) else glo
                         if (gm > 0.0) == (ghi > 0.0) and gm != 0.0:
                             hi, ghi = hm, gm
@@ -448,15 +536,14 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
                             break
                     h = hi
                     clipped = False
-                    n_p, n_va, n_q, n_x, n_v, ratio, stage = full_step(t, st, h, s_a, ta, v_shaft, xc, k, rtol, atol)
+                    n_p, n_va, n_q, n_vb, n_x, n_v, ratio, stage = full_step(
+                        t, st, h, s_a, ta, v_shaft, xc, k, rtol, atol)
                     event = True
                 # Accept.
                 if first_in_segment:
                     first_step[j] = h
                     first_in_segment = False
-                y1, y2, qv1, qv2, qc1, qc2, q1, q2, pa1, pa2 = (stage[0], stage[1], stage[2], stage[3], stage[4],
-                                                                stage[5], stage[6], stage[7], stage[8], stage[9])
-                kn2 = k[NEEDLE_GAIN] * k[NEEDLE_GAIN]
+                y1, y2, qv1, qv2, qc1, qc2, q1, q2, pa1, pa2, _, pl1, pl2 = stage
                 fs[F_DURATION] += h
                 fs[F_VALVE_VOLUME] += h * (b1 * qv1 + b2 * qv2)
                 fs[F_CHECK_VOLUME] += h * (b1 * qc1 + b2 * qc2)
@@ -466,10 +553,8 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
                 fs[F_INT_P] += h * (b1 * y1 + b2 * y2)
                 fs[F_VALVE_ENERGY] += h * (b1 * y1 * qv1 + b2 * y2 * qv2)
                 fs[F_CHECK_ENERGY] += h * (b1 * (y1 - pa1) * qc1 + b2 * (y2 - pa2) * qc2)
-                if k[HAS_LOAD] == 0.0:
-                    fs[F_LOAD_ENERGY] += h * (b1 * pa1 * q1 + b2 * pa2 * q2)
-                else:  # power dissipated in the needle valve, the load
-                    fs[F_LOAD_ENERGY] += h * (b1 * q1 * q1 * abs(q1) + b2 * q2 * q2 * abs(q2)) / kn2
+                fs[F_LOAD_ENERGY] += h * (b1 * pl1 * q1 + b2 * pl2 * q2)  # the power taken by the load
+                fs[F_INT_PLOAD] += h * (b1 * pl1 + b2 * pl2)
                 fs[F_PUMP_ENERGY] += h * k[PUMP_FLOW] * (b1 * y1 + b2 * y2)
                 fs[F_INT_PA] += h * (b1 * pa1 + b2 * pa2)
                 fs[F_INT_X] += h * 0.5 * (st[S_X] + n_x)
@@ -489,12 +574,15 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
                 st[S_P] = n_p
                 st[S_VA] = n_va
                 st[S_Q] = n_q
+                st[S_VB] = n_vb
                 st[S_X] = n_x
                 st[S_V] = n_v
                 if k[HAS_LOAD] != 0.0:
                     # The method is stiffly accurate: stage 2 solved V_A(pa2) = n_va to the Newton tolerance,
                     # so pa2 is the load pressure of the new state (no inversion needed).
                     st[S_PA] = pa2
+                    if k[HAS_END] != 0.0:
+                        st[S_PB] = pl2
                 if crossed:
                     st[S_MODE] = 1.0 - st[S_MODE]
                 h_prop = h_next
@@ -506,15 +594,17 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
                     rec[n_rec, R_AREA] = stage[10]
                     rec[n_rec, R_QV] = qv2
                     rec[n_rec, R_QC] = st[S_MODE] * k[CHECK_G] * (st[S_P] - pa2) + 0.0
-                    rec[n_rec, R_Q] = st[S_Q] if k[HAS_LOAD] != 0.0 else rec[n_rec, R_QC]
+                    rec[n_rec, R_Q] = q2
                     rec[n_rec, R_PA] = pa2
                     rec[n_rec, R_X] = st[S_X]
+                    rec[n_rec, R_PLOAD] = pl2
                     n_rec += 1
                 total += 1
                 if total > max_steps:
                     return TOO_MANY_STEPS, st, stats[: row + 1], rec, n_rec
         fs[F_P_END] = st[S_P]
         fs[F_VA_END] = st[S_VA]
+        fs[F_VB_END] = st[S_VB]
         row += 1
     st[S_ANGLE] = st[S_ANGLE] + k[VALVE_SPEED] * (t_end - t0)
     return OK, st, stats[:row], rec, n_rec

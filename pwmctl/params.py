@@ -231,8 +231,9 @@ class Sleeve:
 class LoadLine:
     """The load side of the check valve, whose pressure is a state (Fig. 4.5).
 
-    A gas-charged accumulator and the line's compliance at the load node, the line's fluid inertance, and a
-    needle-valve orifice to tank.
+    A gas-charged accumulator and the line's compliance at the node after the check valve, the line's fluid
+    inertance, and a needle-valve orifice to tank; optionally a second accumulator at the needle valve's end of
+    the line, which makes the line a pi filter (compliance, inertance, compliance).
 
     The accumulator's gas follows p*V^n = const; below its precharge the bladder rests on the port and the node
     has only the line's compliance.
@@ -249,6 +250,11 @@ class LoadLine:
     needle_valve_area: float = _param(0.8 * 1.0e-6, "mm2", "needle valve opening area (assumed; about 65 bar at "
                                       "a third of the pump flow)")
     needle_discharge_coefficient: float = _param(0.7, "", "needle valve flow coefficient", high=1.0)
+    end_accumulator_volume: float = _param(0.0, "cc", "accumulator at the needle valve's end of the line "
+                                           "(0: none; the rig's 125 cc, position assumed)", low_open=False)
+    end_precharge_pressure: float = _param(40.0 * BAR, "bar", "its precharge (assumed)")
+    end_volume: float = _param(5.0 * CC, "cc", "oil volume at the needle valve's end, with that accumulator "
+                               "(assumed)")
 
     def __post_init__(self) -> None:
         _validate_fields(self, "load")
@@ -343,7 +349,7 @@ class ValveParams:
 OMARA_RIG = ValveParams(
     circuit=Circuit(pump_flow=13.32 * LPM),
     sleeve=Sleeve(),
-    load=LoadLine(),
+    load=LoadLine(end_accumulator_volume=125.0 * CC),
     drive=PumpDrive(displacement=13.32 * LPM / (1800.0 * RPM), pump_speed=1800.0 * RPM, valve_on_pump_shaft=0),
 )
 

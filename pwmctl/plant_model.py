@@ -68,6 +68,11 @@ def plant_constants(params: ValveParams, *, valve_speed: float | None = None,
         k[fp.INERTANCE] = load.line_inertance(c.oil_density)
         k[fp.NEEDLE_GAIN] = load.needle_discharge_coefficient * load.needle_valve_area * math.sqrt(
             2.0 / c.oil_density)
+        if load.end_accumulator_volume > 0.0:
+            k[fp.HAS_END] = 1.0
+            k[fp.END_V0] = load.end_accumulator_volume
+            k[fp.END_P0] = load.end_precharge_pressure
+            k[fp.C_END] = load.end_volume / c.bulk_modulus
     return k
 
 
@@ -83,6 +88,8 @@ def initial_state(params: ValveParams, *, pump_pressure: float = 0.0) -> np.ndar
         pl = params.operating.load_pressure
         st[fp.S_VA] = fp.node_volume(pl, k)
         st[fp.S_Q] = k[fp.NEEDLE_GAIN] * math.sqrt(pl)
+        st[fp.S_PB] = pl
+        st[fp.S_VB] = fp.end_volume_compliance(pl, k)[0] if k[fp.HAS_END] else 0.0
     return st
 
 
@@ -125,9 +132,9 @@ class FullTrajectory:
             if out and out[-1][fp.F_CYCLE] == row[fp.F_CYCLE]:
                 merged = out[-1]
                 for col in range(fp.N_FULL_STATS):
-                    if col in (fp.F_P_START, fp.F_VA_START, fp.F_CYCLE):
+                    if col in (fp.F_P_START, fp.F_VA_START, fp.F_VB_START, fp.F_CYCLE):
                         continue
-                    if col in (fp.F_P_END, fp.F_VA_END):
+                    if col in (fp.F_P_END, fp.F_VA_END, fp.F_VB_END):
                         merged[col] = row[col]
                     elif col in (fp.F_P_MAX, fp.F_PA_MAX, fp.F_Q_MAX):
                         merged[col] = max(merged[col], row[col])
@@ -140,7 +147,7 @@ class FullTrajectory:
         return np.array(out)
 
     def volume_balance_error(self) -> float:
-        """(int Qpump - int Qleak - int Qvalve - C dP - dV_A - int Q) / int Qpump over the run."""
+        """(int Qpump - int Qleak - int Qvalve - C dP - dV_A - dV_B - int Qload) / int Qpump over the run."""
         tab = self.cycle_table
         pumped = tab[:, fp.F_PUMP_VOLUME].sum()
         out = tab[:, fp.F_LEAK_VOLUME].sum() + tab[:, fp.F_VALVE_VOLUME].sum()
@@ -148,6 +155,7 @@ class FullTrajectory:
         stored = c * (self.final_state[fp.S_P] - self.records[0, fp.R_P])
         if self.params.load is not None:
             stored += self.final_state[fp.S_VA] - tab[0, fp.F_VA_START]
+            stored += self.final_state[fp.S_VB] - tab[0, fp.F_VB_START]
             out += tab[:, fp.F_LOAD_VOLUME].sum()
         else:
             out += tab[:, fp.F_CHECK_VOLUME].sum()
@@ -178,7 +186,8 @@ class FullTrajectory:
             "averaged_over_s": float(dur),
             "mean_load_flow_lpm": float(sel[:, fp.F_LOAD_VOLUME].sum() / dur / LPM),
             "load_flow_ripple_lpm": float((q.max() - q.min()) / LPM),
-            "mean_load_pressure_bar": float(sel[:, fp.F_INT_PA].sum() / dur / BAR),
+            "mean_load_pressure_bar": float(sel[:, fp.F_INT_PLOAD].sum() / dur / BAR),
+            "mean_check_valve_outlet_pressure_bar": float(sel[:, fp.F_INT_PA].sum() / dur / BAR),
             "mean_pump_pressure_bar": float(sel[:, fp.F_INT_P].sum() / dur / BAR),
             "mean_valve_flow_lpm": float(sel[:, fp.F_VALVE_VOLUME].sum() / dur / LPM),
             "pump_flow_lpm": float(sel[:, fp.F_PUMP_VOLUME].sum() / dur / LPM),
@@ -207,7 +216,8 @@ class FullTrajectory:
             "valve_flow_lpm": r[:, fp.R_QV] / LPM,
             "check_valve_flow_lpm": r[:, fp.R_QC] / LPM,
             "load_flow_lpm": r[:, fp.R_Q] / LPM,
-            "load_pressure_bar": r[:, fp.R_PA] / BAR,
+            "load_pressure_bar": r[:, fp.R_PLOAD] / BAR,
+            "check_valve_outlet_pressure_bar": r[:, fp.R_PA] / BAR,
             "sleeve_position_mm": r[:, fp.R_X] * 1e3,
         }
 
@@ -285,15 +295,20 @@ def run_full(params: ValveParams, holds: Sequence[Hold], *, initial_pressure: fl
 
 
 def hydraulic_natural_frequency(params: ValveParams, load_pressure: float | None = None) -> float:
-    """Natural frequency [Hz] of the load line: its inertance on the load node's compliance, 1/(2*pi*sqrt(I*C)).
+    """Natural frequency [Hz] of the load line's fluid inertance on its compliances, at a load pressure.
 
-    This is the hydraulic natural frequency that §2.4 trades against smoothing: a larger accumulator lowers it.
+    1/(2*pi*sqrt(I*C_A)) with the needle valve at the line's end; with an accumulator there too, the pi filter's
+    sqrt((1/C_A + 1/C_B)/I)/(2*pi). This is the hydraulic natural frequency that §2.4 trades against
+    smoothing: a larger accumulator lowers it.
     """
     if params.load is None:
         raise ParameterError("hydraulic natural frequency needs a load line (the omara-rig preset has one)")
     k = plant_constants(params)
     pl = params.operating.load_pressure if load_pressure is None else load_pressure
-    return 1.0 / (2.0 * math.pi * math.sqrt(k[fp.INERTANCE] * fp.node_compliance(pl, k)))
+    stiffness = 1.0 / fp.node_compliance(pl, k)
+    if k[fp.HAS_END]:
+        stiffness += 1.0 / fp.end_volume_compliance(pl, k)[1]
+    return math.sqrt(stiffness / k[fp.INERTANCE]) / (2.0 * math.pi)
 
 
 def with_group(params: ValveParams, group: str, **changes: float) -> ValveParams:
@@ -407,7 +422,7 @@ def accumulator_study(params: ValveParams, volumes: Sequence[float], *, settle: 
             "efficiency": s["efficiency"],
             "mean_load_flow_lpm": s["mean_load_flow_lpm"],
             "mean_load_pressure_bar": s["mean_load_pressure_bar"],
-            "load_pressure_ripple_bar": float(np.ptp(traj.column(fp.R_PA)[traj.t >= traj.t[-1] - window]) / BAR),
+            "load_pressure_ripple_bar": float(np.ptp(traj.column(fp.R_PLOAD)[traj.t >= traj.t[-1] - window]) / BAR),
         })
         if progress is not None:
             progress(i + 1, len(volumes))

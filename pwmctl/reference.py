@@ -171,8 +171,9 @@ def reference_full_run(params: ValveParams, duration: float, *, sleeve_command: 
                        rtol: float = 1e-10) -> ReferenceRun:
     """Integrate the full plant with Radau, in a formulation of its own, for checking the compiled kernel.
 
-    The load pressure itself is the state here (C_node(P_A) dP_A/dt = Qcheck - Q) rather than the node's
-    stored volume; the sleeve, line and needle equations are written out again from their definitions. The
+    The node pressures themselves are the states here (C_node(P_A) dP_A/dt = Qcheck - Q, and likewise at the
+    needle valve's end) rather than the nodes' stored volumes; the sleeve, line and needle equations are
+    written out again from their definitions. The
     run is split at cycle boundaries and the fixed porting breakpoint s = d; the check valve and the two
     porting kinks that move with the sleeve are terminal events.
 
@@ -213,13 +214,22 @@ def reference_full_run(params: ValveParams, duration: float, *, sleeve_command: 
     kn = load.needle_discharge_coefficient * load.needle_valve_area * math.sqrt(2 / c.oil_density)
     c_line = load.line_volume / c.bulk_modulus
 
-    def node_c(pa: float) -> float:
-        out = c_line
-        if pa > load.precharge_pressure and load.accumulator_volume > 0:
+    def gas_c(p: float, fixed: float, v0: float, p0: float) -> float:
+        out = fixed
+        if p > p0 and v0 > 0:
             n = load.polytropic_exponent
             # V_gas = V0*(p0/p)^(1/n); dV_oil/dp = -dV_gas/dp = V_gas/(n*p)
-            out += load.accumulator_volume * (load.precharge_pressure / pa) ** (1 / n) / (n * pa)
+            out += v0 * (p0 / p) ** (1 / n) / (n * p)
         return out
+
+    def node_c(pa: float) -> float:
+        return gas_c(pa, c_line, load.accumulator_volume, load.precharge_pressure)
+
+    end = load.end_accumulator_volume > 0
+    c_end = load.end_volume / c.bulk_modulus
+
+    def end_c(pb: float) -> float:
+        return gas_c(pb, c_end, load.end_accumulator_volume, load.end_precharge_pressure)
 
     def accel(x: float, v: float) -> float:
         f = min(max(kp * (xc - x) - kd * v, -s_.force_limit), s_.force_limit) - s_.viscous_damping * v
@@ -230,15 +240,22 @@ def reference_full_run(params: ValveParams, duration: float, *, sleeve_command: 
         return f / s_.mass
 
     def rhs(t: float, y: np.ndarray, open_: float, t_cycle: float) -> list[float]:
-        p, pa, q, x, v = y[:5]
+        p, pa, q, x, v, pb = y[0], y[1], y[2], y[3], y[4], y[10]
         s = (t - t_cycle) * v_travel
         area = float(porting_area(s, min(max(x, 0.0), x_max), g.diamond_side))
         qv = kv * area * math.sqrt(max(p, 0.0))
         qc = open_ * gc * (p - pa)
         dp = (qp - leak * p - qv - qc) / cap
         dpa = (qc - q) / node_c(pa)
-        dq = (pa - q * abs(q) / kn**2) / inertance
-        return [dp, dpa, dq, v, accel(x, v), q, qc, qv, p, pa]
+        if end:
+            q_load = kn * math.sqrt(max(pb, 0.0))
+            dq = (pa - pb) / inertance
+            dpb = (q - q_load) / end_c(pb)
+        else:
+            q_load = q
+            dq = (pa - q * abs(q) / kn**2) / inertance
+            dpb = 0.0
+        return [dp, dpa, dq, v, accel(x, v), q_load, qc, qv, p, pa, dpb]
 
     def check(t, y, open_, t_cycle):
         return y[0] - y[1]
@@ -253,9 +270,9 @@ def reference_full_run(params: ValveParams, duration: float, *, sleeve_command: 
         ev.terminal = True
     st = initial_state(params)
     pa0 = params.operating.load_pressure
-    y = np.array([st[fp.S_P], pa0, st[fp.S_Q], st[fp.S_X], 0.0, 0, 0, 0, 0, 0], dtype=float)
+    y = np.array([st[fp.S_P], pa0, st[fp.S_Q], st[fp.S_X], 0.0, 0, 0, 0, 0, 0, pa0], dtype=float)
     open_ = 1.0 if y[0] > y[1] else 0.0
-    atol = np.array([1e-3, 1e-3, 1e-14, 1e-12, 1e-12, 1e-16, 1e-16, 1e-16, 1e-9, 1e-9])
+    atol = np.array([1e-3, 1e-3, 1e-14, 1e-12, 1e-12, 1e-16, 1e-16, 1e-16, 1e-9, 1e-9, 1e-3])
     t = 0.0
     n_cycles = math.ceil(duration / period - 1e-9)
     for cyc in range(n_cycles):

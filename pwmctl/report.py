@@ -49,7 +49,7 @@ def trajectory_figure(traj: Trajectory, fig: Any = None) -> Any:
 
 def full_trajectory_figure(traj: Any, fig: Any = None) -> Any:
     """Time history of the full plant: porting area, pressures, flows and the sleeve position."""
-    from .fullplant import R_AREA, R_P, R_PA, R_Q, R_QC, R_QV, R_X
+    from .fullplant import R_AREA, R_P, R_PLOAD, R_Q, R_QC, R_QV, R_X
 
     fig = fig or plt.figure(figsize=(8, 11))
     axes = fig.subplots(5, 1, sharex=True)
@@ -57,7 +57,7 @@ def full_trajectory_figure(traj: Any, fig: Any = None) -> Any:
     axes[0].plot(t_ms, traj.column(R_AREA) * 1e6, lw=0.8)
     axes[0].set_ylabel("porting area [mm²]")
     axes[1].plot(t_ms, traj.column(R_P) / BAR, lw=0.8, label="pump")
-    axes[1].plot(t_ms, traj.column(R_PA) / BAR, lw=1.2, label="load")
+    axes[1].plot(t_ms, traj.column(R_PLOAD) / BAR, lw=1.2, label="load")
     axes[1].set_ylabel("pressure [bar]")
     axes[1].legend(loc="upper right", fontsize=8)
     axes[2].plot(t_ms, traj.column(R_QV) / LPM, lw=0.8, label="valve (bleed)")

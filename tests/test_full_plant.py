@@ -134,11 +134,21 @@ def test_accumulator_smooths_the_load_flow_and_lowers_the_natural_frequency(rig)
     assert all(0.5 < r["efficiency"] < 1 for r in rows)
 
 
-def test_natural_frequency_is_inertance_on_compliance(rig):
-    f = hydraulic_natural_frequency(rig, 80 * BAR)
-    k = plant_constants(rig)
-    assert f == pytest.approx(1 / (2 * math.pi * math.sqrt(k[fp.INERTANCE] * fp.node_compliance(80 * BAR, k))))
-    bigger = with_group(rig, "load", accumulator_volume=4 * rig.load.accumulator_volume)
+@pytest.mark.parametrize("end_volume", [0.0, 125e-6])
+def test_natural_frequency_is_the_lossless_line_mode(rig, end_volume):
+    # Eigenvalues of the linearized line without the needle's damping: 0 and +-i*omega.
+    params = with_group(rig, "load", end_accumulator_volume=end_volume)
+    k = plant_constants(params)
+    ca, inertance = fp.node_compliance(80 * BAR, k), k[fp.INERTANCE]
+    if end_volume:
+        cb = fp.end_volume_compliance(80 * BAR, k)[1]
+        system = np.array([[0, -1 / ca, 0], [1 / inertance, 0, -1 / inertance], [0, 1 / cb, 0]])
+    else:
+        system = np.array([[0, -1 / ca], [1 / inertance, 0]])
+    omega = np.abs(np.linalg.eigvals(system).imag).max()
+    f = hydraulic_natural_frequency(params, 80 * BAR)
+    assert f == pytest.approx(omega / (2 * math.pi), rel=1e-12)
+    bigger = with_group(params, "load", accumulator_volume=4 * rig.load.accumulator_volume)
     assert hydraulic_natural_frequency(bigger, 80 * BAR) < f
 
 
