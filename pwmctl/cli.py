@@ -259,6 +259,25 @@ def _cmd_study(args: argparse.Namespace) -> None:
     print(f"wrote {', '.join(str(f) for f in files)}")
 
 
+def _cmd_identify(args: argparse.Namespace) -> None:
+    from .identify import identify
+
+    params = _params_from(args)
+    bars: dict[str, _Progress] = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        if args.quiet:
+            return
+        bars.setdefault(stage, _Progress(f"identify: {stage}"))(done, total)
+
+    result = identify(params, progress=progress)
+    files = result.write(args.out)
+    q = result.quality
+    print(f"{result.model.name}: validation fit {result.validation['fit_percent']:.1f} %, "
+          f"sweep error up to {q['max_magnitude_error_db']:.1f} dB / {q['max_phase_error_deg']:.0f} deg in "
+          f"{q['band_hz'][0]:g}-{q['band_hz'][1]:g} Hz; wrote {len(files)} files to {args.out}")
+
+
 def _cmd_params(args: argparse.Namespace) -> None:
     params = _params_from(args)
     rows = list(iter_parameters(params))
@@ -324,6 +343,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the rows as one JSON list; write nothing")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_study)
+
+    p = sub.add_parser("identify", help="identify the cycle-averaged plant from experiments on the switched plant")
+    _plant_options(p)
+    p.add_argument("--out", required=True, help="output folder: model.json, frequency_response.csv, PNGs")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_identify)
 
     p = sub.add_parser("params", help="list every parameter with its value and unit")
     _plant_options(p)

@@ -608,3 +608,34 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
         row += 1
     st[S_ANGLE] = st[S_ANGLE] + k[VALVE_SPEED] * (t_end - t0)
     return OK, st, stats[:row], rec, n_rec
+
+
+@njit(cache=True)
+def run_cycles(state0, commands, k, rtol, atol, max_steps):  # pragma: no cover - compiled
+    """Hold ``commands[i]`` (a sleeve position command [m]) over PWM cycle i, and return per-cycle means.
+
+    The state must sit at the start of a cycle (its shaft angle a multiple of the cycle angle). The means are
+    cycle-synchronous averages, so the switching ripple drops out of them exactly.
+
+    Returns
+    -------
+    tuple
+        (status, state at the end, means[n, 4]): mean load flow, mean load pressure, mean pump pressure and
+        mean sleeve position over each cycle.
+
+    """
+    period = 2.0 * math.pi / (k[CYCLES_PER_REV] * k[VALVE_SPEED])
+    st = state0.copy()
+    n = commands.shape[0]
+    means = np.zeros((n, 4))
+    for i in range(n):
+        status, st, stats, _, _ = integrate_full(st, i * period, (i + 1) * period, commands[i], k, rtol, atol, 0,
+                                                 max_steps)
+        if status != OK:
+            return status, st, means[:i]
+        duration = stats[:, F_DURATION].sum()
+        means[i, 0] = stats[:, F_LOAD_VOLUME].sum() / duration
+        means[i, 1] = stats[:, F_INT_PLOAD].sum() / duration
+        means[i, 2] = stats[:, F_INT_P].sum() / duration
+        means[i, 3] = stats[:, F_INT_X].sum() / duration
+    return OK, st, means

@@ -241,7 +241,7 @@ class LoadLine:
 
     accumulator_volume: float = _param(250.0 * CC, "cc", "accumulator (gas) volume V0 (Fig. 4.5: 250 cc)",
                                        low_open=False)
-    precharge_pressure: float = _param(40.0 * BAR, "bar", "accumulator precharge p0 (assumed)")
+    precharge_pressure: float = _param(10.0 * BAR, "bar", "accumulator precharge p0 (assumed: below the working range)")
     polytropic_exponent: float = _param(1.4, "", "polytropic exponent n of the gas (adiabatic nitrogen)",
                                         low=1.0, low_open=False, high=1.7)
     line_volume: float = _param(40.0 * CC, "cc", "oil volume of the load line (1/2 in tube, about 0.5 m; assumed)")
@@ -252,7 +252,7 @@ class LoadLine:
     needle_discharge_coefficient: float = _param(0.7, "", "needle valve flow coefficient", high=1.0)
     end_accumulator_volume: float = _param(0.0, "cc", "accumulator at the needle valve's end of the line "
                                            "(0: none; the rig's 125 cc, position assumed)", low_open=False)
-    end_precharge_pressure: float = _param(40.0 * BAR, "bar", "its precharge (assumed)")
+    end_precharge_pressure: float = _param(10.0 * BAR, "bar", "its precharge (assumed, as the other)")
     end_volume: float = _param(5.0 * CC, "cc", "oil volume at the needle valve's end, with that accumulator "
                                "(assumed)")
 

@@ -152,3 +152,53 @@ def save_figure(fig: Any, path: str) -> None:
     """Save a figure as PNG and close it."""
     fig.savefig(path, dpi=120, format="png")
     plt.close(fig)
+
+
+def identification_bode_figure(result: Any) -> Any:
+    """Bode plot: the switched plant's AC sweep, the identified model and the physics-based averaged model."""
+    import numpy as np
+
+    rows = result.frequency_rows()
+    f = np.array([r["frequency_hz"] for r in rows])
+    fine = np.logspace(np.log10(f.min()) - 0.3, np.log10(0.5 / result.point.period * 0.999), 300)
+    hm = result.model.discrete_response(fine)
+    ha = result.averaged.discrete_response(fine)
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(7, 7), sharex=True)
+    scale = 1e-3 / LPM  # (m^3/s)/m -> (L/min)/mm
+    ax_m.loglog(fine, np.abs(hm) * scale, "C0-", label=result.model.name)
+    ax_m.loglog(fine, np.abs(ha) * scale, "C1--", label="physics-based averaged")
+    ax_m.errorbar(f, [r["magnitude"] for r in rows], yerr=[r["magnitude_sigma"] for r in rows], fmt="ko", ms=4,
+                  label="switched plant, AC sweep")
+    ax_p.semilogx(fine, np.degrees(np.unwrap(np.angle(hm))), "C0-")
+    ax_p.semilogx(fine, np.degrees(np.unwrap(np.angle(ha))), "C1--")
+    ax_p.semilogx(f, np.degrees(np.unwrap(np.radians([r["phase_deg"] for r in rows]))), "ko", ms=4)
+    for ax in (ax_m, ax_p):
+        ax.axvline(0.5 / result.point.period / 3, color="0.6", ls=":", lw=1)
+        ax.grid(True, which="both", alpha=0.3)
+    ax_m.set_ylabel("|load flow / sleeve| [(L/min)/mm]")
+    ax_p.set_ylabel("phase [deg]")
+    ax_p.set_xlabel("frequency [Hz] (dotted: a third of the PWM Nyquist frequency)")
+    ax_m.legend(fontsize=8)
+    ax_m.set_title("Sleeve command to cycle-mean load flow, at the cycle rate", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def identification_validation_figure(result: Any) -> Any:
+    """Plot the validation run: the switched plant against the identified model's simulation."""
+    import numpy as np
+
+    v = result.validation
+    t = np.arange(len(v["y"])) * result.point.period
+    fig, (ax_u, ax_y) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    ax_u.step(t, np.asarray(v["u"]) * 1e3, where="post", lw=0.8)
+    ax_u.set_ylabel("sleeve command [mm]")
+    ax_y.plot(t, np.asarray(v["y"]) / LPM, "k", lw=0.8, label="switched plant (cycle means)")
+    ax_y.plot(t, np.asarray(v["y_model"]) / LPM, "C0", lw=1.0, label=f"model, fit {v['fit_percent']:.1f} %")
+    ax_y.set_ylabel("load flow deviation [L/min]")
+    ax_y.set_xlabel("time [s]")
+    ax_y.legend(fontsize=8)
+    for ax in (ax_u, ax_y):
+        ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    return fig

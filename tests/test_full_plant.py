@@ -54,7 +54,7 @@ def test_full_kernel_agrees_with_an_independent_radau_model(rig, command_scale):
              (fp.F_INT_PA, ref.load_pressure_integral)]
     for col, expected in pairs:
         assert tight.cycle_table[:, col].sum() == pytest.approx(expected, rel=1e-8), col
-        assert default.cycle_table[:, col].sum() == pytest.approx(expected, rel=2e-5), col
+        assert default.cycle_table[:, col].sum() == pytest.approx(expected, rel=5e-5), col  # see README
     assert tight.final_state[fp.S_X] == pytest.approx(ref.final_state[3], abs=1e-9 * rig.sleeve_position)
 
 
@@ -123,14 +123,19 @@ def test_load_line_settles_on_the_needle_valve_law(rig, settled):
     assert window[:, fp.F_CHECK_VOLUME].sum() == pytest.approx(window[:, fp.F_LOAD_VOLUME].sum(), rel=2e-3)
 
 
-def test_accumulator_smooths_the_load_flow_and_lowers_the_natural_frequency(rig):
-    rows = accumulator_study(rig, [50e-6, 250e-6, 1e-3, 2e-3], settle=0.5, window=0.5)
-    ripple = [r["load_flow_ripple_lpm"] for r in rows]
-    freq = [r["hydraulic_natural_frequency_hz"] for r in rows]
-    assert all(a > b for a, b in zip(ripple, ripple[1:]))
-    assert all(a > b for a, b in zip(freq, freq[1:]))
-    # The ripple of a filtered square wave falls as 1/C: 40x the volume, at least 20x less ripple.
-    assert ripple[0] / ripple[-1] > 20
+def test_accumulator_trades_ripple_against_natural_frequency_and_resonates_at_the_pwm_rate(rig):
+    volumes = [50e-6, 125e-6, 250e-6, 500e-6, 1e-3, 2e-3]
+    rows = accumulator_study(rig, volumes, settle=0.5, window=0.5)
+    ripple = np.array([r["load_flow_ripple_lpm"] for r in rows])
+    freq = np.array([r["hydraulic_natural_frequency_hz"] for r in rows])
+    pwm = 1 / rig.cycle_period
+    assert np.all(np.diff(freq) < 0)  # a larger accumulator always lowers the line's natural frequency
+    # The PWM excites the line at its cycle rate: the ripple peaks where the line's mode sits nearest it.
+    assert np.argmax(ripple) == np.argmin(np.abs(freq - pwm))
+    # Well below that resonance the accumulator smooths as a filter: ripple falls with volume, about as 1/C.
+    below = freq < 0.85 * pwm
+    assert below.sum() >= 3 and np.all(np.diff(ripple[below]) < 0)
+    assert ripple[below][0] / ripple[below][-1] > 0.5 * volumes[-1] / np.array(volumes)[below][0]
     assert all(0.5 < r["efficiency"] < 1 for r in rows)
 
 

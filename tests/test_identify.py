@@ -1,0 +1,94 @@
+"""Identification of the cycle-averaged plant (issue 4, in progress): the parts that are done."""
+
+import json
+import math
+
+import control
+import numpy as np
+import pytest
+
+from pwmctl.identify import (
+    BelowPrechargeError,
+    discretize_cycle_mean,
+    identify,
+    load_model,
+    prbs,
+    settle_point,
+)
+from pwmctl.params import LPM, MM, ParameterError, preset
+
+T = 1 / 60
+
+
+@pytest.mark.parametrize("delay", [0.004, T, 1.8 * T])  # on the reference's fine grid: no quantization
+def test_discretization_is_exact_for_held_input_and_cycle_mean_output(delay):
+    G = control.ss(control.tf([3.0], [0.02**2, 2 * 0.3 * 0.02, 1]))
+    u = np.random.default_rng(0).normal(size=30)
+    yd = np.asarray(control.forced_response(discretize_cycle_mean(G, delay, T), U=u).outputs).ravel()
+    m = 1200
+    t = np.arange(30 * m) * (T / m)
+    shift = round(delay / (T / m))
+    ud = np.r_[np.zeros(shift), np.repeat(u, m)][: 30 * m]
+    yc = np.asarray(control.forced_response(G, T=t, U=ud).outputs).ravel()
+    y_mean = yc.reshape(30, m).mean(axis=1)
+    assert np.max(np.abs(yd - y_mean)) <= 1e-9 * np.max(np.abs(y_mean))
+
+
+def test_prbs_switches_only_on_its_clock():
+    s = prbs(300, 30, seed=1)
+    assert set(np.unique(s)) == {-1.0, 1.0}
+    changes = np.nonzero(np.diff(s))[0] + 1
+    assert np.all(changes % 30 == 0)
+
+
+def test_points_below_the_precharge_are_refused():
+    rig = preset("omara-rig")
+    with pytest.raises(BelowPrechargeError, match="precharge"):
+        settle_point(rig, 5.6 * rig.geometry.diamond_diagonal / 2)
+
+
+@pytest.fixture(scope="module")
+def result():
+    return identify(preset("omara-rig"))
+
+
+def test_validation_fit_on_an_unseen_run(result):
+    assert result.validation["fit_percent"] >= 90.0
+    for cand in result.candidates:
+        assert {"aic", "bic", "rss", "validation_fit_percent"} <= set(cand)
+
+
+def test_averaged_model_agrees_with_the_static_sweep_and_the_sweep_at_low_frequency(result):
+    nominal = [r for r in result.static if r["needle_area_mm2"] == pytest.approx(0.8)
+               and not math.isnan(r["load_flow_lpm"])]
+    x = np.array([r["sleeve_position_mm"] for r in nominal])
+    q = np.array([r["load_flow_lpm"] for r in nominal])
+    slope = np.interp(result.point.command / MM, (x[1:] + x[:-1]) / 2, np.diff(q) / np.diff(x))
+    assert result.averaged.dc_gain * MM / LPM == pytest.approx(slope, rel=0.1)
+    low = [p for p in result.sweep if p["frequency_hz"] <= 1.0]
+    for p in low:
+        for model in (result.model, result.averaged):
+            h = model.discrete_response(np.array([p["frequency_hz"]]))[0]
+            assert abs(20 * math.log10(abs(h / p["response"]))) <= 1.0
+            assert abs(math.degrees(np.angle(h / p["response"]))) <= 5.0
+
+
+def test_written_model_loads_back_into_python_control(result, tmp_path):
+    files = {f.name for f in result.write(tmp_path)}
+    assert {"model.json", "frequency_response.csv", "bode.png", "validation.png"} <= files
+    data = json.loads((tmp_path / "model.json").read_text())
+    assert data["validation"]["fit_percent"] == pytest.approx(result.validation["fit_percent"])
+    loaded = load_model(tmp_path / "model.json")
+    assert isinstance(loaded["continuous"], control.TransferFunction)
+    assert loaded["discrete"].dt == pytest.approx(result.point.period)
+    assert float(np.real(loaded["continuous"](0))) == pytest.approx(result.model.dc_gain, rel=1e-9)
+    header = (tmp_path / "frequency_response.csv").read_text().splitlines()[0].split(",")
+    assert header[:4] == ["frequency_hz", "magnitude", "phase_deg", "coherence"]
+    with pytest.raises(ParameterError, match="not a pwmctl model"):
+        (tmp_path / "bad.json").write_text("{}")
+        load_model(tmp_path / "bad.json")
+
+
+def test_report_names_where_the_plant_is_not_linear(result):
+    text = " ".join(result.nonlinearity)
+    assert "precharge" in text and "DC gain spans" in text
