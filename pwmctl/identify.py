@@ -280,6 +280,54 @@ def discretize_cycle_mean(sys_c: control.StateSpace, delay: float, T: float) -> 
     return control.ss(Ad, Bd, Cd, Dd, T)
 
 
+def discretize_pwm_edge(sys_c: control.StateSpace, edge_phase: float, T: float) -> control.StateSpace:
+    """Exact discrete model at period T of a continuous system driven the way the PWM valve drives its load.
+
+    A small change of the sleeve does not rescale a cycle's delivered flow: it moves the closing edge, where
+    the delivery starts, so the cycle delivers a sliver more or less volume right at that edge. In small
+    signal the valve therefore acts as an impulse of area T*u[k] at kT + edge_phase*T (natural sampling of a
+    trailing-edge modulator), which keeps the static gain. The output is the cycle mean. For slow signals this
+    is a held input delayed by (edge_phase - 1/2)*T; near the cycle rate its flat spectrum excites a resonance
+    far more than a hold (whose spectrum is sinc(f*T)) would.
+    """
+    A, B, C = np.asarray(sys_c.A), np.asarray(sys_c.B), np.asarray(sys_c.C)
+    if np.any(np.asarray(sys_c.D)):
+        raise ValueError("discretize_pwm_edge needs a strictly proper system")
+    if not 0.0 <= edge_phase < 1.0:
+        raise ParameterError(f"edge_phase = {edge_phase!r} must be in [0, 1)")
+    n = A.shape[0]
+    Aa = np.zeros((n + 1, n + 1))
+    Aa[:n, :n] = A
+    Aa[n, :n] = C[0]
+    Ba = np.zeros(n + 1)
+    Ba[:n] = B[:, 0]
+    full = expm(Aa * T)
+    kick = expm(Aa * ((1.0 - edge_phase) * T)) @ Ba * T  # the impulse at edge_phase*T, carried to the cycle end
+    return control.ss(full[:n, :n], kick[:n].reshape(n, 1), (full[n, :n] / T).reshape(1, n),
+                      np.array([[kick[n] / T]]), T)
+
+
+def sampled_servo(frequency_hz: float, damping: float, edge_phase: float, T: float) -> control.StateSpace:
+    """Return the sleeve's position loop, driven by a held command and read at the closing edge each cycle.
+
+    x_s(kT + edge_phase*T) from u held over [kT, (k+1)T): exact, state the loop's position and velocity.
+    """
+    w = 2 * math.pi * frequency_hz
+    A = np.array([[0.0, 1.0], [-w * w, -2 * damping * w]])
+    B = np.array([[0.0], [w * w]])
+
+    def phi_gamma(h: float) -> tuple[np.ndarray, np.ndarray]:
+        m = np.zeros((3, 3))
+        m[:2, :2] = A * h
+        m[:2, 2:] = B * h
+        e = expm(m)
+        return e[:2, :2], e[:2, 2:]
+
+    Phi, Gam = phi_gamma(T)
+    Phi_e, Gam_e = phi_gamma(edge_phase * T)
+    return control.ss(Phi, Gam, Phi_e[:1, :], Gam_e[:1, :], T)
+
+
 @dataclass(frozen=True)
 class DelayedModel:
     """A continuous model e^(-s*delay)*G(s), with its exact discrete form at the cycle rate.
@@ -301,15 +349,27 @@ class DelayedModel:
     delay: float
     period: float
     name: str = ""
+    edge_phase: float | None = None
+    actuator: tuple[float, float] | None = None  # the sleeve loop's (natural frequency [Hz], damping)
 
     @property
     def discrete(self) -> control.StateSpace:
-        """The exact discrete model (held input, cycle-mean output) at ``period``."""
+        """The exact discrete model at ``period``, cycle-mean output.
+
+        With ``edge_phase`` set, the input acts at the PWM's closing edge (:func:`discretize_pwm_edge`) and
+        ``delay`` is its continuous equivalent, (edge_phase - 1/2)*T; else a held input after ``delay``.
+        """
         import warnings
 
         with warnings.catch_warnings():  # SI coefficients span many decades; the realization is still exact
             warnings.simplefilter("ignore")
             realization = control.ss(self.continuous)
+        if self.edge_phase is not None:
+            edge = discretize_pwm_edge(realization, self.edge_phase, self.period)
+            if self.actuator is None:
+                return edge
+            servo = sampled_servo(*self.actuator, self.edge_phase, self.period)
+            return control.series(servo, edge)
         return discretize_cycle_mean(realization, self.delay, self.period)
 
     @property
@@ -330,7 +390,9 @@ class DelayedModel:
         """Evaluate the discrete model on the unit circle, z = e^(j*2*pi*f*T)."""
         z = np.exp(2j * math.pi * np.asarray(f, dtype=float) * self.period)
         sys_d = self.discrete
-        return np.array([complex(sys_d(zi)) for zi in z])
+        A, B, C, D = (np.asarray(m, dtype=complex) for m in (sys_d.A, sys_d.B, sys_d.C, sys_d.D))
+        eye = np.eye(A.shape[0])
+        return np.array([(C @ np.linalg.solve(zi * eye - A, B) + D)[0, 0] for zi in z])
 
     @property
     def dc_gain(self) -> float:
@@ -352,9 +414,13 @@ class DelayedModel:
             "input": "sleeve position command deviation [m]",
             "output": "cycle-mean load flow deviation [m^3/s]",
             "continuous": {"num": num.tolist(), "den": den.tolist(), "delay_s": self.delay},
+            "pwm_edge_phase": self.edge_phase,
+            "actuator": None if self.actuator is None else {"natural_frequency_hz": self.actuator[0],
+                                                             "damping": self.actuator[1]},
             "discrete": {"num": np.asarray(tf_d.num[0][0], dtype=float).tolist(),
                          "den": np.asarray(tf_d.den[0][0], dtype=float).tolist(), "dt": self.period,
-                         "note": "exact for a held input and a cycle-mean output; the delay is inside"},
+                         "note": "exact for the PWM's closing-edge modulation (or a held input with the delay) "
+                                 "and a cycle-mean output"},
             "dc_gain_lpm_per_mm": self.dc_gain * MM / LPM,
             "dominant_pole_hz": -self.dominant_pole / (2 * math.pi),
             "delay_ms": self.delay * 1e3,
@@ -376,12 +442,16 @@ def _structure(order: int, p: np.ndarray) -> control.TransferFunction:
     return control.tf([K], list(den))
 
 
-def fit_model(points: list[dict[str, Any]], period: float, order: int, guess: dict[str, float]
-              ) -> tuple[DelayedModel, dict[str, float]]:
-    """Fit e^(-s*tau)*G(s) of the given order to measured points by least squares on the discrete response.
+def fit_model(points: list[dict[str, Any]], period: float, order: int, guess: dict[str, float],
+              actuator: bool = False, start: np.ndarray | None = None) -> tuple[DelayedModel, dict[str, Any]]:
+    """Fit G(s) of the given order, driven at the PWM's closing edge, to measured points by least squares.
+
+    The parameters are G's and the edge's phase within the cycle (its continuous equivalent is a delay of
+    (phase - 1/2)*T); the discrete response is exact (:func:`discretize_pwm_edge`).
 
     Residuals are the complex relative errors, weighted by the square root of each point's coherence. Returns
-    the model and its criteria: RSS, AIC and BIC over the 2N real residuals.
+    the model and its criteria: RSS, AIC and BIC over the 2N real residuals (and, under "x", the parameters,
+    so that a richer fit can start from them). ``start`` overrides the initial parameters built from ``guess``.
     """
     f = np.array([pt["frequency_hz"] for pt in points])
     H = np.array([pt["response"] for pt in points])
@@ -395,20 +465,33 @@ def fit_model(points: list[dict[str, Any]], period: float, order: int, guess: di
         wn0 = 2 * math.pi * guess.get("resonance_hz", 30.0)
         p0, lo, hi = [K0, tau0, wn0, guess.get("damping", 0.2)], [-np.inf, 1e-4, 2 * math.pi, 0.002], [
             np.inf, 1e3, 2 * math.pi * 300, 3.0]
-    p0, lo, hi = [*p0, delay0], [*lo, 0.0], [*hi, 0.2]
+    phi0 = min(max(delay0 / period + 0.5, 0.05), 0.95)
+    p0, lo, hi = [*p0, phi0], [*lo, 0.0], [*hi, 0.999]
+    n_g = len(p0) - 1
+    if actuator:
+        p0, lo, hi = [*p0, guess.get("actuator_hz", 40.0), 0.7], [*lo, 2.0, 0.05], [*hi, 1000.0, 3.0]
+
+    def build(p: np.ndarray) -> DelayedModel:
+        phi = float(p[n_g])
+        act = (float(p[n_g + 1]), float(p[n_g + 2])) if actuator else None
+        return DelayedModel(_structure(order, p[:n_g]), (phi - 0.5) * period, period, edge_phase=phi, actuator=act)
 
     def residual(p: np.ndarray) -> np.ndarray:
-        model = DelayedModel(_structure(order, p[:-1]), float(p[-1]), period)
+        model = build(p)
         e = (model.discrete_response(f) - H) / np.abs(H) * w
         return np.r_[e.real, e.imag]
 
-    sol = least_squares(residual, p0, bounds=(lo, hi), x_scale="jac", max_nfev=400)
-    model = DelayedModel(_structure(order, sol.x[:-1]), float(sol.x[-1]), period, name=f"identified, order {order}")
+    if start is not None:
+        p0 = np.clip(start, np.array(lo) + 1e-12, np.array(hi) - 1e-12)
+    sol = least_squares(residual, p0, bounds=(lo, hi), x_scale="jac", max_nfev=200)
+    label = f"identified, order {order}" + (" + actuator" if actuator else "")
+    model = dataclasses.replace(build(sol.x), name=label)
     n = 2 * len(f)
     k = len(sol.x)
     rss = float(np.sum(sol.fun**2))
-    crit = {"order": order, "parameters": k, "rss": rss, "aic": n * math.log(rss / n) + 2 * k,
-            "bic": n * math.log(rss / n) + k * math.log(n)}
+    crit = {"order": order, "actuator": actuator, "parameters": k, "rss": rss,
+            "aic": n * math.log(rss / n) + 2 * k,
+            "bic": n * math.log(rss / n) + k * math.log(n), "x": sol.x.tolist()}
     return model, crit
 
 
@@ -427,9 +510,9 @@ def averaged_model(point: IdentificationPoint) -> DelayedModel:
 
     - Valve: Eq. 3.22 averaged over a cycle is the periodic-steady-state mean delivered flow q(x, P_A) of the
       thesis model at a constant load pressure; its slopes dq/dx and dq/dP_A come from central differences.
-    - PWM transport delay. The porting samples the sleeve at the closing edge, t_c = (2x/S)*T into the cycle,
-      and the cycle's delivered volume then flows from t_c to the cycle's end. Against a held input, whose
-      centre is T/2, the delivered pulse's centre (t_c + T)/2 is late by t_c/2.
+    - PWM modulation. The porting samples the sleeve at the closing edge, t_c = (2x/S)*T into the cycle, and a
+      change there moves the edge where the delivery starts: in small signal an impulse at t_c
+      (:func:`discretize_pwm_edge`), equivalent for slow signals to a held input delayed by t_c - T/2.
     - Sleeve. The actuator's position loop (w, zeta) has, by t_c, covered the fraction a0 of a step commanded
       at the cycle's start (its step response at t_c); the rest arrives a cycle later, which adds (1 - a0)*T.
       The servo's own lag is otherwise hidden inside the cycle, so it is not cascaded as a transfer function.
@@ -464,7 +547,8 @@ def averaged_model(point: IdentificationPoint) -> DelayedModel:
     wd = w * math.sqrt(1 - z * z)
     covered = 1 - math.exp(-z * w * t_close) * (math.cos(wd * t_close) + z / math.sqrt(1 - z * z) *
                                                  math.sin(wd * t_close))
-    delay = t_close / 2 + (1 - covered) * T
+    edge = min(t_close / T, 0.999)
+    del covered  # the servo is now modelled explicitly, read at the edge (sampled_servo)
     if k[fp.HAS_END]:
         cb = fp.end_volume_compliance(pl, k)[1]
         gn = kn / (2 * math.sqrt(pl))  # dQn/dP_B
@@ -480,7 +564,8 @@ def averaged_model(point: IdentificationPoint) -> DelayedModel:
     with warnings.catch_warnings():  # SI coefficients span many decades; the conversion is still exact enough
         warnings.simplefilter("ignore")
         g = control.minreal(kx * control.ss2tf(line), verbose=False)
-    return DelayedModel(g, delay, T, name="physics-based averaged")
+    return DelayedModel(g, (edge - 0.5) * T, T, name="physics-based averaged", edge_phase=edge,
+                        actuator=(s.servo_frequency, s.servo_damping))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -659,20 +744,26 @@ def identify(
              "time_constant": float(np.nanmean([s["time_constant_s"] for s in nominal])), "delay": 0.005}
     f_line = _natural_frequency(point)
     candidates, models = [], {}
-    for order in (1, 2, 3):
+    for order, with_actuator in ((1, False), (2, False), (3, False), (3, True)):
         # Order 3 carries the load line's resonance, which may lie above the PWM Nyquist frequency and alias
-        # into the band: start it at the line's natural frequency. (On the rig it aliases to a sharp peak near
-        # 5.5 Hz that this local fit does not yet capture; see the quality report.)
-        starts = [{**guess, "resonance_hz": f_line, "damping": 0.05}] if order == 3 else [guess]
-        fits = [fit_model(sweep, T, order, g) for g in starts]
+        # into the band as a sharp peak: start it where the measured peak says it is (see _resonance_seeds).
+        if with_actuator:  # start from the best order-3 fit, plus an actuator
+            x3 = models[(3, False)][1]
+            fits = [fit_model(sweep, T, order, guess, actuator=True, start=np.r_[x3, 40.0, 0.7])]
+        elif order == 3:
+            fits = [fit_model(sweep, T, order, {**guess, "resonance_hz": f, "damping": 0.02})
+                    for f in _resonance_seeds(sweep, T, f_line)]
+        else:
+            fits = [fit_model(sweep, T, order, guess)]
         model, crit = min(fits, key=lambda mc: mc[1]["rss"])
+        x_fit = crit.pop("x")
         crit["estimation_fit_percent"] = _time_fit(model, u_est, y_est)[0]
         crit["validation_fit_percent"] = _time_fit(model, u_val, y_val)[0]
         crit["delay_ms"] = model.delay * 1e3
         candidates.append(crit)
-        models[order] = model
+        models[(order, with_actuator)] = (model, x_fit)
     best = min(candidates, key=lambda c: c["bic"])
-    model = models[best["order"]]
+    model = models[(best["order"], best["actuator"])][0]
     averaged = averaged_model(point)
     fit_val, ym_val = _time_fit(model, u_val, y_val)
     fit_est, ym_est = _time_fit(model, u_est, y_est)
@@ -701,6 +792,25 @@ def identify(
     return IdentificationResult(point=point, model=model, averaged=averaged, candidates=candidates, sweep=sweep,
                                 static=static, steps=steps, validation=validation, estimation=estimation,
                                 schedule=schedule, quality=quality, nonlinearity=notes)
+
+
+def _resonance_seeds(sweep: list[dict[str, Any]], T: float, f_line: float) -> list[float]:
+    """Candidate continuous resonance frequencies [Hz] for the order-3 fit.
+
+    Above a first-order pole |H|*f is flat, so a resonance shows as the sweep point where |H|*f stands highest
+    above its neighbours. Sampled once per cycle, a resonance at f_r appears at |f_r - k/T|: the seeds are the
+    frequencies that alias onto that peak (nearest the line's computed natural frequency first), a little either
+    side because the peak is sharp, and the line's computed frequency itself.
+    """
+    f = np.array([p["frequency_hz"] for p in sweep])
+    score = np.abs([p["response"] for p in sweep]) * f
+    inner = np.arange(1, len(f) - 1)
+    bump = score[inner] / np.sqrt(score[inner - 1] * score[inner + 1])
+    f_peak = float(f[inner[np.argmax(bump)]])
+    fs = 1.0 / T
+    images = sorted((k * fs + sign * f_peak for k in (1, 2) for sign in (-1, 1)), key=lambda c: abs(c - f_line))
+    seeds = [images[0] + d for d in (-0.2, 0.0, 0.2)] + [images[1]]
+    return [s for s in seeds if s > 0] + [f_line]
 
 
 def _natural_frequency(point: IdentificationPoint) -> float:

@@ -7,9 +7,11 @@ import control
 import numpy as np
 import pytest
 
+from pwmctl.cli import main
 from pwmctl.identify import (
     BelowPrechargeError,
     discretize_cycle_mean,
+    discretize_pwm_edge,
     identify,
     load_model,
     prbs,
@@ -34,6 +36,29 @@ def test_discretization_is_exact_for_held_input_and_cycle_mean_output(delay):
     assert np.max(np.abs(yd - y_mean)) <= 1e-9 * np.max(np.abs(y_mean))
 
 
+@pytest.mark.parametrize("phase", [0.0, 0.3, 0.62])
+def test_edge_modulator_is_an_impulse_at_the_closing_edge(phase):
+    G = control.ss(control.tf([3.0], [0.02**2, 2 * 0.3 * 0.02, 1]))
+    u = np.random.default_rng(1).normal(size=30)
+    yd = np.asarray(control.forced_response(discretize_pwm_edge(G, phase, T), U=u).outputs).ravel()
+    A, B, C = np.asarray(G.A), np.asarray(G.B), np.asarray(G.C)
+    # Reference: apply each kick to the state by hand, integrate the output exactly between kicks.
+    from scipy.integrate import quad_vec
+    from scipy.linalg import expm
+
+    x = np.zeros(A.shape[0])
+    means = []
+    for k in range(30):
+        def y(t, x0=x):
+            return (C @ expm(A * t) @ x0)[0]
+        first = quad_vec(y, 0, phase * T)[0]
+        x_kick = expm(A * phase * T) @ x + B[:, 0] * T * u[k]
+        second = quad_vec(lambda t, x0=x_kick: (C @ expm(A * t) @ x0)[0], 0, (1 - phase) * T)[0]
+        means.append((first + second) / T)
+        x = expm(A * (1 - phase) * T) @ x_kick
+    assert np.max(np.abs(yd - np.array(means))) <= 1e-9 * np.max(np.abs(means))
+
+
 def test_prbs_switches_only_on_its_clock():
     s = prbs(300, 30, seed=1)
     assert set(np.unique(s)) == {-1.0, 1.0}
@@ -54,6 +79,19 @@ def result():
 
 def test_validation_fit_on_an_unseen_run(result):
     assert result.validation["fit_percent"] >= 90.0
+
+
+def test_fitted_model_matches_the_sweep_within_2_db_and_10_degrees(result):
+    q = result.quality
+    assert q["band_hz"][0] <= 0.05 and q["band_hz"][1] >= 10.0 - 1e-9
+    assert q["max_magnitude_error_db"] <= 2.0 and q["max_phase_error_deg"] <= 10.0
+
+
+def test_data_locate_the_pwm_modulator_at_the_closing_edge(result):
+    # The fit is free to put the edge anywhere in the cycle; the geometry says the window closes at s = 2x.
+    geometry = 2 * result.point.command / result.point.params.geometry.porting_travel_per_cycle
+    assert result.model.edge_phase == pytest.approx(geometry, abs=0.05)
+    assert result.averaged.edge_phase == pytest.approx(geometry, rel=1e-9)
     for cand in result.candidates:
         assert {"aic", "bic", "rss", "validation_fit_percent"} <= set(cand)
 
@@ -87,6 +125,14 @@ def test_written_model_loads_back_into_python_control(result, tmp_path):
     with pytest.raises(ParameterError, match="not a pwmctl model"):
         (tmp_path / "bad.json").write_text("{}")
         load_model(tmp_path / "bad.json")
+
+
+def test_identify_command_writes_its_files(tmp_path, capsys):
+    assert main(["identify", "--preset", "omara-rig", "--out", str(tmp_path), "--quiet"]) == 0
+    assert "validation fit" in capsys.readouterr().out
+    assert load_model(tmp_path / "model.json")["validation"]["fit_percent"] >= 90
+    assert main(["identify", "--preset", "omara1992", "--out", str(tmp_path / "x")]) == 2
+    assert "load line" in capsys.readouterr().err and not (tmp_path / "x").exists()
 
 
 def test_report_names_where_the_plant_is_not_linear(result):
