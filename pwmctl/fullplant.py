@@ -214,11 +214,19 @@ def load_stage(pb, vab, qb, vbb, hg, area, mode, pa_guess, q_guess, pe_guess, k,
     q = q_guess
     pe = max(pe_guess, 1.0)
     ok = True
-    for _ in range(60):
+    closed = mode == 0.0
+    if closed:  # with the check valve closed the pump stage does not depend on the load side: solve it once
         y, f, df, qv, qc, dydc = pump_stage(pb, hg, area, mode, qp, leak, kv, gc, pa, inv_c)
         if y < 0.0:
             ok = False
+    for _ in range(60):
+        if not ok:
             break
+        if not closed:
+            y, f, df, qv, qc, dydc = pump_stage(pb, hg, area, mode, qp, leak, kv, gc, pa, inv_c)
+            if y < 0.0:
+                ok = False
+                break
         dqc_dpa = mode * gc * (dydc * hg * mode * gc * inv_c - 1.0)
         vol, comp = node_volume_compliance(pa, k)
         r1 = vol - vab - hg * (qc - q)
@@ -264,9 +272,10 @@ def load_stage(pb, vab, qb, vbb, hg, area, mode, pa_guess, q_guess, pe_guess, k,
         pe = pe_new
         if done:
             break
-    y, f, df, qv, qc, _ = pump_stage(pb, hg, area, mode, qp, leak, kv, gc, pa, inv_c)
-    if y < 0.0:
-        ok = False
+    if not closed:
+        y, f, df, qv, qc, _ = pump_stage(pb, hg, area, mode, qp, leak, kv, gc, pa, inv_c)
+        if y < 0.0:
+            ok = False
     dva = qc - q
     if end:
         load_flow = kn * math.sqrt(max(pe, 0.0))
