@@ -214,6 +214,7 @@ def load_stage(pb, vab, qb, vbb, hg, area, mode, pa_guess, q_guess, pe_guess, k,
     q = q_guess
     pe = max(pe_guess, 1.0)
     ok = True
+    converged = False
     closed = mode == 0.0
     if closed:  # with the check valve closed the pump stage does not depend on the load side: solve it once
         y, f, df, qv, qc, dydc = pump_stage(pb, hg, area, mode, qp, leak, kv, gc, pa, inv_c)
@@ -271,7 +272,10 @@ def load_stage(pb, vab, qb, vbb, hg, area, mode, pa_guess, q_guess, pe_guess, k,
         pa = pa_new
         pe = pe_new
         if done:
+            converged = True
             break
+    if not converged:
+        ok = False  # the stage was not solved: the caller rejects the step and shortens it
     if not closed:
         y, f, df, qv, qc, _ = pump_stage(pb, hg, area, mode, qp, leak, kv, gc, pa, inv_c)
         if y < 0.0:

@@ -187,10 +187,13 @@ def ac_sweep(point: IdentificationPoint, frequencies: Sequence[float], amplitude
     for i, f in enumerate(frequencies):
         if not 0 < f < 0.5 / T:
             raise ParameterError(f"frequency {f:g} Hz is outside (0, {0.5 / T:g}) Hz, the PWM Nyquist band")
-        periods = max(2, math.ceil(min_window * f))
-        # a whole number of periods in a whole number of cycles: choose the cycle count, adjust the frequency
-        n_meas = round(periods / (f * T))
+        # A whole number of periods in a whole number of cycles: choose the cycle count, adjust the frequency.
+        # Both even, so that the window splits into at least two segments of whole periods and whole cycles.
+        periods = 2 * math.ceil(max(2, min_window * f) / 2)
+        n_meas = 2 * max(1, round(periods / (2 * f * T)))
         f_used = periods / (n_meas * T)
+        if not f_used < 0.5 / T:
+            raise ParameterError(f"frequency {f:g} Hz is too close to the PWM Nyquist frequency {0.5 / T:g} Hz")
         n_settle = round(settle / T)
         k = np.arange(n_settle + n_meas)
         u = amplitude * np.sin(2 * math.pi * f_used * k * T)
@@ -204,9 +207,10 @@ def ac_sweep(point: IdentificationPoint, frequencies: Sequence[float], amplitude
         model = np.real((Y * 2 / n_meas) * np.conj(basis))
         residual = ym - model
         sigma = float(np.sqrt(np.mean(residual**2) * 2 / n_meas)) / amplitude
-        seg = n_meas // periods
-        Us = np.array([um[j * seg:(j + 1) * seg] @ basis[:seg] for j in range(periods)])
-        Ys = np.array([ym[j * seg:(j + 1) * seg] @ basis[:seg] for j in range(periods)])
+        segments = math.gcd(n_meas, periods)  # each segment: whole periods in whole cycles
+        seg = n_meas // segments
+        Us = np.array([um[j * seg:(j + 1) * seg] @ basis[:seg] for j in range(segments)])
+        Ys = np.array([ym[j * seg:(j + 1) * seg] @ basis[:seg] for j in range(segments)])
         coherence = float(abs(np.sum(np.conj(Us) * Ys)) ** 2 / (np.sum(abs(Us) ** 2) * np.sum(abs(Ys) ** 2)))
         out.append({"frequency_hz": f_used, "response": complex(H), "coherence": coherence,
                     "magnitude_sigma": sigma})
@@ -428,18 +432,22 @@ class DelayedModel:
 
 
 def _structure(order: int, p: np.ndarray) -> control.TransferFunction:
-    """G(s) for the parameter vector: gain, time constants (order 1, 2) or a time constant and a resonance (3)."""
+    """Build G(s) from the parameter vector.
+
+    Gain and time constants (order 1, 2), a time constant and a resonance (3), and that with a zero (4).
+    """
     K = p[0]
     if order == 1:
         den = [p[1], 1.0]
     elif order == 2:
         den = np.polymul([p[1], 1.0], [p[2], 1.0])
-    elif order == 3:
+    elif order in (3, 4):
         wn, zeta = p[2], p[3]
         den = np.polymul([p[1], 1.0], [1 / wn**2, 2 * zeta / wn, 1.0])
     else:
         raise ValueError(order)
-    return control.tf([K], list(den))
+    num = [K] if order != 4 else [K * p[4], K]  # order 4: order 3 with a zero, K*(b*s + 1)
+    return control.tf(num, list(den))
 
 
 def fit_model(points: list[dict[str, Any]], period: float, order: int, guess: dict[str, float],
@@ -461,6 +469,9 @@ def fit_model(points: list[dict[str, Any]], period: float, order: int, guess: di
         p0, lo, hi = [K0, tau0], [-np.inf, 1e-4], [np.inf, 1e3]
     elif order == 2:
         p0, lo, hi = [K0, tau0, 0.01], [-np.inf, 1e-4, 1e-5], [np.inf, 1e3, 10.0]
+    elif order == 4:
+        p0, lo, hi = [K0, tau0, 2 * math.pi * 50.0, 0.05, 0.0], [-np.inf, 1e-4, 2 * math.pi, 0.002, -1.0], [
+            np.inf, 1e3, 2 * math.pi * 300, 3.0, 1.0]
     else:
         wn0 = 2 * math.pi * guess.get("resonance_hz", 30.0)
         p0, lo, hi = [K0, tau0, wn0, guess.get("damping", 0.2)], [-np.inf, 1e-4, 2 * math.pi, 0.002], [
@@ -543,12 +554,7 @@ def averaged_model(point: IdentificationPoint) -> DelayedModel:
     T = point.period
     t_close = 2 * x0 / p.geometry.porting_travel_per_cycle * T
     s = p.sleeve
-    w, z = 2 * math.pi * s.servo_frequency, s.servo_damping
-    wd = w * math.sqrt(1 - z * z)
-    covered = 1 - math.exp(-z * w * t_close) * (math.cos(wd * t_close) + z / math.sqrt(1 - z * z) *
-                                                 math.sin(wd * t_close))
-    edge = min(t_close / T, 0.999)
-    del covered  # the servo is now modelled explicitly, read at the edge (sampled_servo)
+    edge = min(t_close / T, 0.999)  # the servo is modelled explicitly, read at the edge (sampled_servo)
     if k[fp.HAS_END]:
         cb = fp.end_volume_compliance(pl, k)[1]
         gn = kn / (2 * math.sqrt(pl))  # dQn/dP_B
@@ -594,9 +600,13 @@ class IdentificationResult:
     schedule: list[dict[str, float]]
     quality: dict[str, Any]
     nonlinearity: list[str] = field(default_factory=list)
+    candidate_models: dict[tuple[int, bool], DelayedModel] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
-        """Return the contents of ``model.json``."""
+        """Return the contents of ``model.json`` (a value that is not finite is written as null)."""
+        return _finite(self._json())
+
+    def _json(self) -> dict[str, Any]:
         pt = self.point
         return {
             "operating_point": {
@@ -617,8 +627,7 @@ class IdentificationResult:
             "quality": self.quality,
             "step_tests": [{k: v for k, v in s.items() if k not in ("u", "y")} for s in self.steps],
             "gain_schedule": self.schedule,
-            "static_sweep": [{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()}
-                             for r in self.static],
+            "static_sweep": self.static,
             "nonlinearity": self.nonlinearity,
         }
 
@@ -668,6 +677,19 @@ class IdentificationResult:
         })
 
 
+def _finite(obj: Any) -> Any:
+    """Replace NaN and infinities by None, recursively, so that the JSON is valid."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
 def _time_fit(model: DelayedModel, u: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:
     y_model = simulate_model(model, u)
     return nrmse_fit(y, y_model), y_model
@@ -709,7 +731,8 @@ def identify(
 
     1. Settle at the operating point. 2. Static sweep (sleeve factor x needle opening). 3. Step tests, up and
     down, two amplitudes, three operating points. 4. Broadband: a PRBS for estimation and another (other seed
-    and clock) for validation. 5. AC sweep. 6. Fit e^(-s*tau)*K/P(s) of order 1-3 to the sweep, choose by BIC,
+    and clock) for validation. 5. AC sweep. 6. Fit the candidates (order 1, 2, 3, 3 + actuator, 3 with a zero +
+    actuator), each driven at the PWM's closing edge, to the sweep, choose by BIC,
     report the time-domain NRMSE fit on both PRBS runs. 7. The physics-based averaged model. 8. A gain schedule
     over sleeve factor x needle opening from the averaged model. 9. Quality: the fitted model against the sweep
     from the lowest sweep frequency to a third of the PWM Nyquist frequency (2 dB, 10 deg).
@@ -718,16 +741,24 @@ def identify(
         if progress:
             progress(stage, done, total)
 
+    nyquist = 0.5 / params.cycle_period
+    freqs = sorted(float(f) for f in frequencies)
+    if len(freqs) < 3 or not all(0 < f < nyquist for f in freqs) or freqs[0] > nyquist / 3:
+        raise ParameterError(f"frequencies = {list(frequencies)!r}: give at least 3, all in (0, {nyquist:g}) Hz "
+                             f"(the PWM Nyquist band), the lowest at or below {nyquist / 3:g} Hz")
+    if not step_amplitudes or any(a <= 0 for a in step_amplitudes):
+        raise ParameterError(f"step_amplitudes = {list(step_amplitudes)!r}: give at least one, each > 0")
     tick("settle", 0, 1)
     point = settle_point(params)
     T = point.period
     tick("settle", 1, 1)
     static = static_sweep(params, static_factors, needle_areas, lambda d, n: tick("static sweep", d, n))
     steps = []
-    total = len(step_factors) * len(step_amplitudes) * 2
-    for X in step_factors:
-        pt = point if abs(2 * point.command / params.geometry.diamond_diagonal - X) < 1e-9 else settle_point(
-            params, X * params.geometry.diamond_diagonal / 2)
+    nominal_factor = 2 * point.command / params.geometry.diamond_diagonal
+    factors = [nominal_factor] + [X for X in step_factors if abs(X - nominal_factor) > 1e-9]  # always the point
+    total = len(factors) * len(step_amplitudes) * 2
+    for X in factors:
+        pt = point if X == nominal_factor else settle_point(params, X * params.geometry.diamond_diagonal / 2)
         for a in step_amplitudes:
             for sign in (1, -1):
                 steps.append(step_test(pt, sign * a))
@@ -740,16 +771,20 @@ def identify(
     tick("broadband", 1, 1)
     sweep = ac_sweep(point, frequencies, sweep_amplitude, progress=lambda d, n: tick("AC sweep", d, n))
     nominal = [s for s in steps if abs(s["sleeve_position_mm"] - point.command / MM) < 1e-9]
+    taus = [s["time_constant_s"] for s in nominal if math.isfinite(s["time_constant_s"])]
     guess = {"gain": float(np.mean([s["gain_lpm_per_mm"] for s in nominal])) * LPM / MM,
-             "time_constant": float(np.nanmean([s["time_constant_s"] for s in nominal])), "delay": 0.005}
+             "time_constant": float(np.mean(taus)) if taus else 1.0, "delay": 0.005}
     f_line = _natural_frequency(point)
     candidates, models = [], {}
-    for order, with_actuator in ((1, False), (2, False), (3, False), (3, True)):
+    for order, with_actuator in ((1, False), (2, False), (3, False), (3, True), (4, True)):
         # Order 3 carries the load line's resonance, which may lie above the PWM Nyquist frequency and alias
         # into the band as a sharp peak: start it where the measured peak says it is (see _resonance_seeds).
-        if with_actuator:  # start from the best order-3 fit, plus an actuator
+        if with_actuator and order == 3:  # start from the best order-3 fit, plus an actuator
             x3 = models[(3, False)][1]
             fits = [fit_model(sweep, T, order, guess, actuator=True, start=np.r_[x3, 40.0, 0.7])]
+        elif with_actuator:  # order 4: the order-3 + actuator fit with a zero at infinity to start
+            x3a = models[(3, True)][1]
+            fits = [fit_model(sweep, T, order, guess, actuator=True, start=np.r_[x3a[:4], 0.0, x3a[4:]])]
         elif order == 3:
             fits = [fit_model(sweep, T, order, {**guess, "resonance_hz": f, "damping": 0.02})
                     for f in _resonance_seeds(sweep, T, f_line)]
@@ -782,16 +817,16 @@ def identify(
                "max_magnitude_error_db": float(np.abs(err_db[band]).max()),
                "max_phase_error_deg": float(np.abs(err_deg[band]).max()),
                "meets_2db_10deg": bool(np.abs(err_db[band]).max() <= 2 and np.abs(err_deg[band]).max() <= 10),
-               "note": "The band starts at the lowest sweep frequency: the rig's line natural frequency "
-                       f"({_natural_frequency(point):.0f} Hz) lies above a third of the PWM Nyquist frequency "
-                       f"({(0.5 / T) / 3:.0f} Hz), so the check covers everything below that third."}
+               "note": f"The band runs from the lowest sweep frequency to a third of the PWM Nyquist frequency "
+                       f"({(0.5 / T) / 3:.0f} Hz); the load line's natural frequency is {f_line:.0f} Hz."}
     tick("gain schedule", 0, 1)
     schedule = _gain_schedule(params, schedule_factors, needle_areas)
     tick("gain schedule", 1, 1)
     notes = _nonlinearity(steps, static, schedule, sweep)
     return IdentificationResult(point=point, model=model, averaged=averaged, candidates=candidates, sweep=sweep,
                                 static=static, steps=steps, validation=validation, estimation=estimation,
-                                schedule=schedule, quality=quality, nonlinearity=notes)
+                                schedule=schedule, quality=quality, nonlinearity=notes,
+                                candidate_models={key: m for key, (m, _) in models.items()})
 
 
 def _resonance_seeds(sweep: list[dict[str, Any]], T: float, f_line: float) -> list[float]:
@@ -876,7 +911,7 @@ def load_model(path: str | Path) -> dict[str, Any]:
     """
     try:
         data = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ParameterError(f"{path}: cannot read a model ({exc})") from None
     try:
         out: dict[str, Any] = {"operating_point": data["operating_point"], "validation": data["validation"]}

@@ -374,7 +374,13 @@ def steady_load_pressure(params: ValveParams) -> float:
         return periodic_steady_state(thesis).mean_load_flow - k[fp.NEEDLE_GAIN] * math.sqrt(pl)
 
     top = (qp / k[fp.NEEDLE_GAIN]) ** 2
-    return float(brentq(mismatch, 1.0 * BAR, top, xtol=1e-6 * BAR))
+    low = 1.0 * BAR
+    if top <= low or mismatch(low) < 0.0 or mismatch(top) > 0.0:
+        raise ParameterError(
+            f"load.needle_valve_area_mm2 = {params.load.needle_valve_area * 1e6:g}: no load pressure between "
+            f"1 bar and {max(top, low) / BAR:.3g} bar balances the valve's delivered flow with the needle's; "
+            "give a smaller opening")
+    return float(brentq(mismatch, low, top, xtol=1e-6 * BAR))
 
 
 def accumulator_study(params: ValveParams, volumes: Sequence[float], *, settle: float = 1.0, window: float = 1.0,

@@ -59,6 +59,33 @@ def test_edge_modulator_is_an_impulse_at_the_closing_edge(phase):
     assert np.max(np.abs(yd - np.array(means))) <= 1e-9 * np.max(np.abs(means))
 
 
+def test_sampled_servo_reads_the_loop_at_the_edge():
+    from pwmctl.identify import sampled_servo
+
+    f_n, zeta, phase = 40.0, 0.7, 0.6
+    servo = sampled_servo(f_n, zeta, phase, T)
+    assert float(np.real(servo(1.0))) == pytest.approx(1.0, rel=1e-12)  # unit static gain
+    # A step commanded at k = 0 is read at phase*T, (1 + phase)*T, ...: the analytic step response there.
+    y = np.asarray(control.forced_response(servo, U=np.ones(4)).outputs).ravel()
+    w = 2 * math.pi * f_n
+    wd = w * math.sqrt(1 - zeta**2)
+    t = (np.arange(4) + phase) * T
+    exact = 1 - np.exp(-zeta * w * t) * (np.cos(wd * t) + zeta / math.sqrt(1 - zeta**2) * np.sin(wd * t))
+    assert np.allclose(y, exact, atol=1e-12)
+
+
+def test_identify_rejects_bad_settings():
+    rig = preset("omara-rig")
+    with pytest.raises(ParameterError, match="frequencies"):
+        identify(rig, frequencies=(0.1, 45.0, 50.0))
+    with pytest.raises(ParameterError, match="frequencies"):
+        identify(rig, frequencies=(1.0,))
+    with pytest.raises(ParameterError, match="needle_valve_area"):
+        from pwmctl.plant_model import steady_load_pressure, with_group
+
+        steady_load_pressure(with_group(rig, "load", needle_valve_area=1e-4))
+
+
 def test_prbs_switches_only_on_its_clock():
     s = prbs(300, 30, seed=1)
     assert set(np.unique(s)) == {-1.0, 1.0}
@@ -89,9 +116,18 @@ def test_fitted_model_matches_the_sweep_within_2_db_and_10_degrees(result):
 
 def test_data_locate_the_pwm_modulator_at_the_closing_edge(result):
     # The fit is free to put the edge anywhere in the cycle; the geometry says the window closes at s = 2x.
+    # (With a zero as well, the zero and the edge trade against each other, so the check uses the fit without.)
     geometry = 2 * result.point.command / result.point.params.geometry.porting_travel_per_cycle
-    assert result.model.edge_phase == pytest.approx(geometry, abs=0.05)
-    assert result.averaged.edge_phase == pytest.approx(geometry, rel=1e-9)
+    assert result.candidate_models[(3, True)].edge_phase == pytest.approx(geometry, abs=0.05)
+
+
+def test_selected_model_recovers_the_sleeve_actuator(result):
+    # The sleeve loop's frequency and damping are free in the fit; the plant's actuator is 40 Hz, 0.7.
+    sleeve = result.point.params.sleeve
+    assert result.model.actuator is not None
+    f_fit, zeta_fit = result.model.actuator
+    assert f_fit == pytest.approx(sleeve.servo_frequency, rel=0.15)
+    assert zeta_fit == pytest.approx(sleeve.servo_damping, abs=0.3)
     for cand in result.candidates:
         assert {"aic", "bic", "rss", "validation_fit_percent"} <= set(cand)
 
@@ -120,6 +156,11 @@ def test_written_model_loads_back_into_python_control(result, tmp_path):
     assert isinstance(loaded["continuous"], control.TransferFunction)
     assert loaded["discrete"].dt == pytest.approx(result.point.period)
     assert float(np.real(loaded["continuous"](0))) == pytest.approx(result.model.dc_gain, rel=1e-9)
+    f = np.array([0.05, 1.0, 5.5, 20.0])
+    z = np.exp(2j * np.pi * f * result.point.period)
+    for key, model in (("discrete", result.model), ("averaged_discrete", result.averaged)):
+        exported = np.array([complex(loaded[key](zi)) for zi in z])
+        assert np.allclose(exported, model.discrete_response(f), rtol=1e-6), key
     header = (tmp_path / "frequency_response.csv").read_text().splitlines()[0].split(",")
     assert header[:4] == ["frequency_hz", "magnitude", "phase_deg", "coherence"]
     with pytest.raises(ParameterError, match="not a pwmctl model"):
