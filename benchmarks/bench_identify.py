@@ -15,7 +15,7 @@ from pwmctl.params import preset
 
 def main() -> None:
     numba.set_num_threads(1)
-    identify(preset("omara-rig"), frequencies=(1.0,), static_factors=(3.5,), needle_areas=(0.8e-6,),
+    identify(preset("omara-rig"), frequencies=(0.5, 1.0, 2.0), static_factors=(3.5,), needle_areas=(0.8e-6,),
              schedule_factors=(3.5,), step_factors=(3.5,), step_amplitudes=(1e-4,), prbs_seconds=1.0)  # warm up
     marks: dict[str, float] = {}
     start = time.perf_counter()
