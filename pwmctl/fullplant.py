@@ -25,7 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .integrator import GAMMA, OK, RECORD_FULL, STEP_TOO_SMALL, TOO_MANY_STEPS, pump_stage
+from .integrator import GAMMA, OK, RECORD_FULL, STEP_TOO_SMALL, TOO_MANY_STEPS, pump_stage, step_factor
 from .porting import SQRT2, porting_area_scalar
 
 # Indices of the constants vector.
@@ -473,13 +473,13 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
                 h = remaining if clipped else h_prop
                 n_p, n_va, n_q, n_vb, n_x, n_v, ratio, stage = full_step(t, st, h, s_a, ta, v_shaft, xc, k, rtol, atol)
                 if not (ratio <= 1.0):
-                    fac = 0.2 if not math.isfinite(ratio) else max(0.2, 0.9 / math.sqrt(ratio))
+                    fac = step_factor(ratio)
                     h_prop = h * fac
                     fs[F_REJECTED] += 1
                     if h_prop < h_min:
                         return STEP_TOO_SMALL, st, stats[: row + 1], rec, n_rec
                     continue
-                fac = 4.0 if ratio < 1e-8 else min(4.0, max(0.2, 0.9 / math.sqrt(ratio)))
+                fac = step_factor(ratio)
                 h_next = h * fac
                 if clipped and h_next < h_prop:
                     h_next = h_prop

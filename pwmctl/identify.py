@@ -116,28 +116,30 @@ def respond(point: IdentificationPoint, commands: np.ndarray) -> np.ndarray:
 # Experiments
 
 
+def _envelope(params: ValveParams, sleeve_factors: Sequence[float], needle_areas: Sequence[float], settle: float
+              ) -> Any:
+    """Yield (needle area, sleeve factor, settled point or None below the precharge) over the envelope."""
+    for area in needle_areas:
+        p = dataclasses.replace(params, load=dataclasses.replace(params.load, needle_valve_area=area))
+        for X in sleeve_factors:
+            try:
+                yield area, X, settle_point(p, X * p.geometry.diamond_diagonal / 2, settle=settle)
+            except BelowPrechargeError:
+                yield area, X, None
+
+
 def static_sweep(params: ValveParams, sleeve_factors: Sequence[float], needle_areas: Sequence[float],
                  progress: Callable[[int, int], None] | None = None) -> list[dict[str, float]]:
     """Steady mean load flow against sleeve position at several loads (needle-valve openings [m^2])."""
     rows = []
     total = len(sleeve_factors) * len(needle_areas)
-    for area in needle_areas:
-        p = dataclasses.replace(params, load=dataclasses.replace(params.load, needle_valve_area=area))
-        for X in sleeve_factors:
-            try:
-                pt = settle_point(p, X * p.geometry.diamond_diagonal / 2, settle=2.0)
-            except BelowPrechargeError:
-                rows.append({"needle_area_mm2": area / MM**2, "sleeve_factor": X,
-                             "sleeve_position_mm": X * p.geometry.diamond_diagonal / 2 / MM,
-                             "load_flow_lpm": math.nan, "load_pressure_bar": math.nan})
-                if progress:
-                    progress(len(rows), total)
-                continue
-            rows.append({"needle_area_mm2": area / MM**2, "sleeve_factor": X,
-                         "sleeve_position_mm": pt.command / MM, "load_flow_lpm": pt.load_flow / LPM,
-                         "load_pressure_bar": pt.load_pressure / BAR})
-            if progress:
-                progress(len(rows), total)
+    for area, X, pt in _envelope(params, sleeve_factors, needle_areas, settle=2.0):
+        rows.append({"needle_area_mm2": area / MM**2, "sleeve_factor": X,
+                     "sleeve_position_mm": X * params.geometry.diamond_diagonal / 2 / MM,
+                     "load_flow_lpm": math.nan if pt is None else pt.load_flow / LPM,
+                     "load_pressure_bar": math.nan if pt is None else pt.load_pressure / BAR})
+        if progress:
+            progress(len(rows), total)
     return rows
 
 
@@ -698,13 +700,8 @@ def _time_fit(model: DelayedModel, u: np.ndarray, y: np.ndarray) -> tuple[float,
 def _gain_schedule(params: ValveParams, sleeve_factors: Sequence[float], needle_areas: Sequence[float]
                    ) -> list[dict[str, float]]:
     rows = []
-    for area in needle_areas:
-        p = dataclasses.replace(params, load=dataclasses.replace(params.load, needle_valve_area=area))
-        for X in sleeve_factors:
-            try:
-                pt = settle_point(p, X * p.geometry.diamond_diagonal / 2, settle=1.0)
-            except BelowPrechargeError:
-                continue
+    for area, X, pt in _envelope(params, sleeve_factors, needle_areas, settle=1.0):
+        if pt is not None:
             m = averaged_model(pt)
             rows.append({"needle_area_mm2": area / MM**2, "sleeve_factor": X,
                          "load_pressure_bar": pt.load_pressure / BAR, "load_flow_lpm": pt.load_flow / LPM,

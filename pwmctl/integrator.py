@@ -55,6 +55,16 @@ RECORD_FULL = 4  # the sample buffers are full: run again with a larger capacity
 
 
 @njit(cache=True, inline="always")
+def step_factor(ratio):  # pragma: no cover - compiled
+    """Step-size change from an error ratio: at least 0.2x after a rejection, at most 4x after an acceptance."""
+    if not math.isfinite(ratio):
+        return 0.2
+    if ratio < 1e-8:
+        return 4.0
+    return min(4.0, max(0.2, 0.9 / math.sqrt(ratio)))
+
+
+@njit(cache=True, inline="always")
 def pump_stage(base, hg, area, mode, qp, leak, kv, gc, pl, inv_c):  # pragma: no cover - compiled
     """Solve one implicit stage Y = base + hg*f(Y) of Eq. 3.22 exactly; return Y, f, df/dP, Qvalve, QL, u.
 
@@ -212,13 +222,13 @@ def integrate(
                     t, p, h, mode, s_a, ta, v, x, w, qp, kv, gc, pl, inv_c, rtol, atol
                 )
                 if not (ratio <= 1.0) or not math.isfinite(p_new):
-                    fac = 0.2 if not math.isfinite(ratio) else max(0.2, 0.9 / math.sqrt(ratio))
+                    fac = step_factor(ratio)
                     h_prop = h * fac
                     st[REJECTED] += 1
                     if h_prop < h_min:
                         return (STEP_TOO_SMALL, p, mode, stats, rt, rp, ra, rqv, rql, n_rec)
                     continue
-                fac = 4.0 if ratio < 1e-8 else min(4.0, max(0.2, 0.9 / math.sqrt(ratio)))
+                fac = step_factor(ratio)
                 h_next = h * fac
                 if clipped and h_next < h_prop:
                     h_next = h_prop

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import csv
 import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 
 def write_outputs(directory: str | Path, writers: Mapping[str, Callable[[str], None]]) -> list[Path]:
@@ -44,3 +46,12 @@ def write_outputs(directory: str | Path, writers: Mapping[str, Callable[[str], N
             out.rmdir()
         raise
     return [final for _, final in staged]
+
+
+def write_columns_csv(path: str | Path, columns: Mapping[str, Any]) -> None:
+    """Write equal-length columns as CSV, the column names as the header, values with 10 significant digits."""
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(list(columns))
+        for row in zip(*columns.values()):
+            writer.writerow([f"{v:.10g}" for v in row])

@@ -6,7 +6,6 @@ sampled controller drives the plant, and how a speed step enters as a disturbanc
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import functools
 import math
@@ -223,12 +222,9 @@ class FullTrajectory:
 
     def write_csv(self, path: str | Path) -> None:
         """Write :meth:`columns` as CSV."""
-        cols = self.columns()
-        with open(path, "w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(list(cols))
-            for row in zip(*cols.values()):
-                writer.writerow([f"{v:.10g}" for v in row])
+        from .output import write_columns_csv
+
+        write_columns_csv(path, self.columns())
 
 
 _STATUS = {

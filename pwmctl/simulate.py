@@ -6,7 +6,6 @@ Eqs. 3.12-3.21. A cycle starts where the porting window begins to open (s = 0).
 
 from __future__ import annotations
 
-import csv
 import functools
 import math
 from collections.abc import Callable, Sequence
@@ -282,12 +281,9 @@ class Trajectory:
 
     def write_csv(self, path: str | Path) -> None:
         """Write :meth:`columns` as CSV."""
-        cols = self.columns()
-        with open(path, "w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(list(cols))
-            for row in zip(*cols.values()):
-                writer.writerow([f"{v:.10g}" for v in row])
+        from .output import write_columns_csv
+
+        write_columns_csv(path, self.columns())
 
     def plot(self, fig: Any = None) -> Any:
         """Plot what Fig. 3.3 shows: porting area, pump pressure, valve flow and load flow against time."""
