@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -135,9 +135,3 @@ class CycleStats:
             "periodic_residual_bar": self.periodic_residual / BAR,
             "converged": self.converged,
         }
-
-    def as_si_dict(self) -> dict[str, Any]:
-        """Return the raw fields (SI) plus the derived ratios."""
-        out = asdict(self)
-        out.update(load_flow_ratio=self.load_flow_ratio, efficiency=self.efficiency)
-        return out

@@ -387,11 +387,6 @@ class DelayedModel:
             warnings.simplefilter("ignore")
             return control.ss2tf(self.discrete)
 
-    def continuous_response(self, f: np.ndarray) -> np.ndarray:
-        """G(j*2*pi*f)*e^(-j*2*pi*f*delay)."""
-        s = 2j * math.pi * np.asarray(f, dtype=float)
-        return np.array([complex(self.continuous(si)) for si in s]) * np.exp(-s * self.delay)
-
     def discrete_response(self, f: np.ndarray) -> np.ndarray:
         """Evaluate the discrete model on the unit circle, z = e^(j*2*pi*f*T)."""
         z = np.exp(2j * math.pi * np.asarray(f, dtype=float) * self.period)
