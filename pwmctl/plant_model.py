@@ -264,6 +264,13 @@ def run_full(params: ValveParams, holds: Sequence[Hold], *, initial_pressure: fl
     for i, hold in enumerate(holds):
         if not (math.isfinite(hold.until) and hold.until > t0):
             raise ParameterError(f"holds[{i}].until = {hold.until!r} s must be after {t0:g} s")
+        if hold.pump_speed is not None and params.drive is None:
+            raise ParameterError(f"holds[{i}].pump_speed needs a pump drive (drive.*); this plant has a constant "
+                                 "pump flow")
+        for name in ("valve_speed", "pump_speed"):
+            speed = getattr(hold, name)
+            if speed is not None and not (math.isfinite(speed) and speed > 0):
+                raise ParameterError(f"holds[{i}].{name} = {speed!r} rad/s must be a finite number > 0")
         xc = params.sleeve_position if hold.sleeve_position is None else hold.sleeve_position
         if not math.isfinite(xc):
             raise ParameterError(f"holds[{i}].sleeve_position = {xc!r} is not finite")

@@ -9,7 +9,7 @@ import pytest
 
 from pwmctl import fullplant as fp
 from pwmctl.cli import main
-from pwmctl.params import BAR, LPM, RPM, PumpDrive, ValveParams, preset
+from pwmctl.params import BAR, LPM, RPM, ParameterError, PumpDrive, ValveParams, preset
 from pwmctl.plant_model import (
     Hold,
     accumulator_study,
@@ -220,6 +220,23 @@ def test_accumulator_study_cli(capsys, tmp_path):
     assert main(["study", "accumulator", "--preset", "omara-rig", "--out", str(tmp_path), "--quiet"]) == 0
     assert (tmp_path / "accumulator.png").exists() and (tmp_path / "accumulator.csv").exists()
     assert main(["study", "accumulator", "--preset", "omara1992", "--json"]) == 2
+
+
+def test_rig_simulate_writes_the_full_time_series(tmp_path, capsys):
+    assert main(["simulate", "--preset", "omara-rig", "--duration", "0.1", "--out", str(tmp_path)]) == 0
+    header = (tmp_path / "timeseries.csv").read_text().splitlines()[0].split(",")
+    for col in ("load_flow_lpm", "load_pressure_bar", "check_valve_flow_lpm", "sleeve_position_mm"):
+        assert col in header
+    assert (tmp_path / "timeseries.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_holds_are_checked(rig):
+    with pytest.raises(ParameterError, match="pump drive"):
+        run_full(dataclasses.replace(rig, drive=None), [Hold(0.01, pump_speed=100.0)])
+    with pytest.raises(ParameterError, match="valve_speed"):
+        run_full(rig, [Hold(0.01, valve_speed=-5.0)])
+    with pytest.raises(ParameterError, match="until"):
+        run_full(rig, [Hold(0.02), Hold(0.01)])
 
 
 def test_thesis_commands_refuse_extended_presets(capsys):
