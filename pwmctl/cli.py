@@ -103,7 +103,19 @@ def _operating_dict(params: ValveParams) -> dict[str, float]:
 def _cmd_cycle(args: argparse.Namespace) -> None:
     from .simulate import periodic_steady_state
 
-    params = _thesis_params(args)
+    params = _params_from(args)
+    if params.extended:
+        from .plant_model import periodic_full
+
+        result = periodic_full(params)
+        if args.json:
+            _print_json({**result, "operating_point": _operating_dict(params)})
+            return
+        print(f"Periodic steady state of the full plant ({args.preset}): load flow "
+              f"{result['mean_load_flow_lpm']:.3f} L/min (ripple {result['load_flow_ripple_lpm']:.4f} L/min p-p) at "
+              f"{result['mean_load_pressure_bar']:.2f} bar, QL/QP = {100 * result['load_flow_ratio']:.2f} %, "
+              f"efficiency {100 * result['efficiency']:.2f} %, after {result['periodic_iterations']} Newton steps")
+        return
     stats = periodic_steady_state(params, _options_from(args))
     if args.json:
         _print_json({**stats.to_dict(), "operating_point": _operating_dict(params)})
@@ -238,7 +250,7 @@ def _cmd_study(args: argparse.Namespace) -> None:
         raise CliError("give --json to print the rows, or --out DIR for CSV and PNG")
     params = _params_from(args)
     volumes = [v * 1e-6 for v in args.volumes_cc]
-    rows = accumulator_study(params, volumes, settle=args.settle_s, window=args.window_s, options=_options_from(args),
+    rows = accumulator_study(params, volumes,
                              progress=_Progress("accumulator study", enabled=not args.quiet and not args.json))
     if args.json:
         _print_json(rows)
@@ -337,8 +349,6 @@ def build_parser() -> argparse.ArgumentParser:
     _plant_options(p, operating=True)
     p.add_argument("--volumes-cc", type=_float_list, default=[50, 100, 125, 250, 500, 1000, 2000],
                    help="comma-separated accumulator volumes [cc]")
-    p.add_argument("--settle-s", type=float, default=1.0, help="settling time before measuring [s]")
-    p.add_argument("--window-s", type=float, default=1.0, help="measuring window [s]")
     p.add_argument("--out", help="output folder for accumulator.csv and accumulator.png")
     p.add_argument("--json", action="store_true", help="print the rows as one JSON list; write nothing")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

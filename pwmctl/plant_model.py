@@ -386,12 +386,12 @@ def steady_load_pressure(params: ValveParams) -> float:
     return float(brentq(mismatch, low, top, xtol=1e-6 * BAR))
 
 
-def accumulator_study(params: ValveParams, volumes: Sequence[float], *, settle: float = 1.0, window: float = 1.0,
-                      options: Any = None, progress: Any = None) -> list[dict[str, float]]:
+def accumulator_study(params: ValveParams, volumes: Sequence[float], *, progress: Any = None
+                      ) -> list[dict[str, float]]:
     """Trade-off of §2.4: load-flow ripple, hydraulic natural frequency and efficiency against accumulator volume.
 
-    Each volume is run on the full plant from the steady load pressure (:func:`steady_load_pressure`) for
-    ``settle`` + ``window`` seconds; ripple, efficiency and means are taken over the last ``window`` seconds.
+    Each volume's periodic steady state of the full plant (:func:`periodic_full`) gives its ripple, efficiency
+    and means; the line's lightly damped mode makes a transient run's window a poor stand-in for it.
 
     Parameters
     ----------
@@ -399,10 +399,6 @@ def accumulator_study(params: ValveParams, volumes: Sequence[float], *, settle: 
         A plant with a load line.
     volumes
         Accumulator gas volumes [m^3], each > 0.
-    settle, window
-        Durations [s].
-    options
-        Solver tolerances.
     progress
         ``progress(done, total)`` callback.
 
@@ -414,16 +410,10 @@ def accumulator_study(params: ValveParams, volumes: Sequence[float], *, settle: 
     for v in volumes:
         if not (math.isfinite(v) and v > 0):
             raise ParameterError(f"accumulator_volume_cc = {v * 1e6!r} is not allowed; it must be > 0")
-    for name, value in (("settle", settle), ("window", window)):
-        if not (math.isfinite(value) and value > 0):
-            raise ParameterError(f"{name} = {value!r} s is not allowed; it must be > 0")
-    pl = steady_load_pressure(params)
-    start = dataclasses.replace(params, operating=dataclasses.replace(params.operating, load_pressure=pl))
     rows = []
     for i, volume in enumerate(volumes):
-        p = with_group(start, "load", accumulator_volume=volume)
-        traj = run_full(p, [Hold(until=settle + window)], options=options)
-        s = traj.summary(window=window)
+        p = with_group(params, "load", accumulator_volume=volume)
+        s = periodic_full(p)
         rows.append({
             "accumulator_volume_cc": volume * 1e6,
             "load_flow_ripple_lpm": s["load_flow_ripple_lpm"],
@@ -431,8 +421,99 @@ def accumulator_study(params: ValveParams, volumes: Sequence[float], *, settle: 
             "efficiency": s["efficiency"],
             "mean_load_flow_lpm": s["mean_load_flow_lpm"],
             "mean_load_pressure_bar": s["mean_load_pressure_bar"],
-            "load_pressure_ripple_bar": float(np.ptp(traj.column(fp.R_PLOAD)[traj.t >= traj.t[-1] - window]) / BAR),
+            "load_pressure_ripple_bar": s["load_pressure_ripple_bar"],
         })
         if progress is not None:
             progress(i + 1, len(volumes))
     return rows
+
+# The states the full plant's one-cycle map acts on (the check valve's mode and the cached pressures follow).
+_SHOOTING_STATES = (fp.S_P, fp.S_VA, fp.S_Q, fp.S_VB, fp.S_X, fp.S_V)
+
+
+def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9, max_iterations: int = 30
+                  ) -> dict[str, Any]:
+    """Periodic steady state of the full plant at its preset sleeve command and speeds.
+
+    Newton shooting on the one-cycle map of (P, V_A, Q, V_B, x, v), with a finite-difference Jacobian: the
+    load node's slow pole and the line's lightly damped mode give the map eigenvalues near 1, where plain
+    iteration would take thousands of cycles. It starts from the steady load pressure
+    (:func:`steady_load_pressure`) and stops when the map moves the state by less than ``tol`` relative to
+    each state's scale.
+
+    Returns
+    -------
+    dict
+        The periodic cycle's means and ripples (display units in the keys), with ``periodic_iterations``.
+
+    """
+    from .simulate import SimulationError
+
+    p = params
+    if params.load is not None:
+        pl = steady_load_pressure(params)
+        p = dataclasses.replace(params, operating=dataclasses.replace(params.operating, load_pressure=pl))
+    k = plant_constants(p)
+    x_cmd = min(max(p.sleeve_position, 0.0), 0.5 * p.geometry.porting_travel_per_cycle)
+    base = initial_state(p)
+    base[fp.S_P] = p.operating.load_pressure + k[fp.PUMP_FLOW] / k[fp.CHECK_G]  # end of the closed phase
+    idx = [i for i in _SHOOTING_STATES if i not in (fp.S_VA, fp.S_Q, fp.S_VB) or p.load is not None]
+    if p.sleeve is None:
+        idx = [i for i in idx if i not in (fp.S_X, fp.S_V)]
+    scale = np.array([max(abs(base[i]), 1e-12) for i in idx])
+    scale[[j for j, i in enumerate(idx) if i == fp.S_V]] = 1e-3  # m/s
+    scale[[j for j, i in enumerate(idx) if i == fp.S_Q]] = k[fp.PUMP_FLOW]
+
+    def cycle(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        st = base.copy()
+        st[idx] = z
+        st[fp.S_MODE] = -1.0
+        st[fp.S_PA] = k[fp.LOAD_P] if p.load is None else fp.node_pressure(st[fp.S_VA], k, base[fp.S_PA])
+        st[fp.S_PB] = st[fp.S_PA]
+        st[fp.S_ANGLE] = 0.0
+        capacity = 4096
+        while True:
+            status, end, table, rec, n = fp.integrate_full(st, 0.0, p.cycle_period, x_cmd, k, rtol, 1e-4,
+                                                           capacity, 10**8)
+            if status != kernel.RECORD_FULL:
+                break
+            capacity *= 2
+        if status != kernel.OK:
+            raise SimulationError(f"the full plant failed during the periodic-steady-state search ({status})")
+        return end[idx], table, rec[:n]
+
+    z = base[idx].copy()
+    for iteration in range(1, max_iterations + 1):  # noqa: B007 - the count is reported after the loop
+        fz, table, rec = cycle(z)
+        residual = (fz - z) / scale
+        if np.max(np.abs(residual)) <= tol:
+            break
+        jac = np.empty((len(idx), len(idx)))
+        for j in range(len(idx)):
+            dz = np.zeros(len(idx))
+            dz[j] = 1e-6 * scale[j]
+            jac[:, j] = ((cycle(z + dz)[0] - (z + dz)) / scale - residual) / 1e-6
+        step = np.linalg.lstsq(jac, -residual, rcond=None)[0] * scale
+        z = z + step
+    else:
+        raise SimulationError(f"no periodic steady state of the full plant within {max_iterations} Newton steps")
+    dur = table[:, fp.F_DURATION].sum()
+    q = rec[:, fp.R_Q]
+    pump_energy = table[:, fp.F_PUMP_ENERGY].sum()
+    return {
+        "load_flow_ratio": float(table[:, fp.F_LOAD_VOLUME].sum() / table[:, fp.F_PUMP_VOLUME].sum()),
+        "efficiency": float(table[:, fp.F_LOAD_ENERGY].sum() / pump_energy) if pump_energy > 0 else 0.0,
+        "mean_pump_pressure_bar": float(table[:, fp.F_INT_P].sum() / dur / BAR),
+        "mean_load_flow_lpm": float(table[:, fp.F_LOAD_VOLUME].sum() / dur / LPM),
+        "load_flow_ripple_lpm": float((q.max() - q.min()) / LPM),
+        "mean_load_pressure_bar": float(table[:, fp.F_INT_PLOAD].sum() / dur / BAR),
+        "load_pressure_ripple_bar": float(np.ptp(rec[:, fp.R_PLOAD]) / BAR),
+        "max_pump_pressure_bar": float(table[:, fp.F_P_MAX].max() / BAR),
+        "pump_flow_lpm": float(table[:, fp.F_PUMP_VOLUME].sum() / dur / LPM),
+        "valve_dissipation_w": float(table[:, fp.F_VALVE_ENERGY].sum() / dur),
+        "check_valve_dissipation_w": float(table[:, fp.F_CHECK_ENERGY].sum() / dur),
+        "cycle_period_ms": float(dur * 1e3),
+        "periodic_iterations": iteration,
+        "periodic_residual": float(np.max(np.abs(residual))),
+        "converged": True,
+    }

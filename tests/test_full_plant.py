@@ -125,7 +125,7 @@ def test_load_line_settles_on_the_needle_valve_law(rig, settled):
 
 def test_accumulator_trades_ripple_against_natural_frequency_and_resonates_at_the_pwm_rate(rig):
     volumes = [50e-6, 125e-6, 250e-6, 500e-6, 1e-3, 2e-3]
-    rows = accumulator_study(rig, volumes, settle=0.5, window=0.5)
+    rows = accumulator_study(rig, volumes)
     ripple = np.array([r["load_flow_ripple_lpm"] for r in rows])
     freq = np.array([r["hydraulic_natural_frequency_hz"] for r in rows])
     pwm = 1 / rig.cycle_period
@@ -240,8 +240,31 @@ def test_holds_are_checked(rig):
 
 
 def test_thesis_commands_refuse_extended_presets(capsys):
-    assert main(["cycle", "--preset", "omara-rig"]) == 2
+    assert main(["map", "--preset", "omara-rig", "--out", "/nonexistent/never"]) == 2
     assert "simulate" in capsys.readouterr().err
+
+
+def test_full_periodic_state_reduces_to_the_thesis_and_repeats_itself(thesis, rig):
+    from pwmctl.plant_model import periodic_full
+    from pwmctl.simulate import periodic_steady_state
+
+    reduced = periodic_full(thesis)
+    tight = periodic_steady_state(thesis, SolverOptions(rtol=1e-8, atol=1e-4))
+    assert reduced["load_flow_ratio"] == pytest.approx(tight.load_flow_ratio, abs=1e-6)
+    assert reduced["efficiency"] == pytest.approx(tight.efficiency, abs=1e-6)
+    s = periodic_full(rig)
+    assert s["periodic_residual"] <= 1e-9 and s["periodic_iterations"] <= 10
+    # Periodic: the load node returns, so what the check valve delivers is what the needle valve takes.
+    k = plant_constants(rig)
+    assert s["mean_load_flow_lpm"] * LPM == pytest.approx(k[fp.NEEDLE_GAIN] * math.sqrt(
+        s["mean_load_pressure_bar"] * BAR), rel=2e-3)
+
+
+def test_cycle_command_on_the_rig(capsys):
+    assert main(["cycle", "--preset", "omara-rig", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["converged"] and {"load_flow_ratio", "efficiency", "mean_pump_pressure_bar",
+                                  "mean_load_pressure_bar", "load_flow_ripple_lpm"} <= set(data)
 
 
 def test_drive_validates_its_fields():
