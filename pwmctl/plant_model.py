@@ -338,16 +338,9 @@ def simulate_full(params: ValveParams, duration: float, *, initial_pressure: flo
         Solver tolerances.
 
     """
-    from .simulate import MAX_RECORDED_CYCLES
+    from .simulate import check_run
 
-    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
-        raise ParameterError(f"duration = {duration!r} s is not allowed; it must be a finite number > 0")
-    cycles = duration / params.cycle_period
-    if cycles > MAX_RECORDED_CYCLES:
-        raise ParameterError(f"duration = {duration:g} s is {cycles:.3g} cycles; a recorded run allows at most "
-                             f"{MAX_RECORDED_CYCLES} cycles ({MAX_RECORDED_CYCLES * params.cycle_period:g} s here)")
-    if not (math.isfinite(initial_pressure) and initial_pressure >= 0):
-        raise ParameterError(f"initial_pressure_bar = {initial_pressure / BAR!r} is not allowed; it must be >= 0")
+    check_run(params, duration, initial_pressure)
     return run_full(params, [Hold(until=float(duration))], initial_pressure=initial_pressure, options=options)
 
 

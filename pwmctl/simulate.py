@@ -292,6 +292,21 @@ class Trajectory:
         return trajectory_figure(self, fig)
 
 
+def check_run(params: ValveParams, duration: float, initial_pressure: float) -> float:
+    """Check a recorded run's duration and initial pump pressure; return its length in cycles."""
+    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+        raise ParameterError(f"duration = {duration!r} s is not allowed; it must be a finite number > 0")
+    cycles = duration / params.cycle_period
+    if cycles > MAX_RECORDED_CYCLES:
+        raise ParameterError(
+            f"duration = {duration:g} s is {cycles:.3g} cycles; a recorded run allows at most "
+            f"{MAX_RECORDED_CYCLES} cycles ({MAX_RECORDED_CYCLES * params.cycle_period:g} s here)"
+        )
+    if not (isinstance(initial_pressure, (int, float)) and math.isfinite(initial_pressure) and initial_pressure >= 0):
+        raise ParameterError(f"initial_pressure_bar = {initial_pressure / BAR!r} is not allowed; it must be >= 0")
+    return cycles
+
+
 def simulate(
     params: ValveParams,
     duration: float,
@@ -314,16 +329,7 @@ def simulate(
 
     """
     options = options or SolverOptions()
-    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
-        raise ParameterError(f"duration = {duration!r} s is not allowed; it must be a finite number > 0")
-    cycles = duration / params.cycle_period
-    if cycles > MAX_RECORDED_CYCLES:
-        raise ParameterError(
-            f"duration = {duration:g} s is {cycles:.3g} cycles; a recorded run allows at most "
-            f"{MAX_RECORDED_CYCLES} cycles ({MAX_RECORDED_CYCLES * params.cycle_period:g} s here)"
-        )
-    if not (isinstance(initial_pressure, (int, float)) and math.isfinite(initial_pressure) and initial_pressure >= 0):
-        raise ParameterError(f"initial_pressure_bar = {initial_pressure / BAR!r} is not allowed; it must be >= 0")
+    cycles = check_run(params, duration, initial_pressure)
     capacity = int(STEPS_PER_CYCLE_ESTIMATE * (cycles + 1))
     while True:
         status, _, _, stats, t, p, area, qv, ql, n = kernel.integrate(
