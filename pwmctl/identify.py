@@ -72,7 +72,9 @@ def _run(point_params: ValveParams, state: np.ndarray, commands: np.ndarray, rto
     k = plant_constants(point_params)
     status, end, means = fp.run_cycles(state, np.ascontiguousarray(commands, dtype=float), k, rtol, 1.0, 10**9)
     if status != 0:
-        raise RuntimeError(f"the switched plant failed during an experiment (status {status})")
+        from .simulate import _STATUS_TEXT, SimulationError
+
+        raise SimulationError(f"the switched plant failed during an experiment: {_STATUS_TEXT[status]}")
     return end, means
 
 
@@ -527,20 +529,16 @@ def averaged_model(point: IdentificationPoint) -> DelayedModel:
     - Load line: C_A dP_A/dt = q - Q, I dQ/dt = P_A - P_B, C_B dP_B/dt = Q - Qn(P_B) (without the end node,
       I dQ/dt = P_A - Qn^-1(Q)), linearized at the point; the output is the needle valve's flow.
     """
-    from .params import Circuit, OperatingPoint
-    from .simulate import SolverOptions, periodic_steady_state
+    from .plant_model import delivered_flow
+    from .simulate import SolverOptions
 
     p = point.params
     k = plant_constants(p)
     x0, pl = point.command, point.load_pressure
     tight = SolverOptions(rtol=1e-6, atol=1e-3)
-    circuit = Circuit(**{**dataclasses.asdict(p.circuit), "pump_flow": k[fp.PUMP_FLOW]})
 
     def delivered(x: float, pa: float) -> float:
-        op = OperatingPoint(sleeve_factor=2 * x / p.geometry.diamond_diagonal, load_pressure=pa,
-                            shaft_speed=k[fp.VALVE_SPEED])
-        return periodic_steady_state(ValveParams(geometry=p.geometry, circuit=circuit, operating=op),
-                                     tight).mean_load_flow
+        return delivered_flow(p, x, pa, tight)
 
     dx, dp = 1e-5, 0.01 * pl
     kx = (delivered(x0 + dx, pl) - delivered(x0 - dx, pl)) / (2 * dx)

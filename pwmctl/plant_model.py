@@ -227,12 +227,6 @@ class FullTrajectory:
         write_columns_csv(path, self.columns())
 
 
-_STATUS = {
-    kernel.STEP_TOO_SMALL: "the step size fell below 1e-15 of the cycle period",
-    kernel.TOO_MANY_STEPS: "the run took more steps than solver.max_steps",
-}
-
-
 def run_full(params: ValveParams, holds: Sequence[Hold], *, initial_pressure: float = 0.0,
              options: Any = None, state: np.ndarray | None = None, record: bool = True) -> FullTrajectory:
     """Run the full plant through consecutive holds from t = 0 (or from ``state``).
@@ -254,7 +248,7 @@ def run_full(params: ValveParams, holds: Sequence[Hold], *, initial_pressure: fl
         Keep step-end samples.
 
     """
-    from .simulate import SimulationError, SolverOptions
+    from .simulate import _STATUS_TEXT, SimulationError, SolverOptions
 
     options = options or SolverOptions()
     st = initial_state(params, pump_pressure=initial_pressure) if state is None else state.copy()
@@ -287,7 +281,7 @@ def run_full(params: ValveParams, holds: Sequence[Hold], *, initial_pressure: fl
                 break
             capacity *= 2
         if status != kernel.OK:
-            raise SimulationError(f"{_STATUS[status]} (hold {i}, t = {t0:g} to {hold.until:g} s)")
+            raise SimulationError(f"{_STATUS_TEXT[status]} (hold {i}, t = {t0:g} to {hold.until:g} s)")
         tables.append(table)
         if record:
             recs.append(rec[:n] if not recs else rec[1:n])
@@ -344,6 +338,23 @@ def simulate_full(params: ValveParams, duration: float, *, initial_pressure: flo
     return run_full(params, [Hold(until=float(duration))], initial_pressure=initial_pressure, options=options)
 
 
+def delivered_flow(params: ValveParams, sleeve_position: float, load_pressure: float, options: Any = None) -> float:
+    """Mean flow the valve delivers [m^3/s] at a sleeve position and a constant load pressure.
+
+    This is Eq. 3.22 averaged over a cycle: the thesis model's periodic steady state, with the plant's pump flow
+    (its drive's, if it has one) and the valve shaft's speed.
+    """
+    from .params import OperatingPoint
+    from .simulate import periodic_steady_state
+
+    k = plant_constants(params)
+    operating = OperatingPoint(sleeve_factor=2 * sleeve_position / params.geometry.diamond_diagonal,
+                               load_pressure=load_pressure, shaft_speed=k[fp.VALVE_SPEED])
+    thesis = ValveParams(geometry=params.geometry, circuit=dataclasses.replace(params.circuit,
+                         pump_flow=k[fp.PUMP_FLOW]), operating=operating)
+    return periodic_steady_state(thesis, options).mean_load_flow
+
+
 def steady_load_pressure(params: ValveParams) -> float:
     """Load pressure [Pa] at which the valve's mean delivered flow equals the needle valve's flow.
 
@@ -353,21 +364,13 @@ def steady_load_pressure(params: ValveParams) -> float:
     """
     from scipy.optimize import brentq
 
-    from .params import Circuit, OperatingPoint
-    from .simulate import periodic_steady_state
-
     if params.load is None:
         raise ParameterError("a steady load pressure needs a load line (the omara-rig preset has one)")
     k = plant_constants(params)
     qp = k[fp.PUMP_FLOW]
-    circuit = dataclasses.replace(params.circuit, pump_flow=qp)
-    operating = params.operating
 
     def mismatch(pl: float) -> float:
-        thesis = ValveParams(geometry=params.geometry, circuit=Circuit(**dataclasses.asdict(circuit)),
-                             operating=OperatingPoint(sleeve_factor=operating.sleeve_factor, load_pressure=pl,
-                                                      shaft_speed=k[fp.VALVE_SPEED]))
-        return periodic_steady_state(thesis).mean_load_flow - k[fp.NEEDLE_GAIN] * math.sqrt(pl)
+        return delivered_flow(params, params.sleeve_position, pl) - k[fp.NEEDLE_GAIN] * math.sqrt(pl)
 
     top = (qp / k[fp.NEEDLE_GAIN]) ** 2
     low = 1.0 * BAR
