@@ -518,7 +518,7 @@ def _cmd_export(args: argparse.Namespace) -> None:
     if args.target != "c":
         raise CliError(f"--target {args.target}: only 'c' so far (the FMU target is not built yet)")
     try:
-        sources = generate_c(load_controller(args.controller))
+        sources = generate_c(load_controller(args.controller)).files
     except ExportError as exc:
         raise CliError(f"{args.controller}: {exc}") from None
 
@@ -616,7 +616,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_report)
     # --- end of pwmctl report ---
 
-    p = sub.add_parser("export", help="export a controller file as C99 (pwmctl_ctrl.c/.h; PI and PID so far)")
+    p = sub.add_parser("export", help="export a controller file as C99 (pwmctl_ctrl.c/.h)")
     p.add_argument("controller", help="controller file (controller.json of pwmctl run)")
     p.add_argument("--target", default="c", help="c (the FMU target comes later)")
     p.add_argument("--out", required=True, help="output folder")

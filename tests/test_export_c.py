@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from controllers.base import HELD, block_from_dict
-from pwmctl.export.c import ExportError, generate_c
+from pwmctl.export.c import generate_c
 from pwmctl.runner import run_scenario
 from pwmctl.scenario import load_scenario
 
@@ -26,7 +26,7 @@ class State(ctypes.Structure):
 def compile_controller(block, directory, extra=()):
     if shutil.which("gcc") is None:
         pytest.fail("gcc is needed for the C export tests")
-    for name, text in generate_c(block).items():
+    for name, text in generate_c(block).files.items():
         (directory / name).write_text(text)
     lib = directory / "libctrl.so"
     subprocess.run(["gcc", *STRICT, *extra, "-shared", "-fPIC", "-o", str(lib), str(directory / "pwmctl_ctrl.c")],
@@ -90,7 +90,7 @@ def test_c_step_survives_adversarial_inputs_under_sanitizers(closed_loop, tmp_pa
 def test_address_sanitizer_build_runs_the_step(closed_loop, tmp_path):
     """ASan needs its runtime first in the process; a small executable harness runs it instead of ctypes."""
     block = block_from_dict(closed_loop.controller_file)
-    for name, text in generate_c(block).items():
+    for name, text in generate_c(block).files.items():
         (tmp_path / name).write_text(text)
     (tmp_path / "main.c").write_text('''#include <stdio.h>
 #include <math.h>
@@ -117,15 +117,6 @@ int main(void) {
     assert run.stderr == ""
 
 
-def test_other_kinds_are_refused_for_now(closed_loop):
-    from controllers.kalman import KalmanFlowEstimator
-
-    est = closed_loop.design.estimator
-    assert isinstance(est, KalmanFlowEstimator)
-    with pytest.raises(ExportError, match="handles pi, pid so far"):
-        generate_c(est)
-
-
 def test_cli_export_writes_the_two_files_or_refuses(closed_loop, tmp_path, capsys):
     import json
 
@@ -135,8 +126,3 @@ def test_cli_export_writes_the_two_files_or_refuses(closed_loop, tmp_path, capsy
     ctrl.write_text(json.dumps(closed_loop.controller_file))
     assert main(["export", str(ctrl), "--target", "c", "--out", str(tmp_path / "c")]) == 0
     assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["pwmctl_ctrl.c", "pwmctl_ctrl.h"]
-    estimated = tmp_path / "estimated.json"
-    estimated.write_text(json.dumps(run_scenario(load_scenario(SCENARIOS / "setpoint-step.toml")).controller_file))
-    assert main(["export", str(estimated), "--out", str(tmp_path / "no")]) == 2
-    assert "controller kind 'estimated': the C export handles pi, pid so far" in capsys.readouterr().err
-    assert not (tmp_path / "no").exists()
