@@ -301,8 +301,8 @@ class EstimatedController(Block):
     def set_state(self, state: Any) -> None:
         """Replace the state; the law's and the estimator's parts go to them.
 
-        Only here: ``step`` works on the parts directly, so that a law's own memory beyond its state (the MPC's
-        warm-start multipliers, which ``set_state`` discards) survives from step to step.
+        Only here: ``step`` works on the parts directly, so that a law with caches beside its state keeps them
+        from step to step (the shipped laws keep all their memory in the state).
         """
         super().set_state(state)
         nl, ne = len(self.law.state_names), len(self.estimator.state_names)

@@ -214,8 +214,8 @@ def _evaluate(block: Block, state: np.ndarray, u: float, y: np.ndarray) -> tuple
 def linearize(block: Block, u: float, y: Any, *, relative_step: float = 1e-3) -> LinearView:
     """Linearize ``block``'s step at its current state, input ``u`` and measurements ``y``.
 
-    The block is left as it was (state, status, info); a block with caches beyond its state (the MPC's warm
-    start) loses them, as after any ``set_state``.
+    The block is left as it was (state, status, info); a block with caches beyond its state would lose them,
+    as after any ``set_state``.
 
     Parameters
     ----------

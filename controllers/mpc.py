@@ -23,7 +23,10 @@ When the solve fails (not converged, not finite, or off its constraints) the ste
 shifted by its age, and once that is used up a saturated, anti-windup PI on the same error; the status bit
 FALLBACK is set. The command is clipped into the rate and stroke limits as a last guard on every path.
 
-The state vector is the whole memory (the solver object and the warm-start multipliers are caches).
+The state vector is the whole memory (the solver object is a cache). Each solve starts from the last plan,
+shifted, with zero multipliers: warm-started multipliers saved iterations only while a limit was active, and
+there qrqp's active-set guess from them sometimes ran to ``max_iter`` (106 iterations on one step of an
+open-loop stress sequence, against at most 11 cold); a bounded solve matters more on a real-time target.
 """
 
 from __future__ import annotations
@@ -57,6 +60,8 @@ from .model import INPUT_SCALE, OUTPUT_SCALE, LinearModel
 QP_TOLERANCE = 1e-6
 #: Tolerance [m] for reporting a limit as active (SATURATED, RATE_LIMITED).
 ACTIVE_TOLERANCE = 1e-9
+#: Warm-start moves smaller than this (mm) start the next solve as zero.
+MOVE_FLOOR = 1e-9
 
 _KEYS = ("horizon", "control_horizon", "output_weight", "move_weight", "stroke_min", "stroke_max", "rate_limit",
          "gain_schedule", "max_iter", "observer_disturbance_noise", "observer_state_noise",
@@ -143,7 +148,7 @@ class MPCController(Block):
     ``info``: ``solve_time_s`` (the solver call(s) alone), ``iterations`` (of the QP solver), ``fallback``
     (1.0 when the step did not
     use a fresh solution), ``fallback_plan`` / ``fallback_pi`` (which fallback), ``cold_retry`` (the
-    warm-started solve failed and was repeated cold), ``alpha`` (gain-schedule factor), ``disturbance_m3_s``.
+    plan-started solve failed and was repeated from zero), ``alpha`` (gain-schedule factor), ``disturbance_m3_s``.
 
     """
 
@@ -265,8 +270,6 @@ class MPCController(Block):
         # what _solve_qp fills, in its argument order; h and a as column-major (nu, nu) views
         self._qp_views = [self._qp_in[name].reshape((nu, nu), order="F") if name in ("h", "a") else self._qp_in[name]
                           for name in ("h", "g", "a", "lbx", "ubx", "lba", "uba", "x0", "lam_x0", "lam_a0")]
-        self._lam_x = np.zeros(nu)
-        self._lam_a = np.zeros(nu)
 
     def _alpha(self, u_prev: float) -> float:
         """Gain-schedule factor at the command ``u_prev`` [m] (1 without a schedule)."""
@@ -293,13 +296,11 @@ class MPCController(Block):
         s[self._i_age] = self.control_horizon  # no plan left
         s[self._i_int] = u
         self.state = s
-        self._lam_x = np.zeros(self.control_horizon)
-        self._lam_a = np.zeros(self.control_horizon)
         self.status = 0
         self.info = {}
 
     def set_state(self, state: Any) -> None:
-        """Replace the explicit state (validated); the warm-start multipliers are dropped."""
+        """Replace the explicit state (validated)."""
         arr = np.asarray(state, dtype=float).reshape(-1)
         if arr.size == len(self.state_names):
             bad = [name for name, v in zip(self.state_names, arr) if not math.isfinite(v)]
@@ -308,8 +309,6 @@ class MPCController(Block):
             check_number(self.kind, "state.plan_age", float(arr[self._i_age]), low=0, high=self.control_horizon,
                          integer=True)
         super().set_state(arr)
-        self._lam_x = np.zeros(self.control_horizon)
-        self._lam_a = np.zeros(self.control_horizon)
 
     def step(self, u: float, y: Any) -> float:
         """One sample: reference ``u`` [m^3/s], measurements ``y``; returns the sleeve command [m]."""
@@ -364,15 +363,17 @@ class MPCController(Block):
         x0 = np.zeros(nu)
         rest = plan_prev[age + 1:]
         x0[:rest.size] = rest
-        warm = age == 0
-        lam_x0 = np.append(self._lam_x[1:], 0.0) if warm else np.zeros(nu)
-        lam_a0 = np.append(self._lam_a[1:], 0.0) if warm else np.zeros(nu)
+        # Moves of rounding size (1e-17 mm, where a limit is active) start at zero: qrqp's path from a start a
+        # rounding error outside a bound differs from its path from the bound (found beside the C export).
+        x0[np.abs(x0) < MOVE_FLOOR] = 0.0
+        lam_x0 = np.zeros(nu)  # cold multipliers: see the module docstring
+        lam_a0 = np.zeros(nu)
         bounds = (lbx, ubx, lba, uba)
         t0 = time.perf_counter()
         sol = self._solve_qp(h, g, self._cumsum, lbx, ubx, lba, uba, x0, lam_x0, lam_a0)
         solve_time = float(sol.get("solve_time_s", time.perf_counter() - t0))
         ok = self._acceptable(sol, bounds)
-        if not ok and (np.any(x0) or np.any(lam_x0) or np.any(lam_a0)):  # retry cold
+        if not ok and np.any(x0):  # retry cold
             t0 = time.perf_counter()
             sol = self._solve_qp(h, g, self._cumsum, lbx, ubx, lba, uba, np.zeros(nu), np.zeros(nu), np.zeros(nu))
             solve_time += float(sol.get("solve_time_s", time.perf_counter() - t0))
@@ -386,13 +387,10 @@ class MPCController(Block):
             moves = sol["x"]
             s[self._i_plan:self._i_plan + nu] = moves * INPUT_SCALE
             s[self._i_age] = 0
-            self._lam_x, self._lam_a = sol["lam_x"], sol["lam_a"]
             command = u_prev + moves[0] * INPUT_SCALE
         else:
             status |= FALLBACK
             info["fallback"] = 1.0
-            self._lam_x = np.zeros(nu)
-            self._lam_a = np.zeros(nu)
             if age + 1 < nu:  # the last feasible plan, shifted
                 age += 1
                 s[self._i_age] = age
@@ -458,7 +456,14 @@ class MPCController(Block):
         command = min(max(command, u_prev - max_step), u_prev + max_step)
         command = min(max(command, self.stroke_min), self.stroke_max)
         status = 0
-        if command <= self.stroke_min + ACTIVE_TOLERANCE or command >= self.stroke_max - ACTIVE_TOLERANCE:
+        # Within ACTIVE_TOLERANCE of a stroke limit the command is the limit, exactly. Otherwise u_prev may sit
+        # an ulp inside it, and the next QP's stroke bound is 3e-15 mm instead of 0: on that near-degenerate bound
+        # qrqp failed where it solved the exact one (found when the C export, an ulp apart, took another path).
+        if command <= self.stroke_min + ACTIVE_TOLERANCE:
+            command = self.stroke_min
+            status |= SATURATED
+        elif command >= self.stroke_max - ACTIVE_TOLERANCE:
+            command = self.stroke_max
             status |= SATURATED
         if abs(command - u_prev) >= max_step - ACTIVE_TOLERANCE:
             status |= RATE_LIMITED

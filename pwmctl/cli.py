@@ -13,6 +13,10 @@ from typing import Any, NoReturn
 
 from .params import BAR, MM, RPM, ParameterError, ValveParams, iter_parameters, preset, with_overrides
 
+#: What ``pwmctl export --target`` writes, and the FMU's model name.
+EXPORT_TARGETS = ("c", "fmu")
+FMU_MODEL_NAME = "pwmctl_ctrl"
+
 
 class CliError(Exception):
     """A user error that the CLI reports in one line."""
@@ -515,19 +519,37 @@ def _cmd_export(args: argparse.Namespace) -> None:
     from .export.c import ExportError, generate_c
     from .output import write_outputs
 
-    if args.target != "c":
-        raise CliError(f"--target {args.target}: only 'c' so far (the FMU target is not built yet)")
+    if args.target not in EXPORT_TARGETS:
+        raise CliError(f"--target {args.target}: must be one of {', '.join(EXPORT_TARGETS)}")
+    block = load_controller(args.controller)
     try:
-        sources = generate_c(load_controller(args.controller)).files
+        export = generate_c(block)
     except ExportError as exc:
         raise CliError(f"{args.controller}: {exc}") from None
+
+    if args.target == "fmu":
+        from .export.fmu import build_fmu, operating_outputs
+
+        name = f"{FMU_MODEL_NAME}.fmu"
+
+        def write_fmu(path: str) -> None:
+            build_fmu(export, path, model_name=FMU_MODEL_NAME, initial_outputs=operating_outputs(block))
+
+        try:
+            write_outputs(args.out, {name: write_fmu})
+        except ExportError as exc:  # FmuError: FMPy's headers or gcc missing, gcc failed
+            problem = " | ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+            raise CliError(f"{Path(args.out) / name}: {problem}") from None
+        print(f"wrote {name} to {args.out} (FMI 2.0 co-simulation of the {export.kind} block, "
+              f"step {export.sample_time:g} s)")
+        return
 
     def writer(text: str) -> Callable[[str], None]:
         def write(path: str) -> None:
             Path(path).write_text(text)
         return write
 
-    files = write_outputs(args.out, {name: writer(text) for name, text in sources.items()})
+    files = write_outputs(args.out, {name: writer(text) for name, text in export.files.items()})
     print(f"wrote {', '.join(f.name for f in files)} to {args.out}")
 
 
@@ -616,9 +638,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_report)
     # --- end of pwmctl report ---
 
-    p = sub.add_parser("export", help="export a controller file as C99 (pwmctl_ctrl.c/.h)")
+    p = sub.add_parser("export", help="export a controller file as C99 (pwmctl_ctrl.c/.h) or as an FMI 2.0 "
+                       "co-simulation FMU (pwmctl_ctrl.fmu)")
     p.add_argument("controller", help="controller file (controller.json of pwmctl run)")
-    p.add_argument("--target", default="c", help="c (the FMU target comes later)")
+    p.add_argument("--target", default="c", metavar="{c,fmu}", help="c: pwmctl_ctrl.c and .h (default); fmu: "
+                   "pwmctl_ctrl.fmu, compiled with gcc against FMPy's FMI headers (pip install 'pwmctl[fmu]')")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_export)
 

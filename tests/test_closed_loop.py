@@ -268,8 +268,9 @@ def test_a_disturbance_at_the_end_is_reported_not_crashed(tmp_path, capsys):
     assert m["disturbances"][0]["peak_error_lpm"] is None
 
 
-def test_mpc_keeps_its_warm_start_under_the_estimator():
-    """The wrapper must not reset the law's solver memory each step: same iterations as composing by hand."""
+def test_mpc_state_is_its_whole_memory_under_the_estimator():
+    """The wrapper steps as the parts composed by hand, and a law rebuilt from its saved state each step
+    (as a HIL rig restarting, or the C export) issues the same commands: nothing lives outside the state."""
     from controllers.base import block_from_dict
     from controllers.kalman import EstimatedController
 
@@ -285,12 +286,13 @@ def test_mpc_keeps_its_warm_start_under_the_estimator():
         u1 = wrapped.step(s["reference"][i], y)
         its_wrapped.append(wrapped.info["iterations"])
         flow = est.step(u_prev, y)
+        law = block_from_dict(json.loads(json.dumps(law.to_dict())))
         u2 = law.step(s["reference"][i], [flow, y[1]])
         its_hand.append(law.info["iterations"])
         u_prev = u2
         assert u1 == u2
     assert its_wrapped == its_hand
-    assert np.median(its_hand) <= 2  # warm-started: the active set carries over
+    assert np.median(its_hand) <= 2  # the shifted plan carries over in the state
 
 
 def test_sweep_flags_on_a_scenario_without_a_sweep_are_refused(capsys):

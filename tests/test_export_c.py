@@ -1,7 +1,15 @@
-"""C99 export of PI/PID: compiled strictly and with sanitizers, step for step equal to the Python controller."""
+"""C99 export of every kind of block: compiled strictly and with sanitizers, and step for step equal to Python.
+
+The proof of equality replays every shipped scenario's closed-loop run (against the switched plant) through the
+compiled step: the scenario's controller as shipped (a law on the estimator), its estimator alone and its law
+alone, each on the inputs it saw in the run. PID and MPC on the raw measurement, and the MPC with a gain
+schedule, are replayed on runs of their own. PI/PID and the estimator must agree to 1e-9 (relative), the MPC to
+1e-6; the statuses must be the same.
+"""
 
 import ctypes
 import dataclasses
+import json
 import math
 import shutil
 import subprocess
@@ -9,120 +17,272 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from controllers.base import HELD, block_from_dict
-from pwmctl.export.c import generate_c
+from controllers.base import ESTIMATOR_ONLY, FALLBACK, HELD, OUTLIER, RATE_LIMITED, SATURATED, block_from_dict
+from pwmctl.export.c import SUPPORTED, ExportError, generate_c
+from pwmctl.export.harness import build_harness, compile_flags, write_sources
+from pwmctl.export.verify import (
+    TOLERANCE,
+    blocks_of,
+    largest_relative_difference,
+    output_scale,
+    replay,
+    replayed_parts,
+    stress_inputs,
+    tolerance_kind,
+)
 from pwmctl.runner import run_scenario
 from pwmctl.scenario import load_scenario
 
 SCENARIOS = Path(__file__).parents[1] / "scenarios"
-STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2", "-ffp-contract=off"]
+SHIPPED = sorted(p.name for p in SCENARIOS.glob("*.toml"))
 
 
-class State(ctypes.Structure):
-    _fields_ = [(n, ctypes.c_double) for n in ("integral", "derivative", "derivative_input", "command")]
-
-
-def compile_controller(block, directory, extra=()):
+@pytest.fixture(scope="session", autouse=True)
+def need_gcc():
     if shutil.which("gcc") is None:
         pytest.fail("gcc is needed for the C export tests")
-    for name, text in generate_c(block).files.items():
-        (directory / name).write_text(text)
-    lib = directory / "libctrl.so"
-    subprocess.run(["gcc", *STRICT, *extra, "-shared", "-fPIC", "-o", str(lib), str(directory / "pwmctl_ctrl.c")],
-                   check=True, capture_output=True, text=True)
+
+
+def check_equal(block, rows, expected, statuses, directory, sanitize=False):
+    harness = build_harness(generate_c(block), directory, sanitize=sanitize)
+    c_out, c_status = harness.replay(rows)
+    kind = tolerance_kind(block)
+    worst = largest_relative_difference(c_out[:, 0], expected, output_scale(block))
+    assert worst <= TOLERANCE[kind], f"{block.kind}/{kind}: largest relative difference {worst:.3g}"
+    np.testing.assert_array_equal(c_status, statuses)
+    if block.kind in ("pi", "pid"):  # hexadecimal constants and the Python step's order: not one bit differs
+        np.testing.assert_array_equal(c_out[:, 0], expected)
+    return worst
+
+
+@pytest.fixture(scope="module", params=SHIPPED)
+def shipped_run(request):
+    result = run_scenario(load_scenario(SCENARIOS / request.param))
+    return request.param, result, replayed_parts(result)
+
+
+def test_every_shipped_scenario_runs_a_block_the_export_handles(shipped_run):
+    name, result, _ = shipped_run
+    assert result.controller_file["kind"] in SUPPORTED, name
+
+
+@pytest.mark.parametrize("part", ["controller", "estimator", "law"])
+def test_c_equals_python_on_every_shipped_scenario(shipped_run, part, tmp_path):
+    name, result, expected = shipped_run
+    if part not in expected:
+        pytest.fail(f"{name}: a shipped scenario without an estimator; test its law as the controller")
+    rows, out, statuses = expected[part]
+    block = blocks_of(result.controller_file)[part]
+    check_equal(block, rows, out, statuses, tmp_path)
+
+
+def test_c_equals_python_under_address_and_undefined_sanitizers(shipped_run, tmp_path):
+    _, result, expected = shipped_run
+    rows, out, statuses = expected["controller"]
+    check_equal(blocks_of(result.controller_file)["controller"], rows, out, statuses, tmp_path, sanitize=True)
+
+
+def run_variant(name, **controller):
+    s = load_scenario(SCENARIOS / name)
+    mpc = controller.pop("mpc", None)
+    spec = dataclasses.replace(s.controller, **controller)
+    if mpc:
+        spec = dataclasses.replace(spec, mpc=dataclasses.replace(spec.mpc, **mpc))
+    return run_scenario(dataclasses.replace(s, controller=spec))
+
+
+@pytest.mark.parametrize("variant", [
+    {"kind": "pid", "feedback": "measurement"},
+    {"kind": "mpc", "feedback": "measurement"},
+    {"kind": "mpc", "feedback": "estimate", "mpc": {"gain_schedule": True}},
+], ids=["pid-on-measurement", "mpc-on-measurement", "mpc-gain-schedule"])
+def test_c_equals_python_for_the_other_kinds(variant, tmp_path):
+    result = run_variant("setpoint-step.toml", **dict(variant))
+    expected = replayed_parts(result)
+    for part, (rows, out, statuses) in expected.items():
+        block = blocks_of(result.controller_file)[part]
+        check_equal(block, rows, out, statuses, tmp_path / part)
+    if variant.get("mpc"):
+        law = blocks_of(result.controller_file)["law"]
+        assert law.gain_schedule and law.model.schedule_position.size
+
+
+@pytest.mark.parametrize("max_iter", [100, 1], ids=["solved", "solver-fails"])
+def test_mpc_limits_and_fallback_paths_agree(max_iter, tmp_path):
+    """Constraints active, the solver failing (one iteration allowed): the plan fallback, then the PI."""
+    run = run_scenario(dataclasses.replace(load_scenario(SCENARIOS / "setpoint-step-mpc.toml"), duration=0.5))
+    data = dict(run.controller_file["params"]["law"])
+    data["params"] = {**data["params"], "max_iter": max_iter}
+    mpc = block_from_dict(data)
+    rows = stress_inputs(mpc.model.flow0, 8e6)
+    out, statuses = replay(block_from_dict(data), rows)
+    check_equal(mpc, rows, out, statuses, tmp_path)
+    assert (statuses & SATURATED).any() or (statuses & RATE_LIMITED).any()
+    if max_iter == 1:
+        assert (statuses & FALLBACK).sum() > 10
+
+
+def test_pid_and_estimator_limits_and_outliers_agree(dropout_run, tmp_path):
+    result, _ = dropout_run
+    law = block_from_dict(result.controller_file["params"]["law"]).to_dict()
+    law["kind"], law["params"]["kd"] = "pid", law["params"]["kp"] * 0.02
+    law["params"].pop("tracking_time")
+    est_file = result.controller_file["params"]["estimator"]
+    for name, data in (("pid", law), ("kalman", est_file)):
+        block = block_from_dict(data)
+        rows = stress_inputs(8e-5, 8e6)
+        if name == "kalman":  # the estimator's first input is the command applied: around the operating point
+            rows[:, 0] = block.model.command0 * (0.5 + rows[:, 0] / 1.6e-4)
+        out, statuses = replay(block_from_dict(data), rows)
+        check_equal(block, rows, out, statuses, tmp_path / name)
+        bits = np.bitwise_or.reduce(statuses)
+        assert bits & (OUTLIER if name == "kalman" else SATURATED | RATE_LIMITED), (name, bits)
+
+
+# --- the header's contract, and ctypes ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def dropout_run():
+    result = run_scenario(load_scenario(SCENARIOS / "sensor-dropout.toml"))
+    return result, replayed_parts(result)
+
+
+def test_header_declares_the_api_with_units(dropout_run):
+    result, _ = dropout_run
+    for block in blocks_of(result.controller_file).values():
+        export = generate_c(block)
+        h = export.files["pwmctl_ctrl.h"]
+        for text in ("void pwmctl_ctrl_init(pwmctl_ctrl_state *s);",
+                     "int pwmctl_ctrl_step(pwmctl_ctrl_state *s, const double *in, double *out);",
+                     f"#define PWMCTL_CTRL_N_IN {len(export.inputs)}",
+                     f"#define PWMCTL_CTRL_N_OUT {len(export.outputs)}",
+                     f"#define PWMCTL_CTRL_SAMPLE_TIME {block.sample_time.hex()}",
+                     "#define PWMCTL_STATUS_OK 0", "#define PWMCTL_STATUS_SATURATED 1",
+                     "#define PWMCTL_STATUS_ESTIMATOR_ONLY 32", "#define PWMCTL_STATUS_FALLBACK 8"):
+            assert text in h, (block.kind, text)
+        for signal in export.inputs + export.outputs:
+            assert f"[{signal.unit}]" in h and signal.name.upper() in h
+        c = export.files["pwmctl_ctrl.c"]
+        assert "malloc" not in c and "calloc" not in c and "free(" not in c
+        # no mutable file-scope data: every file-scope array is const
+        for line in c.splitlines():
+            if line.startswith("static ") and "[" in line and "(" not in line:
+                assert line.startswith("static const"), line
+
+
+def test_ctypes_step_equals_the_harness(dropout_run, tmp_path):
+    """The compiled code as a shared library, as a HIL rig would link it, steps exactly as the harness does."""
+    result, expected = dropout_run
+    block = blocks_of(result.controller_file)["controller"]
+    export = generate_c(block)
+    write_sources(export, tmp_path)
+    (tmp_path / "size.c").write_text('#include <stddef.h>\n#include "pwmctl_ctrl.h"\n'
+                                     "size_t state_size(void) { return sizeof(pwmctl_ctrl_state); }\n")
+    lib = tmp_path / "libctrl.so"
+    subprocess.run(["gcc", *compile_flags(), "-shared", "-fPIC", "-o", str(lib), str(tmp_path / "pwmctl_ctrl.c"),
+                    str(tmp_path / "size.c"), "-lm"], check=True, capture_output=True, text=True)
     so = ctypes.CDLL(str(lib))
-    so.pwmctl_ctrl_step.restype = ctypes.c_int
-    so.pwmctl_ctrl_step.argtypes = [ctypes.POINTER(State), ctypes.POINTER(ctypes.c_double),
-                                    ctypes.POINTER(ctypes.c_double)]
-    return so
-
-
-@pytest.fixture(scope="module", params=["pi", "pid"])
-def closed_loop(request):
-    """A closed-loop run against the switched plant, with the law on the raw measurement (so the block is it)."""
-    s = load_scenario(SCENARIOS / "setpoint-step.toml")
-    s = dataclasses.replace(s, duration=2.0, controller=dataclasses.replace(
-        s.controller, kind=request.param, feedback="measurement"))
-    return run_scenario(s)
-
-
-def test_c_step_equals_the_python_step_on_a_closed_loop_run(closed_loop, tmp_path):
-    block = block_from_dict(closed_loop.controller_file)
-    so = compile_controller(block, tmp_path)
-    state = State()
-    so.pwmctl_ctrl_init(ctypes.byref(state))
-    twin = block_from_dict(closed_loop.controller_file)
-    s = closed_loop.loop.samples
+    so.state_size.restype = ctypes.c_size_t
+    state = ctypes.create_string_buffer(so.state_size())
+    so.pwmctl_ctrl_init(state)
     inp = (ctypes.c_double * 3)()
     out = (ctypes.c_double * 1)()
-    worst = 0.0
-    for i in range(1, len(s["t"])):
-        inp[0], inp[1], inp[2] = s["reference"][i], s["flow_measured"][i], s["pressure_measured"][i]
-        status = so.pwmctl_ctrl_step(ctypes.byref(state), inp, out)
-        u = twin.step(s["reference"][i], [s["flow_measured"][i], s["pressure_measured"][i]])
-        assert status == twin.status
-        assert u == s["command"][i]  # the Python block is the run's controller
-        worst = max(worst, abs(out[0] - u) / max(abs(u), 1e-12))
-    assert worst <= 1e-9
-    assert worst == 0.0  # hexadecimal constants and the same order of operations: bit for bit
+    rows, commands, statuses = expected["controller"]
+    for (r, flow, pressure), command, status in zip(rows, commands, statuses):
+        inp[0], inp[1], inp[2] = r, flow, pressure
+        assert so.pwmctl_ctrl_step(state, inp, out) == status
+        assert abs(out[0] - command) <= 1e-9 * abs(command)
+    assert np.isnan(rows[:, 1]).any() and (statuses & ESTIMATOR_ONLY).any()  # the dropout was replayed
 
 
-def test_c_step_survives_adversarial_inputs_under_sanitizers(closed_loop, tmp_path):
-    block = block_from_dict(closed_loop.controller_file)
-    so = compile_controller(block, tmp_path, extra=["-fsanitize=undefined", "-fno-sanitize-recover=all"])
-    state = State()
-    so.pwmctl_ctrl_init(ctypes.byref(state))
-    rng = np.random.default_rng(11)
-    specials = [math.nan, math.inf, -math.inf, 1e308, -1e308, 5e-324, -0.0]
-    inp = (ctypes.c_double * 3)()
-    out = (ctypes.c_double * 1)()
-    for _ in range(5000):
-        for j in range(3):
-            inp[j] = float(rng.choice(specials)) if rng.random() < 0.3 else float(rng.normal(0, 1e-4))
-        status = so.pwmctl_ctrl_step(ctypes.byref(state), inp, out)
-        assert math.isfinite(out[0]) and block.stroke_min <= out[0] <= block.stroke_max
-        if not (math.isfinite(inp[0]) and math.isfinite(inp[1])):
-            assert status == HELD
-    assert all(math.isfinite(getattr(state, n)) for n, _ in State._fields_)
+# --- property-based fuzzing under the sanitizers -------------------------------------------------------------------
+
+SPECIALS = [math.nan, math.inf, -math.inf, 1e308, -1e308, 5e-324, -5e-324, 0.0, -0.0, 1e-300, 2.0 ** 1023]
 
 
-def test_address_sanitizer_build_runs_the_step(closed_loop, tmp_path):
-    """ASan needs its runtime first in the process; a small executable harness runs it instead of ctypes."""
-    block = block_from_dict(closed_loop.controller_file)
-    for name, text in generate_c(block).files.items():
-        (tmp_path / name).write_text(text)
-    (tmp_path / "main.c").write_text('''#include <stdio.h>
-#include <math.h>
-#include "pwmctl_ctrl.h"
-int main(void) {
-    pwmctl_ctrl_state s; double in[PWMCTL_CTRL_N_IN] = {8e-5, 7.5e-5, 8e6}; double out[PWMCTL_CTRL_N_OUT];
-    int k, status = 0;
-    pwmctl_ctrl_init(&s);
-    for (k = 0; k < 1000; k++) {
-        in[1] = (k % 7 == 0) ? NAN : 7.5e-5 + 1e-6 * (k % 13);
-        status |= pwmctl_ctrl_step(&s, in, out);
-    }
-    printf("%.17g %d\\n", out[0], status);
-    return 0;
-}
-''')
-    exe = tmp_path / "harness"
-    subprocess.run(["gcc", *STRICT, "-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-o", str(exe),
-                    str(tmp_path / "main.c"), str(tmp_path / "pwmctl_ctrl.c"), "-lm"], check=True,
-                   capture_output=True, text=True)
-    run = subprocess.run([str(exe)], capture_output=True, text=True, check=True)
-    value, status = run.stdout.split()
-    assert block.stroke_min <= float(value) <= block.stroke_max and int(status) & HELD
-    assert run.stderr == ""
+def channel(typical):
+    return st.one_of(st.sampled_from(SPECIALS), st.floats(-3 * typical, 3 * typical),
+                     st.just(typical), st.just(-typical), st.floats(allow_nan=True, allow_infinity=True))
 
 
-def test_cli_export_writes_the_two_files_or_refuses(closed_loop, tmp_path, capsys):
-    import json
+@pytest.fixture(scope="module")
+def fuzz_targets(tmp_path_factory, dropout_run):
+    """ASan + UBSan harnesses for every kind: PI, PID, MPC, the estimator (both channels), and laws on it."""
+    result, _ = dropout_run
+    blocks = dict(blocks_of(result.controller_file))
+    mpc_run = run_scenario(dataclasses.replace(load_scenario(SCENARIOS / "setpoint-step-mpc.toml"), duration=0.5))
+    blocks["mpc-estimated"] = block_from_dict(mpc_run.controller_file)
+    blocks["mpc"] = block_from_dict(mpc_run.controller_file["params"]["law"])
+    pid = block_from_dict(result.controller_file["params"]["law"]).to_dict()
+    pid["kind"] = "pid"
+    pid["params"]["kd"] = pid["params"]["kp"] * 0.01
+    pid["params"].pop("tracking_time")
+    blocks["pid"] = block_from_dict(pid)
+    root = tmp_path_factory.mktemp("fuzz")
+    return {name: (block, build_harness(generate_c(block), root / name, sanitize=True))
+            for name, block in blocks.items()}
 
+
+def limits(block):
+    law = block.law if block.kind == "estimated" else block
+    return law.stroke_min, law.stroke_max, law.rate_limit * law.sample_time
+
+
+@pytest.mark.parametrize("name", ["controller", "estimator", "law", "pid", "mpc", "mpc-estimated"])
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_fuzzed_inputs_never_crash_never_leave_the_limits(fuzz_targets, name, data):
+    block, harness = fuzz_targets[name]
+    flow0 = 8e-5
+    first = channel(0.005) if block.kind == "kalman" else channel(flow0)
+    rows = np.array(data.draw(st.lists(st.tuples(first, channel(flow0), channel(8e6)), min_size=1, max_size=40)))
+    out, status = harness.replay(rows)  # raises on a sanitizer report, a crash or any stderr
+    assert np.all(np.isfinite(out))
+    if block.kind == "kalman":
+        return
+    lo, hi, step = limits(block)
+    command = out[:, 0]
+    assert np.all((command >= lo) & (command <= hi))
+    previous = np.concatenate([[block.state[-1] if block.kind != "mpc" else block.state[block._i_u]], command[:-1]])
+    assert np.all(np.abs(command - previous) <= step * (1 + 1e-9))
+    missing_reference = ~np.isfinite(rows[:, 0])
+    assert np.all(status[missing_reference] & HELD)
+    if block.kind == "estimated":
+        assert np.all((status & ESTIMATOR_ONLY).astype(bool) == ~np.isfinite(rows[:, 1]))
+    else:
+        assert np.all(status[~np.isfinite(rows[:, 1])] & HELD)
+
+
+# --- the command line --------------------------------------------------------------------------------------------
+
+
+def test_cli_export_writes_the_two_files(dropout_run, tmp_path, capsys):
     from pwmctl.cli import main
 
+    result, _ = dropout_run
     ctrl = tmp_path / "controller.json"
-    ctrl.write_text(json.dumps(closed_loop.controller_file))
+    ctrl.write_text(json.dumps(result.controller_file))
     assert main(["export", str(ctrl), "--target", "c", "--out", str(tmp_path / "c")]) == 0
     assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["pwmctl_ctrl.c", "pwmctl_ctrl.h"]
+    assert (tmp_path / "c" / "pwmctl_ctrl.c").read_text() == generate_c(block_from_dict(result.controller_file)
+                                                                        ).files["pwmctl_ctrl.c"]
+
+
+def test_cli_export_refuses_a_bad_file_and_writes_nothing(tmp_path, capsys):
+    from pwmctl.cli import main
+
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"kind": "lqr", "params": {}}))
+    assert main(["export", str(bad), "--target", "c", "--out", str(tmp_path / "no")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.json" in err and "'lqr'" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "no").exists()
+
+
+def test_generate_c_refuses_what_is_not_a_block():
+    with pytest.raises(ExportError, match="handles pi, pid, kalman, mpc, estimated"):
+        generate_c(object())

@@ -207,10 +207,13 @@ def test_warm_start_is_the_shifted_solution(model):
     assert not np.any(run["status"] & FALLBACK)
     for (_, previous), (args, _) in zip(calls, calls[1:]):
         x0, lam_x0, lam_a0 = args[7:]
-        np.testing.assert_allclose(x0, np.append(previous["x"][1:], 0.0), rtol=1e-12, atol=1e-15)  # via m
-        np.testing.assert_array_equal(lam_x0, np.append(previous["lam_x"][1:], 0.0))
-        np.testing.assert_array_equal(lam_a0, np.append(previous["lam_a"][1:], 0.0))
-    assert np.median([sol["iterations"] for _, sol in calls]) <= 2  # the warm start is nearly the answer
+        shifted = np.append(previous["x"][1:], 0.0)
+        shifted[np.abs(shifted) < 1e-9] = 0.0  # moves of rounding size start at zero
+        np.testing.assert_allclose(x0, shifted, rtol=1e-12, atol=1e-15)  # via m
+        # zero multipliers: a solve's length is bounded (see the module docstring)
+        np.testing.assert_array_equal(lam_x0, np.zeros_like(lam_x0))
+        np.testing.assert_array_equal(lam_a0, np.zeros_like(lam_a0))
+    assert np.median([sol["iterations"] for _, sol in calls]) <= 2  # the shifted plan is nearly the answer
 
 
 def test_missing_measurements_are_held(model):

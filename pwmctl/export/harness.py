@@ -4,8 +4,8 @@ It is how the tests prove the export equal to the Python block (the same inputs,
 under AddressSanitizer (whose runtime must come first in a process, which rules out loading it into Python), and
 how the benchmark times the compiled step. The protocol is binary, on stdin and stdout, in the machine's
 doubles: a count K, then K rows of ``PWMCTL_CTRL_N_IN`` inputs; back come K rows of the outputs and the status.
-With ``--time R`` the program runs the K rows R times from the initial state and writes, for each row, the best
-and the worst step time of those passes [ns] instead.
+With ``--time R`` the program runs the K rows R times from the initial state and writes the time of every
+step [ns] instead (clock_gettime, CLOCK_MONOTONIC: about 20 ns of the figure is the clock's own).
 """
 
 from __future__ import annotations
@@ -70,27 +70,16 @@ int main(int argc, char **argv)
         return 0;
     }
     {
-        static double best[MAX_ROWS], worst[MAX_ROWS];
         volatile double sink = 0.0;
-        for (k = 0; k < count; k++) {
-            best[k] = 1e300;
-            worst[k] = 0.0;
-        }
         for (r = 0; r < passes; r++) {
             pwmctl_ctrl_init(&s);
             for (k = 0; k < count; k++) {
                 const double t0 = now_ns();
                 pwmctl_ctrl_step(&s, inputs[k], out);
-                const double dt = now_ns() - t0;
+                row[0] = now_ns() - t0;
                 sink += out[0];
-                best[k] = dt < best[k] ? dt : best[k];
-                worst[k] = dt > worst[k] ? dt : worst[k];
+                fwrite(row, sizeof(double), 1, stdout);
             }
-        }
-        for (k = 0; k < count; k++) {
-            row[0] = best[k];
-            row[1] = worst[k];
-            fwrite(row, sizeof(double), 2, stdout);
         }
         (void)sink;
     }
@@ -117,10 +106,10 @@ class Harness:
         table = data.reshape(-1, self.n_out + 1)
         return table[:, :self.n_out], table[:, self.n_out].astype(int)
 
-    def time_steps(self, inputs: np.ndarray, passes: int) -> tuple[np.ndarray, np.ndarray]:
-        """Best and worst time of each step over ``passes`` replays [s]."""
-        table = self._run(inputs, ["--time", str(int(passes))]).reshape(-1, 2) * 1e-9
-        return table[:, 0], table[:, 1]
+    def time_steps(self, inputs: np.ndarray, passes: int) -> np.ndarray:
+        """Time every step of ``passes`` replays from the initial state [s]: an array (passes, K)."""
+        rows = np.asarray(inputs).reshape(-1, self.n_in).shape[0]
+        return self._run(inputs, ["--time", str(int(passes))]).reshape(int(passes), rows) * 1e-9
 
     def _run(self, inputs: np.ndarray, args: list[str]) -> np.ndarray:
         rows = np.ascontiguousarray(inputs, dtype=float).reshape(-1, self.n_in)
