@@ -359,6 +359,31 @@ def test_a_longer_communication_step_runs_every_sample_inside_it(fmus, runs, tmp
     assert worst_relative(np.array(out), python_replay(data, rows)[0][2::3]) <= TOLERANCE["estimator"]
 
 
+@pytest.mark.parametrize("per_sample", [1, 2])
+def test_a_long_run_with_accumulated_time_neither_skips_nor_repeats_a_sample(fmus, runs, tmp_path, per_sample):
+    """40000 doSteps with t += h, as a master accumulates it: exactly one controller step per sample, each at
+    the doStep that ends on its instant (the accumulated drift reaches ~1e-5 of a step by then)."""
+    path, data = fmus["pi"]
+    Ts = block_from_dict(data).sample_time
+    calls = Calls()
+    slave, _ = open_slave(path, tmp_path, calls)
+    slave.setDebugLogging(True, ["logEvents"])
+    start(slave, 0.0)
+    slave.setReal([0, 1, 2], list(recorded_rows(runs, "pi")[0]))
+    h, t, ran = Ts / per_sample, 0.0, []
+    for _ in range(40000):
+        before = len(calls.messages)
+        slave.doStep(t, h)
+        t += h
+        ran.append(sum(1 for m in calls.messages[before:] if m[1] == "logEvents"))
+    slave.terminate()
+    slave.freeInstance()
+    expected = np.zeros(40000, dtype=int)
+    expected[per_sample - 1::per_sample] = 1
+    assert abs(t - 40000 * h) > 0  # the accumulated time did drift from k h
+    np.testing.assert_array_equal(ran, expected)
+
+
 def test_fmu_state_can_be_saved_restored_and_serialized(fmus, runs, tmp_path):
     path, data = fmus["mpc"]
     rows = recorded_rows(runs, "mpc")

@@ -31,7 +31,7 @@ hold the last step's results until the next step. So:
   second call, on the inputs set at the half-sample point before it);
 * with ``h > Ts`` one call runs several steps on the same inputs.
 
-The sample count is an integer and ``t_k`` is compared with ``c + h`` to within ``1e-9 Ts`` (plus a few ulps of
+The sample count is an integer and ``t_k`` is compared with ``c + h`` to within ``1e-3 min(h, Ts)`` (plus a few ulps of
 the time), so floating-point communication points neither skip nor repeat a step. ``c`` must continue from the
 last communication point (within that tolerance) and ``c + h`` must not pass the stop time. Non-finite inputs
 go to the step as they are: a NaN is a missing sample, which the step handles.
@@ -394,10 +394,12 @@ static void restart(fmu_instance *m)
     m->d.mode = MODE_INSTANTIATED;
 }
 
-/* The slack on sample instants: 1e-9 Ts, plus a few ulps of the times involved. */
-static double slack(const fmu_instance *m, double t)
+/* The slack on sample instants: a thousandth of the communication step (or of Ts, if smaller), plus a few ulps
+   of the times. A master that accumulates t += h drifts by about one ulp of t per step: after 3e6 steps of
+   Ts that is 2e-4 Ts, which a slack of 1e-9 Ts had let drop a sample (after 23148 steps at t = 386 s). */
+static double slack(const fmu_instance *m, double t, double h)
 {
-    return 1e-9 * TS + 64.0 * DBL_EPSILON * (fabs(m->d.t_start) + fabs(t));
+    return 1e-3 * (h < TS ? h : TS) + 64.0 * DBL_EPSILON * (fabs(m->d.t_start) + fabs(t));
 }
 
 /* --- common functions ------------------------------------------------------------------------------------- */
@@ -838,7 +840,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
         return fail(m, "fmi2DoStep: currentCommunicationPoint = %g, communicationStepSize = %g: need finite "
                     "values and a step > 0", currentCommunicationPoint, communicationStepSize);
     }
-    tol = slack(m, end);
+    tol = slack(m, end, communicationStepSize);
     if (fabs(currentCommunicationPoint - m->d.time) > tol) {
         return fail(m, "fmi2DoStep: currentCommunicationPoint = %.17g s does not continue from the last "
                     "communication point, %.17g s", currentCommunicationPoint, m->d.time);
