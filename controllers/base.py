@@ -136,7 +136,26 @@ class Block(ABC):
         if arr.size != len(self.state_names):
             raise ControllerError(f"{self.kind}.state has {arr.size} values; this block has "
                                   f"{len(self.state_names)} ({', '.join(self.state_names)})")
+        bad = [f"{name} = {float(v)!r}" for name, v in zip(self.state_names, arr) if not math.isfinite(v)]
+        if bad:
+            raise ControllerError(f"{self.kind}.state: {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}: "
+                                  "every entry must be a finite number")
         self.state = arr.copy()
+
+    def check_state(self, state: np.ndarray) -> None:
+        """Refuse a state the block could not have reached (a command outside the stroke); none by default.
+
+        Called on a state read from a file (:func:`block_from_dict`) and before an export, not by
+        :meth:`set_state`: a linearization sets states off the reachable set on purpose.
+        """
+        del state  # nothing to check for a block without limits
+
+    def check_in_stroke(self, state: np.ndarray, name: str, low: float, high: float) -> None:
+        """Refuse ``state[name]`` outside [low, high] (a command: the step promises one within the stroke)."""
+        value = float(state[self.state_names.index(name)])
+        if not low <= value <= high:
+            raise ControllerError(f"{self.kind}.state.{name} = {value!r} m: must be within the stroke "
+                                  f"[{low!r}, {high!r}] m")
 
 
 _REGISTRY: dict[str, type[Block]] = {}
@@ -167,6 +186,7 @@ def block_from_dict(data: Mapping[str, Any], source: str = "controller") -> Bloc
     block = kinds[kind].from_params(data["params"])
     if "state" in data:
         block.set_state(data["state"])
+        block.check_state(block.state)
     return block
 
 
@@ -190,4 +210,8 @@ def load_controller(path: str | Path) -> Block:
         data = json.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ControllerError(f"{path}: cannot read a controller ({exc})") from None
-    return block_from_dict(data, source=str(path))
+    try:
+        return block_from_dict(data, source=str(path))
+    except ParameterError as exc:  # every message names the file
+        message = str(exc)
+        raise ControllerError(message if message.startswith(str(path)) else f"{path}: {message}") from None

@@ -309,6 +309,13 @@ class EstimatedController(Block):
         self.law.set_state(self.state[:nl])
         self.estimator.set_state(self.state[nl:nl + ne])
 
+    def check_state(self, state: np.ndarray) -> None:
+        """Refuse a law state the law refuses, or a last command outside the law's stroke."""
+        nl = len(self.law.state_names)
+        self.law.check_state(state[:nl])
+        if hasattr(self.law, "stroke_min"):
+            self.check_in_stroke(state, "command", self.law.stroke_min, self.law.stroke_max)
+
     def _join(self, command: float) -> None:
         self.state = np.concatenate([self.law.state, self.estimator.state, [command]])
 

@@ -68,6 +68,13 @@ class LinearModel:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ParameterError(f"model.{name} = {v!r}: must be a finite number > 0")
+        xp, fp = self.schedule_position, self.schedule_gain
+        if xp.ndim != 1 or fp.shape != xp.shape:
+            raise ParameterError(f"model: schedule_position_m has {xp.size} values and schedule_gain_m3_s_per_m "
+                                 f"{fp.size}; they must be two lists of one length")
+        if not (np.all(np.isfinite(xp)) and np.all(np.isfinite(fp)) and np.all(np.diff(xp) > 0)):
+            raise ParameterError("model: schedule_position_m must be finite and strictly increasing, and "
+                                 "schedule_gain_m3_s_per_m finite")
 
     @property
     def order(self) -> int:

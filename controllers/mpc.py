@@ -300,15 +300,16 @@ class MPCController(Block):
         self.info = {}
 
     def set_state(self, state: Any) -> None:
-        """Replace the explicit state (validated)."""
+        """Replace the explicit state; the plan age must be a whole number in [0, control_horizon]."""
         arr = np.asarray(state, dtype=float).reshape(-1)
         if arr.size == len(self.state_names):
-            bad = [name for name, v in zip(self.state_names, arr) if not math.isfinite(v)]
-            if bad:
-                raise ControllerError(f"{self.kind}.state: {', '.join(bad)} not finite")
             check_number(self.kind, "state.plan_age", float(arr[self._i_age]), low=0, high=self.control_horizon,
                          integer=True)
         super().set_state(arr)
+
+    def check_state(self, state: np.ndarray) -> None:
+        """Refuse a last command off the stroke."""
+        self.check_in_stroke(state, "u_prev", self.stroke_min, self.stroke_max)
 
     def step(self, u: float, y: Any) -> float:
         """One sample: reference ``u`` [m^3/s], measurements ``y``; returns the sleeve command [m]."""

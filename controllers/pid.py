@@ -164,6 +164,10 @@ class PIDController(Block):
         self.status = status
         return float(clipped)
 
+    def check_state(self, state: np.ndarray) -> None:
+        """Refuse a last command outside the stroke."""
+        self.check_in_stroke(state, "command", self.stroke_min, self.stroke_max)
+
     def params(self) -> dict[str, Any]:
         """Plain data (SI)."""
         return {"sample_time": self.sample_time, "kp": self.kp, "ki": self.ki, "kd": self.kd,

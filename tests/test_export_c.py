@@ -283,6 +283,42 @@ def test_cli_export_refuses_a_bad_file_and_writes_nothing(tmp_path, capsys):
     assert not (tmp_path / "no").exists()
 
 
+def _command_off_stroke(f):
+    f["state"][-1] = 1.0
+
+
+def _nan_state(f):
+    f["state"][0] = math.nan
+
+
+def _short_schedule(f):
+    model = f["params"]["estimator"]["params"]["model"]
+    assert len(model["schedule_gain_m3_s_per_m"]) > 1
+    model["schedule_gain_m3_s_per_m"] = model["schedule_gain_m3_s_per_m"][:-1]
+
+
+@pytest.mark.parametrize("edit, words", [
+    (_command_off_stroke, ["estimated.state.command = 1.0 m", "within the stroke"]),
+    (_nan_state, ["estimated.state", "= nan", "finite"]),
+    (_short_schedule, ["schedule_position_m has", "one length"]),
+], ids=["command-off-the-stroke", "nan-state", "schedule-lengths"])
+def test_cli_export_refuses_a_state_or_model_it_cannot_honour(dropout_run, tmp_path, capsys, edit, words):
+    """The step promises a command within the stroke and reads the schedule by index: such files are refused."""
+    from pwmctl.cli import main
+
+    result, _ = dropout_run
+    data = json.loads(json.dumps(result.controller_file))
+    edit(data)
+    bad = tmp_path / "edited.json"
+    bad.write_text(json.dumps(data))
+    assert main(["export", str(bad), "--target", "c", "--out", str(tmp_path / "no")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "edited.json" in err, err
+    for w in words:
+        assert w in err, err
+    assert not (tmp_path / "no").exists()
+
+
 def test_generate_c_refuses_what_is_not_a_block():
     with pytest.raises(ExportError, match="handles pi, pid, kalman, mpc, estimated"):
         generate_c(object())
