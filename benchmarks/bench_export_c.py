@@ -6,7 +6,8 @@ Each kind is compiled as the tests prove it (gcc -std=c99 -Wall -Wextra -Werror 
 which times every call of ``pwmctl_ctrl_step`` with clock_gettime on the inputs that the Python controller saw
 in a closed-loop run against the switched plant (sensor-dropout.toml: a PI on an estimator with both channels,
 with a dropout and outliers; setpoint-step-mpc.toml: the MPC on a flow-only estimator). The MPC is also timed on
-open-loop inputs that keep its constraints active. Each sequence is replayed ``--passes`` times from the initial
+open-loop inputs that keep its constraints active (ten stress sequences of pwmctl.export.verify, one after
+the other). Each sequence is replayed ``--passes`` times from the initial
 state. The median is over all calls; the slowest step is the step of the sequence whose median over the passes
 is largest (the code's own worst case, repeatable from run to run); p99.9 and the worst single call include the
 machine's interruptions, which land on random passes and steps. About 20 ns of each figure is the clock's own.
@@ -24,7 +25,7 @@ import numpy as np
 from controllers.base import block_from_dict
 from pwmctl.export.c import generate_c
 from pwmctl.export.harness import build_harness
-from pwmctl.export.verify import replayed_parts, stress_inputs
+from pwmctl.export.verify import pid_of, replayed_parts, stress_inputs
 from pwmctl.runner import run_scenario
 from pwmctl.scenario import load_scenario
 
@@ -39,11 +40,8 @@ def cases() -> list[tuple[str, str, object, np.ndarray]]:
     py = replayed_parts(dropout)
     f = dropout.controller_file
     law = block_from_dict(f["params"]["law"])
-    pid = law.to_dict()
-    pid["kind"], pid["params"]["kd"] = "pid", pid["params"]["kp"] * 0.02
-    pid["params"].pop("tracking_time")
     out.append(("PI (law alone)", "pi", law, py["law"][0]))
-    out.append(("PID (law alone)", "pid", block_from_dict(pid), py["law"][0]))
+    out.append(("PID (law alone)", "pid", block_from_dict(pid_of(f["params"]["law"])), py["law"][0]))
     out.append(("Kalman, flow + pressure", "kalman", block_from_dict(f["params"]["estimator"]), py["estimator"][0]))
     out.append(("PI on the estimator", "kalman", block_from_dict(f), py["controller"][0]))
     mpc_run = run_scenario(load_scenario(SCENARIOS / "setpoint-step-mpc.toml"))
@@ -52,14 +50,15 @@ def cases() -> list[tuple[str, str, object, np.ndarray]]:
     mpc = block_from_dict(f["params"]["law"])
     out.append(("Kalman, flow only", "kalman", block_from_dict(f["params"]["estimator"]), py["estimator"][0]))
     out.append(("MPC (law alone), closed loop", "mpc", mpc, py["law"][0]))
-    out.append(("MPC, constraints active", "mpc", mpc, stress_inputs(mpc.model.flow0, 8e6)))
+    stress = np.concatenate([stress_inputs(mpc.model.flow0, 8e6, seed=seed) for seed in range(10)])
+    out.append(("MPC, constraints active", "mpc", mpc, stress))
     out.append(("MPC on the estimator", "mpc", block_from_dict(f), py["controller"][0]))
     return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--passes", type=int, default=200)
+    parser.add_argument("--passes", type=int, default=100)
     args = parser.parse_args()
     t0 = time.perf_counter()
     rows = cases()

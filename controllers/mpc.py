@@ -12,12 +12,18 @@ Timing: the flow passed to step k is the mean over the previous interval, when u
 1. corrects x_hat[k-1], d_hat with that flow against C x_hat[k-1] + alpha D du[k-1] + d_hat (steady-state
    Kalman gain; a missing or non-finite flow skips the correction and sets HELD);
 2. predicts x_hat[k] = A x_hat[k-1] + alpha B du[k-1];
-3. solves, for the moves Delta u[k..k+Nu-1] (u held after the control horizon Nu)::
+3. solves, for the positions p_i = u[k+i] - u[k-1], i < Nu (u held after the control horizon Nu)::
 
-       min  sum_{i<N} q (y_hat[k+i] - r)^2 + sum_{i<Nu} rw Delta u[k+i]^2
-       s.t. |Delta u| <= rate_limit*Ts,   stroke_min <= u[k+i] <= stroke_max
+       min  sum_{i<N} q (y_hat[k+i] - r)^2 + sum_{i<Nu} rw (p_i - p_{i-1})^2        (p_{-1} = 0)
+       s.t. stroke_min <= u[k-1] + p_i <= stroke_max,   |p_i - p_{i-1}| <= rate_limit*Ts
 
-   and applies u[k] = u[k-1] + Delta u[k].
+   and applies u[k] = u[k-1] + p_0. The plan it keeps is the moves p_i - p_{i-1}.
+
+   In positions the stroke limits are simple bounds and the rate limits general constraints. Written in moves
+   (the stroke a cumulative sum), qrqp cycled on singular steps at the stroke limits until ``max_iter``: 4 of
+   2401 solves of a random input sequence failed, and a perturbation of one ulp in g flipped solves at a stroke
+   limit between success and failure. In positions none of those 2401 solves failed and none needed more
+   than 13 iterations (measured on the shipped MPC beside the C export, which exposed it).
 
 When the solve fails (not converged, not finite, or off its constraints) the step uses the last feasible plan,
 shifted by its age, and once that is used up a saturated, anti-windup PI on the same error; the status bit
@@ -67,6 +73,11 @@ _KEYS = ("horizon", "control_horizon", "output_weight", "move_weight", "stroke_m
          "gain_schedule", "max_iter", "observer_disturbance_noise", "observer_state_noise",
          "observer_measurement_noise", "fallback_kp", "fallback_ki", "reference_time_constant")
 _REQUIRED = ("model", "stroke_min", "stroke_max", "rate_limit")
+
+
+def moves_of(positions: np.ndarray) -> np.ndarray:
+    """Return the moves p_i - p_{i-1} (p_{-1} = 0) of the QP's positions."""
+    return np.diff(np.concatenate([[0.0], np.asarray(positions, dtype=float)]))
 
 
 def dominant_time_constant(model: LinearModel) -> float:
@@ -224,7 +235,7 @@ class MPCController(Block):
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise ControllerError(f"{self.kind}: no steady-state Kalman gain for the observer noises ({exc})") from None
         self.kalman_gain = (P @ Ca.T).ravel() / float((Ca @ P @ Ca.T + R)[0, 0])
-        # Condensed prediction: y_hat = Phi x + alpha (s0 du_prev + G0 Delta) + d.
+        # Condensed prediction: y_hat = Phi x + alpha (s0 du_prev + G0 p) + d.
         Phi = np.empty((N, n))
         markov = np.empty(N)  # impulse response: D, C B, C A B, ...
         markov[0] = D
@@ -237,19 +248,20 @@ class MPCController(Block):
         Gamma = np.zeros((N, N))
         for i in range(N):
             Gamma[i, :i + 1] = markov[i::-1]
-        T = np.tril(np.ones((N, nu)))  # du[k+i] - du_prev = sum_{j <= min(i, Nu-1)} Delta[j]
+        E = np.zeros((N, nu))  # du[k+i] - du_prev = p[min(i, Nu-1)]
+        E[np.arange(N), np.minimum(np.arange(N), nu - 1)] = 1.0
         self._Phi = Phi
         self._s0 = Gamma.sum(axis=1)
-        self._G0 = Gamma @ T
+        self._G0 = Gamma @ E
+        self._diff = np.eye(nu) - np.eye(nu, k=-1)  # moves = diff @ p
         # Cost (casadi's 1/2 x'Hx + g'x): H = alpha^2 H_out + H_move, g = alpha g_out @ free.
         self._H_out = 2.0 * self.output_weight * (self._G0.T @ self._G0)
-        self._H_move = 2.0 * self.move_weight * np.eye(nu)
+        self._H_move = 2.0 * self.move_weight * (self._diff.T @ self._diff)
         self._g_out = 2.0 * self.output_weight * self._G0.T
         self._steps = np.arange(1, nu + 1, dtype=float)
         tref = self.reference_time_constant
         self._ref_path = (1.0 - np.exp(-np.arange(1, self.horizon + 1) * self.sample_time / tref) if tref > 0
                           else np.ones(self.horizon))
-        self._cumsum = np.tril(np.ones((nu, nu)))
         self._steady = self.model.steady_state(1.0)  # x per unit du at rest
         opts = {"max_iter": self.max_iter, "print_iter": False, "print_header": False, "print_info": False,
                 "error_on_fail": False}
@@ -356,27 +368,29 @@ class MPCController(Block):
         h = alpha ** 2 * self._H_out + self._H_move
         g = alpha * (self._g_out @ free)
         steps = max_move * self._steps
-        # stroke_min <= u[k+i] <= stroke_max, relaxed to what the rate allows if u_prev is off the stroke
-        lba = np.minimum((self.stroke_min - u_prev) / INPUT_SCALE, steps)
-        uba = np.maximum((self.stroke_max - u_prev) / INPUT_SCALE, -steps)
-        lbx, ubx = np.full(nu, -max_move), np.full(nu, max_move)
+        # stroke_min <= u[k+i] <= stroke_max on the positions, relaxed to what the rate allows if u_prev is off
+        # the stroke; the rate on the moves
+        lbx = np.minimum((self.stroke_min - u_prev) / INPUT_SCALE, steps)
+        ubx = np.maximum((self.stroke_max - u_prev) / INPUT_SCALE, -steps)
+        lba, uba = np.full(nu, -max_move), np.full(nu, max_move)
         plan_prev = s[self._i_plan:self._i_plan + nu] / INPUT_SCALE
-        x0 = np.zeros(nu)
+        moves0 = np.zeros(nu)
         rest = plan_prev[age + 1:]
-        x0[:rest.size] = rest
+        moves0[:rest.size] = rest
         # Moves of rounding size (1e-17 mm, where a limit is active) start at zero: qrqp's path from a start a
         # rounding error outside a bound differs from its path from the bound (found beside the C export).
-        x0[np.abs(x0) < MOVE_FLOOR] = 0.0
+        moves0[np.abs(moves0) < MOVE_FLOOR] = 0.0
+        x0 = np.cumsum(moves0)  # the shifted plan as positions
         lam_x0 = np.zeros(nu)  # cold multipliers: see the module docstring
         lam_a0 = np.zeros(nu)
         bounds = (lbx, ubx, lba, uba)
         t0 = time.perf_counter()
-        sol = self._solve_qp(h, g, self._cumsum, lbx, ubx, lba, uba, x0, lam_x0, lam_a0)
+        sol = self._solve_qp(h, g, self._diff, lbx, ubx, lba, uba, x0, lam_x0, lam_a0)
         solve_time = float(sol.get("solve_time_s", time.perf_counter() - t0))
         ok = self._acceptable(sol, bounds)
         if not ok and np.any(x0):  # retry cold
             t0 = time.perf_counter()
-            sol = self._solve_qp(h, g, self._cumsum, lbx, ubx, lba, uba, np.zeros(nu), np.zeros(nu), np.zeros(nu))
+            sol = self._solve_qp(h, g, self._diff, lbx, ubx, lba, uba, np.zeros(nu), np.zeros(nu), np.zeros(nu))
             solve_time += float(sol.get("solve_time_s", time.perf_counter() - t0))
             ok = self._acceptable(sol, bounds)
             info["cold_retry"] = 1.0
@@ -385,7 +399,7 @@ class MPCController(Block):
 
         error = r - flow
         if ok:
-            moves = sol["x"]
+            moves = moves_of(sol["x"])
             s[self._i_plan:self._i_plan + nu] = moves * INPUT_SCALE
             s[self._i_age] = 0
             command = u_prev + moves[0] * INPUT_SCALE
@@ -444,9 +458,9 @@ class MPCController(Block):
         x = np.asarray(sol.get("x", []), dtype=float).ravel()
         if not sol.get("success", False) or x.size != self.control_horizon or not np.all(np.isfinite(x)):
             return False
-        cum = self._cumsum @ x
-        worst = max(float(np.max(lbx - x)), float(np.max(x - ubx)), float(np.max(lba - cum)),
-                    float(np.max(cum - uba)))
+        moves = moves_of(x)
+        worst = max(float(np.max(lbx - x)), float(np.max(x - ubx)), float(np.max(lba - moves)),
+                    float(np.max(moves - uba)))
         return worst <= QP_TOLERANCE
 
     def _guard(self, command: float, u_prev: float) -> tuple[float, int]:

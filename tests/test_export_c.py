@@ -28,6 +28,7 @@ from pwmctl.export.verify import (
     blocks_of,
     largest_relative_difference,
     output_scale,
+    pid_of,
     replay,
     replayed_parts,
     stress_inputs,
@@ -110,26 +111,53 @@ def test_c_equals_python_for_the_other_kinds(variant, tmp_path):
         assert law.gain_schedule and law.model.schedule_position.size
 
 
-@pytest.mark.parametrize("max_iter", [100, 1], ids=["solved", "solver-fails"])
-def test_mpc_limits_and_fallback_paths_agree(max_iter, tmp_path):
-    """Constraints active, the solver failing (one iteration allowed): the plan fallback, then the PI."""
+@pytest.fixture(scope="module")
+def mpc_file():
     run = run_scenario(dataclasses.replace(load_scenario(SCENARIOS / "setpoint-step-mpc.toml"), duration=0.5))
-    data = dict(run.controller_file["params"]["law"])
-    data["params"] = {**data["params"], "max_iter": max_iter}
-    mpc = block_from_dict(data)
-    rows = stress_inputs(mpc.model.flow0, 8e6)
-    out, statuses = replay(block_from_dict(data), rows)
-    check_equal(mpc, rows, out, statuses, tmp_path)
-    assert (statuses & SATURATED).any() or (statuses & RATE_LIMITED).any()
-    if max_iter == 1:
-        assert (statuses & FALLBACK).sum() > 10
+    return run.controller_file
+
+
+@pytest.mark.parametrize("max_iter", [100, 1], ids=["solved", "solver-fails"])
+def test_mpc_limits_and_fallback_paths_agree(mpc_file, max_iter, tmp_path):
+    """Constraints active on ten stress sequences, and the solver failing (one iteration allowed): the plan
+    fallback, then the PI. Also the law on the estimator, on the same sequences."""
+    data = json.loads(json.dumps(mpc_file))
+    data["params"]["law"]["params"]["max_iter"] = max_iter
+    for part in ("law", "controller"):
+        part_data = data["params"]["law"] if part == "law" else data
+        block = block_from_dict(part_data)
+        law = block.law if part == "controller" else block
+        harness = build_harness(generate_c(block), tmp_path / part)
+        bits = 0
+        for seed in range(10):
+            rows = stress_inputs(law.model.flow0, 8e6, seed=seed)
+            out, statuses = replay(block_from_dict(part_data), rows)
+            c_out, c_status = harness.replay(rows)
+            worst = largest_relative_difference(c_out[:, 0], out, output_scale(block))
+            assert worst <= TOLERANCE["mpc"], (part, seed, worst)
+            np.testing.assert_array_equal(c_status, statuses, err_msg=f"{part}, seed {seed}")
+            bits |= np.bitwise_or.reduce(statuses)
+        assert bits & SATURATED and bits & RATE_LIMITED
+        assert bool(bits & FALLBACK) == (max_iter == 1)
+
+
+def test_mpc_solves_are_short_at_the_limits(mpc_file):
+    """In positions (stroke limits as bounds), no solve of the stress sequences fails or needs many iterations:
+    written in moves, qrqp cycled to max_iter on singular steps at the stroke limits."""
+    mpc = block_from_dict(mpc_file["params"]["law"])
+    iterations = []
+    for seed in range(10):
+        for r, flow, pressure in stress_inputs(mpc.model.flow0, 8e6, seed=seed):
+            mpc.step(r, [flow, pressure])
+            assert not mpc.status & FALLBACK, seed
+            if "iterations" in mpc.info:
+                iterations.append(mpc.info["iterations"])
+    assert max(iterations) <= 20 and np.median(iterations) <= 12
 
 
 def test_pid_and_estimator_limits_and_outliers_agree(dropout_run, tmp_path):
     result, _ = dropout_run
-    law = block_from_dict(result.controller_file["params"]["law"]).to_dict()
-    law["kind"], law["params"]["kd"] = "pid", law["params"]["kp"] * 0.02
-    law["params"].pop("tracking_time")
+    law = pid_of(result.controller_file["params"]["law"])
     est_file = result.controller_file["params"]["estimator"]
     for name, data in (("pid", law), ("kalman", est_file)):
         block = block_from_dict(data)
@@ -168,10 +196,22 @@ def test_header_declares_the_api_with_units(dropout_run):
             assert f"[{signal.unit}]" in h and signal.name.upper() in h
         c = export.files["pwmctl_ctrl.c"]
         assert "malloc" not in c and "calloc" not in c and "free(" not in c
-        # no mutable file-scope data: every file-scope array is const
-        for line in c.splitlines():
-            if line.startswith("static ") and "[" in line and "(" not in line:
-                assert line.startswith("static const"), line
+
+
+def test_only_the_api_is_global_and_no_data_is_mutable(dropout_run, mpc_file, tmp_path):
+    """nm of each kind's object: pwmctl_ctrl_init and _step are its only global symbols (casadi's solver
+    included), and it holds no writable data (.data or .bss, static or not): no mutable global state."""
+    result, _ = dropout_run
+    blocks = {**blocks_of(result.controller_file), "mpc-estimated": block_from_dict(mpc_file)}
+    for name, block in blocks.items():
+        folder = write_sources(generate_c(block), tmp_path / name)
+        obj = folder / "ctrl.o"
+        subprocess.run(["gcc", *compile_flags(), "-c", str(folder / "pwmctl_ctrl.c"), "-o", str(obj)], check=True,
+                       capture_output=True, text=True)
+        symbols = [line.split()[-2:] for line in subprocess.run(["nm", "--defined-only", str(obj)],
+                                                               capture_output=True, text=True).stdout.splitlines()]
+        assert sorted(n for t, n in symbols if t.isupper()) == ["pwmctl_ctrl_init", "pwmctl_ctrl_step"], name
+        assert not [n for t, n in symbols if t in "DdBbGgSs"], (name, symbols)
 
 
 def test_ctypes_step_equals_the_harness(dropout_run, tmp_path):
@@ -217,11 +257,7 @@ def fuzz_targets(tmp_path_factory, dropout_run):
     mpc_run = run_scenario(dataclasses.replace(load_scenario(SCENARIOS / "setpoint-step-mpc.toml"), duration=0.5))
     blocks["mpc-estimated"] = block_from_dict(mpc_run.controller_file)
     blocks["mpc"] = block_from_dict(mpc_run.controller_file["params"]["law"])
-    pid = block_from_dict(result.controller_file["params"]["law"]).to_dict()
-    pid["kind"] = "pid"
-    pid["params"]["kd"] = pid["params"]["kp"] * 0.01
-    pid["params"].pop("tracking_time")
-    blocks["pid"] = block_from_dict(pid)
+    blocks["pid"] = block_from_dict(pid_of(result.controller_file["params"]["law"], 0.01))
     root = tmp_path_factory.mktemp("fuzz")
     return {name: (block, build_harness(generate_c(block), root / name, sanitize=True))
             for name, block in blocks.items()}
@@ -255,6 +291,26 @@ def test_fuzzed_inputs_never_crash_never_leave_the_limits(fuzz_targets, name, da
         assert np.all((status & ESTIMATOR_ONLY).astype(bool) == ~np.isfinite(rows[:, 1]))
     else:
         assert np.all(status[~np.isfinite(rows[:, 1])] & HELD)
+
+
+def plausible(typical):
+    """A sample: anywhere within three times its typical size, either sign, or missing (NaN, +-inf)."""
+    return st.one_of(st.floats(-3 * typical, 3 * typical), st.sampled_from([math.nan, math.inf, -math.inf]))
+
+
+@pytest.mark.parametrize("name", ["controller", "estimator", "law", "pid", "mpc", "mpc-estimated"])
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_fuzzed_plausible_inputs_give_the_python_outputs(fuzz_targets, name, data):
+    """Random sequences within the signals' ranges, with missing samples: C and Python agree step for step."""
+    block, harness = fuzz_targets[name]
+    first = plausible(block.model.command0) if block.kind == "kalman" else plausible(8e-5)
+    rows = np.array(data.draw(st.lists(st.tuples(first, plausible(8e-5), plausible(8e6)), min_size=1,
+                                       max_size=40)))
+    out, statuses = replay(block_from_dict(block.to_dict()), rows)
+    c_out, c_status = harness.replay(rows)
+    assert largest_relative_difference(c_out[:, 0], out, output_scale(block)) <= TOLERANCE[tolerance_kind(block)]
+    np.testing.assert_array_equal(c_status, statuses)
 
 
 # --- the command line --------------------------------------------------------------------------------------------

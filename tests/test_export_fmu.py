@@ -25,12 +25,11 @@ from fmpy.validation import validate_fmu
 from controllers.base import ESTIMATOR_ONLY, HELD, block_from_dict
 from pwmctl.export.c import ExportError, generate_c
 from pwmctl.export.fmu import FmuError, build_fmu, operating_outputs
+from pwmctl.export.verify import TOLERANCE, largest_relative_difference, output_scale, replay, tolerance_kind
 from pwmctl.runner import run_scenario
 from pwmctl.scenario import load_scenario
 
 SCENARIOS = Path(__file__).parents[1] / "scenarios"
-#: The largest relative difference allowed between the FMU and the Python block.
-TOLERANCE = {"pi": 1e-9, "estimator": 1e-9, "mpc": 1e-6}
 MEMBERS = {"modelDescription.xml", "sources/pwmctl_ctrl.c", "sources/pwmctl_ctrl.h", "sources/pwmctl_fmu.c",
            "binaries/linux64/pwmctl_ctrl.so"}
 
@@ -62,12 +61,14 @@ def recorded_rows(runs, name):
 
 def python_replay(data, rows):
     """Outputs and statuses of a fresh Python block on ``rows``."""
-    twin = block_from_dict(data)
-    out, status = [], []
-    for u, flow, pressure in rows:
-        out.append(twin.step(u, [flow, pressure]))
-        status.append(twin.status)
-    return np.array(out), np.array(status)
+    return replay(block_from_dict(data), rows)
+
+
+def within_tolerance(c_out, py_out, data):
+    """The FMU's outputs agree with the Python block's as the C export must (pwmctl.export.verify)."""
+    block = block_from_dict(data)
+    worst = largest_relative_difference(c_out, py_out, output_scale(block))
+    return worst <= TOLERANCE[tolerance_kind(block)], worst
 
 
 @pytest.fixture(scope="module")
@@ -91,10 +92,6 @@ def piecewise_input(names, rows, t0, Ts):
     for j, n in enumerate(names):
         table[n] = np.repeat(rows[:, j], 2)
     return table
-
-
-def worst_relative(a, b):
-    return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300)))
 
 
 # --- the package -------------------------------------------------------------------------------------------------
@@ -176,9 +173,9 @@ def test_fmu_replays_the_python_block_step_for_step(fmus, runs, name, inputs):
     assert len(result) == len(rows) + 1
     assert np.allclose(result["time"], t0 + np.arange(len(rows) + 1) * Ts, rtol=0, atol=1e-12)
     assert result[out_name][0] == operating_outputs(block_from_dict(data))[0] and result["status"][0] == 0
-    worst = worst_relative(result[out_name][1:], expected)
+    ok, worst = within_tolerance(result[out_name][1:], expected, data)
     print(f"{name} {inputs}: largest relative difference {worst:.3g} over {len(rows)} steps")
-    assert worst <= TOLERANCE[name]
+    assert ok, worst
     assert np.array_equal(result["status"][1:], statuses)
     if inputs == "dropouts":
         missing = ~np.isfinite(rows[:, 1])
@@ -300,7 +297,7 @@ def test_bad_calls_return_fmi2error_with_a_message_and_change_nothing(fmus, runs
     assert "99" in calls.messages[1][2] and "output" in calls.messages[3][2]
     assert slave.getReal([1]) == [0.0]  # the refused setReal([1, 7]) set nothing
     out, _ = drive(slave, rows[:5], 0.0, Ts)  # still works, as if nothing had happened
-    assert worst_relative(out, python_replay(data, rows[:5])[0]) <= TOLERANCE["pi"]
+    assert within_tolerance(out, python_replay(data, rows[:5])[0], data)[0]
     slave.terminate()
     slave.freeInstance()
     assert calls.live == {}
@@ -340,7 +337,7 @@ def test_a_smaller_communication_step_holds_the_outputs_between_samples(fmus, ru
     assert np.array_equal(fine[:, -1], coarse) and np.array_equal(fine_status[:, -1], coarse_status)
     for j in range(per_sample - 1):  # before the sample instant: the last step's output, held
         assert np.array_equal(fine[:, j], held)
-    assert worst_relative(coarse, python_replay(data, rows)[0]) <= TOLERANCE["pi"]
+    assert within_tolerance(coarse, python_replay(data, rows)[0], data)[0]
 
 
 def test_a_longer_communication_step_runs_every_sample_inside_it(fmus, runs, tmp_path):
@@ -356,7 +353,7 @@ def test_a_longer_communication_step_runs_every_sample_inside_it(fmus, runs, tmp
         out.append(slave.getReal([3])[0])
     slave.terminate()
     slave.freeInstance()
-    assert worst_relative(np.array(out), python_replay(data, rows)[0][2::3]) <= TOLERANCE["estimator"]
+    assert within_tolerance(np.array(out), python_replay(data, rows)[0][2::3], data)[0]
 
 
 @pytest.mark.parametrize("per_sample", [1, 2])
@@ -407,7 +404,7 @@ def test_fmu_state_can_be_saved_restored_and_serialized(fmus, runs, tmp_path):
     slave.terminate()
     slave.freeInstance()
     assert np.array_equal(after, again) and np.array_equal(after, third)
-    assert worst_relative(after, python_replay(data, rows[:60])[0][30:]) <= TOLERANCE["mpc"]
+    assert within_tolerance(after, python_replay(data, rows[:60])[0][30:], data)[0]
 
 
 # --- the build's failures and the command line ---------------------------------------------------------------------

@@ -9,7 +9,7 @@ import pytest
 
 from controllers.base import FALLBACK, HELD, RATE_LIMITED, SATURATED, ControllerError, block_from_dict
 from controllers.model import INPUT_SCALE, OUTPUT_SCALE, load_linear_model
-from controllers.mpc import MPCController, default_fallback_gains, dominant_time_constant
+from controllers.mpc import MOVE_FLOOR, MPCController, default_fallback_gains, dominant_time_constant, moves_of
 
 LPM = OUTPUT_SCALE
 STROKE = (8.0e-3, 21.0e-3)
@@ -207,9 +207,9 @@ def test_warm_start_is_the_shifted_solution(model):
     assert not np.any(run["status"] & FALLBACK)
     for (_, previous), (args, _) in zip(calls, calls[1:]):
         x0, lam_x0, lam_a0 = args[7:]
-        shifted = np.append(previous["x"][1:], 0.0)
-        shifted[np.abs(shifted) < 1e-9] = 0.0  # moves of rounding size start at zero
-        np.testing.assert_allclose(x0, shifted, rtol=1e-12, atol=1e-15)  # via m
+        shifted = np.append(moves_of(previous["x"])[1:], 0.0)  # the QP is in positions; the plan is moves
+        shifted[np.abs(shifted) < MOVE_FLOOR] = 0.0  # moves of rounding size start at zero
+        np.testing.assert_allclose(x0, np.cumsum(shifted), rtol=1e-12, atol=1e-15)  # via m
         # zero multipliers: a solve's length is bounded (see the module docstring)
         np.testing.assert_array_equal(lam_x0, np.zeros_like(lam_x0))
         np.testing.assert_array_equal(lam_a0, np.zeros_like(lam_a0))

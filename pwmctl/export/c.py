@@ -29,6 +29,7 @@ How each kind is written:
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -436,8 +437,15 @@ def _qp_solver_source(block: MPCController) -> tuple[str, int, int]:
     solver = block._solver
     cg = ca.CodeGenerator("pwmctl_qp.c", {"with_header": False, "with_export": False, "main": False})
     cg.add(solver)
-    text = cg.dump()
+    # casadi defines its runtime and the solver's entry points with external linkage: made static, the export
+    # links beside any code (an "mpc_qp" of the user's, a second export) with pwmctl_ctrl_* as its only symbols.
+    text = _FILE_SCOPE_FUNCTION.sub(r"static \1", cg.dump())
     return text, int(solver.sz_iw()), int(solver.sz_w())
+
+
+#: A function declared or defined at file scope in casadi's generated code, without ``static``.
+_FILE_SCOPE_FUNCTION = re.compile(r"^((?:const )?(?:void|int|casadi_real|casadi_int|char)\s*\**\s*[A-Za-z_]\w*\()",
+                                  re.MULTILINE)
 
 
 def _mpc_part(block: MPCController, p: str) -> _Part:
@@ -498,9 +506,9 @@ static double {p}_alpha(double u)
    gain schedule {"on" if block.gain_schedule else "off"}, T_ref {block.reference_time_constant!r} s. QP: casadi qrqp
    (generated above), at most {block.max_iter} iterations. */
 {_array(f"{p}_A", m.A)}{_array(f"{p}_Bm", m.B)}{_array(f"{p}_C", m.C)}{_array(f"{p}_L", block.kalman_gain)}\
-{_array(f"{p}_Phi", block._Phi)}{_array(f"{p}_s0", block._s0)}{_array(f"{p}_H_out", block._H_out)}\
-{_array(f"{p}_H_move", block._H_move)}{_array(f"{p}_g_out", block._g_out)}{_array(f"{p}_ref_path", block._ref_path)}\
-{_array(f"{p}_cumsum_T", block._cumsum.T)}{_array(f"{p}_cumsum", block._cumsum)}{schedule}
+{_array(f"{p}_Phi", block._Phi)}{_array(f"{p}_s0", block._s0)}{_array(f"{p}_H_out", block._H_out.T)}\
+{_array(f"{p}_H_move", block._H_move.T)}{_array(f"{p}_g_out", block._g_out)}{_array(f"{p}_ref_path", block._ref_path)}\
+{_array(f"{p}_diff_T", block._diff.T)}{schedule}
 static void {p}_init({p}_state *s)
 {{
 {_fill("s->x_hat", st[:n])}    s->d_hat = {_hex(st[block._i_d])};
@@ -509,7 +517,8 @@ static void {p}_init({p}_state *s)
     s->pi_integral = {_hex(st[block._i_int])};
 }}
 
-/* One QP solve; 1 when it succeeded with a finite plan on its constraints (MPCController._acceptable). */
+/* One QP solve, in positions; 1 when it succeeded with finite positions on their bounds and moves on theirs
+   (MPCController._acceptable), the moves then in moves[]. */
 static int {p}_solve(const double *h, const double *g, const double *lbx, const double *ubx, const double *lba,
                      const double *uba, const double *x0, const double *lam_x0, const double *lam_a0,
                      double *moves, double *lam_x, double *lam_a)
@@ -518,10 +527,10 @@ static int {p}_solve(const double *h, const double *g, const double *lbx, const 
     const double *arg[12];
     double *res[4];
     casadi_int iw[{max(sz_iw, 1)}];
-    double w[{max(sz_w, 1)}], cost, worst = 0.0;
+    double w[{max(sz_w, 1)}], positions[NU], cost, worst = 0.0;
     int i, j, flag;
     const double *data[10];
-    data[0] = h; data[1] = g; data[2] = {p}_cumsum_T; data[3] = lbx; data[4] = ubx;
+    data[0] = h; data[1] = g; data[2] = {p}_diff_T; data[3] = lbx; data[4] = ubx;
     data[5] = lba; data[6] = uba; data[7] = x0; data[8] = lam_x0; data[9] = lam_a0;
     for (j = 0; j < 10; j++) {{ /* qrqp reports success on NaN data: such data is not sent */
         for (i = 0; i < (j == 0 || j == 2 ? NU * NU : NU); i++) {{
@@ -531,25 +540,22 @@ static int {p}_solve(const double *h, const double *g, const double *lbx, const 
         }}
     }}
     /* casadi's argument order: h, g, a (column-major), lba, uba, lbx, ubx, x0, lam_x0, lam_a0, q, p */
-    arg[0] = h; arg[1] = g; arg[2] = {p}_cumsum_T; arg[3] = lba; arg[4] = uba; arg[5] = lbx; arg[6] = ubx;
+    arg[0] = h; arg[1] = g; arg[2] = {p}_diff_T; arg[3] = lba; arg[4] = uba; arg[5] = lbx; arg[6] = ubx;
     arg[7] = x0; arg[8] = lam_x0; arg[9] = lam_a0; arg[10] = 0; arg[11] = 0;
-    res[0] = moves; res[1] = &cost; res[2] = lam_a; res[3] = lam_x;
+    res[0] = positions; res[1] = &cost; res[2] = lam_a; res[3] = lam_x;
     flag = {qp}(arg, res, iw, w, 0);
     if (flag != 0) {{
         return 0;
     }}
     for (i = 0; i < NU; i++) {{
-        double cum = 0.0;
-        if (!isfinite(moves[i])) {{
+        if (!isfinite(positions[i])) {{
             return 0;
         }}
-        for (j = 0; j < NU; j++) {{
-            cum += {p}_cumsum[i * NU + j] * moves[j];
-        }}
-        worst = lbx[i] - moves[i] > worst ? lbx[i] - moves[i] : worst;
-        worst = moves[i] - ubx[i] > worst ? moves[i] - ubx[i] : worst;
-        worst = lba[i] - cum > worst ? lba[i] - cum : worst;
-        worst = cum - uba[i] > worst ? cum - uba[i] : worst;
+        moves[i] = positions[i] - (i > 0 ? positions[i - 1] : 0.0);
+        worst = lbx[i] - positions[i] > worst ? lbx[i] - positions[i] : worst;
+        worst = positions[i] - ubx[i] > worst ? positions[i] - ubx[i] : worst;
+        worst = lba[i] - moves[i] > worst ? lba[i] - moves[i] : worst;
+        worst = moves[i] - uba[i] > worst ? moves[i] - uba[i] : worst;
     }}
     return worst <= {_hex(QP_TOLERANCE)};
 }}
@@ -614,7 +620,7 @@ static int {p}_step({p}_state *s, double r, double flow, double pressure, double
         free_[i] = acc + alpha * du_prev * {p}_s0[i] + d - ref[i];
     }}
     for (i = 0; i < NU * NU; i++) {{
-        h[i] = alpha * alpha * {p}_H_out[i] + {p}_H_move[i]; /* symmetric: row- and column-major alike */
+        h[i] = alpha * alpha * {p}_H_out[i] + {p}_H_move[i]; /* column-major, as casadi takes it */
     }}
     for (i = 0; i < NU; i++) {{
         double acc = 0.0;
@@ -625,14 +631,15 @@ static int {p}_step({p}_state *s, double r, double flow, double pressure, double
             acc += {p}_g_out[i * NH + j] * free_[j];
         }}
         g[i] = alpha * acc;
-        lba[i] = low < step_i ? low : step_i;
-        uba[i] = high > -step_i ? high : -step_i;
-        lbx[i] = -{_hex(max_move)};
-        ubx[i] = {_hex(max_move)};
-        x0[i] = age + 1 + i < NU ? s->plan[age + 1 + i] / {_hex(INPUT_SCALE)} : 0.0;
-        x0[i] = fabs(x0[i]) < {_hex(MOVE_FLOOR)} ? 0.0 : x0[i]; /* rounding-size moves start at zero */
+        lbx[i] = low < step_i ? low : step_i; /* positions: the stroke, relaxed if u_prev is off it */
+        ubx[i] = high > -step_i ? high : -step_i;
+        lba[i] = -{_hex(max_move)}; /* moves: the rate */
+        uba[i] = {_hex(max_move)};
     }}
-    for (i = 0; i < NU; i++) {{ /* the plan, shifted, with zero multipliers (the Python step's start) */
+    for (i = 0; i < NU; i++) {{ /* the plan, shifted, as positions, with zero multipliers */
+        double move = age + 1 + i < NU ? s->plan[age + 1 + i] / {_hex(INPUT_SCALE)} : 0.0;
+        move = fabs(move) < {_hex(MOVE_FLOOR)} ? 0.0 : move; /* rounding-size moves start at zero */
+        x0[i] = i > 0 ? x0[i - 1] + move : move;
         lam_x0[i] = 0.0;
         lam_a0[i] = 0.0;
         any_start |= x0[i] != 0.0;
@@ -687,9 +694,11 @@ static int {p}_step({p}_state *s, double r, double flow, double pressure, double
     return status;
 }}
 '''
-    preamble = ("/* ---- casadi's generated qrqp (CasADi runtime code, MIT-0); the unused parameters are casadi's */\n"
+    preamble = ("/* ---- casadi's generated qrqp (CasADi runtime code, MIT-0); the unused parameters and "
+                "functions are casadi's */\n"
                 "#if defined(__GNUC__)\n#pragma GCC diagnostic push\n"
-                "#pragma GCC diagnostic ignored \"-Wunused-parameter\"\n#endif\n"
+                "#pragma GCC diagnostic ignored \"-Wunused-parameter\"\n"
+                "#pragma GCC diagnostic ignored \"-Wunused-function\"\n#endif\n"
                 f"{solver_text}\n#if defined(__GNUC__)\n#pragma GCC diagnostic pop\n#endif\n"
                 "/* ---- end of casadi's code ---- */\n")
     return _Part(p, struct, code, preamble)

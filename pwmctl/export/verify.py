@@ -9,6 +9,7 @@ estimator, 1e-6 for the MPC (:data:`TOLERANCE`).
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any
 
@@ -105,3 +106,16 @@ def stress_inputs(flow0: float, pressure0: float, count: int = 300, seed: int = 
     rows[rng.random(count) < 0.08, 1] = math.nan
     rows[rng.random(count) < 0.03, 1] = flow0 * 5
     return rows
+
+
+def pid_of(pi_file: dict[str, Any], derivative_ratio: float = 0.02) -> dict[str, Any]:
+    """Return a PID controller file made from a PI's: kd = derivative_ratio * kp, its own tracking time.
+
+    On this plant the tuned kd is 0 (the PID equals the PI), so the export's derivative path is exercised on
+    this variant instead.
+    """
+    data = json.loads(json.dumps(pi_file))
+    data["kind"] = "pid"
+    data["params"]["kd"] = data["params"]["kp"] * derivative_ratio
+    data["params"].pop("tracking_time", None)
+    return data
