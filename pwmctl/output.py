@@ -32,7 +32,10 @@ def write_outputs(directory: str | Path, writers: Mapping[str, Callable[[str], N
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out {str(out)!r} exists and is not a directory")
     created = not out.exists()
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OSError(f"cannot create the output folder {str(out)!r} ({exc.strerror or exc})") from None
     staged: list[tuple[Path, Path]] = []
     try:
         for name, write in writers.items():

@@ -375,6 +375,18 @@ def test_cli_export_refuses_a_state_or_model_it_cannot_honour(dropout_run, tmp_p
     assert not (tmp_path / "no").exists()
 
 
+def test_cli_export_to_an_impossible_folder_says_which(dropout_run, tmp_path, capsys):
+    from pwmctl.cli import main
+
+    result, _ = dropout_run
+    ctrl = tmp_path / "controller.json"
+    ctrl.write_text(json.dumps(result.controller_file))
+    (tmp_path / "a_file").write_text("")
+    assert main(["export", str(ctrl), "--out", str(tmp_path / "a_file" / "c")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "cannot create the output folder" in err and "a_file" in err, err
+
+
 def test_generate_c_refuses_what_is_not_a_block():
     with pytest.raises(ExportError, match="handles pi, pid, kalman, mpc, estimated"):
         generate_c(object())
