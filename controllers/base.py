@@ -132,7 +132,12 @@ class Block(ABC):
 
     def set_state(self, state: Any) -> None:
         """Replace the explicit state (a float vector of ``len(state_names)``)."""
-        arr = np.asarray(state, dtype=float).reshape(-1)
+        try:
+            arr = np.asarray(state, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise ControllerError(f"{self.kind}.state: expected a list of {len(self.state_names)} numbers "
+                                  f"({', '.join(self.state_names[:6])}{' ...' if len(self.state_names) > 6 else ''})"
+                                  ) from None
         if arr.size != len(self.state_names):
             raise ControllerError(f"{self.kind}.state has {arr.size} values; this block has "
                                   f"{len(self.state_names)} ({', '.join(self.state_names)})")
@@ -141,6 +146,11 @@ class Block(ABC):
             raise ControllerError(f"{self.kind}.state: {', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}: "
                                   "every entry must be a finite number")
         self.state = arr.copy()
+
+    @property
+    def last_command(self) -> float:
+        """Return the command the block issued last [m] (a controller); NaN for a block that issues none."""
+        return math.nan
 
     def check_state(self, state: np.ndarray) -> None:
         """Refuse a state the block could not have reached (a command outside the stroke); none by default.

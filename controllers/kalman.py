@@ -296,7 +296,7 @@ class EstimatedController(Block):
         self.state_names = (tuple(f"law.{s}" for s in law.state_names)
                             + tuple(f"estimator.{s}" for s in estimator.state_names) + ("command",))
         super().__init__(law.sample_time)
-        self.state = np.concatenate([law.state, estimator.state, [law.state[-1] if law.state.size else 0.0]])
+        self.state = np.concatenate([law.state, estimator.state, [law.last_command]])
 
     def set_state(self, state: Any) -> None:
         """Replace the state; the law's and the estimator's parts go to them.
@@ -320,11 +320,14 @@ class EstimatedController(Block):
         self.state = np.concatenate([self.law.state, self.estimator.state, [command]])
 
     def reset(self, command: float, y: Any) -> None:
-        """Reset both at the operating point; the law sees the estimator's flow."""
+        """Reset both at the operating point; the law sees the estimator's flow.
+
+        The estimator starts at the plant's ``command``; the last command is the law's (clipped into its stroke).
+        """
         self.estimator.reset(command, y)
         flow = self.estimator.flow_estimate()
         self.law.reset(command, [flow, measurements(y)[Y_PRESSURE]])
-        self._join(command)
+        self._join(self.law.last_command)
         self.status = 0
         self.info = {}
 

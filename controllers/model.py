@@ -69,12 +69,18 @@ class LinearModel:
             if not (math.isfinite(v) and v > 0):
                 raise ParameterError(f"model.{name} = {v!r}: must be a finite number > 0")
         xp, fp = self.schedule_position, self.schedule_gain
-        if xp.ndim != 1 or fp.shape != xp.shape:
+        if xp.ndim != 1 or fp.ndim != 1:
+            raise ParameterError("model: schedule_position_m and schedule_gain_m3_s_per_m must be flat lists")
+        if fp.shape != xp.shape:
             raise ParameterError(f"model: schedule_position_m has {xp.size} values and schedule_gain_m3_s_per_m "
                                  f"{fp.size}; they must be two lists of one length")
         if not (np.all(np.isfinite(xp)) and np.all(np.isfinite(fp)) and np.all(np.diff(xp) > 0)):
             raise ParameterError("model: schedule_position_m must be finite and strictly increasing, and "
                                  "schedule_gain_m3_s_per_m finite")
+        if fp.size and not np.all(fp * self.dc_gain > 0):
+            raise ParameterError(f"model: schedule_gain_m3_s_per_m must be non-zero and of the sign of the DC gain "
+                                 f"({self.dc_gain:.4g} (m^3/s)/m): a gain of the other sign would turn the MPC's "
+                                 "prediction round, and 0 would freeze it")
 
     @property
     def order(self) -> int:
@@ -149,6 +155,8 @@ class LinearModel:
                        flow0=float(data["flow0_m3_s"]), load_pressure0=float(data["load_pressure0_pa"]),
                        schedule_position=np.array(data.get("schedule_position_m", []), dtype=float),
                        schedule_gain=np.array(data.get("schedule_gain_m3_s_per_m", []), dtype=float))
+        except ParameterError as exc:  # the model's own check: its message says what is wrong
+            raise ParameterError(f"{source}: {str(exc).removeprefix('model: ')}") from None
         except (KeyError, TypeError, ValueError) as exc:
             raise ParameterError(f"{source}: not a linear model (missing or bad {exc})") from None
 

@@ -10,7 +10,8 @@ with alpha = model.gain_at(u_prev)/model.dc_gain when ``gain_schedule`` is on, e
 Timing: the flow passed to step k is the mean over the previous interval, when u[k-1] was held. Step k
 
 1. corrects x_hat[k-1], d_hat with that flow against C x_hat[k-1] + alpha D du[k-1] + d_hat (steady-state
-   Kalman gain; a missing or non-finite flow skips the correction and sets HELD);
+   Kalman gain; a missing flow, or one more than MAX_INNOVATION from the prediction, skips the correction and
+   sets HELD);
 2. predicts x_hat[k] = A x_hat[k-1] + alpha B du[k-1];
 3. solves, for the positions p_i = u[k+i] - u[k-1], i < Nu (u held after the control horizon Nu)::
 
@@ -25,7 +26,12 @@ Timing: the flow passed to step k is the mean over the previous interval, when u
    limit between success and failure. In positions none of those 2401 solves failed and none needed more
    than 13 iterations (measured on the shipped MPC beside the C export, which exposed it).
 
-When the solve fails (not converged, not finite, or off its constraints) the step uses the last feasible plan,
+   qrqp still fails on some tunings (a slow rate limit, a light move weight: "failed to calculate search
+   direction"), and on random QPs it claimed success off the constraints. Its answer is therefore checked, and a
+   failed solve goes to a dense dual active-set solver (:mod:`controllers.qp`, Goldfarb and Idnani), which is
+   exact, cannot cycle and is bounded by the number of constraint changes.
+
+When both fail (not converged, not finite, or off the constraints) the step uses the last feasible plan,
 shifted by its age, and once that is used up a saturated, anti-windup PI on the same error; the status bit
 FALLBACK is set. The command is clipped into the rate and stroke limits as a last guard on every path.
 
@@ -61,11 +67,19 @@ from .base import (
     register,
 )
 from .model import INPUT_SCALE, OUTPUT_SCALE, LinearModel
+from .qp import solve_dense_qp
 
 #: Tolerance on the QP's constraints, in scaled units (mm): a plan off by more is rejected.
 QP_TOLERANCE = 1e-6
 #: Tolerance [m] for reporting a limit as active (SATURATED, RATE_LIMITED).
 ACTIVE_TOLERANCE = 1e-9
+#: Constraint changes the dense QP solver may take, per variable (and no more than ``max_iter``).
+DENSE_QP_ITERATIONS = 8
+#: Least move weight, relative to the output weight (see ``MPCController``'s ``move_weight``).
+MIN_MOVE_WEIGHT = 1e-3
+#: Largest flow innovation [L/min] the observer takes. A sample further from the prediction (the meter spans
+#: about 10 L/min) is not a flow: taken, 1e300 m^3/s made the state 1e301 and 1e308 made it NaN for good.
+MAX_INNOVATION = 1000.0
 #: Warm-start moves smaller than this (mm) start the next solve as zero.
 MOVE_FLOOR = 1e-9
 
@@ -121,7 +135,7 @@ class MPCController(Block):
     output_weight
         q, on the squared flow error in (L/min)^2; > 0.
     move_weight
-        rw, on the squared move in mm^2; >= 0.
+        rw, on the squared move in mm^2; at least :data:`MIN_MOVE_WEIGHT` times ``output_weight``.
     stroke_min, stroke_max
         Command limits [m].
     rate_limit
@@ -158,8 +172,8 @@ class MPCController(Block):
 
     ``info``: ``solve_time_s`` (the solver call(s) alone), ``iterations`` (of the QP solver), ``fallback``
     (1.0 when the step did not
-    use a fresh solution), ``fallback_plan`` / ``fallback_pi`` (which fallback), ``cold_retry`` (the
-    plan-started solve failed and was repeated from zero), ``alpha`` (gain-schedule factor), ``disturbance_m3_s``.
+    use a fresh solution), ``fallback_plan`` / ``fallback_pi`` (which fallback), ``dense_qp`` (qrqp failed and
+    the dense solver solved the step's QP), ``alpha`` (gain-schedule factor), ``disturbance_m3_s``.
 
     """
 
@@ -180,7 +194,9 @@ class MPCController(Block):
         self.control_horizon = check_number(k, "control_horizon", control_horizon, low=1, high=self.horizon,
                                             integer=True)
         self.output_weight = check_number(k, "output_weight", output_weight, low=0.0, low_open=True)
-        self.move_weight = check_number(k, "move_weight", move_weight, low=0.0)
+        # A lighter move weight leaves the QP near-singular: on stress sequences qrqp then failed (rw = 0: 218
+        # fallbacks in 3000 steps; 1e-4: 33; 1e-3: none), and some of its "successes" were not optimal.
+        self.move_weight = check_number(k, "move_weight", move_weight, low=MIN_MOVE_WEIGHT * self.output_weight)
         self.stroke_min = check_number(k, "stroke_min", stroke_min)
         self.stroke_max = check_number(k, "stroke_max", stroke_max, low=self.stroke_min, low_open=True)
         self.rate_limit = check_number(k, "rate_limit", rate_limit, low=0.0, low_open=True)
@@ -283,6 +299,11 @@ class MPCController(Block):
         self._qp_views = [self._qp_in[name].reshape((nu, nu), order="F") if name in ("h", "a") else self._qp_in[name]
                           for name in ("h", "g", "a", "lbx", "ubx", "lba", "uba", "x0", "lam_x0", "lam_a0")]
 
+    @property
+    def dense_iterations(self) -> int:
+        """Return the dense solver's limit on constraint changes: ``max_iter``, at most 8 per variable."""
+        return int(min(self.max_iter, DENSE_QP_ITERATIONS * self.control_horizon))
+
     def _alpha(self, u_prev: float) -> float:
         """Gain-schedule factor at the command ``u_prev`` [m] (1 without a schedule)."""
         if not self.gain_schedule:
@@ -319,6 +340,11 @@ class MPCController(Block):
                          integer=True)
         super().set_state(arr)
 
+    @property
+    def last_command(self) -> float:
+        """Return the last command [m] (``u_prev``)."""
+        return float(self.state[self._i_u])
+
     def check_state(self, state: np.ndarray) -> None:
         """Refuse a last command off the stroke."""
         self.check_in_stroke(state, "u_prev", self.stroke_min, self.stroke_max)
@@ -340,10 +366,11 @@ class MPCController(Block):
 
         # 1. correct x_hat[k-1], d_hat with the flow of the last interval; 2. predict x_hat[k].
         y_model = float(m.C @ x + alpha * m.D * du_prev + d)
-        if math.isfinite(flow):
-            z = np.append(x, d) + self.kalman_gain * ((flow - m.flow0) / OUTPUT_SCALE - y_model)
+        innovation = (flow - m.flow0) / OUTPUT_SCALE - y_model if math.isfinite(flow) else math.nan
+        if abs(innovation) <= MAX_INNOVATION:
+            z = np.append(x, d) + self.kalman_gain * innovation
             x, d = z[:n], float(z[n])
-        else:
+        else:  # missing, or so far off that it would wreck the observer for good: predicted instead
             status |= HELD
             flow = m.flow0 + OUTPUT_SCALE * y_model
         x = m.A @ x + (alpha * du_prev) * m.B
@@ -388,12 +415,8 @@ class MPCController(Block):
         sol = self._solve_qp(h, g, self._diff, lbx, ubx, lba, uba, x0, lam_x0, lam_a0)
         solve_time = float(sol.get("solve_time_s", time.perf_counter() - t0))
         ok = self._acceptable(sol, bounds)
-        if not ok and np.any(x0):  # retry cold
-            t0 = time.perf_counter()
-            sol = self._solve_qp(h, g, self._diff, lbx, ubx, lba, uba, np.zeros(nu), np.zeros(nu), np.zeros(nu))
-            solve_time += float(sol.get("solve_time_s", time.perf_counter() - t0))
-            ok = self._acceptable(sol, bounds)
-            info["cold_retry"] = 1.0
+        if sol.get("dense"):
+            info["dense_qp"] = 1.0
         info["solve_time_s"] = solve_time
         info["iterations"] = float(sol.get("iterations", math.nan))
 
@@ -429,9 +452,13 @@ class MPCController(Block):
         """Solve the QP (numeric data, casadi's ``qrqp`` layout; matrices dense).
 
         Returns ``{"x", "lam_x", "lam_a"}`` (float arrays), ``success``, ``iterations`` and ``solve_time_s`` (of
-        the solver call alone, by ``time.perf_counter``). A solver exception
+        the solver calls alone, by ``time.perf_counter``). A solver exception
         (e.g. ill-posed bounds) is reported as ``success = False``, and so is data that is not finite, which is
         not sent at all (``qrqp`` reports success on NaN data, returning x0).
+
+        When qrqp's answer is not acceptable (it failed, or claimed success off the constraints: seen 0.5 mm
+        off on random QPs), the same QP goes to the dense dual active-set solver of :mod:`controllers.qp`,
+        which cannot cycle; ``dense`` is then True and ``iterations`` counts both.
         """
         for buffer, value in zip(self._qp_views, (h, g, a, lbx, ubx, lba, uba, x0, lam_x0, lam_a0)):
             np.copyto(buffer, value)
@@ -449,8 +476,16 @@ class MPCController(Block):
             elapsed = time.perf_counter() - t0
             stats, success = {}, False
         out = self._qp_out
-        return {"x": out["x"].copy(), "lam_x": out["lam_x"].copy(), "lam_a": out["lam_a"].copy(),
-                "success": success, "iterations": float(stats.get("iter_count", math.nan)), "solve_time_s": elapsed}
+        sol = {"x": out["x"].copy(), "lam_x": out["lam_x"].copy(), "lam_a": out["lam_a"].copy(),
+               "success": success, "iterations": float(stats.get("iter_count", math.nan)), "solve_time_s": elapsed}
+        if self._acceptable(sol, (lbx, ubx, lba, uba)):
+            return sol
+        t0 = time.perf_counter()
+        dense = solve_dense_qp(h, g, a, lbx, ubx, lba, uba, self.dense_iterations)
+        zeros = np.zeros(self.control_horizon)
+        return {"x": dense["x"], "lam_x": zeros, "lam_a": zeros.copy(), "success": dense["success"],
+                "iterations": sol["iterations"] + dense["iterations"], "dense": True,
+                "solve_time_s": elapsed + time.perf_counter() - t0}
 
     def _acceptable(self, sol: Mapping[str, Any], bounds: tuple[np.ndarray, ...]) -> bool:
         """Whether the solve succeeded with a finite plan on its constraints (within :data:`QP_TOLERANCE`)."""

@@ -164,6 +164,11 @@ class PIDController(Block):
         self.status = status
         return float(clipped)
 
+    @property
+    def last_command(self) -> float:
+        """Return the last command [m]."""
+        return float(self.state[I_U])
+
     def check_state(self, state: np.ndarray) -> None:
         """Refuse a last command outside the stroke."""
         self.check_in_stroke(state, "command", self.stroke_min, self.stroke_max)

@@ -515,7 +515,8 @@ class MPCSpec:
     horizon: int = _spec(_Rule("horizon", kind="integer", default=40, low=2, high=400))
     control_horizon: int = _spec(_Rule("control_horizon", kind="integer", default=8, low=1, high=400))
     output_weight: float = _spec(_Rule("output_weight", default=1.0, low=0.0, low_open=True))
-    move_weight: float = _spec(_Rule("move_weight", default=0.05, low=0.0, low_open=True))
+    # at least 1e-3 (relative to output_weight, checked by the controller): lighter leaves the QP near-singular
+    move_weight: float = _spec(_Rule("move_weight", default=0.05, low=1e-3))
     gain_schedule: bool = _spec(_Rule("gain_schedule", kind="bool", default=False))
     max_iter: int = _spec(_Rule("max_iter", kind="integer", default=100, low=1))
     # 0.3 s: measured on setpoint-step.toml, the overshoot falls from 18 % (0, the bare step) to 5 %.

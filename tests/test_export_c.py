@@ -117,12 +117,24 @@ def mpc_file():
     return run.controller_file
 
 
-@pytest.mark.parametrize("max_iter", [100, 1], ids=["solved", "solver-fails"])
-def test_mpc_limits_and_fallback_paths_agree(mpc_file, max_iter, tmp_path):
-    """Constraints active on ten stress sequences, and the solver failing (one iteration allowed): the plan
-    fallback, then the PI. Also the law on the estimator, on the same sequences."""
+SLOW_RATE = {"rate_limit": 0.05, "horizon": 80, "move_weight": 0.01, "reference_time_constant": 0.0}
+LIGHT_MOVES = {"move_weight": 1e-3, "reference_time_constant": 0.0}
+
+
+@pytest.mark.parametrize("tuning", [{}, {"max_iter": 1}, SLOW_RATE, LIGHT_MOVES],
+                         ids=["shipped", "solvers-fail", "slow-rate", "light-move-weight"])
+def test_mpc_limits_and_fallback_paths_agree(mpc_file, tuning, tmp_path):
+    """Constraints active on ten stress sequences; tunings on which qrqp fails and the dense solver takes over
+    (a slow rate limit, a light move weight); both solvers failing (one iteration allowed): the plan fallback,
+    then the PI. Also the law on the estimator, on the same sequences."""
     data = json.loads(json.dumps(mpc_file))
-    data["params"]["law"]["params"]["max_iter"] = max_iter
+    data["params"]["law"]["params"].update(tuning)
+    max_iter = tuning.get("max_iter", 100)
+    if tuning.get("horizon"):  # the law's state has the shipped shape; a new horizon starts at its reset
+        for key in ("state", "state_names"):
+            data["params"]["law"].pop(key)
+        data["state"] = (block_from_dict(data["params"]["law"]).state.tolist()
+                         + data["state"][len(mpc_file["params"]["law"]["state"]):])
     for part in ("law", "controller"):
         part_data = data["params"]["law"] if part == "law" else data
         block = block_from_dict(part_data)
@@ -139,6 +151,13 @@ def test_mpc_limits_and_fallback_paths_agree(mpc_file, max_iter, tmp_path):
             bits |= np.bitwise_or.reduce(statuses)
         assert bits & SATURATED and bits & RATE_LIMITED
         assert bool(bits & FALLBACK) == (max_iter == 1)
+    if tuning in (SLOW_RATE, LIGHT_MOVES):  # qrqp failed on these, and the dense solver took the steps over
+        law = block_from_dict(data["params"]["law"])
+        dense = 0
+        for r, flow, pressure in stress_inputs(law.model.flow0, 8e6, seed=0):
+            law.step(r, [flow, pressure])
+            dense += "dense_qp" in law.info
+        assert dense > 0
 
 
 def test_mpc_solves_are_short_at_the_limits(mpc_file):

@@ -324,3 +324,88 @@ def test_solve_time_is_reported(model):
     assert np.all(iterations >= 0) and iterations.max() <= ctrl.max_iter
     print(f"MPC N={ctrl.horizon} Nu={ctrl.control_horizon}: median solve {np.median(times) * 1e6:.0f} us, "
           f"max {times.max() * 1e6:.0f} us, max iterations {iterations.max():.0f}")
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"gain_schedule": True, "control_horizon": 5}, {"move_weight": 1e-3}])
+def test_qp_cost_is_the_cost_of_simulating_the_model(model, kwargs):
+    """Independent of the condensing: for random plans p, 1/2 p'Hp + g'p = J(p) - J(0), J the cost of running
+    the model from the step's x_hat and d_hat, with the command u_prev + p[min(i, Nu-1)] at sample k+i."""
+    ctrl = make(model, reference_time_constant=0.0, **kwargs)
+    captured = []
+    solve = ctrl._solve_qp
+
+    def recording(*args):
+        captured.append([np.array(a, copy=True) for a in args])
+        return solve(*args)
+
+    ctrl._solve_qp = recording
+    run = closed_loop(ctrl, model, lambda k: R1 if k > 3 else model.flow0, 12)
+    assert not np.any(run["status"] & FALLBACK)
+    u_prev = ctrl.state[ctrl._i_u]
+    r = 0.8 * R1
+    captured.clear()
+    ctrl.step(r, [R1, math.nan])
+    h, g = captured[-1][0], captured[-1][1]
+    x0, d = ctrl.state[:model.order].copy(), ctrl.state[ctrl._i_d] / OUTPUT_SCALE
+    du_prev = (u_prev - model.command0) / INPUT_SCALE
+    alpha = ctrl._alpha(u_prev)
+    ref = (r - model.flow0) / OUTPUT_SCALE
+    nu = ctrl.control_horizon
+
+    def cost(p):
+        x, total = x0.copy(), 0.0
+        for i in range(ctrl.horizon):
+            du = du_prev + p[min(i, nu - 1)]
+            total += ctrl.output_weight * (model.C @ x + alpha * model.D * du + d - ref) ** 2
+            x = model.A @ x + alpha * model.B * du
+        moves = np.diff(np.concatenate([[0.0], p]))
+        return total + ctrl.move_weight * float(moves @ moves)
+
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        p = rng.normal(scale=2.0, size=nu)
+        np.testing.assert_allclose(0.5 * p @ h @ p + g @ p, cost(p) - cost(np.zeros(nu)), rtol=1e-9, atol=1e-9)
+
+
+def test_a_wild_flow_sample_does_not_wreck_the_observer(model):
+    """1e300 and 1e308 are not flows: the observer predicts through them (HELD) and the loop goes on."""
+    ctrl = make(model)
+    ctrl.reset(model.command0, [model.flow0, PRESSURE])
+    x, flow, statuses = np.zeros(model.order), model.flow0, []
+    for k in range(60):
+        measured = {10: 1e300, 11: 1e308, 12: -1e308}.get(k, flow)
+        command = ctrl.step(R1, [measured, PRESSURE])
+        statuses.append(ctrl.status)
+        assert np.all(np.isfinite(ctrl.state)), k
+        du = (command - model.command0) / INPUT_SCALE
+        flow = model.flow0 + OUTPUT_SCALE * (model.C @ x + model.D * du)
+        x = model.A @ x + model.B * du
+    statuses = np.array(statuses)
+    assert np.all(statuses[10:13] & HELD) and not np.any(statuses[13:] & (HELD | FALLBACK))
+    assert abs(flow - R1) < 0.01 * R1
+
+
+def test_a_state_off_the_stroke_is_refused_on_load(model):
+    from controllers.base import block_from_dict
+
+    data = make(model).to_dict()
+    data["state"][data["state_names"].index("u_prev")] = STROKE[1] + 1e-3
+    with pytest.raises(ControllerError, match=r"mpc.state.u_prev = .* must be within the stroke"):
+        block_from_dict(data)
+
+
+def test_the_composite_takes_the_mpc_laws_last_command(model):
+    """The last command of an MPC law is u_prev, not its last state entry (the fallback PI's integral)."""
+    from controllers.kalman import EstimatedController, KalmanFlowEstimator
+
+    law = make(model)
+    closed_loop(law, model, lambda k: R1, 10)
+    law.state[law._i_int] += 5e-3  # an integral off the command, as after a fallback
+    est = KalmanFlowEstimator(model, flow_time_constant=0.02, flow_variance=(1e-3 * OUTPUT_SCALE) ** 2)
+    both = EstimatedController(law, est)
+    assert both.state[-1] == law.state[law._i_u] != law.state[-1]
+
+
+def test_a_move_weight_too_light_for_the_qp_is_refused(model):
+    with pytest.raises(ControllerError, match="move_weight"):
+        make(model, move_weight=1e-4)

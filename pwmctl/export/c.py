@@ -47,8 +47,16 @@ from controllers.base import (
 )
 from controllers.kalman import OUTLIER_PERSISTENCE, EstimatedController, KalmanFlowEstimator
 from controllers.model import INPUT_SCALE, OUTPUT_SCALE
-from controllers.mpc import ACTIVE_TOLERANCE, MOVE_FLOOR, QP_TOLERANCE, MPCController
+from controllers.mpc import (
+    ACTIVE_TOLERANCE,
+    MAX_INNOVATION,
+    MOVE_FLOOR,
+    QP_TOLERANCE,
+    MPCController,
+)
 from controllers.pid import PIDController
+from controllers.qp import DEPENDENCE_TOLERANCE as DENSE_DEPENDENCE
+from controllers.qp import FEASIBILITY_TOLERANCE as DENSE_FEASIBILITY
 from pwmctl.params import BAR
 
 SUPPORTED = ("pi", "pid", "kalman", "mpc", "estimated")
@@ -438,14 +446,21 @@ def _qp_solver_source(block: MPCController) -> tuple[str, int, int]:
     cg = ca.CodeGenerator("pwmctl_qp.c", {"with_header": False, "with_export": False, "main": False})
     cg.add(solver)
     # casadi defines its runtime and the solver's entry points with external linkage: made static, the export
-    # links beside any code (an "mpc_qp" of the user's, a second export) with pwmctl_ctrl_* as its only symbols.
+    # links beside the user's code (which may have an "mpc_qp" of its own) with pwmctl_ctrl_* as its only symbols.
     text = _FILE_SCOPE_FUNCTION.sub(r"static \1", cg.dump())
+    left = [line for line in text.splitlines() if _ANY_FILE_SCOPE_FUNCTION.match(line)
+            and not line.startswith(("static ", "#", "/*", " ", "\t", "return", "else", "case", "if", "for"))]
+    if left:  # a casadi whose code this does not know: refuse rather than export clashing symbols
+        raise ExportError(f"casadi {ca.__version__}: its generated solver defines {left[0].strip()!r} in a way "
+                          "the export cannot make static; use a casadi this release knows (3.8)")
     return text, int(solver.sz_iw()), int(solver.sz_w())
 
 
 #: A function declared or defined at file scope in casadi's generated code, without ``static``.
-_FILE_SCOPE_FUNCTION = re.compile(r"^((?:const )?(?:void|int|casadi_real|casadi_int|char)\s*\**\s*[A-Za-z_]\w*\()",
-                                  re.MULTILINE)
+_FILE_SCOPE_FUNCTION = re.compile(
+    r"^((?:const )?(?:void|int|casadi_real|casadi_int|char)\b\s*\**\s*[A-Za-z_]\w*\()", re.MULTILINE)
+#: Any line that looks like a file-scope function header: a type, a name and "(" at column 0.
+_ANY_FILE_SCOPE_FUNCTION = re.compile(r"^[A-Za-z_][\w \*]*\b[A-Za-z_]\w*\s*\(.*\)\s*\{?\s*$")
 
 
 def _mpc_part(block: MPCController, p: str) -> _Part:
@@ -508,7 +523,7 @@ static double {p}_alpha(double u)
 {_array(f"{p}_A", m.A)}{_array(f"{p}_Bm", m.B)}{_array(f"{p}_C", m.C)}{_array(f"{p}_L", block.kalman_gain)}\
 {_array(f"{p}_Phi", block._Phi)}{_array(f"{p}_s0", block._s0)}{_array(f"{p}_H_out", block._H_out.T)}\
 {_array(f"{p}_H_move", block._H_move.T)}{_array(f"{p}_g_out", block._g_out)}{_array(f"{p}_ref_path", block._ref_path)}\
-{_array(f"{p}_diff_T", block._diff.T)}{schedule}
+{_array(f"{p}_diff_T", block._diff.T)}{_array(f"{p}_diff", block._diff)}{schedule}
 static void {p}_init({p}_state *s)
 {{
 {_fill("s->x_hat", st[:n])}    s->d_hat = {_hex(st[block._i_d])};
@@ -517,8 +532,242 @@ static void {p}_init({p}_state *s)
     s->pi_integral = {_hex(st[block._i_int])};
 }}
 
-/* One QP solve, in positions; 1 when it succeeded with finite positions on their bounds and moves on theirs
-   (MPCController._acceptable), the moves then in moves[]. */
+/* Whether positions[] are finite and on their bounds, and their moves on theirs (MPCController._acceptable);
+   the moves then in moves[]. */
+static int {p}_acceptable(const double *positions, const double *lbx, const double *ubx, const double *lba,
+                          const double *uba, double *moves)
+{{
+    enum {{ NU = {nu} }};
+    double worst = 0.0;
+    int i;
+    for (i = 0; i < NU; i++) {{
+        if (!isfinite(positions[i])) {{
+            return 0;
+        }}
+        moves[i] = positions[i] - (i > 0 ? positions[i - 1] : 0.0);
+        worst = lbx[i] - positions[i] > worst ? lbx[i] - positions[i] : worst;
+        worst = positions[i] - ubx[i] > worst ? positions[i] - ubx[i] : worst;
+        worst = lba[i] - moves[i] > worst ? lba[i] - moves[i] : worst;
+        worst = moves[i] - uba[i] > worst ? moves[i] - uba[i] : worst;
+    }}
+    return worst <= {_hex(QP_TOLERANCE)};
+}}
+
+/* v = H^-1 v, with H = L L' (L lower, row-major). */
+static void {p}_chol_solve(const double *L, double *v)
+{{
+    enum {{ NU = {nu} }};
+    int i, k;
+    for (i = 0; i < NU; i++) {{
+        double sum = v[i];
+        for (k = 0; k < i; k++) {{
+            sum -= L[i * NU + k] * v[k];
+        }}
+        v[i] = sum / L[i * NU + i];
+    }}
+    for (i = NU - 1; i >= 0; i--) {{
+        double sum = v[i];
+        for (k = i + 1; k < NU; k++) {{
+            sum -= L[k * NU + i] * v[k];
+        }}
+        v[i] = sum / L[i * NU + i];
+    }}
+}}
+
+/* The dense dual active-set solver of controllers/qp.py (Goldfarb and Idnani), the same steps in the same order:
+   min 1/2 x'Hx + g'x, lbx <= x <= ubx, lba <= D x <= uba (D the differences). 1 on success. */
+static int {p}_dense(const double *h, const double *g, const double *lbx, const double *ubx, const double *lba,
+                     const double *uba, double *x)
+{{
+    enum {{ NU = {nu}, NC = 4 * {nu}, MAX_ITER = {block.dense_iterations} }};
+    double L[NU * NU], c[NC * NU], b[NC], u[NU], hinv_cp[NU], hinv_n[NU * NU], m[NU * NU], r[NU], z[NU];
+    int active[NU], is_active[NC], q = 0, iterations = 0, i, j, k;
+    for (i = 0; i < NU; i++) {{ /* H = L L' (h is column-major; H is symmetric) */
+        for (j = 0; j <= i; j++) {{
+            double sum = h[i + j * NU];
+            for (k = 0; k < j; k++) {{
+                sum -= L[i * NU + k] * L[j * NU + k];
+            }}
+            if (i == j) {{
+                if (!(sum > 0.0)) {{
+                    return 0;
+                }}
+                L[i * NU + i] = sqrt(sum);
+            }} else {{
+                L[i * NU + j] = sum / L[j * NU + j];
+            }}
+        }}
+        for (j = i + 1; j < NU; j++) {{
+            L[i * NU + j] = 0.0;
+        }}
+    }}
+    for (i = 0; i < NC * NU; i++) {{
+        c[i] = 0.0;
+    }}
+    for (i = 0; i < NU; i++) {{ /* c_j'x >= b_j: x >= lbx, -x >= -ubx, D x >= lba, -D x >= -uba */
+        c[(2 * i) * NU + i] = 1.0;
+        b[2 * i] = lbx[i];
+        c[(2 * i + 1) * NU + i] = -1.0;
+        b[2 * i + 1] = -ubx[i];
+        for (j = 0; j < NU; j++) {{
+            c[(2 * NU + 2 * i) * NU + j] = {p}_diff[i * NU + j];
+            c[(2 * NU + 2 * i + 1) * NU + j] = -{p}_diff[i * NU + j];
+        }}
+        b[2 * NU + 2 * i] = lba[i];
+        b[2 * NU + 2 * i + 1] = -uba[i];
+    }}
+    for (i = 0; i < NC; i++) {{
+        is_active[i] = 0;
+    }}
+    for (i = 0; i < NU; i++) {{
+        x[i] = g[i];
+    }}
+    {p}_chol_solve(L, x);
+    for (i = 0; i < NU; i++) {{
+        x[i] = -x[i];
+    }}
+    for (;;) {{
+        int p = -1;
+        double worst = 0.0, u_p = 0.0;
+        for (j = 0; j < NC; j++) {{ /* the most violated constraint (the first of equals) */
+            double slack = 0.0;
+            if (is_active[j]) {{
+                continue;
+            }}
+            for (i = 0; i < NU; i++) {{
+                slack += c[j * NU + i] * x[i];
+            }}
+            slack -= b[j];
+            if (p < 0 || slack < worst) {{
+                p = j;
+                worst = slack;
+            }}
+        }}
+        if (p < 0 || worst >= -{_hex(DENSE_FEASIBILITY)}) {{
+            return 1;
+        }}
+        for (;;) {{ /* add p, dropping active constraints as their multipliers reach zero */
+            double norm_z = 0.0, norm_h = 0.0, t_dual = INFINITY, t_primal = INFINITY, t, cz = 0.0, cx = 0.0;
+            int drop = -1, dependent;
+            if (++iterations > MAX_ITER) {{
+                return 0;
+            }}
+            for (i = 0; i < NU; i++) {{
+                hinv_cp[i] = c[p * NU + i];
+            }}
+            {p}_chol_solve(L, hinv_cp);
+            for (k = 0; k < q; k++) {{
+                for (i = 0; i < NU; i++) {{
+                    hinv_n[k * NU + i] = c[active[k] * NU + i];
+                }}
+                {p}_chol_solve(L, &hinv_n[k * NU]);
+            }}
+            for (k = 0; k < q; k++) {{ /* M = N' H^-1 N, rhs = N' H^-1 c_p */
+                double acc = 0.0;
+                for (j = 0; j < q; j++) {{
+                    double mkj = 0.0;
+                    for (i = 0; i < NU; i++) {{
+                        mkj += c[active[k] * NU + i] * hinv_n[j * NU + i];
+                    }}
+                    m[k * NU + j] = mkj;
+                }}
+                for (i = 0; i < NU; i++) {{
+                    acc += c[active[k] * NU + i] * hinv_cp[i];
+                }}
+                r[k] = acc;
+            }}
+            for (k = 0; k < q; k++) {{ /* solve M r = rhs: Gaussian elimination, partial pivoting */
+                int pivot = k;
+                for (j = k + 1; j < q; j++) {{
+                    pivot = fabs(m[j * NU + k]) > fabs(m[pivot * NU + k]) ? j : pivot;
+                }}
+                if (!(fabs(m[pivot * NU + k]) > 0.0)) {{
+                    return 0;
+                }}
+                if (pivot != k) {{
+                    double tmp;
+                    for (j = 0; j < q; j++) {{
+                        tmp = m[k * NU + j];
+                        m[k * NU + j] = m[pivot * NU + j];
+                        m[pivot * NU + j] = tmp;
+                    }}
+                    tmp = r[k];
+                    r[k] = r[pivot];
+                    r[pivot] = tmp;
+                }}
+                for (j = k + 1; j < q; j++) {{
+                    const double f = m[j * NU + k] / m[k * NU + k];
+                    for (i = k; i < q; i++) {{
+                        m[j * NU + i] -= f * m[k * NU + i];
+                    }}
+                    r[j] -= f * r[k];
+                }}
+            }}
+            for (k = q - 1; k >= 0; k--) {{
+                double sum = r[k];
+                for (j = k + 1; j < q; j++) {{
+                    sum -= m[k * NU + j] * r[j];
+                }}
+                r[k] = sum / m[k * NU + k];
+            }}
+            for (i = 0; i < NU; i++) {{ /* z = H^-1 c_p - H^-1 N r */
+                double zi = hinv_cp[i];
+                for (k = 0; k < q; k++) {{
+                    zi -= hinv_n[k * NU + i] * r[k];
+                }}
+                z[i] = zi;
+                norm_z += zi * zi;
+                norm_h += hinv_cp[i] * hinv_cp[i];
+            }}
+            dependent = sqrt(norm_z) <= {_hex(DENSE_DEPENDENCE)} * sqrt(norm_h);
+            for (k = 0; k < q; k++) {{
+                if (r[k] > 0.0 && u[k] / r[k] < t_dual) {{
+                    t_dual = u[k] / r[k];
+                    drop = k;
+                }}
+            }}
+            if (!dependent) {{
+                for (i = 0; i < NU; i++) {{
+                    cx += c[p * NU + i] * x[i];
+                    cz += z[i] * c[p * NU + i];
+                }}
+                t_primal = -(cx - b[p]) / cz;
+            }}
+            t = t_dual < t_primal ? t_dual : t_primal;
+            if (!isfinite(t)) {{
+                return 0; /* infeasible */
+            }}
+            if (!dependent) {{
+                for (i = 0; i < NU; i++) {{
+                    x[i] = x[i] + t * z[i];
+                }}
+            }}
+            for (k = 0; k < q; k++) {{
+                u[k] = u[k] - t * r[k];
+            }}
+            u_p += t;
+            if (t_primal <= t_dual) {{ /* full step: p joins the active set */
+                if (q >= NU) {{
+                    return 0;
+                }}
+                active[q] = p;
+                u[q] = u_p;
+                is_active[p] = 1;
+                q++;
+                break;
+            }}
+            is_active[active[drop]] = 0; /* partial step: drop leaves, and p is tried again */
+            for (k = drop; k + 1 < q; k++) {{
+                active[k] = active[k + 1];
+                u[k] = u[k + 1];
+            }}
+            q--;
+        }}
+    }}
+}}
+
+/* One QP solve, in positions: qrqp, and when its answer is not acceptable the dense solver (as
+   MPCController._solve_qp). 1 on success, the moves then in moves[]. */
 static int {p}_solve(const double *h, const double *g, const double *lbx, const double *ubx, const double *lba,
                      const double *uba, const double *x0, const double *lam_x0, const double *lam_a0,
                      double *moves, double *lam_x, double *lam_a)
@@ -527,7 +776,7 @@ static int {p}_solve(const double *h, const double *g, const double *lbx, const 
     const double *arg[12];
     double *res[4];
     casadi_int iw[{max(sz_iw, 1)}];
-    double w[{max(sz_w, 1)}], positions[NU], cost, worst = 0.0;
+    double w[{max(sz_w, 1)}], positions[NU], cost;
     int i, j, flag;
     const double *data[10];
     data[0] = h; data[1] = g; data[2] = {p}_diff_T; data[3] = lbx; data[4] = ubx;
@@ -544,20 +793,10 @@ static int {p}_solve(const double *h, const double *g, const double *lbx, const 
     arg[7] = x0; arg[8] = lam_x0; arg[9] = lam_a0; arg[10] = 0; arg[11] = 0;
     res[0] = positions; res[1] = &cost; res[2] = lam_a; res[3] = lam_x;
     flag = {qp}(arg, res, iw, w, 0);
-    if (flag != 0) {{
-        return 0;
+    if (flag == 0 && {p}_acceptable(positions, lbx, ubx, lba, uba, moves)) {{
+        return 1;
     }}
-    for (i = 0; i < NU; i++) {{
-        if (!isfinite(positions[i])) {{
-            return 0;
-        }}
-        moves[i] = positions[i] - (i > 0 ? positions[i - 1] : 0.0);
-        worst = lbx[i] - positions[i] > worst ? lbx[i] - positions[i] : worst;
-        worst = positions[i] - ubx[i] > worst ? positions[i] - ubx[i] : worst;
-        worst = lba[i] - moves[i] > worst ? lba[i] - moves[i] : worst;
-        worst = moves[i] - uba[i] > worst ? moves[i] - uba[i] : worst;
-    }}
-    return worst <= {_hex(QP_TOLERANCE)};
+    return {p}_dense(h, g, lbx, ubx, lba, uba, positions) && {p}_acceptable(positions, lbx, ubx, lba, uba, moves);
 }}
 
 static int {p}_step({p}_state *s, double r, double flow, double pressure, double *out)
@@ -565,8 +804,8 @@ static int {p}_step({p}_state *s, double r, double flow, double pressure, double
     enum {{ NX = {n}, NH = {N}, NU = {nu} }};
     double x[NX], xn[NX], free_[NH], ref[NH], h[NU * NU], g[NU], lbx[NU], ubx[NU], lba[NU], uba[NU];
     double x0[NU], lam_x0[NU], lam_a0[NU], moves[NU], lam_x[NU], lam_a[NU];
-    double d, u_prev, du_prev, alpha, y_model, error, command, ref_step;
-    int i, j, age, status = 0, ok, any_start = 0;
+    double d, u_prev, du_prev, alpha, y_model, innovation, error, command, ref_step;
+    int i, j, age, status = 0, ok;
     (void)pressure;
     for (i = 0; i < NX; i++) {{
         x[i] = s->x_hat[i];
@@ -581,8 +820,8 @@ static int {p}_step({p}_state *s, double r, double flow, double pressure, double
         y_model += {p}_C[i] * x[i];
     }}
     y_model = y_model + alpha * {_hex(m.D)} * du_prev + d;
-    if (isfinite(flow)) {{
-        const double innovation = (flow - {_hex(m.flow0)}) / {_hex(OUTPUT_SCALE)} - y_model;
+    innovation = isfinite(flow) ? (flow - {_hex(m.flow0)}) / {_hex(OUTPUT_SCALE)} - y_model : NAN;
+    if (fabs(innovation) <= {_hex(MAX_INNOVATION)}) {{ /* else missing, or no flow at all: predicted instead */
         for (i = 0; i < NX; i++) {{
             x[i] = x[i] + {p}_L[i] * innovation;
         }}
@@ -642,15 +881,8 @@ static int {p}_step({p}_state *s, double r, double flow, double pressure, double
         x0[i] = i > 0 ? x0[i - 1] + move : move;
         lam_x0[i] = 0.0;
         lam_a0[i] = 0.0;
-        any_start |= x0[i] != 0.0;
     }}
     ok = {p}_solve(h, g, lbx, ubx, lba, uba, x0, lam_x0, lam_a0, moves, lam_x, lam_a);
-    if (!ok && any_start) {{ /* retry from zero */
-        for (i = 0; i < NU; i++) {{
-            x0[i] = 0.0;
-        }}
-        ok = {p}_solve(h, g, lbx, ubx, lba, uba, x0, lam_x0, lam_a0, moves, lam_x, lam_a);
-    }}
     error = r - flow;
     if (ok) {{
         for (i = 0; i < NU; i++) {{

@@ -31,8 +31,10 @@ hold the last step's results until the next step. So:
   second call, on the inputs set at the half-sample point before it);
 * with ``h > Ts`` one call runs several steps on the same inputs.
 
-The sample count is an integer and ``t_k`` is compared with ``c + h`` to within ``1e-3 min(h, Ts)`` (plus a few ulps of
-the time), so floating-point communication points neither skip nor repeat a step. ``c`` must continue from the
+The sample count is an integer and ``t_k`` is compared with ``c + h`` to within ``tol = 1e-3 min(h, Ts)`` (plus
+a few ulps of the time): a ``fmi2DoStep`` runs the samples with ``t_k`` in ``(c + tol, c + h + tol]``, so
+floating-point communication points neither skip nor repeat a step (one that ends within ``tol`` before an
+instant runs it there, at most a thousandth of a step early). ``c`` must continue from the
 last communication point (within that tolerance) and ``c + h`` must not pass the stop time. Non-finite inputs
 go to the step as they are: a NaN is a missing sample, which the step handles.
 
