@@ -7,7 +7,8 @@ which times every call of ``pwmctl_ctrl_step`` with clock_gettime on the inputs 
 in a closed-loop run against the switched plant (sensor-dropout.toml: a PI on an estimator with both channels,
 with a dropout and outliers; setpoint-step-mpc.toml: the MPC on a flow-only estimator). The MPC is also timed on
 open-loop inputs that keep its constraints active (ten stress sequences of pwmctl.export.verify, one after
-the other). Each sequence is replayed ``--passes`` times from the initial
+the other), and so is a slow-rate tuning (0.05 m/s, N = 80) on which qrqp often fails and the dense solver of
+controllers/qp.py takes the step. Each sequence is replayed ``--passes`` times from the initial
 state. The median is over all calls; the slowest step is the step of the sequence whose median over the passes
 is largest (the code's own worst case, repeatable from run to run); p99.9 and the worst single call include the
 machine's interruptions, which land on random passes and steps. About 20 ns of each figure is the clock's own.
@@ -52,6 +53,9 @@ def cases() -> list[tuple[str, str, object, np.ndarray]]:
     out.append(("MPC (law alone), closed loop", "mpc", mpc, py["law"][0]))
     stress = np.concatenate([stress_inputs(mpc.model.flow0, 8e6, seed=seed) for seed in range(10)])
     out.append(("MPC, constraints active", "mpc", mpc, stress))
+    slow = {"kind": "mpc", "params": {**f["params"]["law"]["params"], "rate_limit": 0.05, "horizon": 80,
+                                      "move_weight": 0.01, "reference_time_constant": 0.0}}
+    out.append(("MPC slow rate (dense QP), stress", "mpc", block_from_dict(slow), stress))
     out.append(("MPC on the estimator", "mpc", block_from_dict(f), py["controller"][0]))
     return out
 

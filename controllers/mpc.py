@@ -73,6 +73,8 @@ from .qp import solve_dense_qp
 QP_TOLERANCE = 1e-6
 #: Tolerance [m] for reporting a limit as active (SATURATED, RATE_LIMITED).
 ACTIVE_TOLERANCE = 1e-9
+#: Iterations qrqp may take, per variable (and no more than ``max_iter``).
+QRQP_ITERATIONS = 3
 #: Constraint changes the dense QP solver may take, per variable (and no more than ``max_iter``).
 DENSE_QP_ITERATIONS = 8
 #: Least move weight, relative to the output weight (see ``MPCController``'s ``move_weight``).
@@ -279,7 +281,7 @@ class MPCController(Block):
         self._ref_path = (1.0 - np.exp(-np.arange(1, self.horizon + 1) * self.sample_time / tref) if tref > 0
                           else np.ones(self.horizon))
         self._steady = self.model.steady_state(1.0)  # x per unit du at rest
-        opts = {"max_iter": self.max_iter, "print_iter": False, "print_header": False, "print_info": False,
+        opts = {"max_iter": self.qrqp_iterations, "print_iter": False, "print_header": False, "print_info": False,
                 "error_on_fail": False}
         self._solver = ca.conic("mpc_qp", "qrqp", {"h": ca.Sparsity.dense(nu, nu),
                                                    "a": ca.Sparsity.dense(nu, nu)}, opts)
@@ -298,6 +300,15 @@ class MPCController(Block):
         # what _solve_qp fills, in its argument order; h and a as column-major (nu, nu) views
         self._qp_views = [self._qp_in[name].reshape((nu, nu), order="F") if name in ("h", "a") else self._qp_in[name]
                           for name in ("h", "g", "a", "lbx", "ubx", "lba", "uba", "x0", "lam_x0", "lam_a0")]
+
+    @property
+    def qrqp_iterations(self) -> int:
+        """Return qrqp's iteration limit: ``max_iter``, at most 3 per variable.
+
+        Where it succeeds, qrqp solves these QPs in at most 13 iterations (8 variables, 2400 random QPs of
+        benchmarks/bench_mpc_qp.py); beyond that it is cycling, and the dense solver is the faster way out.
+        """
+        return int(min(self.max_iter, QRQP_ITERATIONS * self.control_horizon))
 
     @property
     def dense_iterations(self) -> int:
