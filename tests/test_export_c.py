@@ -362,6 +362,10 @@ def _command_off_stroke(f):
     f["state"][-1] = 1.0
 
 
+def _law_command_off_stroke(f):
+    f["params"]["law"]["state"][-1] = 1.0
+
+
 def _nan_state(f):
     f["state"][0] = math.nan
 
@@ -374,9 +378,10 @@ def _short_schedule(f):
 
 @pytest.mark.parametrize("edit, words", [
     (_command_off_stroke, ["estimated.state.command = 1.0 m", "within the stroke"]),
+    (_law_command_off_stroke, ["pi.state.command = 1.0 m", "within the stroke"]),
     (_nan_state, ["estimated.state", "= nan", "finite"]),
     (_short_schedule, ["schedule_position_m has", "one length"]),
-], ids=["command-off-the-stroke", "nan-state", "schedule-lengths"])
+], ids=["command-off-the-stroke", "law-command-off-the-stroke", "nan-state", "schedule-lengths"])
 def test_cli_export_refuses_a_state_or_model_it_cannot_honour(dropout_run, tmp_path, capsys, edit, words):
     """The step promises a command within the stroke and reads the schedule by index: such files are refused."""
     from pwmctl.cli import main
