@@ -269,13 +269,12 @@ def channel(typical):
 
 
 @pytest.fixture(scope="module")
-def fuzz_targets(tmp_path_factory, dropout_run):
+def fuzz_targets(tmp_path_factory, dropout_run, mpc_file):
     """ASan + UBSan harnesses for every kind: PI, PID, MPC, the estimator (both channels), and laws on it."""
     result, _ = dropout_run
     blocks = dict(blocks_of(result.controller_file))
-    mpc_run = run_scenario(dataclasses.replace(load_scenario(SCENARIOS / "setpoint-step-mpc.toml"), duration=0.5))
-    blocks["mpc-estimated"] = block_from_dict(mpc_run.controller_file)
-    blocks["mpc"] = block_from_dict(mpc_run.controller_file["params"]["law"])
+    blocks["mpc-estimated"] = block_from_dict(mpc_file)
+    blocks["mpc"] = block_from_dict(mpc_file["params"]["law"])
     blocks["pid"] = block_from_dict(pid_of(result.controller_file["params"]["law"], 0.01))
     root = tmp_path_factory.mktemp("fuzz")
     return {name: (block, build_harness(generate_c(block), root / name, sanitize=True))

@@ -25,7 +25,14 @@ from fmpy.validation import validate_fmu
 from controllers.base import ESTIMATOR_ONLY, HELD, block_from_dict
 from pwmctl.export.c import ExportError, generate_c
 from pwmctl.export.fmu import FmuError, build_fmu, operating_outputs
-from pwmctl.export.verify import TOLERANCE, largest_relative_difference, output_scale, replay, tolerance_kind
+from pwmctl.export.verify import (
+    TOLERANCE,
+    largest_relative_difference,
+    output_scale,
+    replay,
+    replayed_parts,
+    tolerance_kind,
+)
 from pwmctl.runner import run_scenario
 from pwmctl.scenario import load_scenario
 
@@ -54,9 +61,8 @@ def block_data(runs, name):
 
 def recorded_rows(runs, name):
     """The inputs of steps 1..K of the run: [reference or last command, flow, pressure] per row."""
-    s = runs["mpc" if name == "mpc" else "pi"].loop.samples
-    first = s["command"][:-1] if name == "estimator" else s["reference"][1:]  # the composite feeds the last command
-    return np.column_stack([first, s["flow_measured"][1:], s["pressure_measured"][1:]])
+    parts = replayed_parts(runs["mpc" if name == "mpc" else "pi"])
+    return parts["estimator" if name == "estimator" else "controller"][0]
 
 
 def python_replay(data, rows):

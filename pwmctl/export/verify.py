@@ -87,7 +87,7 @@ def replayed_parts(result: Any) -> dict[str, tuple[np.ndarray, np.ndarray, np.nd
         law_out.append(command)
         law_status.append(law.status)
     if not np.array_equal(law_out, out["controller"][1]):
-        raise AssertionError("the parts, replayed apart, do not reproduce the run's commands")
+        raise RuntimeError("the parts, replayed apart, do not reproduce the run's commands")
     out["estimator"] = (np.array(est_rows), np.array(est_out), np.array(est_status, dtype=int))
     out["law"] = (np.array(law_rows), np.array(law_out), np.array(law_status, dtype=int))
     return out
