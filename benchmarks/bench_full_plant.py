@@ -16,7 +16,7 @@ import numba
 
 from pwmctl.params import preset
 from pwmctl.plant_model import Hold, run_full
-from pwmctl.simulate import simulate
+from pwmctl.valve.simulate import simulate
 
 
 def best(fn, repeats: int = 7) -> float:

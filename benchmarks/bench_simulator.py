@@ -21,8 +21,8 @@ import numba
 import numpy as np
 
 from pwmctl.params import BAR, preset
-from pwmctl.reference import reference_cycle
-from pwmctl.simulate import SolverOptions, periodic_steady_state, periodic_sweep, simulate
+from pwmctl.valve.radau import reference_cycle
+from pwmctl.valve.simulate import SolverOptions, periodic_steady_state, periodic_sweep, simulate
 
 
 def best_of(fn, repeats: int) -> tuple[float, float]:
@@ -88,7 +88,7 @@ def main() -> None:
     subprocess.run(cmd, check=True, capture_output=True)
     fastest, median = best_of(lambda: subprocess.run(cmd, check=True, capture_output=True), 5)
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import pwmctl.simulate"], check=True)
+    subprocess.run([sys.executable, "-c", "import pwmctl.valve.simulate"], check=True)
     imports = time.perf_counter() - t0
     print(f"[4] pwmctl cycle --json, whole process: median {median:.2f} s, best {fastest:.2f} s (target 1.5 s; "
           f"python + imports alone {imports:.2f} s)")

@@ -11,7 +11,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from .params import BAR, MM, RPM, ParameterError, ValveParams, iter_parameters, preset, with_overrides
+from pwmctl.params import BAR, MM, RPM, ParameterError, ValveParams, iter_parameters, preset, with_overrides
 
 #: What ``pwmctl export --target`` writes, and the FMU's model name.
 EXPORT_TARGETS = ("c", "fmu")
@@ -84,7 +84,7 @@ def _thesis_params(args: argparse.Namespace) -> ValveParams:
 
 
 def _options_from(args: argparse.Namespace) -> Any:
-    from .simulate import SolverOptions
+    from pwmctl.valve.simulate import SolverOptions
 
     return SolverOptions() if args.rtol is None else SolverOptions(rtol=args.rtol)
 
@@ -107,11 +107,11 @@ def _operating_dict(params: ValveParams) -> dict[str, float]:
 
 
 def _cmd_cycle(args: argparse.Namespace) -> None:
-    from .simulate import periodic_steady_state
+    from pwmctl.valve.simulate import periodic_steady_state
 
     params = _params_from(args)
     if params.extended:
-        from .plant_model import periodic_full
+        from pwmctl.plant_model import periodic_full
 
         result = periodic_full(params)
         if args.json:
@@ -140,14 +140,14 @@ def _cmd_cycle(args: argparse.Namespace) -> None:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> None:
-    from .output import write_outputs
-    from .simulate import simulate
+    from pwmctl.output import write_outputs
+    from pwmctl.valve.simulate import simulate
 
     if (args.out is None) == (not args.json):
         raise CliError("give exactly one of --out DIR or --json")
     params = _params_from(args)
     if params.extended:
-        from .plant_model import simulate_full
+        from pwmctl.plant_model import simulate_full
 
         traj = simulate_full(params, args.duration, initial_pressure=args.initial_pressure_bar * BAR,
                              options=_options_from(args))
@@ -160,7 +160,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     if args.json:
         _print_json(summary)
         return
-    from .report import save_figure
+    from pwmctl.report import save_figure
 
     def write_summary(path: str) -> None:
         with open(path, "w") as fh:
@@ -198,9 +198,9 @@ class _Progress:
 
 
 def _cmd_map(args: argparse.Namespace) -> None:
-    from .output import write_outputs
-    from .report import save_figure, study_figure
-    from .studies import map_studies
+    from pwmctl.output import write_outputs
+    from pwmctl.report import save_figure, study_figure
+    from pwmctl.valve.studies import map_studies
 
     params = _thesis_params(args)
     results = map_studies(
@@ -222,7 +222,7 @@ def _cmd_map(args: argparse.Namespace) -> None:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> None:
-    from .calibrate import calibrate_porting_travel
+    from pwmctl.valve.calibrate import calibrate_porting_travel
 
     # The factor is what is fitted: start from one long enough to admit the requested sleeve factor.
     overrides = [*args.overrides, ("geometry.porting_travel_factor", 20.0)]
@@ -250,7 +250,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
 
 
 def _cmd_study(args: argparse.Namespace) -> None:
-    from .plant_model import accumulator_study
+    from pwmctl.plant_model import accumulator_study
 
     if not args.json and args.out is None:
         raise CliError("give --json to print the rows, or --out DIR for CSV and PNG")
@@ -263,8 +263,8 @@ def _cmd_study(args: argparse.Namespace) -> None:
         return
     import csv
 
-    from .output import write_outputs
-    from .report import accumulator_figure, save_figure
+    from pwmctl.output import write_outputs
+    from pwmctl.report import accumulator_figure, save_figure
 
     def write_csv(path: str) -> None:
         with open(path, "w", newline="") as fh:
@@ -278,7 +278,7 @@ def _cmd_study(args: argparse.Namespace) -> None:
 
 
 def _cmd_identify(args: argparse.Namespace) -> None:
-    from .identify import identify
+    from pwmctl.identify import identify
 
     params = _params_from(args)
     bars: dict[str, _Progress] = {}
@@ -314,10 +314,10 @@ def _cmd_params(args: argparse.Namespace) -> None:
 def _cmd_run(args: argparse.Namespace) -> int | None:
     import dataclasses
 
-    from .output import json_ready, write_outputs
-    from .runner import run_scenario
-    from .scenario import load_scenario
-    from .scenario_report import write_scenario_report
+    from pwmctl.output import json_ready, write_outputs
+    from pwmctl.runner import run_scenario
+    from pwmctl.scenario import load_scenario
+    from pwmctl.scenario_report import write_scenario_report
 
     if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
         raise CliError(f"--out {args.out!r} exists and is not a directory")
@@ -382,7 +382,7 @@ def _cmd_sweep(args: argparse.Namespace, scenario: Any) -> int:
     import importlib.util
     import signal
 
-    from .sweep import run_sweep
+    from pwmctl.sweep import run_sweep
 
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers {args.workers}: must be an integer >= 1")
@@ -450,8 +450,7 @@ def _cmd_sweep(args: argparse.Namespace, scenario: Any) -> int:
 def _cmd_report(args: argparse.Namespace) -> None:
     from controllers.base import load_controller
     from controllers.model import load_linear_model
-
-    from .linear_report import (
+    from pwmctl.linear_report import (
         analyze_loop,
         describe_controller,
         load_ac_sweep,
@@ -460,7 +459,7 @@ def _cmd_report(args: argparse.Namespace) -> None:
         run_step_from_loop,
         write_loop_report,
     )
-    from .scenario import load_scenario
+    from pwmctl.scenario import load_scenario
 
     if args.meter_lag_ms is not None and not args.meter_lag_ms >= 0:
         raise CliError(f"--meter-lag-ms {args.meter_lag_ms:g}: must be a number >= 0")
@@ -475,7 +474,7 @@ def _cmd_report(args: argparse.Namespace) -> None:
             raise CliError(f"--controller {args.controller}: kind 'kalman' is an estimator, not a controller "
                            "(give a pi, pid, mpc or estimated controller file)")
     else:  # straight from the scenario: its design, reset at its initial operating point
-        from .runner import design_controller, initial_point
+        from pwmctl.runner import design_controller, initial_point
 
         design = design_controller(scenario)
         point = initial_point(scenario, design.model)
@@ -515,9 +514,8 @@ def _cmd_report(args: argparse.Namespace) -> None:
 
 def _cmd_export(args: argparse.Namespace) -> None:
     from controllers.base import load_controller
-
-    from .export.c import ExportError, generate_c
-    from .output import write_outputs
+    from pwmctl.export.c import ExportError, generate_c
+    from pwmctl.output import write_outputs
 
     if args.target not in EXPORT_TARGETS:
         raise CliError(f"--target {args.target}: must be one of {', '.join(EXPORT_TARGETS)}")
@@ -528,7 +526,7 @@ def _cmd_export(args: argparse.Namespace) -> None:
         raise CliError(f"{args.controller}: {exc}") from None
 
     if args.target == "fmu":
-        from .export.fmu import build_fmu, operating_outputs
+        from pwmctl.export.fmu import build_fmu, operating_outputs
 
         name = f"{FMU_MODEL_NAME}.fmu"
 
@@ -655,7 +653,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``pwmctl``; return the exit code."""
-    from .simulate import SimulationError
+    from pwmctl.valve.simulate import SimulationError
 
     parser = build_parser()
     args = parser.parse_args(argv)

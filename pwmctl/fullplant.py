@@ -4,11 +4,11 @@ State: pump pressure P; stored oil volume V_A of the load node (accumulator + li
 load pressure P_A follows; line flow Q through the line's inertance and the needle valve (the load flow);
 sleeve position x and velocity v; valve shaft angle. The check valve is a mode, as in the thesis model.
 
-Method. The same two-stage L-stable SDIRK as :mod:`pwmctl.integrator`, partitioned by structure:
+Method. The same two-stage L-stable SDIRK as :mod:`pwmctl.valve.integrator`, partitioned by structure:
 
 - the sleeve does not depend on the hydraulics, so each stage solves the sleeve first (one scalar Newton on
   the stage velocity: the sleeve equations are piecewise linear);
-- the pump pressure stage is the closed-form quadratic of :func:`pwmctl.integrator.pump_stage`, given the
+- the pump pressure stage is the closed-form quadratic of :func:`pwmctl.valve.integrator.pump_stage`, given the
   load-node pressure; with a constant load pressure (the thesis) nothing else is solved;
 - with the load line, a 2x2 Newton solves the stage for (P_A, Q) with P eliminated through the quadratic.
 
@@ -25,8 +25,8 @@ import math
 import numpy as np
 from numba import njit
 
-from .integrator import GAMMA, OK, RECORD_FULL, STEP_TOO_SMALL, TOO_MANY_STEPS, pump_stage, step_factor
-from .porting import SQRT2, porting_area_scalar
+from pwmctl.valve.integrator import GAMMA, OK, RECORD_FULL, STEP_TOO_SMALL, TOO_MANY_STEPS, pump_stage, step_factor
+from pwmctl.valve.porting import SQRT2, porting_area_scalar
 
 # Indices of the constants vector.
 TRAVEL, DIAMOND, CYCLES_PER_REV, ORIFICE_GAIN, INV_C, CHECK_G, LOAD_P, PUMP_FLOW, LEAK, VALVE_SPEED = range(10)

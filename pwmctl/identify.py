@@ -26,10 +26,10 @@ import numpy as np
 from scipy.linalg import expm
 from scipy.optimize import least_squares
 
-from . import fullplant as fp
-from .output import json_ready
-from .params import BAR, CC, LPM, MM, ParameterError, ValveParams
-from .plant_model import initial_state, plant_constants, steady_load_pressure
+from pwmctl import fullplant as fp
+from pwmctl.output import json_ready
+from pwmctl.params import BAR, CC, LPM, MM, ParameterError, ValveParams
+from pwmctl.plant_model import initial_state, plant_constants, steady_load_pressure
 
 # ---------------------------------------------------------------------------------------------------------------
 # Running the switched plant cycle by cycle
@@ -73,7 +73,7 @@ def _run(point_params: ValveParams, state: np.ndarray, commands: np.ndarray, rto
     k = plant_constants(point_params)
     status, end, means = fp.run_cycles(state, np.ascontiguousarray(commands, dtype=float), k, rtol, 1.0, 10**9)
     if status != 0:
-        from .simulate import _STATUS_TEXT, SimulationError
+        from pwmctl.valve.simulate import _STATUS_TEXT, SimulationError
 
         raise SimulationError(f"the switched plant failed during an experiment: {_STATUS_TEXT[status]}")
     return end, means
@@ -530,8 +530,8 @@ def averaged_model(point: IdentificationPoint) -> DelayedModel:
     - Load line: C_A dP_A/dt = q - Q, I dQ/dt = P_A - P_B, C_B dP_B/dt = Q - Qn(P_B) (without the end node,
       I dQ/dt = P_A - Qn^-1(Q)), linearized at the point; the output is the needle valve's flow.
     """
-    from .plant_model import delivered_flow
-    from .simulate import SolverOptions
+    from pwmctl.plant_model import delivered_flow
+    from pwmctl.valve.simulate import SolverOptions
 
     p = point.params
     k = plant_constants(p)
@@ -652,8 +652,8 @@ class IdentificationResult:
         """Write model.json, frequency_response.csv, static_sweep.csv, bode.png and validation.png."""
         import csv
 
-        from .output import write_outputs
-        from .report import identification_bode_figure, identification_validation_figure, save_figure
+        from pwmctl.output import write_outputs
+        from pwmctl.report import identification_bode_figure, identification_validation_figure, save_figure
 
         def write_json(path: str) -> None:
             with open(path, "w") as fh:
@@ -831,7 +831,7 @@ def _resonance_seeds(sweep: list[dict[str, Any]], T: float, f_line: float) -> li
 
 
 def _natural_frequency(point: IdentificationPoint) -> float:
-    from .plant_model import hydraulic_natural_frequency
+    from pwmctl.plant_model import hydraulic_natural_frequency
 
     return hydraulic_natural_frequency(point.params, point.load_pressure)
 

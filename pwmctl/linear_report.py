@@ -42,8 +42,7 @@ from controllers.base import Block, block_from_dict
 from controllers.linear import LinearView, linearize, settle
 from controllers.model import INPUT_SCALE, OUTPUT_SCALE, LinearModel
 from controllers.tuning import frequency_grid
-
-from .html_report import (
+from pwmctl.html_report import (
     RenderedFigure,
     document,
     escape,
@@ -54,8 +53,8 @@ from .html_report import (
     table_html,
     versions_table,
 )
-from .output import json_ready
-from .params import LPM, MM, ParameterError
+from pwmctl.output import json_ready
+from pwmctl.params import LPM, MM, ParameterError
 
 FIGURES = ("plant-bode", "controller-bode", "loop-bode", "sensitivity", "nyquist", "root-locus", "step-response")
 TABLES = ("margins", "operating-point", "closed-loop-poles", "ac-sweep", "versions")
@@ -458,8 +457,7 @@ def run_on_scenario(scenario: Any, controller: Block) -> Any:
     :class:`pwmctl.loop.LoopResult`.
     """
     from controllers.model import load_linear_model
-
-    from .runner import initial_point, run_from_point
+    from pwmctl.runner import initial_point, run_from_point
 
     block = block_from_dict(controller.to_dict(), source="controller")
     point = initial_point(scenario, load_linear_model(scenario.model_path))
@@ -470,7 +468,7 @@ def run_on_scenario(scenario: Any, controller: Block) -> Any:
 # --- figures -------------------------------------------------------------------------------------------------
 
 def _plt() -> Any:
-    from .html_report import plt
+    from pwmctl.html_report import plt
 
     return plt
 
@@ -855,6 +853,6 @@ def loop_report_writers(analysis: LoopAnalysis) -> dict[str, Callable[[str], Non
 
 def write_loop_report(analysis: LoopAnalysis, directory: str | Path) -> list[Path]:
     """Write the report into ``directory``, all or nothing; return the files."""
-    from .output import write_outputs
+    from pwmctl.output import write_outputs
 
     return write_outputs(directory, loop_report_writers(analysis))

@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from . import fullplant as fp
-from . import integrator as kernel
-from .params import BAR, LPM, MM, ParameterError, ValveParams
-from .plant_model import plant_constants
-from .sensors import FlowSensorParams, PressureSensorParams, SensorStream
+from pwmctl import fullplant as fp
+from pwmctl.params import BAR, LPM, MM, ParameterError, ValveParams
+from pwmctl.plant_model import plant_constants
+from pwmctl.sensors import FlowSensorParams, PressureSensorParams, SensorStream
+from pwmctl.valve import integrator as kernel
 
 #: Disturbance kinds that change the plant, and those that act on a sensor's samples.
 PLANT_DISTURBANCES = ("needle", "pump_speed", "valve_speed")
@@ -73,7 +73,7 @@ class LoopResult:
 
     def write_csv(self, path: str) -> None:
         """Write :meth:`columns` as CSV (NaN where a value is missing)."""
-        from .output import write_columns_csv
+        from pwmctl.output import write_columns_csv
 
         write_columns_csv(path, self.columns())
 
@@ -193,7 +193,7 @@ def run_loop(params: ValveParams, controller: Any, reference: Callable[[float], 
                     break
                 capacity *= 2
             if status != kernel.OK:
-                from .simulate import _STATUS_TEXT, SimulationError
+                from pwmctl.valve.simulate import _STATUS_TEXT, SimulationError
 
                 raise SimulationError(f"{_STATUS_TEXT[status]} (closed loop, t = {t:g} to {t_end:g} s)")
             tables.append(table)

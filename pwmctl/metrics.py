@@ -12,10 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from . import fullplant as fp
-from .loop import LoopResult
-from .output import json_ready
-from .params import LPM
+from pwmctl import fullplant as fp
+from pwmctl.loop import LoopResult
+from pwmctl.output import json_ready
+from pwmctl.params import LPM
 
 BAND = 0.02  # settling band, as a fraction of the step (or, for a disturbance, of the reference)
 

@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from . import fullplant as fp
-from . import integrator as kernel
-from .params import BAR, LPM, ParameterError, ValveParams
+from pwmctl import fullplant as fp
+from pwmctl.params import BAR, LPM, ParameterError, ValveParams
+from pwmctl.valve import integrator as kernel
 
 
 def plant_constants(params: ValveParams, *, valve_speed: float | None = None,
@@ -201,7 +201,7 @@ class FullTrajectory:
 
     def plot(self, fig: Any = None) -> Any:
         """Plot the run (see :func:`pwmctl.report.full_trajectory_figure`)."""
-        from .report import full_trajectory_figure
+        from pwmctl.report import full_trajectory_figure
 
         return full_trajectory_figure(self, fig)
 
@@ -222,7 +222,7 @@ class FullTrajectory:
 
     def write_csv(self, path: str | Path) -> None:
         """Write :meth:`columns` as CSV."""
-        from .output import write_columns_csv
+        from pwmctl.output import write_columns_csv
 
         write_columns_csv(path, self.columns())
 
@@ -241,14 +241,14 @@ def run_full(params: ValveParams, holds: Sequence[Hold], *, initial_pressure: fl
     initial_pressure
         Pump pressure at t = 0 [Pa].
     options
-        :class:`pwmctl.simulate.SolverOptions`.
+        :class:`pwmctl.valve.simulate.SolverOptions`.
     state
         Start from this state instead of :func:`initial_state`.
     record
         Keep step-end samples.
 
     """
-    from .simulate import _STATUS_TEXT, SimulationError, SolverOptions
+    from pwmctl.valve.simulate import _STATUS_TEXT, SimulationError, SolverOptions
 
     options = options or SolverOptions()
     st = initial_state(params, pump_pressure=initial_pressure) if state is None else state.copy()
@@ -332,7 +332,7 @@ def simulate_full(params: ValveParams, duration: float, *, initial_pressure: flo
         Solver tolerances.
 
     """
-    from .simulate import check_run
+    from pwmctl.valve.simulate import check_run
 
     check_run(params, duration, initial_pressure)
     return run_full(params, [Hold(until=float(duration))], initial_pressure=initial_pressure, options=options)
@@ -344,8 +344,8 @@ def delivered_flow(params: ValveParams, sleeve_position: float, load_pressure: f
     This is Eq. 3.22 averaged over a cycle: the thesis model's periodic steady state, with the plant's pump flow
     (its drive's, if it has one) and the valve shaft's speed.
     """
-    from .params import OperatingPoint
-    from .simulate import periodic_steady_state
+    from pwmctl.params import OperatingPoint
+    from pwmctl.valve.simulate import periodic_steady_state
 
     k = plant_constants(params)
     operating = OperatingPoint(sleeve_factor=2 * sleeve_position / params.geometry.diamond_diagonal,
@@ -445,7 +445,7 @@ def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9,
         ``params`` (``params`` with the load pressure at its steady value).
 
     """
-    from .simulate import SimulationError
+    from pwmctl.valve.simulate import SimulationError
 
     p = params
     if params.load is not None:

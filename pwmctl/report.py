@@ -9,11 +9,11 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from .params import BAR, LPM, RPM  # noqa: E402
+from pwmctl.params import BAR, LPM, RPM  # noqa: E402
 
 if TYPE_CHECKING:
-    from .simulate import Trajectory
-    from .studies import StudyResult
+    from pwmctl.valve.simulate import Trajectory
+    from pwmctl.valve.studies import StudyResult
 
 
 def trajectory_figure(traj: Trajectory, fig: Any = None) -> Any:
@@ -49,7 +49,7 @@ def trajectory_figure(traj: Trajectory, fig: Any = None) -> Any:
 
 def full_trajectory_figure(traj: Any, fig: Any = None) -> Any:
     """Time history of the full plant: porting area, pressures, flows and the sleeve position."""
-    from .fullplant import R_AREA, R_P, R_PLOAD, R_Q, R_QC, R_QV, R_X
+    from pwmctl.fullplant import R_AREA, R_P, R_PLOAD, R_Q, R_QC, R_QV, R_X
 
     fig = fig or plt.figure(figsize=(8, 11))
     axes = fig.subplots(5, 1, sharex=True)
@@ -103,7 +103,7 @@ def _series_label(series: str, value: float) -> str:
 
 
 def study_figure(result: StudyResult) -> Any:
-    """Plot one study of :func:`pwmctl.studies.map_studies`."""
+    """Plot one study of :func:`pwmctl.valve.studies.map_studies`."""
     fig, ax = plt.subplots(figsize=(7, 5))
     curves = result.curves()
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]

@@ -18,13 +18,12 @@ from controllers.kalman import EstimatedController, KalmanFlowEstimator, kalman_
 from controllers.model import LinearModel, load_linear_model
 from controllers.mpc import MPCController
 from controllers.tuning import TuningResult, tune_pid
-
-from .identify import settle_point
-from .loop import PLANT_DISTURBANCES, LoopDisturbance, LoopResult, run_loop
-from .metrics import loop_metrics
-from .params import LPM, MM, ParameterError, ValveParams
-from .plant_model import periodic_full
-from .simulate import SimulationError
+from pwmctl.identify import settle_point
+from pwmctl.loop import PLANT_DISTURBANCES, LoopDisturbance, LoopResult, run_loop
+from pwmctl.metrics import loop_metrics
+from pwmctl.params import LPM, MM, ParameterError, ValveParams
+from pwmctl.plant_model import periodic_full
+from pwmctl.valve.simulate import SimulationError
 
 
 @dataclass(frozen=True, eq=False)

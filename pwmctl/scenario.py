@@ -51,8 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from .loop import PLANT_DISTURBANCES, SENSOR_DISTURBANCES
-from .params import (
+from pwmctl.loop import PLANT_DISTURBANCES, SENSOR_DISTURBANCES
+from pwmctl.params import (
     BAR,
     LPM,
     MM,
@@ -66,7 +66,7 @@ from .params import (
     iter_parameters,
     with_overrides,
 )
-from .sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER, FlowSensorParams, PressureSensorParams
+from pwmctl.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER, FlowSensorParams, PressureSensorParams
 
 if sys.version_info >= (3, 11):
     import tomllib

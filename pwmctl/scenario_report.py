@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from . import fullplant as fp
-from .html_report import (
+from pwmctl import fullplant as fp
+from pwmctl.html_report import (
     RenderedFigure,
     document,
     escape,
@@ -25,13 +25,13 @@ from .html_report import (
     section,
     versions_table,
 )
-from .params import BAR, LPM, MM
+from pwmctl.params import BAR, LPM, MM
 
 FIGURES = ("flow", "sleeve", "pressure")
 
 
 def _plt() -> Any:
-    from .html_report import plt
+    from pwmctl.html_report import plt
 
     return plt
 
@@ -148,7 +148,7 @@ def scenario_text(scenario: Any) -> str:
     except (OSError, UnicodeDecodeError):
         import json
 
-        from .scenario import scenario_to_dict
+        from pwmctl.scenario import scenario_to_dict
 
         return f"# {path} could not be read; the scenario as run:\n" + json.dumps(scenario_to_dict(scenario),
                                                                                      indent=1, default=str)
@@ -157,7 +157,7 @@ def scenario_text(scenario: Any) -> str:
 def _as_run_note(scenario: Any) -> str:
     """Return a note when the run differs from the file (a command-line override of the controller)."""
     try:
-        from .scenario import load_scenario, scenario_to_dict
+        from pwmctl.scenario import load_scenario, scenario_to_dict
 
         given = scenario_to_dict(load_scenario(scenario.path))
         run = scenario_to_dict(scenario)

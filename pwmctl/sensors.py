@@ -31,7 +31,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numba import njit
 
-from .params import BAR, LPM, UNITS, ParameterError, _param, _validate_fields, display_name
+from pwmctl.params import BAR, LPM, UNITS, ParameterError, _param, _validate_fields, display_name
 
 __all__ = [
     "FlowSensorParams",

@@ -39,9 +39,9 @@ from typing import Any
 
 import numpy as np
 
-from .output import json_ready
-from .params import ParameterError
-from .scenario import Scenario, SweepCriteria, SweepParameter, load_scenario, scenario_from_dict, scenario_to_dict
+from pwmctl.output import json_ready
+from pwmctl.params import ParameterError
+from pwmctl.scenario import Scenario, SweepCriteria, SweepParameter, load_scenario, scenario_from_dict, scenario_to_dict
 
 __all__ = [
     "RunSpec",
@@ -237,8 +237,7 @@ def _design_from(data: Mapping[str, Any]) -> Any:
     from controllers.base import block_from_dict
     from controllers.kalman import EstimatedController
     from controllers.model import LinearModel
-
-    from .runner import Design
+    from pwmctl.runner import Design
 
     controller = block_from_dict(data["controller"])
     if isinstance(controller, EstimatedController):
@@ -308,7 +307,7 @@ def run_one(scenario: str | Path | Scenario | Mapping[str, Any], run: RunSpec | 
         as a failed row; KeyboardInterrupt is not caught.
 
     """
-    from .runner import run_scenario
+    from pwmctl.runner import run_scenario
 
     run = _as_run(run)
     t0 = time.perf_counter()
@@ -482,7 +481,7 @@ def run_sweep(scenario: Scenario | str | Path, *, scheduler: Any = None, workers
         When the scheduler cannot be reached.
 
     """
-    from .runner import design_controller
+    from pwmctl.runner import design_controller
 
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
@@ -892,8 +891,8 @@ class SweepResult:
 
     def write(self, directory: str | Path) -> list[Path]:
         """Write ``sweep.csv``, ``sweep.json``, ``report.html`` and the figures as PNG, all or nothing."""
-        from .output import write_outputs
-        from .sweep_report import write_sweep_report
+        from pwmctl.output import write_outputs
+        from pwmctl.sweep_report import write_sweep_report
 
         def write_json(path: str) -> None:
             with open(path, "w") as fh:

@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from .html_report import (
+from pwmctl.html_report import (
     RenderedFigure,
     document,
     escape,
@@ -21,7 +21,7 @@ from .html_report import (
     table_html,
     versions_table,
 )
-from .scenario_report import scenario_text
+from pwmctl.scenario_report import scenario_text
 
 _CAPTIONS = {
     "sweep_histograms": ("Spread of the headline metrics", "Each metric over the finished runs, with the "

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from pwmctl.baselines import (
+from pwmctl.params import BAR, LPM
+from pwmctl.valve.baselines import (
     bleed_off_efficiency,
     bleed_off_load_flow,
     meter_in_efficiency,
@@ -13,7 +14,6 @@ from pwmctl.baselines import (
     orifice_flow,
     pressure_centering_efficiency,
 )
-from pwmctl.params import BAR, LPM
 
 CD, RHO = 0.7, 800.0
 

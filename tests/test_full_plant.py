@@ -19,9 +19,9 @@ from pwmctl.plant_model import (
     steady_load_pressure,
     with_group,
 )
-from pwmctl.reference import reference_full_run
 from pwmctl.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER, measure
-from pwmctl.simulate import SolverOptions, simulate
+from pwmctl.valve.radau import reference_full_run
+from pwmctl.valve.simulate import SolverOptions, simulate
 
 TIGHT = SolverOptions(rtol=1e-7, atol=1e-4)
 
@@ -246,7 +246,7 @@ def test_thesis_commands_refuse_extended_presets(capsys):
 
 def test_full_periodic_state_reduces_to_the_thesis_and_repeats_itself(thesis, rig):
     from pwmctl.plant_model import periodic_full
-    from pwmctl.simulate import periodic_steady_state
+    from pwmctl.valve.simulate import periodic_steady_state
 
     reduced = periodic_full(thesis)
     tight = periodic_steady_state(thesis, SolverOptions(rtol=1e-8, atol=1e-4))

@@ -5,7 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import quad
 
-from pwmctl.porting import (
+from pwmctl.valve.porting import (
     porting_area,
     porting_area_integral,
     porting_area_printed,
@@ -63,7 +63,7 @@ def test_regime_shapes():
 
 
 def test_compiled_breakpoints_agree_with_the_python_ones():
-    from pwmctl.integrator import _breakpoints
+    from pwmctl.valve.integrator import _breakpoints
 
     for X in (0.0, 0.5, 1.0, 1.5, 2.0, 3.5, 5.0, TRAVEL / D):
         x = X * D / 2

@@ -4,10 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from pwmctl.calibrate import calibrate_porting_travel
 from pwmctl.params import BAR, OMARA1992_PORTING_TRAVEL_FACTOR, ParameterError
-from pwmctl.reference import reference_cycle, reference_periodic_cycle
-from pwmctl.simulate import SolverOptions, periodic_steady_state, simulate
+from pwmctl.valve.calibrate import calibrate_porting_travel
+from pwmctl.valve.radau import reference_cycle, reference_periodic_cycle
+from pwmctl.valve.simulate import SolverOptions, periodic_steady_state, simulate
 
 TIGHT = SolverOptions(rtol=1e-9, atol=1e-6)
 # Operating points across the regimes of the porting area and the load range.

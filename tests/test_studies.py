@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from pwmctl.baselines import bleed_off_efficiency, meter_in_efficiency
 from pwmctl.params import BAR, MM, RPM
-from pwmctl.studies import map_studies
+from pwmctl.valve.baselines import bleed_off_efficiency, meter_in_efficiency
+from pwmctl.valve.studies import map_studies
 
 
 @pytest.fixture(scope="module")

@@ -386,7 +386,7 @@ def test_ctrl_c_keeps_the_finished_runs_and_stops_promptly(tmp_path, workers):
 
 def test_failed_run_is_a_row_and_the_sweep_goes_on(tmp_path, monkeypatch):
     from pwmctl import runner
-    from pwmctl.simulate import SimulationError
+    from pwmctl.valve.simulate import SimulationError
 
     (tmp_path / "models").mkdir()
     shutil.copy(MODEL, tmp_path / "models" / "omara-rig.json")

@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from . import integrator as kernel
-from .params import BAR, LPM, ValveParams
+from pwmctl.params import BAR, LPM, ValveParams
+from pwmctl.valve import integrator as kernel
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Simulation of the switched model: transient runs (Trajectory) and the periodic steady state.
 
-Both run the compiled integrator of :mod:`pwmctl.integrator` on Eq. 3.22 with the porting area of
+Both run the compiled integrator of :mod:`pwmctl.valve.integrator` on Eq. 3.22 with the porting area of
 Eqs. 3.12-3.21. A cycle starts where the porting window begins to open (s = 0).
 """
 
@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from . import integrator as kernel
-from .cycles import CycleStats
-from .params import BAR, LPM, RPM, ParameterError, ValveParams
+from pwmctl.params import BAR, LPM, RPM, ParameterError, ValveParams
+from pwmctl.valve import integrator as kernel
+from pwmctl.valve.cycles import CycleStats
 
 #: Sample buffer to allocate per cycle of a recorded run; a run that needs more is repeated with twice as much.
 STEPS_PER_CYCLE_ESTIMATE = 400
@@ -281,13 +281,13 @@ class Trajectory:
 
     def write_csv(self, path: str | Path) -> None:
         """Write :meth:`columns` as CSV."""
-        from .output import write_columns_csv
+        from pwmctl.output import write_columns_csv
 
         write_columns_csv(path, self.columns())
 
     def plot(self, fig: Any = None) -> Any:
         """Plot what Fig. 3.3 shows: porting area, pump pressure, valve flow and load flow against time."""
-        from .report import trajectory_figure
+        from pwmctl.report import trajectory_figure
 
         return trajectory_figure(self, fig)
 

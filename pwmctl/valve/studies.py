@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .baselines import bleed_off_efficiency, meter_in_efficiency, pressure_centering_efficiency
-from .cycles import CycleStats
-from .params import BAR, MM, RPM, ParameterError, ValveParams
-from .simulate import SolverOptions, periodic_sweep
+from pwmctl.params import BAR, MM, RPM, ParameterError, ValveParams
+from pwmctl.valve.baselines import bleed_off_efficiency, meter_in_efficiency, pressure_centering_efficiency
+from pwmctl.valve.cycles import CycleStats
+from pwmctl.valve.simulate import SolverOptions, periodic_sweep
 
 DEFAULT_LOAD_PRESSURES = (5.0 * BAR, 20.0 * BAR, 65.0 * BAR, 100.0 * BAR, 140.0 * BAR)
 DEFAULT_SHAFT_SPEEDS = (900.0 * RPM, 1800.0 * RPM, 3600.0 * RPM, 7200.0 * RPM, 14400.0 * RPM)

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from .params import ValveParams
-from .porting import porting_area, porting_breakpoints
+from pwmctl.params import ValveParams
+from pwmctl.valve.porting import porting_area, porting_breakpoints
 
 
 @dataclass(frozen=True)
@@ -189,8 +189,8 @@ def reference_full_run(params: ValveParams, duration: float, *, sleeve_command: 
         Relative tolerance handed to ``solve_ivp``.
 
     """
-    from . import fullplant as fp
-    from .plant_model import initial_state, plant_constants
+    from pwmctl import fullplant as fp
+    from pwmctl.plant_model import initial_state, plant_constants
 
     k = plant_constants(params)
 

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 from scipy.optimize import brentq
 
-from .params import ParameterError, ValveParams
-from .simulate import SolverOptions, periodic_steady_state
+from pwmctl.params import ParameterError, ValveParams
+from pwmctl.valve.simulate import SolverOptions, periodic_steady_state
 
 #: Tolerances used for calibration: tight, so that a stored constant does not carry integrator error.
 CALIBRATION_SOLVER = SolverOptions(rtol=1e-7, atol=1e-4)

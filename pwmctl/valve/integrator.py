@@ -8,7 +8,7 @@ one-dimensional, so an implicit stage is cheap and an L-stable method may take l
 pressure is in quasi-equilibrium.
 
 Non-smooth points. The porting area is a polynomial in time between breakpoints known in closed form
-(:func:`pwmctl.porting.porting_breakpoints`); the integrator never steps across one. The check valve is a mode;
+(:func:`pwmctl.valve.porting.porting_breakpoints`); the integrator never steps across one. The check valve is a mode;
 where a step's end crosses PL, the crossing time is found by Illinois regula falsi on the step map itself, so
 the step that ends on the event is an ordinary step of the method.
 
@@ -23,8 +23,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .plant import pump_pressure_rate
-from .porting import SQRT2, porting_area_scalar
+from pwmctl.valve.porting import SQRT2, porting_area_scalar
+from pwmctl.valve.pressure_rate import pump_pressure_rate
 
 GAMMA = 1.0 - 1.0 / math.sqrt(2.0)
 
