@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pwmctl import fullplant as fp
 from pwmctl.loop import run_loop
-from pwmctl.plant_model import plant_constants
+from pwmctl.rig import kernel
+from pwmctl.rig.plant import plant_constants
 from pwmctl.runner import design_controller, initial_point
 from pwmctl.scenario import load_scenario
 
@@ -54,7 +54,7 @@ def main() -> None:
         commands = result.samples["command"][:-1]
         k = plant_constants(point.params)
         held = np.ascontiguousarray(commands)
-        t_plant, _ = best_of(lambda st=point.state, u=held, k=k: fp.run_cycles(st, u, k, 1e-2, 1.0, 10**8))
+        t_plant, _ = best_of(lambda st=point.state, u=held, k=k: kernel.run_cycles(st, u, k, 1e-2, 1.0, 10**8))
         solve = result.samples["solve_time"]
         solve = solve[np.isfinite(solve)]
         line = (f"  {kind:4s} on the estimate: {t_loop * 1e3:6.1f} ms = {DURATION / t_loop:5.1f}x real time "

@@ -15,7 +15,7 @@ import time
 import numba
 
 from pwmctl.params import preset
-from pwmctl.plant_model import Hold, run_full
+from pwmctl.rig.plant import Hold, run_full
 from pwmctl.valve.simulate import simulate
 
 

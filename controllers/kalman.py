@@ -266,7 +266,7 @@ class KalmanFlowEstimator(Block):
 def kalman_from_sensors(model: LinearModel, flow_sensor: Any, pressure_sensor: Any, *,
                         sensors: tuple[str, ...] = ("flow",), disturbance_rate: float = 1.0 * OUTPUT_SCALE,
                         outlier_sigma: float = 5.0) -> KalmanFlowEstimator:
-    """Build the estimator with its measurement covariances from the sensor models (:mod:`pwmctl.sensors`)."""
+    """Build the estimator with its measurement covariances from the sensor models (:mod:`pwmctl.rig.sensors`)."""
     def variance(sensor: Any) -> float:
         return sensor.noise_std ** 2 + sensor.quantization ** 2 / 12.0
 

@@ -111,7 +111,7 @@ def _cmd_cycle(args: argparse.Namespace) -> None:
 
     params = _params_from(args)
     if params.extended:
-        from pwmctl.plant_model import periodic_full
+        from pwmctl.rig.plant import periodic_full
 
         result = periodic_full(params)
         if args.json:
@@ -147,7 +147,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
         raise CliError("give exactly one of --out DIR or --json")
     params = _params_from(args)
     if params.extended:
-        from pwmctl.plant_model import simulate_full
+        from pwmctl.rig.plant import simulate_full
 
         traj = simulate_full(params, args.duration, initial_pressure=args.initial_pressure_bar * BAR,
                              options=_options_from(args))
@@ -250,7 +250,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
 
 
 def _cmd_study(args: argparse.Namespace) -> None:
-    from pwmctl.plant_model import accumulator_study
+    from pwmctl.rig.plant import accumulator_study
 
     if not args.json and args.out is None:
         raise CliError("give --json to print the rows, or --out DIR for CSV and PNG")

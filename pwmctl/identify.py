@@ -1,6 +1,6 @@
 """Identification of the cycle-averaged plant, from sleeve-position command to mean load flow (issue 4).
 
-Everything runs on the full switched plant (:mod:`pwmctl.fullplant`), as a rig engineer would: the command is
+Everything runs on the full switched plant (:mod:`pwmctl.rig.kernel`), as a rig engineer would: the command is
 held over each PWM cycle (a zero-order hold at the cycle rate, as a sampled controller applies it) and the
 output is the mean load flow over each cycle. That cycle-synchronous average removes the switching ripple
 exactly, so every experiment yields one input and one output sample per cycle.
@@ -26,10 +26,10 @@ import numpy as np
 from scipy.linalg import expm
 from scipy.optimize import least_squares
 
-from pwmctl import fullplant as fp
 from pwmctl.output import json_ready
 from pwmctl.params import BAR, CC, LPM, MM, ParameterError, ValveParams
-from pwmctl.plant_model import initial_state, plant_constants, steady_load_pressure
+from pwmctl.rig import kernel
+from pwmctl.rig.plant import initial_state, plant_constants, steady_load_pressure
 
 # ---------------------------------------------------------------------------------------------------------------
 # Running the switched plant cycle by cycle
@@ -71,7 +71,7 @@ class BelowPrechargeError(ParameterError):
 def _run(point_params: ValveParams, state: np.ndarray, commands: np.ndarray, rtol: float = 1e-2
          ) -> tuple[np.ndarray, np.ndarray]:
     k = plant_constants(point_params)
-    status, end, means = fp.run_cycles(state, np.ascontiguousarray(commands, dtype=float), k, rtol, 1.0, 10**9)
+    status, end, means = kernel.run_cycles(state, np.ascontiguousarray(commands, dtype=float), k, rtol, 1.0, 10**9)
     if status != 0:
         from pwmctl.valve.simulate import _STATUS_TEXT, SimulationError
 
@@ -84,7 +84,7 @@ def settle_point(params: ValveParams, sleeve_position: float | None = None, *, s
     """Bring the switched plant to a steady operating point and return it.
 
     The load pressure starts at the value where the valve's mean delivered flow equals the needle valve's
-    (:func:`pwmctl.plant_model.steady_load_pressure`), then the full plant runs ``settle`` seconds.
+    (:func:`pwmctl.rig.plant.steady_load_pressure`), then the full plant runs ``settle`` seconds.
     """
     if params.load is None:
         raise ParameterError("identification needs a plant with a load line (the omara-rig preset has one)")
@@ -530,7 +530,7 @@ def averaged_model(point: IdentificationPoint) -> DelayedModel:
     - Load line: C_A dP_A/dt = q - Q, I dQ/dt = P_A - P_B, C_B dP_B/dt = Q - Qn(P_B) (without the end node,
       I dQ/dt = P_A - Qn^-1(Q)), linearized at the point; the output is the needle valve's flow.
     """
-    from pwmctl.plant_model import delivered_flow
+    from pwmctl.rig.plant import delivered_flow
     from pwmctl.valve.simulate import SolverOptions
 
     p = point.params
@@ -544,15 +544,15 @@ def averaged_model(point: IdentificationPoint) -> DelayedModel:
     dx, dp = 1e-5, 0.01 * pl
     kx = (delivered(x0 + dx, pl) - delivered(x0 - dx, pl)) / (2 * dx)
     kp = (delivered(x0, pl + dp) - delivered(x0, pl - dp)) / (2 * dp)
-    ca = fp.node_compliance(pl, k)
-    inertance = k[fp.INERTANCE]
-    kn = k[fp.NEEDLE_GAIN]
+    ca = kernel.node_compliance(pl, k)
+    inertance = k[kernel.INERTANCE]
+    kn = k[kernel.NEEDLE_GAIN]
     T = point.period
     t_close = 2 * x0 / p.geometry.porting_travel_per_cycle * T
     s = p.sleeve
     edge = min(t_close / T, 0.999)  # the servo is modelled explicitly, read at the edge (sampled_servo)
-    if k[fp.HAS_END]:
-        cb = fp.end_volume_compliance(pl, k)[1]
+    if k[kernel.HAS_END]:
+        cb = kernel.end_volume_compliance(pl, k)[1]
         gn = kn / (2 * math.sqrt(pl))  # dQn/dP_B
         # states dP_A, dQ, dP_B; input dq (delivered-flow change from the sleeve)
         A = [[kp / ca, -1 / ca, 0], [1 / inertance, 0, -1 / inertance], [0, 1 / cb, -gn / cb]]
@@ -831,7 +831,7 @@ def _resonance_seeds(sweep: list[dict[str, Any]], T: float, f_line: float) -> li
 
 
 def _natural_frequency(point: IdentificationPoint) -> float:
-    from pwmctl.plant_model import hydraulic_natural_frequency
+    from pwmctl.rig.plant import hydraulic_natural_frequency
 
     return hydraulic_natural_frequency(point.params, point.load_pressure)
 

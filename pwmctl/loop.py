@@ -1,8 +1,8 @@
 """The closed loop: a discrete controller, sampled sensors and the full switched plant.
 
 Each sample interval [t_k, t_k+1) the sleeve command is held and the compiled full plant
-(:func:`pwmctl.fullplant.integrate_full`) runs across it, split where a disturbance changes the plant. The
-sensors (:class:`pwmctl.sensors.SensorStream`) are fed the plant's load flow and pump pressure at its own steps,
+(:func:`pwmctl.rig.kernel.integrate_full`) runs across it, split where a disturbance changes the plant. The
+sensors (:class:`pwmctl.rig.sensors.SensorStream`) are fed the plant's load flow and pump pressure at its own steps,
 exactly; the latest sample each took in the interval is what the controller reads at t_k+1 (NaN if it took none
 or the scenario drops it). By default the interval is one PWM cycle, so the flow the controller sees is a
 cycle-synchronous sample and the switching ripple does not alias into the loop.
@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from pwmctl import fullplant as fp
 from pwmctl.params import BAR, LPM, MM, ParameterError, ValveParams
-from pwmctl.plant_model import plant_constants
-from pwmctl.sensors import FlowSensorParams, PressureSensorParams, SensorStream
-from pwmctl.valve import integrator as kernel
+from pwmctl.rig import kernel
+from pwmctl.rig.plant import plant_constants
+from pwmctl.rig.sensors import FlowSensorParams, PressureSensorParams, SensorStream
+from pwmctl.valve import integrator
 
 #: Disturbance kinds that change the plant, and those that act on a sensor's samples.
 PLANT_DISTURBANCES = ("needle", "pump_speed", "valve_speed")
@@ -184,28 +184,28 @@ def run_loop(params: ValveParams, controller: Any, reference: Callable[[float], 
             t_end = t_next
             if change < len(plant_changes) and plant_changes[change][0] < t_next:
                 t_end = plant_changes[change][0]
-            cycles = (t_end - t) * k[fp.VALVE_SPEED] * k[fp.CYCLES_PER_REV] / (2 * math.pi)
+            cycles = (t_end - t) * k[kernel.VALVE_SPEED] * k[kernel.CYCLES_PER_REV] / (2 * math.pi)
             capacity = int(600 * (cycles + 2))
             while True:
-                status, end, table, rec, nrec = fp.integrate_full(st, t, t_end, xc, k, rtol, 1.0, capacity,
+                status, end, table, rec, nrec = kernel.integrate_full(st, t, t_end, xc, k, rtol, 1.0, capacity,
                                                                   max_steps)
-                if status != kernel.RECORD_FULL:
+                if status != integrator.RECORD_FULL:
                     break
                 capacity *= 2
-            if status != kernel.OK:
+            if status != integrator.OK:
                 from pwmctl.valve.simulate import _STATUS_TEXT, SimulationError
 
                 raise SimulationError(f"{_STATUS_TEXT[status]} (closed loop, t = {t:g} to {t_end:g} s)")
             tables.append(table)
             first = 0 if not segments_t and i == 0 else 1
-            segments_t.append(rec[first:nrec, fp.R_T])
-            segments_q.append(rec[first:nrec, fp.R_Q])
-            segments_p.append(rec[first:nrec, fp.R_P])
-            d = table[:, fp.F_DURATION].sum()
-            vol += table[:, fp.F_LOAD_VOLUME].sum()
-            int_p += table[:, fp.F_INT_P].sum()
-            int_pl += table[:, fp.F_INT_PLOAD].sum()
-            int_x += table[:, fp.F_INT_X].sum()
+            segments_t.append(rec[first:nrec, kernel.R_T])
+            segments_q.append(rec[first:nrec, kernel.R_Q])
+            segments_p.append(rec[first:nrec, kernel.R_P])
+            d = table[:, kernel.F_DURATION].sum()
+            vol += table[:, kernel.F_LOAD_VOLUME].sum()
+            int_p += table[:, kernel.F_INT_P].sum()
+            int_pl += table[:, kernel.F_INT_PLOAD].sum()
+            int_x += table[:, kernel.F_INT_X].sum()
             dur += d
             st = end
             t = t_end

@@ -12,10 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from pwmctl import fullplant as fp
 from pwmctl.loop import LoopResult
 from pwmctl.output import json_ready
 from pwmctl.params import LPM
+from pwmctl.rig import kernel
 
 BAND = 0.02  # settling band, as a fraction of the step (or, for a disturbance, of the reference)
 
@@ -95,12 +95,12 @@ def cycle_ripple(table: np.ndarray) -> np.ndarray:
     The loop integrates sample interval by interval, so a cycle can come in fragments (rows sharing F_CYCLE, the
     shaft's cycle index); they are merged. The first and last cycles of the run are partial and left out.
     """
-    cycle = np.round(table[:, fp.F_CYCLE]).astype(np.int64)
+    cycle = np.round(table[:, kernel.F_CYCLE]).astype(np.int64)
     ids, first = np.unique(cycle, return_index=True)
     if ids.size <= 2:
         return np.empty(0)
-    q_max = np.maximum.reduceat(table[:, fp.F_Q_MAX], np.sort(first))
-    q_min = np.minimum.reduceat(table[:, fp.F_Q_MIN], np.sort(first))
+    q_max = np.maximum.reduceat(table[:, kernel.F_Q_MAX], np.sort(first))
+    q_min = np.minimum.reduceat(table[:, kernel.F_Q_MIN], np.sort(first))
     return (q_max - q_min)[1:-1]
 
 
@@ -169,11 +169,11 @@ def loop_metrics(result: LoopResult, steps: list[tuple[float, float, float]],
     # accumulators' stored energy enters it: after a needle-valve opening the load pressure falls from 88 to
     # 55 bar and the released gas energy lifts the whole-run ratio to 0.98 (measured on load-disturbance.toml).
     # Both are reported; "efficiency" is the final window's.
-    t_end = np.cumsum(table[:, fp.F_DURATION])
+    t_end = np.cumsum(table[:, kernel.F_DURATION])
     window = t_end > 0.75 * t_end[-1]
     for key, sel in (("efficiency", window), ("efficiency_whole_run", np.ones_like(window))):
-        pump = table[sel, fp.F_PUMP_ENERGY].sum()
-        out[key] = float(table[sel, fp.F_LOAD_ENERGY].sum() / pump) if pump > 0 else math.nan
+        pump = table[sel, kernel.F_PUMP_ENERGY].sum()
+        out[key] = float(table[sel, kernel.F_LOAD_ENERGY].sum() / pump) if pump > 0 else math.nan
     out["efficiency_window_s"] = [float(0.75 * t_end[-1]), float(t_end[-1])]
     solve = s["solve_time"][np.isfinite(s["solve_time"])]
     if solve.size:

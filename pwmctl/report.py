@@ -49,7 +49,7 @@ def trajectory_figure(traj: Trajectory, fig: Any = None) -> Any:
 
 def full_trajectory_figure(traj: Any, fig: Any = None) -> Any:
     """Time history of the full plant: porting area, pressures, flows and the sleeve position."""
-    from pwmctl.fullplant import R_AREA, R_P, R_PLOAD, R_Q, R_QC, R_QV, R_X
+    from pwmctl.rig.kernel import R_AREA, R_P, R_PLOAD, R_Q, R_QC, R_QV, R_X
 
     fig = fig or plt.figure(figsize=(8, 11))
     axes = fig.subplots(5, 1, sharex=True)

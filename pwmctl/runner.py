@@ -22,7 +22,7 @@ from pwmctl.identify import settle_point
 from pwmctl.loop import PLANT_DISTURBANCES, LoopDisturbance, LoopResult, run_loop
 from pwmctl.metrics import loop_metrics
 from pwmctl.params import LPM, MM, ParameterError, ValveParams
-from pwmctl.plant_model import periodic_full
+from pwmctl.rig.plant import periodic_full
 from pwmctl.valve.simulate import SimulationError
 
 
@@ -145,7 +145,7 @@ def initial_point(scenario: Any, model: LinearModel, *, tol: float = 2e-3, max_i
     """Find the full plant's periodic steady state whose mean load flow is the reference's initial value.
 
     Iterations on the sleeve command, from the model's linear guess, each on the exact periodic state
-    (:func:`pwmctl.plant_model.periodic_full`), until the flow is within ``tol`` (relative) of the reference:
+    (:func:`pwmctl.rig.plant.periodic_full`), until the flow is within ``tol`` (relative) of the reference:
     steps by the model's local gain until the reference is bracketed, then regula falsi inside the bracket
     (bisection where that stalls).
     A transient settle would not do: the load node's slow pole leaves a few per cent of drift after 3 s.

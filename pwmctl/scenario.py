@@ -66,7 +66,7 @@ from pwmctl.params import (
     iter_parameters,
     with_overrides,
 )
-from pwmctl.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER, FlowSensorParams, PressureSensorParams
+from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER, FlowSensorParams, PressureSensorParams
 
 if sys.version_info >= (3, 11):
     import tomllib

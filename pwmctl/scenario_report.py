@@ -14,7 +14,6 @@ from typing import Any
 
 import numpy as np
 
-from pwmctl import fullplant as fp
 from pwmctl.html_report import (
     RenderedFigure,
     document,
@@ -26,6 +25,7 @@ from pwmctl.html_report import (
     versions_table,
 )
 from pwmctl.params import BAR, LPM, MM
+from pwmctl.rig import kernel
 
 FIGURES = ("flow", "sleeve", "pressure")
 
@@ -48,14 +48,14 @@ def ripple_band(cycle_table: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     if table.size == 0:
         empty = np.zeros(0)
         return empty, empty, empty, empty
-    ends = np.cumsum(table[:, fp.F_DURATION])
-    starts = ends - table[:, fp.F_DURATION]
-    cycle = np.round(table[:, fp.F_CYCLE]).astype(np.int64)
+    ends = np.cumsum(table[:, kernel.F_DURATION])
+    starts = ends - table[:, kernel.F_DURATION]
+    cycle = np.round(table[:, kernel.F_CYCLE]).astype(np.int64)
     _, first = np.unique(cycle, return_index=True)
     first = np.sort(first)
     last = np.r_[first[1:], len(table)] - 1
-    return (starts[first], ends[last], np.minimum.reduceat(table[:, fp.F_Q_MIN], first),
-            np.maximum.reduceat(table[:, fp.F_Q_MAX], first))
+    return (starts[first], ends[last], np.minimum.reduceat(table[:, kernel.F_Q_MIN], first),
+            np.maximum.reduceat(table[:, kernel.F_Q_MAX], first))
 
 
 def flow_figure(result: Any) -> Any:

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 
 from controllers.base import FALLBACK, Block, load_controller
-from pwmctl import fullplant as fp
 from pwmctl.cli import main
 from pwmctl.loop import run_loop
 from pwmctl.params import LPM, MM
-from pwmctl.plant_model import periodic_full, plant_constants
+from pwmctl.rig import kernel
+from pwmctl.rig.plant import periodic_full, plant_constants
+from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER
 from pwmctl.runner import run_scenario
 from pwmctl.scenario import load_scenario
-from pwmctl.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER
 
 SCENARIOS = sorted((Path(__file__).parents[1] / "scenarios").glob("*.toml"))
 RUNS: dict = {}
@@ -123,7 +123,7 @@ def test_loop_reproduces_the_plant_run_of_the_same_commands():
     r = run_loop(sol["params"], block, lambda t: 0.0, 40 * T, state=sol["state"], command=p.sleeve_position,
                  flow_sensor=TURBINE_FLOW_METER, pressure_sensor=PUMP_PRESSURE_TRANSDUCER)
     k = plant_constants(sol["params"])
-    status, _, means = fp.run_cycles(sol["state"], np.full(40, p.sleeve_position), k, 1e-2, 1.0, 10**8)
+    status, _, means = kernel.run_cycles(sol["state"], np.full(40, p.sleeve_position), k, 1e-2, 1.0, 10**8)
     assert status == 0
     np.testing.assert_allclose(r.samples["flow_true"][1:], means[:, 0], rtol=1e-12)
     np.testing.assert_allclose(r.samples["load_pressure"][1:], means[:, 1], rtol=1e-12)

@@ -14,7 +14,7 @@ from controllers.model import INPUT_SCALE, OUTPUT_SCALE, load_linear_model
 from controllers.pid import PIController, PIDController
 from controllers.tuning import TuningError, loop_response, tune_pid
 from pwmctl.params import LPM, MM
-from pwmctl.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER
+from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER
 
 MODEL_FILE = Path(__file__).parents[1] / "scenarios" / "models" / "omara-rig.json"
 LIMITS = {"stroke_min": 0.0, "stroke_max": 23.0 * MM, "rate_limit": 0.4}

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from pwmctl import fullplant as fp
 from pwmctl.cli import main
 from pwmctl.params import BAR, LPM, RPM, ParameterError, PumpDrive, ValveParams, preset
-from pwmctl.plant_model import (
+from pwmctl.rig import kernel
+from pwmctl.rig.plant import (
     Hold,
     accumulator_study,
     hydraulic_natural_frequency,
@@ -19,8 +19,8 @@ from pwmctl.plant_model import (
     steady_load_pressure,
     with_group,
 )
-from pwmctl.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER, measure
-from pwmctl.valve.radau import reference_full_run
+from pwmctl.rig.radau import reference_full_run
+from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER, measure
 from pwmctl.valve.simulate import SolverOptions, simulate
 
 TIGHT = SolverOptions(rtol=1e-7, atol=1e-4)
@@ -49,13 +49,13 @@ def test_full_kernel_agrees_with_an_independent_radau_model(rig, command_scale):
     ref = reference_full_run(rig, 0.05, sleeve_command=command, rtol=1e-9)
     tight = run_full(rig, [Hold(0.05, sleeve_position=command)], options=SolverOptions(rtol=1e-8, atol=1e-3))
     default = run_full(rig, [Hold(0.05, sleeve_position=command)])
-    pairs = [(fp.F_LOAD_VOLUME, ref.load_volume), (fp.F_CHECK_VOLUME, ref.check_volume),
-             (fp.F_VALVE_VOLUME, ref.valve_volume), (fp.F_INT_P, ref.pressure_integral),
-             (fp.F_INT_PA, ref.load_pressure_integral)]
+    pairs = [(kernel.F_LOAD_VOLUME, ref.load_volume), (kernel.F_CHECK_VOLUME, ref.check_volume),
+             (kernel.F_VALVE_VOLUME, ref.valve_volume), (kernel.F_INT_P, ref.pressure_integral),
+             (kernel.F_INT_PA, ref.load_pressure_integral)]
     for col, expected in pairs:
         assert tight.cycle_table[:, col].sum() == pytest.approx(expected, rel=1e-8), col
         assert default.cycle_table[:, col].sum() == pytest.approx(expected, rel=5e-5), col  # see README
-    assert tight.final_state[fp.S_X] == pytest.approx(ref.final_state[3], abs=1e-9 * rig.sleeve_position)
+    assert tight.final_state[kernel.S_X] == pytest.approx(ref.final_state[3], abs=1e-9 * rig.sleeve_position)
 
 
 def test_volume_is_conserved_in_every_compliance(rig):
@@ -63,8 +63,8 @@ def test_volume_is_conserved_in_every_compliance(rig):
     x0 = rig.sleeve_position
     holds = [Hold(0.1), Hold(0.2, sleeve_position=0.6 * x0), Hold(0.3, sleeve_position=1.3 * x0)]
     traj = run_full(leaky, holds)
-    assert traj.cycle_table[:, fp.F_LEAK_VOLUME].sum() > 0
-    assert traj.cycle_table[:, fp.F_EVENTS].sum() > 40  # check valve and moving porting kinks
+    assert traj.cycle_table[:, kernel.F_LEAK_VOLUME].sum() > 0
+    assert traj.cycle_table[:, kernel.F_EVENTS].sum() > 40  # check valve and moving porting kinks
     assert abs(traj.volume_balance_error()) <= 1e-9
 
 
@@ -74,7 +74,7 @@ def test_sleeve_is_a_second_order_servo(rig):
     x0 = params.sleeve_position
     step = 2e-3
     traj = run_full(params, [Hold(0.2, sleeve_position=x0 + step)], options=TIGHT)
-    x = traj.column(fp.R_X)
+    x = traj.column(kernel.R_X)
     t = traj.t
     zeta, wn = s.servo_damping, 2 * math.pi * s.servo_frequency
     overshoot = math.exp(-math.pi * zeta / math.sqrt(1 - zeta**2))
@@ -89,7 +89,7 @@ def test_force_limit_slows_a_large_stroke(rig):
     x0 = params.sleeve_position
     dx = 8e-3
     traj = run_full(params, [Hold(0.4, sleeve_position=x0 - dx)], options=TIGHT)
-    x = traj.column(fp.R_X)
+    x = traj.column(kernel.R_X)
     reached = traj.t[np.argmax(x <= x0 - 0.99 * dx)]
     # The first passage can be no earlier than with full acceleration F/m all the way (damping only slows it).
     fastest = math.sqrt(2 * 0.99 * dx / (0.5 / params.sleeve.mass))
@@ -100,7 +100,7 @@ def test_force_limit_slows_a_large_stroke(rig):
 def test_command_saturates_at_the_stroke_and_stops_hold(rig):
     x_max = 0.5 * rig.geometry.porting_travel_per_cycle
     traj = run_full(rig, [Hold(0.3, sleeve_position=2 * x_max)], options=TIGHT)
-    x = traj.column(fp.R_X)
+    x = traj.column(kernel.R_X)
     assert x.max() <= x_max + rig.sleeve.force_limit / rig.sleeve.stop_stiffness * 1.01
     assert x[-1] == pytest.approx(x_max, abs=1e-6)
 
@@ -116,11 +116,11 @@ def test_load_line_settles_on_the_needle_valve_law(rig, settled):
     pl, traj = settled
     s = traj.summary(window=1.0)
     k = plant_constants(rig)
-    q_needle = k[fp.NEEDLE_GAIN] * math.sqrt(s["mean_load_pressure_bar"] * BAR)
+    q_needle = k[kernel.NEEDLE_GAIN] * math.sqrt(s["mean_load_pressure_bar"] * BAR)
     assert s["mean_load_flow_lpm"] * LPM == pytest.approx(q_needle, rel=2e-3)
     assert s["mean_load_pressure_bar"] * BAR == pytest.approx(pl, rel=1e-2)
     window = traj.cycles[-60:]
-    assert window[:, fp.F_CHECK_VOLUME].sum() == pytest.approx(window[:, fp.F_LOAD_VOLUME].sum(), rel=2e-3)
+    assert window[:, kernel.F_CHECK_VOLUME].sum() == pytest.approx(window[:, kernel.F_LOAD_VOLUME].sum(), rel=2e-3)
 
 
 def test_accumulator_trades_ripple_against_natural_frequency_and_resonates_at_the_pwm_rate(rig):
@@ -144,9 +144,9 @@ def test_natural_frequency_is_the_lossless_line_mode(rig, end_volume):
     # Eigenvalues of the linearized line without the needle's damping: 0 and +-i*omega.
     params = with_group(rig, "load", end_accumulator_volume=end_volume)
     k = plant_constants(params)
-    ca, inertance = fp.node_compliance(80 * BAR, k), k[fp.INERTANCE]
+    ca, inertance = kernel.node_compliance(80 * BAR, k), k[kernel.INERTANCE]
     if end_volume:
-        cb = fp.end_volume_compliance(80 * BAR, k)[1]
+        cb = kernel.end_volume_compliance(80 * BAR, k)[1]
         system = np.array([[0, -1 / ca, 0], [1 / inertance, 0, -1 / inertance], [0, 1 / cb, 0]])
     else:
         system = np.array([[0, -1 / ca], [1 / inertance, 0]])
@@ -160,29 +160,29 @@ def test_natural_frequency_is_the_lossless_line_mode(rig, end_volume):
 def test_pump_drive_sets_the_flow_and_speed_steps_change_the_cycle(rig):
     traj = run_full(rig, [Hold(0.1), Hold(0.2, valve_speed=3600 * RPM)])
     cycles = traj.cycles
-    assert cycles[:, fp.F_PUMP_VOLUME].sum() / cycles[:, fp.F_DURATION].sum() == pytest.approx(13.32 * LPM)
-    full = cycles[np.isclose(cycles[:, fp.F_DURATION], cycles[:, fp.F_DURATION].max(), rtol=1e-9)]
-    assert full[0, fp.F_DURATION] == pytest.approx(1 / 60)
-    assert cycles[-1, fp.F_DURATION] == pytest.approx(1 / 120)
+    assert cycles[:, kernel.F_PUMP_VOLUME].sum() / cycles[:, kernel.F_DURATION].sum() == pytest.approx(13.32 * LPM)
+    full = cycles[np.isclose(cycles[:, kernel.F_DURATION], cycles[:, kernel.F_DURATION].max(), rtol=1e-9)]
+    assert full[0, kernel.F_DURATION] == pytest.approx(1 / 60)
+    assert cycles[-1, kernel.F_DURATION] == pytest.approx(1 / 120)
     coupled = dataclasses.replace(rig, drive=dataclasses.replace(rig.drive, valve_on_pump_shaft=1))
     fast = run_full(coupled, [Hold(0.05, pump_speed=2400 * RPM)])
-    assert fast.cycles[-1, fp.F_DURATION] == pytest.approx(1 / 80)
-    assert fast.cycles[:, fp.F_PUMP_VOLUME].sum() / 0.05 == pytest.approx(13.32 * LPM * 2400 / 1800)
+    assert fast.cycles[-1, kernel.F_DURATION] == pytest.approx(1 / 80)
+    assert fast.cycles[:, kernel.F_PUMP_VOLUME].sum() / 0.05 == pytest.approx(13.32 * LPM * 2400 / 1800)
 
 
 def test_leakage_takes_k_times_mean_pressure(rig):
     k_leak = 0.05 * LPM / BAR
     traj = run_full(with_group(rig, "drive", leakage_coefficient=k_leak), [Hold(0.2)], options=TIGHT)
     c = traj.cycle_table
-    assert c[:, fp.F_LEAK_VOLUME].sum() == pytest.approx(k_leak * c[:, fp.F_INT_P].sum(), rel=1e-12)
+    assert c[:, kernel.F_LEAK_VOLUME].sum() == pytest.approx(k_leak * c[:, kernel.F_INT_P].sum(), rel=1e-12)
 
 
 def test_sensors_see_the_plant_through_their_own_dynamics(settled):
     _, traj = settled
     keep = traj.t >= 1.0
     t = traj.t[keep]
-    flow = measure(TURBINE_FLOW_METER, t, traj.column(fp.R_Q)[keep], seed=1, t_start=2.0)
-    pressure = measure(PUMP_PRESSURE_TRANSDUCER, t, traj.column(fp.R_P)[keep], seed=2, t_start=2.0)
+    flow = measure(TURBINE_FLOW_METER, t, traj.column(kernel.R_Q)[keep], seed=1, t_start=2.0)
+    pressure = measure(PUMP_PRESSURE_TRANSDUCER, t, traj.column(kernel.R_P)[keep], seed=2, t_start=2.0)
     assert flow.t.size == pytest.approx(60, abs=1) and pressure.t.size == flow.t.size
     true_mean = traj.summary(window=1.0)["mean_load_flow_lpm"] * LPM
     assert np.mean(flow.value) == pytest.approx(true_mean, abs=4 * TURBINE_FLOW_METER.noise_std / math.sqrt(60))
@@ -245,7 +245,7 @@ def test_thesis_commands_refuse_extended_presets(capsys):
 
 
 def test_full_periodic_state_reduces_to_the_thesis_and_repeats_itself(thesis, rig):
-    from pwmctl.plant_model import periodic_full
+    from pwmctl.rig.plant import periodic_full
     from pwmctl.valve.simulate import periodic_steady_state
 
     reduced = periodic_full(thesis)
@@ -256,7 +256,7 @@ def test_full_periodic_state_reduces_to_the_thesis_and_repeats_itself(thesis, ri
     assert s["periodic_residual"] <= 1e-9 and s["periodic_iterations"] <= 10
     # Periodic: the load node returns, so what the check valve delivers is what the needle valve takes.
     k = plant_constants(rig)
-    assert s["mean_load_flow_lpm"] * LPM == pytest.approx(k[fp.NEEDLE_GAIN] * math.sqrt(
+    assert s["mean_load_flow_lpm"] * LPM == pytest.approx(k[kernel.NEEDLE_GAIN] * math.sqrt(
         s["mean_load_pressure_bar"] * BAR), rel=2e-3)
 
 

@@ -82,7 +82,7 @@ def test_identify_rejects_bad_settings():
     with pytest.raises(ParameterError, match="frequencies"):
         identify(rig, frequencies=(1.0,))
     with pytest.raises(ParameterError, match="needle_valve_area"):
-        from pwmctl.plant_model import steady_load_pressure, with_group
+        from pwmctl.rig.plant import steady_load_pressure, with_group
 
         steady_load_pressure(with_group(rig, "load", needle_valve_area=1e-4))
 

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from pwmctl import fullplant as fp
 from pwmctl.loop import LoopResult
 from pwmctl.metrics import cycle_ripple, interval_mean_reference, interval_reference, loop_metrics, step_metrics
 from pwmctl.params import LPM, preset
+from pwmctl.rig import kernel
 
 T = 1 / 60
 TAU = 0.2
@@ -44,11 +44,11 @@ def test_iae_of_a_first_order_step_is_step_times_tau():
                                                       "command", "sleeve_position", "pump_pressure",
                                                       "load_pressure", "solve_time")}
     samples.update(t=t, reference=r, flow_true=y, status=np.zeros(t.size))
-    table = np.zeros((4, fp.N_FULL_STATS))
-    table[:, fp.F_DURATION] = T
-    table[:, fp.F_PUMP_ENERGY] = 1.0
-    table[:, fp.F_LOAD_ENERGY] = 0.8
-    table[:, fp.F_CYCLE] = np.arange(4)
+    table = np.zeros((4, kernel.N_FULL_STATS))
+    table[:, kernel.F_DURATION] = T
+    table[:, kernel.F_PUMP_ENERGY] = 1.0
+    table[:, kernel.F_LOAD_ENERGY] = 0.8
+    table[:, kernel.F_CYCLE] = np.arange(4)
     result = LoopResult(samples=samples, cycle_table=table, params=preset("omara-rig"), sample_time=T,
                         stroke=(0.0, 0.02), rate_limit=1.0, events=[{"event": "constraint check", "violations": 0}])
     m = loop_metrics(result, [(0.5, 4.5 * LPM, 5.5 * LPM)], [])
@@ -62,10 +62,10 @@ def test_interval_reference_is_the_value_held_over_each_interval():
 
 
 def test_ripple_merges_a_cycle_split_into_fragments():
-    table = np.zeros((7, fp.N_FULL_STATS))
-    table[:, fp.F_CYCLE] = [0, 1, 1, 2, 3, 3, 4]  # cycles 1 and 3 come in two fragments
-    table[:, fp.F_Q_MAX] = [9, 5, 6, 7, 4, 8, 9]
-    table[:, fp.F_Q_MIN] = [0, 2, 1, 3, 3, 2, 0]
+    table = np.zeros((7, kernel.N_FULL_STATS))
+    table[:, kernel.F_CYCLE] = [0, 1, 1, 2, 3, 3, 4]  # cycles 1 and 3 come in two fragments
+    table[:, kernel.F_Q_MAX] = [9, 5, 6, 7, 4, 8, 9]
+    table[:, kernel.F_Q_MIN] = [0, 2, 1, 3, 3, 2, 0]
     np.testing.assert_array_equal(cycle_ripple(table), [6 - 1, 7 - 3, 8 - 2])  # first and last are partial
 
 

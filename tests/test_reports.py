@@ -18,13 +18,13 @@ from controllers.model import load_linear_model
 from controllers.mpc import MPCController
 from controllers.pid import PIDController
 from controllers.tuning import tune_pid
-from pwmctl import fullplant as fp
 from pwmctl import linear_report as lr
 from pwmctl.cli import main
 from pwmctl.metrics import cycle_ripple
 from pwmctl.params import LPM, MM
+from pwmctl.rig import kernel
+from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER
 from pwmctl.scenario_report import ripple_band, scenario_report_html, write_scenario_report
-from pwmctl.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER
 
 ROOT = Path(__file__).parents[1]
 MODEL_FILE = ROOT / "scenarios" / "models" / "omara-rig.json"
@@ -364,7 +364,7 @@ def test_cli_report_straight_from_a_scenario(rendered, tmp_path, capsys, monkeyp
 def test_ripple_band_is_the_cycle_table(run_result):
     start, stop, low, high = ripple_band(run_result.loop.cycle_table)
     table = run_result.loop.cycle_table
-    assert stop[-1] == pytest.approx(table[:, fp.F_DURATION].sum())
+    assert stop[-1] == pytest.approx(table[:, kernel.F_DURATION].sum())
     assert np.all(stop > start) and np.all(high >= low)
     np.testing.assert_allclose(stop - start, run_result.loop.sample_time, rtol=1e-6)  # one PWM cycle each
     assert len(start) == len(run_result.loop.samples["t"]) - 1

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pwmctl.params import BAR, LPM, ParameterError, iter_parameters
-from pwmctl.sensors import (
+from pwmctl.rig.sensors import (
     PUMP_PRESSURE_TRANSDUCER,
     TURBINE_FLOW_METER,
     FlowSensorParams,

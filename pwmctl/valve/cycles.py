@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from pwmctl.params import BAR, LPM, ValveParams
-from pwmctl.valve import integrator as kernel
+from pwmctl.valve import integrator
 
 
 @dataclass(frozen=True)
@@ -79,30 +79,30 @@ class CycleStats:
         converged: bool = True,
     ) -> CycleStats:
         """Build from one row of the integrator's per-cycle statistics."""
-        duration = float(row[kernel.DURATION])
+        duration = float(row[integrator.DURATION])
         qp = params.circuit.pump_flow
         pumped = qp * duration
-        stored = params.circuit.compliance * (row[kernel.P_END] - row[kernel.P_START])
-        balance = pumped - row[kernel.INT_VALVE_FLOW] - row[kernel.INT_LOAD_FLOW] - stored
+        stored = params.circuit.compliance * (row[integrator.P_END] - row[integrator.P_START])
+        balance = pumped - row[integrator.INT_VALVE_FLOW] - row[integrator.INT_LOAD_FLOW] - stored
         return cls(
             duration=duration,
             pump_flow=qp,
             load_pressure=params.operating.load_pressure,
-            mean_valve_flow=float(row[kernel.INT_VALVE_FLOW] / duration),
-            mean_load_flow=float(row[kernel.INT_LOAD_FLOW] / duration),
-            mean_pump_pressure=float(row[kernel.INT_PUMP_PRESSURE] / duration),
-            max_pump_pressure=float(row[kernel.P_MAX]),
-            min_pump_pressure=float(row[kernel.P_MIN]),
-            max_load_flow=float(row[kernel.LOAD_FLOW_MAX]),
-            min_load_flow=float(row[kernel.LOAD_FLOW_MIN]),
-            valve_dissipation=float(row[kernel.INT_VALVE_POWER] / duration),
-            check_valve_dissipation=float(row[kernel.INT_CHECK_POWER] / duration),
-            pressure_start=float(row[kernel.P_START]),
-            pressure_end=float(row[kernel.P_END]),
+            mean_valve_flow=float(row[integrator.INT_VALVE_FLOW] / duration),
+            mean_load_flow=float(row[integrator.INT_LOAD_FLOW] / duration),
+            mean_pump_pressure=float(row[integrator.INT_PUMP_PRESSURE] / duration),
+            max_pump_pressure=float(row[integrator.P_MAX]),
+            min_pump_pressure=float(row[integrator.P_MIN]),
+            max_load_flow=float(row[integrator.LOAD_FLOW_MAX]),
+            min_load_flow=float(row[integrator.LOAD_FLOW_MIN]),
+            valve_dissipation=float(row[integrator.INT_VALVE_POWER] / duration),
+            check_valve_dissipation=float(row[integrator.INT_CHECK_POWER] / duration),
+            pressure_start=float(row[integrator.P_START]),
+            pressure_end=float(row[integrator.P_END]),
             volume_balance_error=float(balance / pumped),
-            steps=int(row[kernel.STEPS]),
-            rejected_steps=int(row[kernel.REJECTED]),
-            check_valve_events=int(row[kernel.EVENTS]),
+            steps=int(row[integrator.STEPS]),
+            rejected_steps=int(row[integrator.REJECTED]),
+            check_valve_events=int(row[integrator.EVENTS]),
             iterations=int(iterations),
             periodic_residual=float(residual),
             converged=bool(converged),

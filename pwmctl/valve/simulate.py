@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from pwmctl.params import BAR, LPM, RPM, ParameterError, ValveParams
-from pwmctl.valve import integrator as kernel
+from pwmctl.valve import integrator
 from pwmctl.valve.cycles import CycleStats
 
 #: Sample buffer to allocate per cycle of a recorded run; a run that needs more is repeated with twice as much.
@@ -85,9 +85,9 @@ def kernel_arguments(params: ValveParams) -> tuple[float, ...]:
 
 
 _STATUS_TEXT = {
-    kernel.STEP_TOO_SMALL: "the step size fell below 1e-15 of the cycle period",
-    kernel.TOO_MANY_STEPS: "the run took more steps than solver.max_steps",
-    kernel.NOT_CONVERGED: "the periodic steady state was not reached within solver.max_iterations cycles",
+    integrator.STEP_TOO_SMALL: "the step size fell below 1e-15 of the cycle period",
+    integrator.TOO_MANY_STEPS: "the run took more steps than solver.max_steps",
+    integrator.NOT_CONVERGED: "the periodic steady state was not reached within solver.max_iterations cycles",
 }
 
 
@@ -121,14 +121,14 @@ def periodic_steady_state(params: ValveParams, options: SolverOptions | None = N
 
     """
     options = options or SolverOptions()
-    status, iterations, residual, row = kernel.periodic_cycle(
+    status, iterations, residual, row = integrator.periodic_cycle(
         *kernel_arguments(params),
         options.rtol,
         options.atol,
         _periodic_tolerance(params, options),
         options.max_iterations,
     )
-    if status != kernel.OK:
+    if status != integrator.OK:
         raise SimulationError(f"{_STATUS_TEXT[status]} ({_describe(params)})")
     return CycleStats.from_row(row, params, iterations=iterations, residual=residual)
 
@@ -170,11 +170,11 @@ def periodic_sweep(
     for start in range(0, n, chunk):
         stop = min(n, start + chunk)
         cols = [np.ascontiguousarray(args[start:stop, j]) for j in range(args.shape[1])]
-        status, iterations, residual, rows = kernel.periodic_cycle_batch(
+        status, iterations, residual, rows = integrator.periodic_cycle_batch(
             *cols, options.rtol, options.atol, ptol[start:stop], options.max_iterations
         )
         for i in range(stop - start):
-            if status[i] != kernel.OK:
+            if status[i] != integrator.OK:
                 raise SimulationError(f"{_STATUS_TEXT[int(status[i])]} ({_describe(points[start + i])})")
             results.append(
                 CycleStats.from_row(rows[i], points[start + i], iterations=iterations[i], residual=residual[i])
@@ -332,14 +332,14 @@ def simulate(
     cycles = check_run(params, duration, initial_pressure)
     capacity = int(STEPS_PER_CYCLE_ESTIMATE * (cycles + 1))
     while True:
-        status, _, _, stats, t, p, area, qv, ql, n = kernel.integrate(
+        status, _, _, stats, t, p, area, qv, ql, n = integrator.integrate(
             float(initial_pressure), 0.0, float(duration), *kernel_arguments(params), options.rtol, options.atol,
             capacity, options.max_steps,
         )
-        if status != kernel.RECORD_FULL:
+        if status != integrator.RECORD_FULL:
             break
         capacity *= 2
-    if status != kernel.OK:
+    if status != integrator.OK:
         raise SimulationError(f"{_STATUS_TEXT[status]} ({_describe(params)})")
     return Trajectory(
         t=t[:n].copy(),
@@ -347,7 +347,7 @@ def simulate(
         pump_pressure=p[:n].copy(),
         valve_flow=qv[:n].copy(),
         load_flow=ql[:n].copy(),
-        cycle_table=stats[stats[:, kernel.DURATION] > 0],
+        cycle_table=stats[stats[:, integrator.DURATION] > 0],
         params=params,
         options=options,
     )

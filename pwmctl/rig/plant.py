@@ -1,4 +1,4 @@
-"""Python side of the full plant (:mod:`pwmctl.fullplant`): constants, state, runs with held inputs.
+"""Python side of the full plant (:mod:`pwmctl.rig.kernel`): constants, state, runs with held inputs.
 
 A run is a sequence of intervals over which the sleeve command and the shaft speeds are held; that is how a
 sampled controller drives the plant, and how a speed step enters as a disturbance.
@@ -16,79 +16,79 @@ from typing import Any
 
 import numpy as np
 
-from pwmctl import fullplant as fp
 from pwmctl.params import BAR, LPM, ParameterError, ValveParams
-from pwmctl.valve import integrator as kernel
+from pwmctl.rig import kernel
+from pwmctl.valve import integrator
 
 
 def plant_constants(params: ValveParams, *, valve_speed: float | None = None,
                     pump_speed: float | None = None) -> np.ndarray:
-    """Return the constants vector of :func:`pwmctl.fullplant.integrate_full` (SI)."""
+    """Return the constants vector of :func:`pwmctl.rig.kernel.integrate_full` (SI)."""
     g, c, o = params.geometry, params.circuit, params.operating
-    k = np.zeros(fp.N_CONST)
-    k[fp.TRAVEL] = g.porting_travel_per_cycle
-    k[fp.DIAMOND] = g.diamond_side
-    k[fp.CYCLES_PER_REV] = g.cycles_per_revolution
-    k[fp.ORIFICE_GAIN] = c.discharge_coefficient * math.sqrt(2.0 / c.oil_density)
-    k[fp.INV_C] = 1.0 / c.compliance
-    k[fp.CHECK_G] = 1.0 / c.check_valve_resistance
-    k[fp.LOAD_P] = o.load_pressure
+    k = np.zeros(kernel.N_CONST)
+    k[kernel.TRAVEL] = g.porting_travel_per_cycle
+    k[kernel.DIAMOND] = g.diamond_side
+    k[kernel.CYCLES_PER_REV] = g.cycles_per_revolution
+    k[kernel.ORIFICE_GAIN] = c.discharge_coefficient * math.sqrt(2.0 / c.oil_density)
+    k[kernel.INV_C] = 1.0 / c.compliance
+    k[kernel.CHECK_G] = 1.0 / c.check_valve_resistance
+    k[kernel.LOAD_P] = o.load_pressure
     drive = params.drive
     if drive is None:
-        k[fp.PUMP_FLOW] = c.pump_flow
-        k[fp.VALVE_SPEED] = o.shaft_speed if valve_speed is None else valve_speed
+        k[kernel.PUMP_FLOW] = c.pump_flow
+        k[kernel.VALVE_SPEED] = o.shaft_speed if valve_speed is None else valve_speed
     else:
         n_pump = drive.pump_speed if pump_speed is None else pump_speed
-        k[fp.PUMP_FLOW] = drive.displacement * n_pump
-        k[fp.LEAK] = drive.leakage_coefficient
+        k[kernel.PUMP_FLOW] = drive.displacement * n_pump
+        k[kernel.LEAK] = drive.leakage_coefficient
         if drive.valve_on_pump_shaft:
-            k[fp.VALVE_SPEED] = n_pump
+            k[kernel.VALVE_SPEED] = n_pump
         else:
-            k[fp.VALVE_SPEED] = o.shaft_speed if valve_speed is None else valve_speed
+            k[kernel.VALVE_SPEED] = o.shaft_speed if valve_speed is None else valve_speed
     s = params.sleeve
-    k[fp.X_MAX] = 0.5 * g.porting_travel_per_cycle
+    k[kernel.X_MAX] = 0.5 * g.porting_travel_per_cycle
     if s is not None:
         w = 2.0 * math.pi * s.servo_frequency
-        k[fp.HAS_SLEEVE] = 1.0
-        k[fp.MASS] = s.mass
-        k[fp.DAMPING] = s.viscous_damping
-        k[fp.KP] = s.mass * w * w
-        k[fp.KD] = 2.0 * s.servo_damping * w * s.mass - s.viscous_damping
-        k[fp.FORCE_MAX] = s.force_limit
-        k[fp.K_STOP] = s.stop_stiffness
-        k[fp.C_STOP] = s.stop_damping
+        k[kernel.HAS_SLEEVE] = 1.0
+        k[kernel.MASS] = s.mass
+        k[kernel.DAMPING] = s.viscous_damping
+        k[kernel.KP] = s.mass * w * w
+        k[kernel.KD] = 2.0 * s.servo_damping * w * s.mass - s.viscous_damping
+        k[kernel.FORCE_MAX] = s.force_limit
+        k[kernel.K_STOP] = s.stop_stiffness
+        k[kernel.C_STOP] = s.stop_damping
     load = params.load
     if load is not None:
-        k[fp.HAS_LOAD] = 1.0
-        k[fp.ACC_V0] = load.accumulator_volume
-        k[fp.ACC_P0] = load.precharge_pressure
-        k[fp.ACC_N] = load.polytropic_exponent
-        k[fp.C_LINE] = load.line_volume / c.bulk_modulus
-        k[fp.INERTANCE] = load.line_inertance(c.oil_density)
-        k[fp.NEEDLE_GAIN] = load.needle_discharge_coefficient * load.needle_valve_area * math.sqrt(
+        k[kernel.HAS_LOAD] = 1.0
+        k[kernel.ACC_V0] = load.accumulator_volume
+        k[kernel.ACC_P0] = load.precharge_pressure
+        k[kernel.ACC_N] = load.polytropic_exponent
+        k[kernel.C_LINE] = load.line_volume / c.bulk_modulus
+        k[kernel.INERTANCE] = load.line_inertance(c.oil_density)
+        k[kernel.NEEDLE_GAIN] = load.needle_discharge_coefficient * load.needle_valve_area * math.sqrt(
             2.0 / c.oil_density)
         if load.end_accumulator_volume > 0.0:
-            k[fp.HAS_END] = 1.0
-            k[fp.END_V0] = load.end_accumulator_volume
-            k[fp.END_P0] = load.end_precharge_pressure
-            k[fp.C_END] = load.end_volume / c.bulk_modulus
+            k[kernel.HAS_END] = 1.0
+            k[kernel.END_V0] = load.end_accumulator_volume
+            k[kernel.END_P0] = load.end_precharge_pressure
+            k[kernel.C_END] = load.end_volume / c.bulk_modulus
     return k
 
 
 def initial_state(params: ValveParams, *, pump_pressure: float = 0.0) -> np.ndarray:
     """Start of a run: the sleeve at rest at its commanded position, the load line in steady flow at PL."""
     k = plant_constants(params)
-    st = np.zeros(fp.N_STATE)
-    st[fp.S_P] = pump_pressure
-    st[fp.S_X] = params.sleeve_position
-    st[fp.S_MODE] = -1.0  # chosen from the pressures by the kernel
-    st[fp.S_PA] = params.operating.load_pressure
+    st = np.zeros(kernel.N_STATE)
+    st[kernel.S_P] = pump_pressure
+    st[kernel.S_X] = params.sleeve_position
+    st[kernel.S_MODE] = -1.0  # chosen from the pressures by the kernel
+    st[kernel.S_PA] = params.operating.load_pressure
     if params.load is not None:
         pl = params.operating.load_pressure
-        st[fp.S_VA] = fp.node_volume(pl, k)
-        st[fp.S_Q] = k[fp.NEEDLE_GAIN] * math.sqrt(pl)
-        st[fp.S_PB] = pl
-        st[fp.S_VB] = fp.end_volume_compliance(pl, k)[0] if k[fp.HAS_END] else 0.0
+        st[kernel.S_VA] = kernel.node_volume(pl, k)
+        st[kernel.S_Q] = k[kernel.NEEDLE_GAIN] * math.sqrt(pl)
+        st[kernel.S_PB] = pl
+        st[kernel.S_VB] = kernel.end_volume_compliance(pl, k)[0] if k[kernel.HAS_END] else 0.0
     return st
 
 
@@ -114,7 +114,7 @@ class FullTrajectory:
     @property
     def t(self) -> np.ndarray:
         """Sample times [s]."""
-        return self.records[:, fp.R_T]
+        return self.records[:, kernel.R_T]
 
     def column(self, index: int) -> np.ndarray:
         """One recorded column (see ``fullplant.R_*``)."""
@@ -128,16 +128,16 @@ class FullTrajectory:
             return table
         out: list[np.ndarray] = []
         for row in table:
-            if out and out[-1][fp.F_CYCLE] == row[fp.F_CYCLE]:
+            if out and out[-1][kernel.F_CYCLE] == row[kernel.F_CYCLE]:
                 merged = out[-1]
-                for col in range(fp.N_FULL_STATS):
-                    if col in (fp.F_P_START, fp.F_VA_START, fp.F_VB_START, fp.F_CYCLE):
+                for col in range(kernel.N_FULL_STATS):
+                    if col in (kernel.F_P_START, kernel.F_VA_START, kernel.F_VB_START, kernel.F_CYCLE):
                         continue
-                    if col in (fp.F_P_END, fp.F_VA_END, fp.F_VB_END):
+                    if col in (kernel.F_P_END, kernel.F_VA_END, kernel.F_VB_END):
                         merged[col] = row[col]
-                    elif col in (fp.F_P_MAX, fp.F_PA_MAX, fp.F_Q_MAX):
+                    elif col in (kernel.F_P_MAX, kernel.F_PA_MAX, kernel.F_Q_MAX):
                         merged[col] = max(merged[col], row[col])
-                    elif col in (fp.F_P_MIN, fp.F_PA_MIN, fp.F_Q_MIN):
+                    elif col in (kernel.F_P_MIN, kernel.F_PA_MIN, kernel.F_Q_MIN):
                         merged[col] = min(merged[col], row[col])
                     else:
                         merged[col] += row[col]
@@ -148,16 +148,16 @@ class FullTrajectory:
     def volume_balance_error(self) -> float:
         """(int Qpump - int Qleak - int Qvalve - C dP - dV_A - dV_B - int Qload) / int Qpump over the run."""
         tab = self.cycle_table
-        pumped = tab[:, fp.F_PUMP_VOLUME].sum()
-        out = tab[:, fp.F_LEAK_VOLUME].sum() + tab[:, fp.F_VALVE_VOLUME].sum()
+        pumped = tab[:, kernel.F_PUMP_VOLUME].sum()
+        out = tab[:, kernel.F_LEAK_VOLUME].sum() + tab[:, kernel.F_VALVE_VOLUME].sum()
         c = self.params.circuit.compliance
-        stored = c * (self.final_state[fp.S_P] - self.records[0, fp.R_P])
+        stored = c * (self.final_state[kernel.S_P] - self.records[0, kernel.R_P])
         if self.params.load is not None:
-            stored += self.final_state[fp.S_VA] - tab[0, fp.F_VA_START]
-            stored += self.final_state[fp.S_VB] - tab[0, fp.F_VB_START]
-            out += tab[:, fp.F_LOAD_VOLUME].sum()
+            stored += self.final_state[kernel.S_VA] - tab[0, kernel.F_VA_START]
+            stored += self.final_state[kernel.S_VB] - tab[0, kernel.F_VB_START]
+            out += tab[:, kernel.F_LOAD_VOLUME].sum()
         else:
-            out += tab[:, fp.F_CHECK_VOLUME].sum()
+            out += tab[:, kernel.F_CHECK_VOLUME].sum()
         return float((pumped - out - stored) / pumped)
 
     def summary(self, *, window: float | None = None) -> dict[str, Any]:
@@ -167,36 +167,36 @@ class FullTrajectory:
         """
         t = self.t
         cyc = self.cycles
-        period = cyc[:, fp.F_DURATION].max()
+        period = cyc[:, kernel.F_DURATION].max()
         if window is None:
-            complete = np.nonzero(cyc[:, fp.F_DURATION] >= period * (1 - 1e-9))[0]
+            complete = np.nonzero(cyc[:, kernel.F_DURATION] >= period * (1 - 1e-9))[0]
             chosen = complete[1:] if complete.size >= 2 else (complete if complete.size else np.arange(len(cyc)))
         else:
-            ends = np.cumsum(cyc[:, fp.F_DURATION]) + t[0]
+            ends = np.cumsum(cyc[:, kernel.F_DURATION]) + t[0]
             chosen = np.nonzero(ends > t[-1] - window + 1e-9 * window)[0]
         sel = cyc[chosen]
-        dur = sel[:, fp.F_DURATION].sum()
+        dur = sel[:, kernel.F_DURATION].sum()
         start = t[-1] - dur
         in_window = t >= start - 1e-12
-        q = self.column(fp.R_Q)[in_window]
-        pump_energy = sel[:, fp.F_PUMP_ENERGY].sum()
+        q = self.column(kernel.R_Q)[in_window]
+        pump_energy = sel[:, kernel.F_PUMP_ENERGY].sum()
         return {
             "duration_s": float(t[-1] - t[0]),
             "averaged_over_s": float(dur),
-            "mean_load_flow_lpm": float(sel[:, fp.F_LOAD_VOLUME].sum() / dur / LPM),
+            "mean_load_flow_lpm": float(sel[:, kernel.F_LOAD_VOLUME].sum() / dur / LPM),
             "load_flow_ripple_lpm": float((q.max() - q.min()) / LPM),
-            "mean_load_pressure_bar": float(sel[:, fp.F_INT_PLOAD].sum() / dur / BAR),
-            "mean_check_valve_outlet_pressure_bar": float(sel[:, fp.F_INT_PA].sum() / dur / BAR),
-            "mean_pump_pressure_bar": float(sel[:, fp.F_INT_P].sum() / dur / BAR),
-            "mean_valve_flow_lpm": float(sel[:, fp.F_VALVE_VOLUME].sum() / dur / LPM),
-            "pump_flow_lpm": float(sel[:, fp.F_PUMP_VOLUME].sum() / dur / LPM),
-            "load_flow_ratio": float(sel[:, fp.F_LOAD_VOLUME].sum() / sel[:, fp.F_PUMP_VOLUME].sum()),
-            "efficiency": float(sel[:, fp.F_LOAD_ENERGY].sum() / pump_energy) if pump_energy > 0 else 0.0,
-            "mean_sleeve_position_mm": float(sel[:, fp.F_INT_X].sum() / dur * 1e3),
-            "valve_dissipation_w": float(sel[:, fp.F_VALVE_ENERGY].sum() / dur),
-            "check_valve_dissipation_w": float(sel[:, fp.F_CHECK_ENERGY].sum() / dur),
+            "mean_load_pressure_bar": float(sel[:, kernel.F_INT_PLOAD].sum() / dur / BAR),
+            "mean_check_valve_outlet_pressure_bar": float(sel[:, kernel.F_INT_PA].sum() / dur / BAR),
+            "mean_pump_pressure_bar": float(sel[:, kernel.F_INT_P].sum() / dur / BAR),
+            "mean_valve_flow_lpm": float(sel[:, kernel.F_VALVE_VOLUME].sum() / dur / LPM),
+            "pump_flow_lpm": float(sel[:, kernel.F_PUMP_VOLUME].sum() / dur / LPM),
+            "load_flow_ratio": float(sel[:, kernel.F_LOAD_VOLUME].sum() / sel[:, kernel.F_PUMP_VOLUME].sum()),
+            "efficiency": float(sel[:, kernel.F_LOAD_ENERGY].sum() / pump_energy) if pump_energy > 0 else 0.0,
+            "mean_sleeve_position_mm": float(sel[:, kernel.F_INT_X].sum() / dur * 1e3),
+            "valve_dissipation_w": float(sel[:, kernel.F_VALVE_ENERGY].sum() / dur),
+            "check_valve_dissipation_w": float(sel[:, kernel.F_CHECK_ENERGY].sum() / dur),
             "volume_balance_error": self.volume_balance_error(),
-            "steps": int(self.cycle_table[:, fp.F_STEPS].sum()),
+            "steps": int(self.cycle_table[:, kernel.F_STEPS].sum()),
         }
 
     def plot(self, fig: Any = None) -> Any:
@@ -209,15 +209,15 @@ class FullTrajectory:
         """Return the time series in display units, keyed by CSV column name."""
         r = self.records
         return {
-            "t_s": r[:, fp.R_T],
-            "porting_area_mm2": r[:, fp.R_AREA] * 1e6,
-            "pump_pressure_bar": r[:, fp.R_P] / BAR,
-            "valve_flow_lpm": r[:, fp.R_QV] / LPM,
-            "check_valve_flow_lpm": r[:, fp.R_QC] / LPM,
-            "load_flow_lpm": r[:, fp.R_Q] / LPM,
-            "load_pressure_bar": r[:, fp.R_PLOAD] / BAR,
-            "check_valve_outlet_pressure_bar": r[:, fp.R_PA] / BAR,
-            "sleeve_position_mm": r[:, fp.R_X] * 1e3,
+            "t_s": r[:, kernel.R_T],
+            "porting_area_mm2": r[:, kernel.R_AREA] * 1e6,
+            "pump_pressure_bar": r[:, kernel.R_P] / BAR,
+            "valve_flow_lpm": r[:, kernel.R_QV] / LPM,
+            "check_valve_flow_lpm": r[:, kernel.R_QC] / LPM,
+            "load_flow_lpm": r[:, kernel.R_Q] / LPM,
+            "load_pressure_bar": r[:, kernel.R_PLOAD] / BAR,
+            "check_valve_outlet_pressure_bar": r[:, kernel.R_PA] / BAR,
+            "sleeve_position_mm": r[:, kernel.R_X] * 1e3,
         }
 
     def write_csv(self, path: str | Path) -> None:
@@ -270,24 +270,24 @@ def run_full(params: ValveParams, holds: Sequence[Hold], *, initial_pressure: fl
             raise ParameterError(f"holds[{i}].sleeve_position = {xc!r} is not finite")
         xc = min(max(xc, 0.0), x_max)  # the actuator's command saturation
         if params.sleeve is None:
-            st[fp.S_X] = xc  # an ideal sleeve follows its command at once
+            st[kernel.S_X] = xc  # an ideal sleeve follows its command at once
         k = plant_constants(params, valve_speed=hold.valve_speed, pump_speed=hold.pump_speed)
-        cycles = (hold.until - t0) * k[fp.VALVE_SPEED] * k[fp.CYCLES_PER_REV] / (2 * math.pi)
+        cycles = (hold.until - t0) * k[kernel.VALVE_SPEED] * k[kernel.CYCLES_PER_REV] / (2 * math.pi)
         capacity = int(400 * (cycles + 2)) if record else 0
         while True:
-            status, end, table, rec, n = fp.integrate_full(st, t0, hold.until, xc, k, options.rtol, options.atol,
+            status, end, table, rec, n = kernel.integrate_full(st, t0, hold.until, xc, k, options.rtol, options.atol,
                                                            capacity, options.max_steps)
-            if status != kernel.RECORD_FULL:
+            if status != integrator.RECORD_FULL:
                 break
             capacity *= 2
-        if status != kernel.OK:
+        if status != integrator.OK:
             raise SimulationError(f"{_STATUS_TEXT[status]} (hold {i}, t = {t0:g} to {hold.until:g} s)")
         tables.append(table)
         if record:
             recs.append(rec[:n] if not recs else rec[1:n])
         st = end
         t0 = hold.until
-    records = np.concatenate(recs) if record else np.empty((0, fp.N_REC))
+    records = np.concatenate(recs) if record else np.empty((0, kernel.N_REC))
     return FullTrajectory(records=records, cycle_table=np.concatenate(tables), params=params, final_state=st)
 
 
@@ -302,10 +302,10 @@ def hydraulic_natural_frequency(params: ValveParams, load_pressure: float | None
         raise ParameterError("hydraulic natural frequency needs a load line (the omara-rig preset has one)")
     k = plant_constants(params)
     pl = params.operating.load_pressure if load_pressure is None else load_pressure
-    stiffness = 1.0 / fp.node_compliance(pl, k)
-    if k[fp.HAS_END]:
-        stiffness += 1.0 / fp.end_volume_compliance(pl, k)[1]
-    return math.sqrt(stiffness / k[fp.INERTANCE]) / (2.0 * math.pi)
+    stiffness = 1.0 / kernel.node_compliance(pl, k)
+    if k[kernel.HAS_END]:
+        stiffness += 1.0 / kernel.end_volume_compliance(pl, k)[1]
+    return math.sqrt(stiffness / k[kernel.INERTANCE]) / (2.0 * math.pi)
 
 
 def with_group(params: ValveParams, group: str, **changes: float) -> ValveParams:
@@ -349,9 +349,9 @@ def delivered_flow(params: ValveParams, sleeve_position: float, load_pressure: f
 
     k = plant_constants(params)
     operating = OperatingPoint(sleeve_factor=2 * sleeve_position / params.geometry.diamond_diagonal,
-                               load_pressure=load_pressure, shaft_speed=k[fp.VALVE_SPEED])
+                               load_pressure=load_pressure, shaft_speed=k[kernel.VALVE_SPEED])
     thesis = ValveParams(geometry=params.geometry, circuit=dataclasses.replace(params.circuit,
-                         pump_flow=k[fp.PUMP_FLOW]), operating=operating)
+                         pump_flow=k[kernel.PUMP_FLOW]), operating=operating)
     return periodic_steady_state(thesis, options).mean_load_flow
 
 
@@ -367,12 +367,12 @@ def steady_load_pressure(params: ValveParams) -> float:
     if params.load is None:
         raise ParameterError("a steady load pressure needs a load line (the omara-rig preset has one)")
     k = plant_constants(params)
-    qp = k[fp.PUMP_FLOW]
+    qp = k[kernel.PUMP_FLOW]
 
     def mismatch(pl: float) -> float:
-        return delivered_flow(params, params.sleeve_position, pl) - k[fp.NEEDLE_GAIN] * math.sqrt(pl)
+        return delivered_flow(params, params.sleeve_position, pl) - k[kernel.NEEDLE_GAIN] * math.sqrt(pl)
 
-    top = (qp / k[fp.NEEDLE_GAIN]) ** 2
+    top = (qp / k[kernel.NEEDLE_GAIN]) ** 2
     low = 1.0 * BAR
     if top <= low or mismatch(low) < 0.0 or mismatch(top) > 0.0:
         raise ParameterError(
@@ -424,7 +424,7 @@ def accumulator_study(params: ValveParams, volumes: Sequence[float], *, progress
     return rows
 
 # The states the full plant's one-cycle map acts on (the check valve's mode and the cached pressures follow).
-_SHOOTING_STATES = (fp.S_P, fp.S_VA, fp.S_Q, fp.S_VB, fp.S_X, fp.S_V)
+_SHOOTING_STATES = (kernel.S_P, kernel.S_VA, kernel.S_Q, kernel.S_VB, kernel.S_X, kernel.S_V)
 
 
 def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9, max_iterations: int = 30,
@@ -454,33 +454,34 @@ def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9,
     k = plant_constants(p)
     x_cmd = min(max(p.sleeve_position, 0.0), 0.5 * p.geometry.porting_travel_per_cycle)
     base = initial_state(p)
-    base[fp.S_P] = p.operating.load_pressure + k[fp.PUMP_FLOW] / k[fp.CHECK_G]  # end of the closed phase
-    idx = [i for i in _SHOOTING_STATES if i not in (fp.S_VA, fp.S_Q, fp.S_VB) or p.load is not None]
+    base[kernel.S_P] = p.operating.load_pressure + k[kernel.PUMP_FLOW] / k[kernel.CHECK_G]  # end of the closed phase
+    idx = [i for i in _SHOOTING_STATES if i not in (kernel.S_VA, kernel.S_Q, kernel.S_VB) or p.load is not None]
     if p.sleeve is None:
-        idx = [i for i in idx if i not in (fp.S_X, fp.S_V)]
+        idx = [i for i in idx if i not in (kernel.S_X, kernel.S_V)]
     scale = np.array([max(abs(base[i]), 1e-12) for i in idx])
-    scale[[j for j, i in enumerate(idx) if i == fp.S_V]] = 1e-3  # m/s
-    scale[[j for j, i in enumerate(idx) if i == fp.S_Q]] = k[fp.PUMP_FLOW]
+    scale[[j for j, i in enumerate(idx) if i == kernel.S_V]] = 1e-3  # m/s
+    scale[[j for j, i in enumerate(idx) if i == kernel.S_Q]] = k[kernel.PUMP_FLOW]
 
     def start(z: np.ndarray) -> np.ndarray:
         st = base.copy()
         st[idx] = z
-        st[fp.S_MODE] = -1.0
-        st[fp.S_PA] = k[fp.LOAD_P] if p.load is None else fp.node_pressure(st[fp.S_VA], k, base[fp.S_PA])
-        st[fp.S_PB] = st[fp.S_PA]
-        st[fp.S_ANGLE] = 0.0
+        st[kernel.S_MODE] = -1.0
+        st[kernel.S_PA] = (k[kernel.LOAD_P] if p.load is None
+                           else kernel.node_pressure(st[kernel.S_VA], k, base[kernel.S_PA]))
+        st[kernel.S_PB] = st[kernel.S_PA]
+        st[kernel.S_ANGLE] = 0.0
         return st
 
     def cycle(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         st = start(z)
         capacity = 4096
         while True:
-            status, end, table, rec, n = fp.integrate_full(st, 0.0, p.cycle_period, x_cmd, k, rtol, 1e-4,
+            status, end, table, rec, n = kernel.integrate_full(st, 0.0, p.cycle_period, x_cmd, k, rtol, 1e-4,
                                                            capacity, 10**8)
-            if status != kernel.RECORD_FULL:
+            if status != integrator.RECORD_FULL:
                 break
             capacity *= 2
-        if status != kernel.OK:
+        if status != integrator.OK:
             raise SimulationError(f"the full plant failed during the periodic-steady-state search ({status})")
         return end[idx], table, rec[:n]
 
@@ -515,22 +516,22 @@ def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9,
         z, fz, table, rec = trial, f_trial, t_trial, r_trial
     else:
         raise SimulationError(f"no periodic steady state of the full plant within {max_iterations} Newton steps")
-    dur = table[:, fp.F_DURATION].sum()
-    q = rec[:, fp.R_Q]
-    pump_energy = table[:, fp.F_PUMP_ENERGY].sum()
+    dur = table[:, kernel.F_DURATION].sum()
+    q = rec[:, kernel.R_Q]
+    pump_energy = table[:, kernel.F_PUMP_ENERGY].sum()
     extra = {"state": start(z), "params": p} if with_state else {}
     return extra | {
-        "load_flow_ratio": float(table[:, fp.F_LOAD_VOLUME].sum() / table[:, fp.F_PUMP_VOLUME].sum()),
-        "efficiency": float(table[:, fp.F_LOAD_ENERGY].sum() / pump_energy) if pump_energy > 0 else 0.0,
-        "mean_pump_pressure_bar": float(table[:, fp.F_INT_P].sum() / dur / BAR),
-        "mean_load_flow_lpm": float(table[:, fp.F_LOAD_VOLUME].sum() / dur / LPM),
+        "load_flow_ratio": float(table[:, kernel.F_LOAD_VOLUME].sum() / table[:, kernel.F_PUMP_VOLUME].sum()),
+        "efficiency": float(table[:, kernel.F_LOAD_ENERGY].sum() / pump_energy) if pump_energy > 0 else 0.0,
+        "mean_pump_pressure_bar": float(table[:, kernel.F_INT_P].sum() / dur / BAR),
+        "mean_load_flow_lpm": float(table[:, kernel.F_LOAD_VOLUME].sum() / dur / LPM),
         "load_flow_ripple_lpm": float((q.max() - q.min()) / LPM),
-        "mean_load_pressure_bar": float(table[:, fp.F_INT_PLOAD].sum() / dur / BAR),
-        "load_pressure_ripple_bar": float(np.ptp(rec[:, fp.R_PLOAD]) / BAR),
-        "max_pump_pressure_bar": float(table[:, fp.F_P_MAX].max() / BAR),
-        "pump_flow_lpm": float(table[:, fp.F_PUMP_VOLUME].sum() / dur / LPM),
-        "valve_dissipation_w": float(table[:, fp.F_VALVE_ENERGY].sum() / dur),
-        "check_valve_dissipation_w": float(table[:, fp.F_CHECK_ENERGY].sum() / dur),
+        "mean_load_pressure_bar": float(table[:, kernel.F_INT_PLOAD].sum() / dur / BAR),
+        "load_pressure_ripple_bar": float(np.ptp(rec[:, kernel.R_PLOAD]) / BAR),
+        "max_pump_pressure_bar": float(table[:, kernel.F_P_MAX].max() / BAR),
+        "pump_flow_lpm": float(table[:, kernel.F_PUMP_VOLUME].sum() / dur / LPM),
+        "valve_dissipation_w": float(table[:, kernel.F_VALVE_ENERGY].sum() / dur),
+        "check_valve_dissipation_w": float(table[:, kernel.F_CHECK_ENERGY].sum() / dur),
         "cycle_period_ms": float(dur * 1e3),
         "periodic_iterations": iteration,
         "periodic_residual": float(np.max(np.abs(residual))),
