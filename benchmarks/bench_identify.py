@@ -9,7 +9,7 @@ import time
 
 import numba
 
-from pwmctl.identify import identify
+from pwmctl.identify.pipeline import identify
 from pwmctl.params import preset
 
 

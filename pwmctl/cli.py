@@ -278,7 +278,7 @@ def _cmd_study(args: argparse.Namespace) -> None:
 
 
 def _cmd_identify(args: argparse.Namespace) -> None:
-    from pwmctl.identify import identify
+    from pwmctl.identify.pipeline import identify
 
     params = _params_from(args)
     bars: dict[str, _Progress] = {}

@@ -47,7 +47,7 @@ def linear_loop(model, controller, reference, n, *, disturbance=None, gain=1.0, 
 # --- model ------------------------------------------------------------------------------------------------------
 
 def test_model_realization_matches_the_identified_transfer_function(model):
-    from pwmctl.identify import load_model
+    from pwmctl.identify.pipeline import load_model
 
     tf = load_model(MODEL_FILE)["discrete"]
     f = np.array([0.01, 0.1, 1.0, 5.47, 20.0])

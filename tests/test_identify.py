@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pwmctl.cli import main
-from pwmctl.identify import (
+from pwmctl.identify.pipeline import (
     BelowPrechargeError,
     discretize_cycle_mean,
     discretize_pwm_edge,
@@ -61,7 +61,7 @@ def test_edge_modulator_is_an_impulse_at_the_closing_edge(phase):
 
 
 def test_sampled_servo_reads_the_loop_at_the_edge():
-    from pwmctl.identify import sampled_servo
+    from pwmctl.identify.pipeline import sampled_servo
 
     f_n, zeta, phase = 40.0, 0.7, 0.6
     servo = sampled_servo(f_n, zeta, phase, T)
