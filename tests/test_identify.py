@@ -9,15 +9,9 @@ import numpy as np
 import pytest
 
 from pwmctl.cli import main
-from pwmctl.identify.pipeline import (
-    BelowPrechargeError,
-    discretize_cycle_mean,
-    discretize_pwm_edge,
-    identify,
-    load_model,
-    prbs,
-    settle_point,
-)
+from pwmctl.identify.experiments import BelowPrechargeError, prbs, settle_point
+from pwmctl.identify.models import discretize_cycle_mean, discretize_pwm_edge
+from pwmctl.identify.pipeline import identify, load_model
 from pwmctl.params import LPM, MM, ParameterError, preset
 
 T = 1 / 60
@@ -61,7 +55,7 @@ def test_edge_modulator_is_an_impulse_at_the_closing_edge(phase):
 
 
 def test_sampled_servo_reads_the_loop_at_the_edge():
-    from pwmctl.identify.pipeline import sampled_servo
+    from pwmctl.identify.models import sampled_servo
 
     f_n, zeta, phase = 40.0, 0.7, 0.6
     servo = sampled_servo(f_n, zeta, phase, T)
