@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pwmctl.loop import run_loop
+from pwmctl.closedloop.loop import run_loop
+from pwmctl.closedloop.runner import design_controller, initial_point
+from pwmctl.closedloop.scenario import load_scenario
 from pwmctl.rig import kernel
 from pwmctl.rig.plant import plant_constants
-from pwmctl.runner import design_controller, initial_point
-from pwmctl.scenario import load_scenario
 
 SCENARIO = Path(__file__).parents[1] / "scenarios" / "setpoint-step.toml"
 DURATION = 2.0

@@ -24,11 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from controllers.base import block_from_dict
+from pwmctl.closedloop.runner import run_scenario
+from pwmctl.closedloop.scenario import load_scenario
 from pwmctl.export.c import generate_c
 from pwmctl.export.harness import build_harness
 from pwmctl.export.verify import pid_of, replayed_parts, stress_inputs
-from pwmctl.runner import run_scenario
-from pwmctl.scenario import load_scenario
 
 SCENARIOS = Path(__file__).parents[1] / "scenarios"
 GOALS = {"pi": 1e-6, "pid": 1e-6, "kalman": 5e-6, "mpc": 100e-6}

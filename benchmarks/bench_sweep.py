@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pwmctl.scenario import load_scenario
-from pwmctl.sweep import TIMING_METRICS, SweepResult, run_sweep
+from pwmctl.closedloop.scenario import load_scenario
+from pwmctl.closedloop.sweep import TIMING_METRICS, SweepResult, run_sweep
 
 SCENARIO = Path(__file__).parents[1] / "scenarios" / "monte-carlo-robustness.toml"
 LIMIT_S = 120.0

@@ -314,9 +314,9 @@ def _cmd_params(args: argparse.Namespace) -> None:
 def _cmd_run(args: argparse.Namespace) -> int | None:
     import dataclasses
 
+    from pwmctl.closedloop.runner import run_scenario
+    from pwmctl.closedloop.scenario import load_scenario
     from pwmctl.output import json_ready, write_outputs
-    from pwmctl.runner import run_scenario
-    from pwmctl.scenario import load_scenario
     from pwmctl.scenario_report import write_scenario_report
 
     if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
@@ -382,7 +382,7 @@ def _cmd_sweep(args: argparse.Namespace, scenario: Any) -> int:
     import importlib.util
     import signal
 
-    from pwmctl.sweep import run_sweep
+    from pwmctl.closedloop.sweep import run_sweep
 
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers {args.workers}: must be an integer >= 1")
@@ -450,6 +450,7 @@ def _cmd_sweep(args: argparse.Namespace, scenario: Any) -> int:
 def _cmd_report(args: argparse.Namespace) -> None:
     from controllers.base import load_controller
     from controllers.model import load_linear_model
+    from pwmctl.closedloop.scenario import load_scenario
     from pwmctl.linear_report import (
         analyze_loop,
         describe_controller,
@@ -459,7 +460,6 @@ def _cmd_report(args: argparse.Namespace) -> None:
         run_step_from_loop,
         write_loop_report,
     )
-    from pwmctl.scenario import load_scenario
 
     if args.meter_lag_ms is not None and not args.meter_lag_ms >= 0:
         raise CliError(f"--meter-lag-ms {args.meter_lag_ms:g}: must be a number >= 0")
@@ -474,7 +474,7 @@ def _cmd_report(args: argparse.Namespace) -> None:
             raise CliError(f"--controller {args.controller}: kind 'kalman' is an estimator, not a controller "
                            "(give a pi, pid, mpc or estimated controller file)")
     else:  # straight from the scenario: its design, reset at its initial operating point
-        from pwmctl.runner import design_controller, initial_point
+        from pwmctl.closedloop.runner import design_controller, initial_point
 
         design = design_controller(scenario)
         point = initial_point(scenario, design.model)

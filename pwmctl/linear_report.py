@@ -92,7 +92,7 @@ def run_step(t: Any, reference: Any, flow_true: Any, source: str = "run") -> Run
 
 
 def run_step_from_loop(loop: Any, source: str = "switched-plant run") -> RunStep | None:
-    """:func:`run_step` of a :class:`pwmctl.loop.LoopResult`."""
+    """:func:`run_step` of a :class:`pwmctl.closedloop.loop.LoopResult`."""
     s = loop.samples
     return run_step(s["t"], s["reference"], s["flow_true"], source)
 
@@ -454,10 +454,10 @@ def run_on_scenario(scenario: Any, controller: Block) -> Any:
     """Run ``controller`` (a copy) against the scenario's full switched plant, from its settled initial point.
 
     What ``pwmctl run`` does after its design step, with this controller instead; returns the
-    :class:`pwmctl.loop.LoopResult`.
+    :class:`pwmctl.closedloop.loop.LoopResult`.
     """
     from controllers.model import load_linear_model
-    from pwmctl.runner import initial_point, run_from_point
+    from pwmctl.closedloop.runner import initial_point, run_from_point
 
     block = block_from_dict(controller.to_dict(), source="controller")
     point = initial_point(scenario, load_linear_model(scenario.model_path))

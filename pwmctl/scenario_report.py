@@ -1,6 +1,6 @@
 """The report of a ``pwmctl run``: time plots, the metrics, the scenario as given and the software, in one HTML file.
 
-:func:`write_scenario_report` writes ``report.html`` for a :class:`pwmctl.runner.ScenarioResult`; the pieces
+:func:`write_scenario_report` writes ``report.html`` for a :class:`pwmctl.closedloop.runner.ScenarioResult`; the pieces
 are functions of their own: the figures (:func:`flow_figure`, :func:`sleeve_figure`, :func:`pressure_figure`),
 the ripple band from the plant's cycle table (:func:`ripple_band`), the metrics table (:func:`metrics_table`),
 the scenario's text (:func:`scenario_text`) and the page (:func:`scenario_report_html`). The page is
@@ -41,7 +41,7 @@ def ripple_band(cycle_table: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
 
     Times are the cumulative sum of ``F_DURATION`` over the table's rows. The loop integrates interval by
     interval, so one PWM cycle can come in fragments (rows sharing ``F_CYCLE``); they are merged, as
-    :func:`pwmctl.metrics.cycle_ripple` merges them. The run's first and last cycles are kept (the metric
+    :func:`pwmctl.closedloop.metrics.cycle_ripple` merges them. The run's first and last cycles are kept (the metric
     leaves them out as partial).
     """
     table = np.asarray(cycle_table, dtype=float)
@@ -148,7 +148,7 @@ def scenario_text(scenario: Any) -> str:
     except (OSError, UnicodeDecodeError):
         import json
 
-        from pwmctl.scenario import scenario_to_dict
+        from pwmctl.closedloop.scenario import scenario_to_dict
 
         return f"# {path} could not be read; the scenario as run:\n" + json.dumps(scenario_to_dict(scenario),
                                                                                      indent=1, default=str)
@@ -157,7 +157,7 @@ def scenario_text(scenario: Any) -> str:
 def _as_run_note(scenario: Any) -> str:
     """Return a note when the run differs from the file (a command-line override of the controller)."""
     try:
-        from pwmctl.scenario import load_scenario, scenario_to_dict
+        from pwmctl.closedloop.scenario import load_scenario, scenario_to_dict
 
         given = scenario_to_dict(load_scenario(scenario.path))
         run = scenario_to_dict(scenario)
@@ -173,7 +173,7 @@ def _as_run_note(scenario: Any) -> str:
 
 
 def scenario_report_html(result: Any, figures: list[RenderedFigure] | None = None) -> str:
-    """Return the page for a :class:`pwmctl.runner.ScenarioResult`."""
+    """Return the page for a :class:`pwmctl.closedloop.runner.ScenarioResult`."""
     figures = figures if figures is not None else scenario_figures(result)
     sc = result.scenario
     m = result.metrics

@@ -10,13 +10,13 @@ import pytest
 
 from controllers.base import FALLBACK, Block, load_controller
 from pwmctl.cli import main
-from pwmctl.loop import run_loop
+from pwmctl.closedloop.loop import run_loop
+from pwmctl.closedloop.runner import run_scenario
+from pwmctl.closedloop.scenario import load_scenario
 from pwmctl.params import LPM, MM
 from pwmctl.rig import kernel
 from pwmctl.rig.plant import periodic_full, plant_constants
 from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER
-from pwmctl.runner import run_scenario
-from pwmctl.scenario import load_scenario
 
 SCENARIOS = sorted((Path(__file__).parents[1] / "scenarios").glob("*.toml"))
 RUNS: dict = {}

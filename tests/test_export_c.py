@@ -21,6 +21,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from controllers.base import ESTIMATOR_ONLY, FALLBACK, HELD, OUTLIER, RATE_LIMITED, SATURATED, block_from_dict
+from pwmctl.closedloop.runner import run_scenario
+from pwmctl.closedloop.scenario import load_scenario
 from pwmctl.export.c import SUPPORTED, ExportError, generate_c
 from pwmctl.export.harness import build_harness, compile_flags, write_sources
 from pwmctl.export.verify import (
@@ -34,8 +36,6 @@ from pwmctl.export.verify import (
     stress_inputs,
     tolerance_kind,
 )
-from pwmctl.runner import run_scenario
-from pwmctl.scenario import load_scenario
 
 SCENARIOS = Path(__file__).parents[1] / "scenarios"
 SHIPPED = sorted(p.name for p in SCENARIOS.glob("*.toml"))

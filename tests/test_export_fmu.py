@@ -23,6 +23,8 @@ from fmpy.fmi2 import (
 from fmpy.validation import validate_fmu
 
 from controllers.base import ESTIMATOR_ONLY, HELD, block_from_dict
+from pwmctl.closedloop.runner import run_scenario
+from pwmctl.closedloop.scenario import load_scenario
 from pwmctl.export.c import ExportError, generate_c
 from pwmctl.export.fmu import FmuError, build_fmu, operating_outputs
 from pwmctl.export.verify import (
@@ -33,8 +35,6 @@ from pwmctl.export.verify import (
     replayed_parts,
     tolerance_kind,
 )
-from pwmctl.runner import run_scenario
-from pwmctl.scenario import load_scenario
 
 SCENARIOS = Path(__file__).parents[1] / "scenarios"
 MEMBERS = {"modelDescription.xml", "sources/pwmctl_ctrl.c", "sources/pwmctl_ctrl.h", "sources/pwmctl_fmu.c",

@@ -5,8 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from pwmctl.loop import LoopResult
-from pwmctl.metrics import cycle_ripple, interval_mean_reference, interval_reference, loop_metrics, step_metrics
+from pwmctl.closedloop.loop import LoopResult
+from pwmctl.closedloop.metrics import (
+    cycle_ripple,
+    interval_mean_reference,
+    interval_reference,
+    loop_metrics,
+    step_metrics,
+)
 from pwmctl.params import LPM, preset
 from pwmctl.rig import kernel
 

@@ -20,7 +20,7 @@ from controllers.pid import PIDController
 from controllers.tuning import tune_pid
 from pwmctl import linear_report as lr
 from pwmctl.cli import main
-from pwmctl.metrics import cycle_ripple
+from pwmctl.closedloop.metrics import cycle_ripple
 from pwmctl.params import LPM, MM
 from pwmctl.rig import kernel
 from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER
@@ -48,8 +48,8 @@ def analysis(model, pi):
 
 @pytest.fixture(scope="module")
 def run_result():
-    from pwmctl.runner import run_scenario
-    from pwmctl.scenario import load_scenario
+    from pwmctl.closedloop.runner import run_scenario
+    from pwmctl.closedloop.scenario import load_scenario
 
     return run_scenario(load_scenario(ROOT / "scenarios" / "setpoint-step.toml"))
 

@@ -70,8 +70,8 @@ def browser():
 
 @pytest.fixture(scope="module")
 def reports(tmp_path_factory):
-    from pwmctl.runner import run_scenario
-    from pwmctl.scenario import load_scenario
+    from pwmctl.closedloop.runner import run_scenario
+    from pwmctl.closedloop.scenario import load_scenario
 
     out = tmp_path_factory.mktemp("reports")
     result = run_scenario(load_scenario(ROOT / "scenarios" / "setpoint-step.toml"))

@@ -7,8 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pwmctl.params import BAR, LPM, MM, RPM, UNITS, ParameterError, preset
-from pwmctl.scenario import (
+from pwmctl.closedloop.scenario import (
     DEG,
     ControllerSpec,
     Disturbance,
@@ -23,6 +22,7 @@ from pwmctl.scenario import (
     scenario_from_dict,
     scenario_to_dict,
 )
+from pwmctl.params import BAR, LPM, MM, RPM, UNITS, ParameterError, preset
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 SHIPPED = sorted(p.stem for p in SCENARIOS.glob("*.toml"))

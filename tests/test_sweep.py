@@ -12,17 +12,19 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from pwmctl import sweep as sweep_module
 from pwmctl.cli import main
-from pwmctl.runner import design_controller, run_scenario
-from pwmctl.scenario import (
-    ScenarioError,
-    SweepCriteria,
-    load_scenario,
-    scenario_from_dict,
-    scenario_to_dict,
+from pwmctl.closedloop import sweep as sweep_module
+from pwmctl.closedloop.runner import design_controller, run_scenario
+from pwmctl.closedloop.scenario import ScenarioError, SweepCriteria, load_scenario, scenario_from_dict, scenario_to_dict
+from pwmctl.closedloop.sweep import (
+    SEED_STRIDE,
+    flat_metrics,
+    run_one,
+    run_sweep,
+    run_variant,
+    sweep_payload,
+    sweep_runs,
 )
-from pwmctl.sweep import SEED_STRIDE, flat_metrics, run_one, run_sweep, run_variant, sweep_payload, sweep_runs
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 MC = SCENARIOS / "monte-carlo-robustness.toml"
@@ -385,7 +387,7 @@ def test_ctrl_c_keeps_the_finished_runs_and_stops_promptly(tmp_path, workers):
 
 
 def test_failed_run_is_a_row_and_the_sweep_goes_on(tmp_path, monkeypatch):
-    from pwmctl import runner
+    from pwmctl.closedloop import runner
     from pwmctl.valve.simulate import SimulationError
 
     (tmp_path / "models").mkdir()
@@ -430,7 +432,7 @@ values = [7.4, 0.5, 7.3]
 def test_run_one_takes_a_file_or_a_payload(mc_file, serial):
     s = load_scenario(mc_file)
     run = serial.runs[0]
-    from pwmctl.sweep import design_payload
+    from pwmctl.closedloop.sweep import design_payload
 
     design = design_payload(design_controller(s), s)
     by_payload = run_one(sweep_payload(s), run, design)
@@ -443,7 +445,7 @@ def test_a_worker_without_the_model_file_uses_the_shipped_bytes(mc_file, serial,
     s = load_scenario(mc_file)
     payload = sweep_payload(s)
     payload["scenario"]["model"]["file"] = str(tmp_path / "elsewhere" / "omara-rig.json")  # not on this worker
-    from pwmctl.sweep import design_payload
+    from pwmctl.closedloop.sweep import design_payload
 
     row = run_one(payload, serial.runs[1], design_payload(design_controller(s), s))
     row.pop("wall_time_s")

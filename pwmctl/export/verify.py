@@ -1,6 +1,6 @@
 """Proof that an export equals its Python block: the inputs a block saw in a run, and the difference measure.
 
-:func:`replayed_parts` takes a closed-loop run (:class:`pwmctl.runner.ScenarioResult`) and returns, for the
+:func:`replayed_parts` takes a closed-loop run (:class:`pwmctl.closedloop.runner.ScenarioResult`) and returns, for the
 controller and, when it runs on the estimator, for the estimator alone and the law alone, the inputs each part
 saw, and its outputs and statuses as the Python blocks produce them. Fed to the compiled step (through
 :mod:`pwmctl.export.harness`), the same inputs must give the same outputs: to 1e-9 relative for PI/PID and the

@@ -18,9 +18,9 @@ from controllers.kalman import EstimatedController, KalmanFlowEstimator, kalman_
 from controllers.model import LinearModel, load_linear_model
 from controllers.mpc import MPCController
 from controllers.tuning import TuningResult, tune_pid
+from pwmctl.closedloop.loop import PLANT_DISTURBANCES, LoopDisturbance, LoopResult, run_loop
+from pwmctl.closedloop.metrics import loop_metrics
 from pwmctl.identify.experiments import settle_point
-from pwmctl.loop import PLANT_DISTURBANCES, LoopDisturbance, LoopResult, run_loop
-from pwmctl.metrics import loop_metrics
 from pwmctl.params import LPM, MM, ParameterError, ValveParams
 from pwmctl.rig.plant import periodic_full
 from pwmctl.valve.simulate import SimulationError

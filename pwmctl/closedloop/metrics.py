@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from pwmctl.loop import LoopResult
+from pwmctl.closedloop.loop import LoopResult
 from pwmctl.output import json_ready
 from pwmctl.params import LPM
 from pwmctl.rig import kernel

@@ -1,14 +1,14 @@
 """Sweeps and Monte Carlo studies of a scenario: many closed loops on varied plants, locally or on a Dask cluster.
 
-A scenario's ``[sweep]`` table (:class:`pwmctl.scenario.SweepSpec`) names plant and sensor parameters and how to
-vary them: a grid (the Cartesian product of each parameter's values) or Monte Carlo draws. Each run is the
+A scenario's ``[sweep]`` table (:class:`pwmctl.closedloop.scenario.SweepSpec`) names plant and sensor parameters
+and how to vary them: a grid (the Cartesian product of each parameter's values) or Monte Carlo draws. Each run is the
 scenario with its run's values applied (``plant.set``, ``[sensors.*]``), its own sensor-noise seed, and either
 the controller designed once on the nominal scenario (``design = "nominal"``: the robustness of one design) or
 its own design (``"per-run"``). The runs go to local processes or to a Dask cluster; the results are ordered by
 run index, and both executors give the same rows bit for bit.
 
->>> from pwmctl.scenario import load_scenario
->>> from pwmctl.sweep import run_sweep
+>>> from pwmctl.closedloop.scenario import load_scenario
+>>> from pwmctl.closedloop.sweep import run_sweep
 >>> result = run_sweep(load_scenario("scenarios/monte-carlo-robustness.toml"))  # doctest: +SKIP
 >>> result.summary()["robustness"]["all"]["fraction"]  # doctest: +SKIP
 
@@ -39,9 +39,16 @@ from typing import Any
 
 import numpy as np
 
+from pwmctl.closedloop.scenario import (
+    Scenario,
+    SweepCriteria,
+    SweepParameter,
+    load_scenario,
+    scenario_from_dict,
+    scenario_to_dict,
+)
 from pwmctl.output import json_ready
 from pwmctl.params import ParameterError
-from pwmctl.scenario import Scenario, SweepCriteria, SweepParameter, load_scenario, scenario_from_dict, scenario_to_dict
 
 __all__ = [
     "RunSpec",
@@ -224,7 +231,7 @@ def run_variant(scenario: Scenario, run: RunSpec | Mapping[str, Any]) -> Scenari
 
 
 def design_payload(design: Any, scenario: Scenario | None = None) -> dict[str, Any]:
-    """Return a design (:class:`pwmctl.runner.Design`) as plain data; each run builds a fresh copy from it."""
+    """Return a design (:class:`pwmctl.closedloop.runner.Design`) as plain data; each run builds a copy from it."""
     separate = design.estimator is not None and design.controller is design.law
     return {"controller": design.controller.to_dict(),
             "estimator": design.estimator.to_dict() if separate else None,
@@ -237,7 +244,7 @@ def _design_from(data: Mapping[str, Any]) -> Any:
     from controllers.base import block_from_dict
     from controllers.kalman import EstimatedController
     from controllers.model import LinearModel
-    from pwmctl.runner import Design
+    from pwmctl.closedloop.runner import Design
 
     controller = block_from_dict(data["controller"])
     if isinstance(controller, EstimatedController):
@@ -250,7 +257,7 @@ def _design_from(data: Mapping[str, Any]) -> Any:
 
 
 def flat_metrics(metrics: Mapping[str, Any]) -> dict[str, Any]:
-    """Flatten a run's metrics (:func:`pwmctl.runner.run_scenario`) into one row of numbers (None for null).
+    """Flatten a run's metrics (:func:`pwmctl.closedloop.runner.run_scenario`) into one row of numbers (None for null).
 
     The scalar metrics as they are; ``status_<bit>`` counts; ``step<i>_<metric>`` for the steps after the
     first (the first's are the top-level step metrics); ``disturbance<i>_<metric>`` for each disturbance;
@@ -307,7 +314,7 @@ def run_one(scenario: str | Path | Scenario | Mapping[str, Any], run: RunSpec | 
         as a failed row; KeyboardInterrupt is not caught.
 
     """
-    from pwmctl.runner import run_scenario
+    from pwmctl.closedloop.runner import run_scenario
 
     run = _as_run(run)
     t0 = time.perf_counter()
@@ -347,7 +354,7 @@ def _process_context() -> Any:
     """Forkserver where there is one (workers forked from a clean process with pwmctl imported), else spawn."""
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["pwmctl.sweep"])
+        ctx.set_forkserver_preload(["pwmctl.closedloop.sweep"])
         return ctx
     return multiprocessing.get_context("spawn")
 
@@ -481,7 +488,7 @@ def run_sweep(scenario: Scenario | str | Path, *, scheduler: Any = None, workers
         When the scheduler cannot be reached.
 
     """
-    from pwmctl.runner import design_controller
+    from pwmctl.closedloop.runner import design_controller
 
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)

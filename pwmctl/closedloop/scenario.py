@@ -24,7 +24,7 @@ Keys (defaults in brackets; ``*`` marks a required key)::
                   | outlier {sensor, at_s, offset_lpm | offset_bar} | noise {sensor, start_s, end_s,
                   noise_std_lpm | noise_std_bar}
     [sweep]       mode* grid|monte-carlo, runs (monte-carlo*, [1, 10000]), seed [0], design [nominal]|per-run,
-                  noise_seeds [per-run]|common   (pwmctl.sweep runs it; run_scenario ignores it)
+                  noise_seeds [per-run]|common   (pwmctl.closedloop.sweep runs it; run_scenario ignores it)
     [[sweep.parameters]]  name* (a plant.set name, or sensors.flow.<name> / sensors.pressure.<name>), then
                   monte-carlo: distribution = uniform {low, high} | normal {mean, std, [low, high]}
                   | lognormal {median, sigma, [low, high]};  grid: values = [...] or {low, high, count}
@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from pwmctl.loop import PLANT_DISTURBANCES, SENSOR_DISTURBANCES
+from pwmctl.closedloop.loop import PLANT_DISTURBANCES, SENSOR_DISTURBANCES
 from pwmctl.params import (
     BAR,
     LPM,
@@ -879,7 +879,7 @@ class Scenario:
     pressure_sensor: PressureSensorParams
     reference: Reference
     disturbances: tuple[Disturbance, ...]
-    sweep: SweepSpec | None = None  # what pwmctl.sweep varies; a single run (run_scenario) ignores it
+    sweep: SweepSpec | None = None  # what pwmctl.closedloop.sweep varies; a single run (run_scenario) ignores it
 
     def __post_init__(self) -> None:
         if not isinstance(self.path, Path):
