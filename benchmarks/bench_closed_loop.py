@@ -17,7 +17,7 @@ import numpy as np
 
 from pwmctl.closedloop.loop import run_loop
 from pwmctl.closedloop.runner import design_controller, initial_point
-from pwmctl.closedloop.scenario import load_scenario
+from pwmctl.closedloop.scenario_file import load_scenario
 from pwmctl.rig import kernel
 from pwmctl.rig.plant import plant_constants
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from controllers.base import block_from_dict
 from pwmctl.closedloop.runner import run_scenario
-from pwmctl.closedloop.scenario import load_scenario
+from pwmctl.closedloop.scenario_file import load_scenario
 from pwmctl.export.c import generate_c
 from pwmctl.export.harness import build_harness
 from pwmctl.export.verify import pid_of, replayed_parts, stress_inputs

@@ -28,7 +28,7 @@ from controllers.base import block_from_dict
 from controllers.mpc import QP_TOLERANCE, moves_of
 from controllers.qp import solve_dense_qp
 from pwmctl.closedloop.runner import run_scenario
-from pwmctl.closedloop.scenario import load_scenario
+from pwmctl.closedloop.scenario_file import load_scenario
 
 SCENARIO = Path(__file__).parents[1] / "scenarios" / "setpoint-step-mpc.toml"
 SLOW_RATE = {"rate_limit": 0.05, "horizon": 80, "move_weight": 0.01, "reference_time_constant": 0.0}

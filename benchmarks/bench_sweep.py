@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pwmctl.closedloop.scenario import load_scenario
+from pwmctl.closedloop.scenario_file import load_scenario
 from pwmctl.closedloop.sweep import TIMING_METRICS, SweepResult, run_sweep
 
 SCENARIO = Path(__file__).parents[1] / "scenarios" / "monte-carlo-robustness.toml"

@@ -315,7 +315,7 @@ def _cmd_run(args: argparse.Namespace) -> int | None:
     import dataclasses
 
     from pwmctl.closedloop.runner import run_scenario
-    from pwmctl.closedloop.scenario import load_scenario
+    from pwmctl.closedloop.scenario_file import load_scenario
     from pwmctl.output import json_ready, write_outputs
     from pwmctl.scenario_report import write_scenario_report
 
@@ -450,7 +450,7 @@ def _cmd_sweep(args: argparse.Namespace, scenario: Any) -> int:
 def _cmd_report(args: argparse.Namespace) -> None:
     from controllers.base import load_controller
     from controllers.model import load_linear_model
-    from pwmctl.closedloop.scenario import load_scenario
+    from pwmctl.closedloop.scenario_file import load_scenario
     from pwmctl.linear_report import (
         analyze_loop,
         describe_controller,

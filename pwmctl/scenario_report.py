@@ -148,7 +148,7 @@ def scenario_text(scenario: Any) -> str:
     except (OSError, UnicodeDecodeError):
         import json
 
-        from pwmctl.closedloop.scenario import scenario_to_dict
+        from pwmctl.closedloop.scenario_file import scenario_to_dict
 
         return f"# {path} could not be read; the scenario as run:\n" + json.dumps(scenario_to_dict(scenario),
                                                                                      indent=1, default=str)
@@ -157,7 +157,7 @@ def scenario_text(scenario: Any) -> str:
 def _as_run_note(scenario: Any) -> str:
     """Return a note when the run differs from the file (a command-line override of the controller)."""
     try:
-        from pwmctl.closedloop.scenario import load_scenario, scenario_to_dict
+        from pwmctl.closedloop.scenario_file import load_scenario, scenario_to_dict
 
         given = scenario_to_dict(load_scenario(scenario.path))
         run = scenario_to_dict(scenario)

@@ -12,7 +12,7 @@ from controllers.base import FALLBACK, Block, load_controller
 from pwmctl.cli import main
 from pwmctl.closedloop.loop import run_loop
 from pwmctl.closedloop.runner import run_scenario
-from pwmctl.closedloop.scenario import load_scenario
+from pwmctl.closedloop.scenario_file import load_scenario
 from pwmctl.params import LPM, MM
 from pwmctl.rig import kernel
 from pwmctl.rig.plant import periodic_full, plant_constants

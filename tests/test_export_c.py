@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from controllers.base import ESTIMATOR_ONLY, FALLBACK, HELD, OUTLIER, RATE_LIMITED, SATURATED, block_from_dict
 from pwmctl.closedloop.runner import run_scenario
-from pwmctl.closedloop.scenario import load_scenario
+from pwmctl.closedloop.scenario_file import load_scenario
 from pwmctl.export.c import SUPPORTED, ExportError, generate_c
 from pwmctl.export.harness import build_harness, compile_flags, write_sources
 from pwmctl.export.verify import (

@@ -24,7 +24,7 @@ from fmpy.validation import validate_fmu
 
 from controllers.base import ESTIMATOR_ONLY, HELD, block_from_dict
 from pwmctl.closedloop.runner import run_scenario
-from pwmctl.closedloop.scenario import load_scenario
+from pwmctl.closedloop.scenario_file import load_scenario
 from pwmctl.export.c import ExportError, generate_c
 from pwmctl.export.fmu import FmuError, build_fmu, operating_outputs
 from pwmctl.export.verify import (

@@ -49,7 +49,7 @@ def analysis(model, pi):
 @pytest.fixture(scope="module")
 def run_result():
     from pwmctl.closedloop.runner import run_scenario
-    from pwmctl.closedloop.scenario import load_scenario
+    from pwmctl.closedloop.scenario_file import load_scenario
 
     return run_scenario(load_scenario(ROOT / "scenarios" / "setpoint-step.toml"))
 

@@ -71,7 +71,7 @@ def browser():
 @pytest.fixture(scope="module")
 def reports(tmp_path_factory):
     from pwmctl.closedloop.runner import run_scenario
-    from pwmctl.closedloop.scenario import load_scenario
+    from pwmctl.closedloop.scenario_file import load_scenario
 
     out = tmp_path_factory.mktemp("reports")
     result = run_scenario(load_scenario(ROOT / "scenarios" / "setpoint-step.toml"))

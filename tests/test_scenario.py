@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from pwmctl.closedloop.rules import ScenarioError, _shown
 from pwmctl.closedloop.scenario import (
     DEG,
     ControllerSpec,
@@ -15,13 +16,9 @@ from pwmctl.closedloop.scenario import (
     Reference,
     ReferenceRamp,
     ReferenceStep,
-    ScenarioError,
     TuningSpec,
-    _shown,
-    load_scenario,
-    scenario_from_dict,
-    scenario_to_dict,
 )
+from pwmctl.closedloop.scenario_file import load_scenario, scenario_from_dict, scenario_to_dict
 from pwmctl.params import BAR, LPM, MM, RPM, UNITS, ParameterError, preset
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"

@@ -14,8 +14,10 @@ from scipy import stats
 
 from pwmctl.cli import main
 from pwmctl.closedloop import sweep as sweep_module
+from pwmctl.closedloop.rules import ScenarioError
 from pwmctl.closedloop.runner import design_controller, run_scenario
-from pwmctl.closedloop.scenario import ScenarioError, SweepCriteria, load_scenario, scenario_from_dict, scenario_to_dict
+from pwmctl.closedloop.scenario import SweepCriteria
+from pwmctl.closedloop.scenario_file import load_scenario, scenario_from_dict, scenario_to_dict
 from pwmctl.closedloop.sweep import (
     SEED_STRIDE,
     flat_metrics,

@@ -1,50 +1,15 @@
-"""Scenario files: one closed-loop test case in TOML, checked and converted to SI once, on load.
+"""The scenario schema: one closed-loop test case as frozen dataclasses in SI, each checking its own values.
 
-A scenario names the plant (a preset and overrides), the identified model the controller is designed on, the
-controller and the estimator, the sensors, the flow reference and the disturbances. Keys carry their display
-unit (``duration_s``, ``initial_lpm``, ``needle_valve_area_mm2``); the dataclasses here hold SI only.
-
-Keys (defaults in brackets; ``*`` marks a required key)::
-
-    name [file stem], description [""], duration_s* (0, 600], seed [0] integer >= 0
-    [plant]       preset*, set [{}] (dotted display names of `pwmctl params`, values in their unit)
-    [model]       file* (relative to the scenario's folder)
-    [controller]  kind* pi|pid|mpc, feedback [estimate]|measurement, sample_time_s [model's],
-                  stroke_min_mm [0], stroke_max_mm [full stroke], rate_limit_mm_per_s [400]
-    [controller.tuning]  method [ms-constrained]|loop-shaping, max_sensitivity [1.4],
-                  max_complementary_sensitivity [1], phase_margin_deg [60],
-                  crossover_hz [1], setpoint_weight [1], derivative_weight [0], derivative_filter [10]
-    [controller.mpc]     horizon [40], control_horizon [8], output_weight [1], move_weight [0.05],
-                  gain_schedule [false], max_iter [100], reference_time_constant_s [0.3]
-    [estimator]   enabled [true], sensors [["flow"]], disturbance_rate_lpm_per_s [1], outlier_sigma [5]
-    [sensors.flow], [sensors.pressure]   display names of FlowSensorParams / PressureSensorParams fields
-    [reference]   initial_lpm*, steps [[]] {at_s, to_lpm}, ramps [[]] {start_s, end_s, to_lpm}
-    [[disturbances]]  kind = needle {at_s, needle_valve_area_mm2} | pump_speed {at_s, pump_speed_rpm}
-                  | valve_speed {at_s, valve_speed_rpm} | dropout {sensor, start_s, end_s}
-                  | outlier {sensor, at_s, offset_lpm | offset_bar} | noise {sensor, start_s, end_s,
-                  noise_std_lpm | noise_std_bar}
-    [sweep]       mode* grid|monte-carlo, runs (monte-carlo*, [1, 10000]), seed [0], design [nominal]|per-run,
-                  noise_seeds [per-run]|common   (pwmctl.closedloop.sweep runs it; run_scenario ignores it)
-    [[sweep.parameters]]  name* (a plant.set name, or sensors.flow.<name> / sensors.pressure.<name>), then
-                  monte-carlo: distribution = uniform {low, high} | normal {mean, std, [low, high]}
-                  | lognormal {median, sigma, [low, high]};  grid: values = [...] or {low, high, count}
-    [sweep.spec]  overshoot_pct, steady_state_error_pct, rise_time_s, settling_time_s, iae (upper bounds),
-                  min_efficiency, settles   [overshoot_pct = 10, steady_state_error_pct = 1, settles = true]
-
-Every problem is one :class:`ScenarioError` whose message names the file, the dotted key, the bad value and
-what is allowed.
+The file format (TOML keys with display units, defaults, reading and writing) is :mod:`pwmctl.closedloop.scenario_file`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
-import json
 import math
-import os
-import re
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,6 +17,21 @@ from typing import Any
 import numpy as np
 
 from pwmctl.closedloop.loop import PLANT_DISTURBANCES, SENSOR_DISTURBANCES
+from pwmctl.closedloop.rules import (
+    ScenarioError,
+    _check,
+    _check_rules,
+    _fail,
+    _model_file,
+    _need,
+    _param_fields,
+    _param_problem,
+    _Rule,
+    _rule,
+    _rules,
+    _spec,
+    _value,
+)
 from pwmctl.params import (
     BAR,
     LPM,
@@ -61,17 +41,15 @@ from pwmctl.params import (
     UNITS,
     ParameterError,
     ValveParams,
-    _range_text,
-    display_name,
     iter_parameters,
     with_overrides,
 )
 from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER, FlowSensorParams, PressureSensorParams
 
 if sys.version_info >= (3, 11):
-    import tomllib
+    pass
 else:  # pragma: no cover - python 3.10
-    import tomli as tomllib
+    pass
 
 __all__ = [
     "ControllerSpec",
@@ -85,14 +63,10 @@ __all__ = [
     "ReferenceStep",
     "SENSORS",
     "Scenario",
-    "ScenarioError",
     "SweepCriteria",
     "SweepParameter",
     "SweepSpec",
     "TuningSpec",
-    "load_scenario",
-    "scenario_from_dict",
-    "scenario_to_dict",
     "sweep_parameter_names",
 ]
 
@@ -104,213 +78,6 @@ _SENSOR_KINDS = SENSOR_DISTURBANCES
 # Without sample_time_s the controller runs once per PWM cycle, 60 Hz on the rig at 1800 rpm.
 _DEFAULT_NYQUIST_HZ = 30.0
 
-
-class ScenarioError(ParameterError):
-    """A scenario is invalid; the message names the file, the dotted key, the bad value and what is allowed."""
-
-
-# --- message formatting ----------------------------------------------------------------------------------------
-
-_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
-
-
-def _key(parts: Sequence[str | int]) -> str:
-    """Dotted TOML key of a path: ``plant.set."load.accumulator_volume_cc"``, ``reference.steps[1].at_s``."""
-    out = ""
-    for part in parts:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            name = part if _BARE_KEY.fullmatch(part) else json.dumps(part, ensure_ascii=False)
-            out += f".{name}" if out else name
-    return out
-
-
-def _value(v: Any) -> str:
-    """Write a value as TOML would (strings quoted, true/false), shortened if long."""
-    if isinstance(v, bool):
-        text = "true" if v else "false"
-    elif isinstance(v, str):
-        text = json.dumps(v, ensure_ascii=False)
-    elif isinstance(v, float):
-        text = "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
-    elif isinstance(v, (list, tuple)):
-        text = "[" + ", ".join(_value(x) for x in v) + "]"
-    elif isinstance(v, Mapping):
-        text = "{" + ", ".join(f"{_key([str(k)])} = {_value(x)}" for k, x in v.items()) + "}"
-    else:
-        text = str(v)
-    return text if len(text) <= 80 else text[:77] + "..."
-
-
-def _shown(si: float, scale: float) -> float:
-    """Convert an SI value to display units: the shortest d with ``d * scale == si`` exactly, where one exists.
-
-    Loading multiplies by ``scale``; choosing d this way makes ``scenario_from_dict(scenario_to_dict(s)) == s``
-    hold bit for bit.
-    """
-    si = float(si)
-    if scale == 1.0 or not math.isfinite(si):
-        return si / scale
-    d = si / scale
-    for digits in range(1, 18):
-        c = float(f"{d:.{digits}g}")
-        if c * scale == si:
-            return c
-    up = down = d
-    for _ in range(4):
-        up, down = math.nextafter(up, math.inf), math.nextafter(down, -math.inf)
-        for c in (up, down):
-            if c * scale == si:
-                return c
-    return d
-
-
-def _as_float(v: int | float) -> float:
-    try:
-        return float(v)
-    except OverflowError:
-        return math.inf if v > 0 else -math.inf
-
-
-# --- rules: one declaration per key gives its name, unit, default and range ------------------------------------
-
-_REQUIRED: Any = type("_Required", (), {"__repr__": lambda self: "<required>"})()
-
-
-@dataclass(frozen=True)
-class _Rule:
-    """What one TOML key holds: its kind, display unit and scale to SI, default (display units) and range."""
-
-    key: str
-    kind: str = "number"  # number | integer | bool | choice | string | name | subset
-    default: Any = _REQUIRED
-    scale: float = 1.0
-    unit: str = ""
-    low: float = -math.inf
-    high: float = math.inf
-    low_open: bool = False
-    high_open: bool = False
-    nonzero: bool = False
-    options: tuple[str, ...] = ()
-    note: str = ""
-
-    def allowed(self) -> str:
-        """Say what the key allows, e.g. ``a number in (1, 4]`` or ``one of "pi", "pid"``."""
-        if self.kind in ("number", "integer"):
-            noun = "an integer" if self.kind == "integer" else "a number"
-            lo, hi = math.isfinite(self.low), math.isfinite(self.high)
-            if lo and hi:
-                left, right = "(" if self.low_open else "[", ")" if self.high_open else "]"
-                text = f"{noun} in {left}{self.low:g}, {self.high:g}{right}"
-            elif lo:
-                text = f"{noun} {'>' if self.low_open else '>='} {self.low:g}"
-            elif hi:
-                text = f"{noun} {'<' if self.high_open else '<='} {self.high:g}"
-            else:
-                text = f"a finite {noun[2:].lstrip()}"
-            if self.nonzero:
-                text = "a nonzero " + text.split(" ", 1)[1].removeprefix("finite ")
-            text += f" {self.unit}" if self.unit else ""
-        elif self.kind == "bool":
-            text = "true or false"
-        elif self.kind == "choice":
-            text = "one of " + ", ".join(json.dumps(o) for o in self.options)
-        elif self.kind == "subset":
-            text = "a non-empty array of distinct names from " + ", ".join(json.dumps(o) for o in self.options)
-        elif self.kind == "name":
-            text = "a non-empty string"
-        else:
-            text = "a string"
-        return f"{text} ({self.note})" if self.note else text
-
-    def problem(self, v: Any) -> str | None:
-        """None if the display value ``v`` is allowed, else ``must be ...``."""
-        if self.kind in ("number", "integer"):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or (self.kind == "integer" and
-                                                                          not isinstance(v, int)):
-                return "must be " + self.allowed()
-            x = _as_float(v)
-            below = x <= self.low if self.low_open else x < self.low
-            above = x >= self.high if self.high_open else x > self.high
-            ok = math.isfinite(x) and not below and not above and not (self.nonzero and x == 0.0)
-        elif self.kind == "bool":
-            ok = isinstance(v, bool)
-        elif self.kind == "choice":
-            ok = isinstance(v, str) and v in self.options
-        elif self.kind == "subset":
-            ok = (isinstance(v, (list, tuple)) and len(v) > 0 and all(isinstance(x, str) for x in v)
-                  and len(set(v)) == len(v) and set(v) <= set(self.options))
-        elif self.kind == "name":
-            ok = isinstance(v, str) and v.strip() != ""
-        else:
-            ok = isinstance(v, str)
-        return None if ok else "must be " + self.allowed()
-
-    def to_si(self, v: Any) -> Any:
-        """Convert an allowed display value to SI."""
-        if v is None:
-            return None
-        if self.kind == "number":
-            return _as_float(v) * self.scale
-        if self.kind == "subset":
-            return tuple(v)
-        return v
-
-    def shown(self, v: Any) -> Any:
-        """Convert an SI value to display units (inverse of :meth:`to_si`)."""
-        if v is None:
-            return None
-        if self.kind == "number" and isinstance(v, (int, float)) and not isinstance(v, bool):
-            return _shown(v, self.scale)
-        if self.kind == "subset" and isinstance(v, tuple):
-            return list(v)
-        return v
-
-    def within(self, **changes: Any) -> _Rule:
-        """Return the rule with its range narrowed by context (duration, pump flow, stroke)."""
-        return dataclasses.replace(self, **changes)
-
-
-def _spec(rule: _Rule, *, with_default: bool = True) -> Any:
-    """Declare a dataclass field by a rule; its default is the rule's default in SI."""
-    if with_default and rule.default is not _REQUIRED:
-        return field(default=rule.to_si(rule.default), metadata={"rule": rule})
-    return field(metadata={"rule": rule})
-
-
-def _rules(cls_or_obj: Any) -> list[tuple[str, _Rule]]:
-    return [(f.name, f.metadata["rule"]) for f in dataclasses.fields(cls_or_obj) if "rule" in f.metadata]
-
-
-def _rule(cls_or_obj: Any, name: str) -> _Rule:
-    return dict(_rules(cls_or_obj))[name]
-
-
-def _fail(key: str, value: Any, problem: str) -> ScenarioError:
-    return ScenarioError(f"{key} = {_value(value)}: {problem}")
-
-
-def _check(rule: _Rule, si: Any, key: str | None = None) -> None:
-    """Raise ``<key> = <display value>: must be ...`` unless the SI value is allowed."""
-    shown = rule.shown(si)
-    problem = rule.problem(shown)
-    if problem:
-        raise _fail(key or rule.key, shown, problem)
-
-
-def _check_rules(obj: Any) -> None:
-    for name, rule in _rules(obj):
-        value = getattr(obj, name)
-        if value is None and rule.default is None:
-            continue
-        _check(rule, value)
-
-
-def _need(obj: Any, name: str, kind: type | tuple[type, ...], what: str) -> None:
-    value = getattr(obj, name)
-    if not isinstance(value, kind):
-        raise ScenarioError(f"{name} = {_value(value)}: must be {what}")
 
 
 # --- the reference ---------------------------------------------------------------------------------------------
@@ -1028,418 +795,3 @@ class Scenario:
         for i, ramp in enumerate(r.ramps):
             _check(times, ramp.end, f"reference.ramps[{i}].end_s")
             _check(level, ramp.value, f"reference.ramps[{i}].to_lpm")
-
-
-def _model_file(model_path: Any, scenario_path: Path) -> str:
-    """Write the model path as in the file: relative to the scenario's folder when it can be."""
-    try:
-        return os.path.relpath(model_path, scenario_path.parent.resolve())
-    except (TypeError, ValueError):
-        return str(model_path)
-
-
-# --- reading ---------------------------------------------------------------------------------------------------
-
-
-class _Table:
-    """A TOML table being read, with its file and dotted key for messages."""
-
-    def __init__(self, file: str, key: tuple[str | int, ...], data: Any) -> None:
-        if not isinstance(data, Mapping):
-            where = f"{_key(key)} = {_value(data)}: must be a table" if key else "must be a table of keys"
-            raise ScenarioError(f"{file}: {where}")
-        self.file, self.key, self.data = file, key, data
-
-    def where(self, name: str | int) -> str:
-        return _key((*self.key, name))
-
-    def error(self, name: str, value: Any, problem: str) -> ScenarioError:
-        return ScenarioError(f"{self.file}: {self.where(name)} = {_value(value)}: {problem}")
-
-    def only(self, allowed: Sequence[str], context: str = "") -> None:
-        """Refuse a key not in ``allowed``."""
-        for k in self.data:
-            if k not in allowed:
-                raise ScenarioError(f"{self.file}: unknown key {self.where(k)} "
-                                    f"(allowed{context}: {', '.join(allowed)})")
-
-    def missing(self, name: str, allowed: str) -> ScenarioError:
-        return ScenarioError(f"{self.file}: missing key {self.where(name)} (required: {allowed})")
-
-    def table(self, name: str, required: bool = False, allowed: str = "a table") -> _Table:
-        if name not in self.data:
-            if required:
-                raise self.missing(name, allowed)
-            return _Table(self.file, (*self.key, name), {})
-        return _Table(self.file, (*self.key, name), self.data[name])
-
-    def tables(self, name: str) -> list[_Table]:
-        items = self.data.get(name, [])
-        if not isinstance(items, list):
-            raise self.error(name, items, f"must be an array of tables ([[{self.where(name)}]] or [{{...}}, ...])")
-        return [_Table(self.file, (*self.key, name, i), item) for i, item in enumerate(items)]
-
-    def read(self, rule: _Rule) -> Any:
-        """Return the SI value of ``rule.key``, or its default; refuse a missing required key or a bad value."""
-        if rule.key not in self.data:
-            if rule.default is _REQUIRED:
-                raise self.missing(rule.key, rule.allowed())
-            return rule.to_si(rule.default)
-        raw = self.data[rule.key]
-        problem = rule.problem(raw)
-        if problem:
-            raise self.error(rule.key, raw, problem)
-        return rule.to_si(raw)
-
-    def read_fields(self, cls: type) -> dict[str, Any]:
-        return {name: self.read(rule) for name, rule in _rules(cls)}
-
-    def build(self, cls: type, key: tuple[str | int, ...] | None = None, **kwargs: Any) -> Any:
-        """``cls(**kwargs)``, its (relative) error messages prefixed with the file and this table's key."""
-        try:
-            return cls(**kwargs)
-        except ParameterError as e:
-            prefix = _key(self.key if key is None else key)
-            raise ScenarioError(f"{self.file}: {prefix}.{e}" if prefix else f"{self.file}: {e}") from None
-
-
-def _keys(cls: type, *extra: str) -> list[str]:
-    return [rule.key for _, rule in _rules(cls)] + list(extra)
-
-
-def _param_fields(obj: Any) -> dict[str, dataclasses.Field]:
-    """Map a parameter dataclass's display names (``noise_std_lpm``, as ``pwmctl params`` lists them) to fields."""
-    return {display_name(f.name, f.metadata["unit"]): f for f in dataclasses.fields(obj)}
-
-
-def _param_problem(value: Any, meta: Mapping[str, Any]) -> tuple[float, str | None]:
-    """SI value and None, or NaN and ``must be ...``, for a display value of a ``_param`` field."""
-    text = "must be " + ("" if meta["integer"] else "a number in ") + _range_text(meta)
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return math.nan, text
-    si = _as_float(value) * UNITS[meta["unit"]][1]
-    below = si <= meta["low"] if meta["low_open"] else si < meta["low"]
-    above = si >= meta["high"] if meta["high_open"] else si > meta["high"]
-    if not math.isfinite(si) or below or above or (meta["integer"] and si != int(si)):
-        return math.nan, text
-    return si, None
-
-
-def _flatten(table: _Table, prefix: str = "") -> dict[str, Any]:
-    """``{"load": {"x_cc": 1}}`` (unquoted dotted keys, sub-tables) as ``{"load.x_cc": 1}``."""
-    out: dict[str, Any] = {}
-    for k, v in table.data.items():
-        name = f"{prefix}{k}"
-        if isinstance(v, Mapping):
-            out.update(_flatten(_Table(table.file, table.key, v), f"{name}."))
-        else:
-            out[name] = v
-    return out
-
-
-def _read_plant(root: _Table) -> tuple[str, dict[str, float], ValveParams]:
-    plant = root.table("plant", required=True, allowed="a table with preset and, optionally, set")
-    plant.only(["preset", "set"])
-    name = plant.read(_PRESET)
-    base = PRESETS[name]
-    settings = plant.table("set")
-    groups = [f.name for f in dataclasses.fields(ValveParams)]
-    present = [g for g in groups if getattr(base, g) is not None]
-    overrides: dict[str, float] = {}
-    for key, value in _flatten(settings).items():
-        where = _key((*settings.key, key))
-        group, _, param = key.partition(".")
-        if group not in groups or getattr(base, group) is None:
-            why = f"plant.preset = {_value(name)} has no {group} extension; " if group in groups else ""
-            raise ScenarioError(f"{root.file}: unknown key {where} ({why}allowed: names in "
-                                f"{', '.join(present)}, as `pwmctl params --preset {name}` lists them)")
-        fields = _param_fields(getattr(base, group))
-        if param not in fields:
-            raise ScenarioError(f"{root.file}: unknown key {where} (allowed in {group}: {', '.join(fields)})")
-        _, problem = _param_problem(value, fields[param].metadata)
-        if problem:
-            raise ScenarioError(f"{root.file}: {where} = {_value(value)}: {problem}")
-        overrides[key] = _as_float(value)
-    try:
-        params = with_overrides(base, overrides)
-    except ParameterError as e:
-        raise ScenarioError(f"{root.file}: {_key(settings.key)}: {e}") from None
-    return name, overrides, params
-
-
-def _read_sensors(root: _Table) -> dict[str, Any]:
-    sensors = root.table("sensors")
-    sensors.only(list(SENSORS))
-    out = {}
-    for name, base in _SENSOR_BASES.items():
-        table = sensors.table(name)
-        fields = _param_fields(base)
-        table.only(list(fields))
-        changes = {}
-        for key, value in table.data.items():
-            si, problem = _param_problem(value, fields[key].metadata)
-            if problem:
-                raise table.error(key, value, problem)
-            changes[fields[key].name] = si
-        try:
-            out[name] = dataclasses.replace(base, **changes)
-        except ParameterError as e:
-            raise ScenarioError(f"{root.file}: {_key(table.key)}: {e}") from None
-    return out
-
-
-def _read_controller(root: _Table) -> ControllerSpec:
-    table = root.table("controller", required=True, allowed="a table with kind and, optionally, "
-                       + ", ".join(_keys(ControllerSpec, "tuning", "mpc")[1:]))
-    table.only(_keys(ControllerSpec, "tuning", "mpc"))
-    kwargs = table.read_fields(ControllerSpec)
-    for name, cls in (("tuning", TuningSpec), ("mpc", MPCSpec)):
-        sub = table.table(name)
-        sub.only(_keys(cls))
-        kwargs[name] = sub.build(cls, **sub.read_fields(cls))
-    return table.build(ControllerSpec, **kwargs)
-
-
-def _read_estimator(root: _Table) -> EstimatorSpec:
-    table = root.table("estimator")
-    table.only(_keys(EstimatorSpec))
-    return table.build(EstimatorSpec, **table.read_fields(EstimatorSpec))
-
-
-def _read_reference(root: _Table) -> Reference:
-    table = root.table("reference", required=True, allowed="a table with initial_lpm and, optionally, steps, ramps")
-    table.only(_keys(Reference, "steps", "ramps"))
-    initial = table.read(_rule(Reference, "initial"))
-    parts: dict[str, list[Any]] = {}
-    for name, cls in (("steps", ReferenceStep), ("ramps", ReferenceRamp)):
-        parts[name] = []
-        for item in table.tables(name):
-            item.only(_keys(cls))
-            parts[name].append(item.build(cls, **item.read_fields(cls)))
-    return table.build(Reference, initial=initial, steps=tuple(parts["steps"]), ramps=tuple(parts["ramps"]))
-
-
-def _read_disturbance(item: _Table) -> Disturbance:
-    kind = item.read(_KIND)
-    sensor = item.read(_SENSOR) if kind in _SENSOR_KINDS else None
-    rules = _disturbance_rules(kind, sensor)
-    allowed = ["kind"] + (["sensor"] if sensor else []) + [r.key for r in rules.values()]
-    context = f' for kind = "{kind}"' + (f', sensor = "{sensor}"' if sensor else "")
-    item.only(allowed, context)
-    values = {name: item.read(rule) for name, rule in rules.items()}
-    values.setdefault("end", values["start"])
-    values.setdefault("value", 0.0)
-    return item.build(Disturbance, kind=kind, sensor=sensor, **values)
-
-
-def _read_sweep(root: _Table, has_steps: bool) -> SweepSpec | None:
-    if "sweep" not in root.data:
-        return None
-    table = root.table("sweep")
-    table.only(_keys(SweepSpec, "parameters", "spec"))
-    kwargs = table.read_fields(SweepSpec)
-    mode = kwargs["mode"]
-    if "parameters" not in table.data:
-        raise table.missing("parameters", "[[sweep.parameters]] tables, each with a name and "
-                            + ("a distribution" if mode == "monte-carlo" else "values"))
-    parameters = []
-    for item in table.tables("parameters"):
-        item.only(["name", "distribution", *_GRID_KEYS, "mean", "std", "median", "sigma"])
-        distribution = item.read(_rule(SweepParameter, "distribution"))
-        if mode == "monte-carlo" and distribution is None:
-            raise item.missing("distribution", 'mode = "monte-carlo": one of '
-                               + ", ".join(f'"{d}"' for d in SWEEP_DISTRIBUTIONS))
-        if mode == "grid" and distribution is not None:
-            raise item.error("distribution", distribution, 'not allowed for mode = "grid" (a grid axis takes '
-                             "values = [...], or low, high and count)")
-        if distribution is None:
-            has_values = "values" in item.data
-            allowed = ["name", "values"] if has_values else ["name", "low", "high", "count"]
-            context = " for a grid axis with values" if has_values else " for a grid axis"
-            required = allowed[1:]
-            what = "values = [...], or low, high and count"
-        else:
-            required = list(_DISTRIBUTION_KEYS[distribution])
-            allowed = ["name", "distribution", *required] + (["low", "high"] if distribution != "uniform" else [])
-            context = f' for distribution = "{distribution}"'
-            what = f'{", ".join(required)} for distribution = "{distribution}"'
-        item.only(allowed, context)
-        for key in ["name", *required]:
-            if key not in item.data:
-                raise item.missing(key, "a parameter name" if key == "name" else what)
-        fields = item.read_fields(SweepParameter)
-        values = None
-        if distribution is None and "values" in item.data:
-            raw = item.data["values"]
-            if (not isinstance(raw, list) or not raw or not all(
-                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(_as_float(v))
-                    for v in raw)):
-                raise item.error("values", raw, "must be a non-empty array of finite numbers")
-            values = tuple(_as_float(v) for v in raw)
-        parameters.append(item.build(SweepParameter, **fields, values=values))
-    if not parameters:
-        raise table.error("parameters", table.data["parameters"], "must name at least one parameter")
-    if "spec" in table.data:
-        sub = table.table("spec")
-        sub.only(_keys(SweepCriteria))
-        criteria = sub.build(SweepCriteria, **sub.read_fields(SweepCriteria))
-    else:
-        criteria = DEFAULT_SWEEP_CRITERIA if has_steps else SweepCriteria(steady_state_error_pct=1.0)
-    return table.build(SweepSpec, **kwargs, parameters=tuple(parameters), spec=criteria)
-
-
-_TOP_KEYS = ["name", "description", "duration_s", "seed", "plant", "model", "controller", "estimator", "sensors",
-             "reference", "disturbances", "sweep"]
-
-
-def scenario_from_dict(data: Mapping[str, Any], path: str | Path) -> Scenario:
-    """Check a scenario given as its TOML-shaped dict (display units) and convert it to SI.
-
-    Parameters
-    ----------
-    data
-        What ``tomllib`` reads from a scenario file.
-    path
-        The scenario's file: named in messages; the model file is relative to its folder; its stem is the
-        default name.
-
-    Returns
-    -------
-    Scenario
-        The checked scenario, SI throughout.
-
-    Raises
-    ------
-    ScenarioError
-        For any problem, naming the file, the dotted key, the bad value and what is allowed.
-
-    """
-    path = Path(path)
-    file = str(path)
-    root = _Table(file, (), data)
-    root.only(_TOP_KEYS)
-    top = {name: root.read(rule if name != "name" else rule.within(default=path.stem)) for name, rule in
-           _rules(Scenario)}
-    preset_name, overrides, params = _read_plant(root)
-    model = root.table("model", required=True, allowed="a table with file")
-    model.only(["file"])
-    model_path = (path.parent / model.read(_MODEL_FILE)).resolve()
-    if not model_path.is_file():
-        raise model.error("file", model.data["file"], f"no such file {model_path} (a model file, relative to "
-                          "the scenario's folder)")
-    controller = _read_controller(root)
-    estimator = _read_estimator(root)
-    sensors = _read_sensors(root)
-    reference = _read_reference(root)
-    disturbances = tuple(_read_disturbance(item) for item in root.tables("disturbances"))
-    sweep = _read_sweep(root, has_steps=bool(reference.steps))
-    return Scenario(path=path, **top, preset=preset_name, overrides=overrides, params=params, model_path=model_path,
-                    controller=controller, estimator=estimator, flow_sensor=sensors["flow"],
-                    pressure_sensor=sensors["pressure"], reference=reference, disturbances=disturbances,
-                    sweep=sweep)
-
-
-def _toml_error(file: str, text: str, err: Exception) -> ScenarioError:
-    message = str(err)
-    line = getattr(err, "lineno", None)
-    match = re.search(r"\s*\(at line (\d+), column (\d+)\)$", message)
-    if match:
-        line = line or int(match.group(1))
-        message = f"{message[:match.start()]}, column {match.group(2)}"
-    elif message.endswith("(at end of document)"):
-        line = line or text.count("\n") + 1
-        message = message.removesuffix("(at end of document)").rstrip() + ", at end of document"
-    where = f"line {line}: " if line else ""
-    return ScenarioError(f"{file}: {where}invalid TOML ({message})")
-
-
-def load_scenario(path: str | Path) -> Scenario:
-    """Read, check and convert a scenario file.
-
-    Parameters
-    ----------
-    path
-        A TOML scenario file; see the module docstring for its keys.
-
-    Returns
-    -------
-    Scenario
-        The checked scenario, SI throughout.
-
-    Raises
-    ------
-    ScenarioError
-        For an unreadable file, invalid TOML or any invalid key, naming the file, the key, the value and
-        what is allowed.
-
-    """
-    path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as e:
-        raise ScenarioError(f"{path}: cannot read the scenario ({e.strerror or e})") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as e:
-        line = raw[: e.start].count(b"\n") + 1
-        raise ScenarioError(f"{path}: line {line}: invalid TOML (not UTF-8: {e.reason})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise _toml_error(str(path), text, e) from None
-    return scenario_from_dict(data, path)
-
-
-# --- writing ---------------------------------------------------------------------------------------------------
-
-
-def _dump(obj: Any) -> dict[str, Any]:
-    return {rule.key: rule.shown(getattr(obj, name)) for name, rule in _rules(obj) if getattr(obj, name) is not None}
-
-
-def _sensor_changes(sensor: Any, base: Any) -> dict[str, float]:
-    out = {}
-    for key, f in _param_fields(base).items():
-        value = getattr(sensor, f.name)
-        if value != getattr(base, f.name):
-            out[key] = _shown(value, UNITS[f.metadata["unit"]][1])
-    return out
-
-
-def scenario_to_dict(s: Scenario) -> dict[str, Any]:
-    """Convert a scenario back to its TOML-shaped dict, in display units; ``scenario_from_dict`` of it equals ``s``.
-
-    Parameters
-    ----------
-    s
-        A scenario.
-
-    Returns
-    -------
-    dict
-        Keys as in a scenario file; defaults written out, None (unset) values and empty sections left out.
-
-    """
-    out: dict[str, Any] = _dump(s)
-    out["plant"] = {"preset": s.preset, **({"set": dict(s.overrides)} if s.overrides else {})}
-    out["model"] = {"file": _model_file(s.model_path, s.path)}
-    out["controller"] = {**_dump(s.controller), "tuning": _dump(s.controller.tuning), "mpc": _dump(s.controller.mpc)}
-    out["estimator"] = _dump(s.estimator)
-    sensors = {name: _sensor_changes(getattr(s, f"{name}_sensor"), base) for name, base in _SENSOR_BASES.items()}
-    sensors = {name: changes for name, changes in sensors.items() if changes}
-    if sensors:
-        out["sensors"] = sensors
-    reference = _dump(s.reference)
-    if s.reference.steps:
-        reference["steps"] = [_dump(x) for x in s.reference.steps]
-    if s.reference.ramps:
-        reference["ramps"] = [_dump(x) for x in s.reference.ramps]
-    out["reference"] = reference
-    if s.disturbances:
-        out["disturbances"] = [d.to_dict() for d in s.disturbances]
-    if s.sweep is not None:
-        out["sweep"] = {**_dump(s.sweep),
-                        "parameters": [{**_dump(p), **({"values": list(p.values)} if p.values is not None else {})}
-                                       for p in s.sweep.parameters],
-                        "spec": _dump(s.sweep.spec)}
-    return out

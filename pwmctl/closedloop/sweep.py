@@ -39,14 +39,8 @@ from typing import Any
 
 import numpy as np
 
-from pwmctl.closedloop.scenario import (
-    Scenario,
-    SweepCriteria,
-    SweepParameter,
-    load_scenario,
-    scenario_from_dict,
-    scenario_to_dict,
-)
+from pwmctl.closedloop.scenario import Scenario, SweepCriteria, SweepParameter
+from pwmctl.closedloop.scenario_file import load_scenario, scenario_from_dict, scenario_to_dict
 from pwmctl.output import json_ready
 from pwmctl.params import ParameterError
 
