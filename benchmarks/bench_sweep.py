@@ -21,8 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pwmctl.closedloop.executors import run_sweep
 from pwmctl.closedloop.scenario_file import load_scenario
-from pwmctl.closedloop.sweep import TIMING_METRICS, SweepResult, run_sweep
+from pwmctl.closedloop.sweep import TIMING_METRICS
+from pwmctl.closedloop.sweep_result import SweepResult
 
 SCENARIO = Path(__file__).parents[1] / "scenarios" / "monte-carlo-robustness.toml"
 LIMIT_S = 120.0

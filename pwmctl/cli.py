@@ -382,7 +382,7 @@ def _cmd_sweep(args: argparse.Namespace, scenario: Any) -> int:
     import importlib.util
     import signal
 
-    from pwmctl.closedloop.sweep import run_sweep
+    from pwmctl.closedloop.executors import run_sweep
 
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers {args.workers}: must be an integer >= 1")

@@ -3,7 +3,7 @@
 It holds the robustness summary (the fraction of runs meeting the step specification, per criterion and all
 together), the spread of every metric (mean, std, percentiles, min, max), the worst case of each headline
 metric with the parameters that gave it, the failed runs, the histograms and scatter plots of
-:class:`pwmctl.closedloop.sweep.SweepResult`, the scenario as given and the software versions.
+:class:`pwmctl.closedloop.sweep_result.SweepResult`, the scenario as given and the software versions.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def _table(key: str, rows: list[dict[str, Any]], caption: str = "") -> str:
 
 
 def sweep_report_html(result: Any, figures: list[RenderedFigure] | None = None) -> str:
-    """Return the page for a :class:`pwmctl.closedloop.sweep.SweepResult`."""
+    """Return the page for a :class:`pwmctl.closedloop.sweep_result.SweepResult`."""
     figures = figures if figures is not None else sweep_figures(result)
     tables = result.summary_tables()
     s = result.summary()

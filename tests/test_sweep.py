@@ -14,19 +14,12 @@ from scipy import stats
 
 from pwmctl.cli import main
 from pwmctl.closedloop import sweep as sweep_module
+from pwmctl.closedloop.executors import run_sweep
 from pwmctl.closedloop.rules import ScenarioError
 from pwmctl.closedloop.runner import design_controller, run_scenario
 from pwmctl.closedloop.scenario import SweepCriteria
 from pwmctl.closedloop.scenario_file import load_scenario, scenario_from_dict, scenario_to_dict
-from pwmctl.closedloop.sweep import (
-    SEED_STRIDE,
-    flat_metrics,
-    run_one,
-    run_sweep,
-    run_variant,
-    sweep_payload,
-    sweep_runs,
-)
+from pwmctl.closedloop.sweep import SEED_STRIDE, flat_metrics, run_one, run_variant, sweep_payload, sweep_runs
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 MC = SCENARIOS / "monte-carlo-robustness.toml"
