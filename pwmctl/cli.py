@@ -160,7 +160,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     if args.json:
         _print_json(summary)
         return
-    from pwmctl.report import save_figure
+    from pwmctl.reports.figures import save_figure
 
     def write_summary(path: str) -> None:
         with open(path, "w") as fh:
@@ -199,7 +199,7 @@ class _Progress:
 
 def _cmd_map(args: argparse.Namespace) -> None:
     from pwmctl.output import write_outputs
-    from pwmctl.report import save_figure, study_figure
+    from pwmctl.reports.figures import save_figure, study_figure
     from pwmctl.valve.studies import map_studies
 
     params = _thesis_params(args)
@@ -264,7 +264,7 @@ def _cmd_study(args: argparse.Namespace) -> None:
     import csv
 
     from pwmctl.output import write_outputs
-    from pwmctl.report import accumulator_figure, save_figure
+    from pwmctl.reports.figures import accumulator_figure, save_figure
 
     def write_csv(path: str) -> None:
         with open(path, "w", newline="") as fh:
@@ -317,7 +317,7 @@ def _cmd_run(args: argparse.Namespace) -> int | None:
     from pwmctl.closedloop.runner import run_scenario
     from pwmctl.closedloop.scenario_file import load_scenario
     from pwmctl.output import json_ready, write_outputs
-    from pwmctl.scenario_report import write_scenario_report
+    from pwmctl.reports.scenario import write_scenario_report
 
     if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
         raise CliError(f"--out {args.out!r} exists and is not a directory")
@@ -451,14 +451,14 @@ def _cmd_report(args: argparse.Namespace) -> None:
     from controllers.base import load_controller
     from controllers.model import load_linear_model
     from pwmctl.closedloop.scenario_file import load_scenario
-    from pwmctl.linear_report import (
+    from pwmctl.reports.linear import write_loop_report
+    from pwmctl.reports.loop_analysis import (
         analyze_loop,
         describe_controller,
         load_ac_sweep,
         load_run_step,
         run_on_scenario,
         run_step_from_loop,
-        write_loop_report,
     )
 
     if args.meter_lag_ms is not None and not args.meter_lag_ms >= 0:

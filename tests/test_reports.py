@@ -18,13 +18,14 @@ from controllers.model import load_linear_model
 from controllers.mpc import MPCController
 from controllers.pid import PIDController
 from controllers.tuning import tune_pid
-from pwmctl import linear_report as lr
 from pwmctl.cli import main
 from pwmctl.closedloop.metrics import cycle_ripple
 from pwmctl.params import LPM, MM
+from pwmctl.reports import linear as lr
+from pwmctl.reports import loop_analysis as la
+from pwmctl.reports.scenario import ripple_band, scenario_report_html, write_scenario_report
 from pwmctl.rig import kernel
 from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER
-from pwmctl.scenario_report import ripple_band, scenario_report_html, write_scenario_report
 
 ROOT = Path(__file__).parents[1]
 MODEL_FILE = ROOT / "scenarios" / "models" / "omara-rig.json"
@@ -43,7 +44,7 @@ def pi(model):
 
 @pytest.fixture(scope="module")
 def analysis(model, pi):
-    return lr.analyze_loop(pi, model, ac_sweep=lr.load_ac_sweep(MODEL_FILE))
+    return la.analyze_loop(pi, model, ac_sweep=la.load_ac_sweep(MODEL_FILE))
 
 
 @pytest.fixture(scope="module")
@@ -88,13 +89,13 @@ def test_pid_view_is_its_transfer_function(model, pi, kd):
     np.testing.assert_allclose(den / den[0], rden / rden[0], rtol=0, atol=1e-9)
     f = np.geomspace(0.01, 29.9, 200)
     z = np.exp(2j * np.pi * f * model.sample_time)
-    np.testing.assert_allclose(lr.frequency_response_hz(C, f), ctrl.error_response(z), rtol=1e-9)
+    np.testing.assert_allclose(la.frequency_response_hz(C, f), ctrl.error_response(z), rtol=1e-9)
     # the reference path: kp b + ki Ts/(z - 1) + kd c (z - 1)/((Tf + Ts) z - Tf)
     Ts, Tf = model.sample_time, ctrl.filter_time
     expected = ctrl.kp * 0.7 + ctrl.ki * Ts / (z - 1)
     if kd:
         expected = expected + ctrl.kd * 0.3 * (z - 1) / ((Tf + Ts) * z - Tf)
-    np.testing.assert_allclose(lr.frequency_response_hz(view.reference_to_command(), f), expected, rtol=1e-9)
+    np.testing.assert_allclose(la.frequency_response_hz(view.reference_to_command(), f), expected, rtol=1e-9)
     assert view.nonlinearity < 1e-6 and np.max(np.abs(view.drift)) < 1e-12 * LIMITS["stroke_max"]  # at rest
 
 
@@ -202,7 +203,7 @@ def _with_delay(L, n):
 
 @pytest.mark.parametrize("lag", [0.0, 0.02])
 def test_delay_margin_brings_the_loop_to_the_edge(model, pi, lag):
-    a = lr.analyze_loop(pi, model, sensor_time_constant=lag)
+    a = la.analyze_loop(pi, model, sensor_time_constant=lag)
     m = a.margins
     fc, dm = m["delay_margin_crossover_hz"], m["delay_margin_s"]
     assert m["delay_margin_samples"] == pytest.approx(dm / model.sample_time, rel=1e-12)
@@ -253,9 +254,9 @@ def test_linear_step_matches_the_model_loop(analysis, model, pi):
 
 @pytest.fixture(scope="module")
 def loop_report(tmp_path_factory, model, run_result):
-    a = lr.analyze_loop(run_result.design.controller, model, sensor_time_constant=0.02,
-                        ac_sweep=lr.load_ac_sweep(MODEL_FILE), run=lr.run_step_from_loop(run_result.loop),
-                        label=lr.describe_controller(run_result.design.controller))
+    a = la.analyze_loop(run_result.design.controller, model, sensor_time_constant=0.02,
+                        ac_sweep=la.load_ac_sweep(MODEL_FILE), run=la.run_step_from_loop(run_result.loop),
+                        label=la.describe_controller(run_result.design.controller))
     out = tmp_path_factory.mktemp("loop-report")
     files = lr.write_loop_report(a, out)
     return a, out, files
@@ -312,11 +313,11 @@ def test_loop_report_is_all_or_nothing(analysis, rendered, tmp_path, monkeypatch
 
 def test_run_step_from_a_folder_equals_the_loop_result(run_result, tmp_path):
     run_result.loop.write_csv(str(tmp_path / "timeseries.csv"))
-    a, b = lr.load_run_step(tmp_path), lr.run_step_from_loop(run_result.loop)
+    a, b = la.load_run_step(tmp_path), la.run_step_from_loop(run_result.loop)
     assert a.at == pytest.approx(0.5) and a.step == pytest.approx(1.0 * LPM, rel=1e-9)
     np.testing.assert_allclose(a.flow, b.flow, rtol=1e-8, atol=1e-9 * LPM)
     np.testing.assert_allclose(a.t, b.t, atol=1e-9)
-    assert lr.run_step([0, 1, 2], [1, 1, 1], [1, 1, 1]) is None
+    assert la.run_step([0, 1, 2], [1, 1, 1], [1, 1, 1]) is None
 
 
 def test_cli_report(run_result, rendered, tmp_path, capsys, monkeypatch):

@@ -12,8 +12,9 @@ from pathlib import Path
 import pytest
 
 from controllers.model import load_linear_model
-from pwmctl import linear_report as lr
-from pwmctl import scenario_report as sr
+from pwmctl.reports import linear as lr
+from pwmctl.reports import loop_analysis as la
+from pwmctl.reports import scenario as sr
 
 ROOT = Path(__file__).parents[1]
 MODEL_FILE = ROOT / "scenarios" / "models" / "omara-rig.json"
@@ -76,10 +77,10 @@ def reports(tmp_path_factory):
     out = tmp_path_factory.mktemp("reports")
     result = run_scenario(load_scenario(ROOT / "scenarios" / "setpoint-step.toml"))
     sr.write_scenario_report(result, out / "scenario.html")
-    analysis = lr.analyze_loop(result.design.controller, load_linear_model(MODEL_FILE),
+    analysis = la.analyze_loop(result.design.controller, load_linear_model(MODEL_FILE),
                                sensor_time_constant=result.scenario.flow_sensor.time_constant,
-                               ac_sweep=lr.load_ac_sweep(MODEL_FILE), run=lr.run_step_from_loop(result.loop),
-                               label=lr.describe_controller(result.design.controller))
+                               ac_sweep=la.load_ac_sweep(MODEL_FILE), run=la.run_step_from_loop(result.loop),
+                               label=la.describe_controller(result.design.controller))
     lr.write_loop_report(analysis, out / "loop")
     return {"scenario": out / "scenario.html", "loop": out / "loop" / "report.html"}
 

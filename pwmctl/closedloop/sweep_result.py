@@ -386,7 +386,7 @@ class SweepResult:
     def write(self, directory: str | Path) -> list[Path]:
         """Write ``sweep.csv``, ``sweep.json``, ``report.html`` and the figures as PNG, all or nothing."""
         from pwmctl.output import write_outputs
-        from pwmctl.sweep_report import write_sweep_report
+        from pwmctl.reports.sweep import write_sweep_report
 
         def write_json(path: str) -> None:
             with open(path, "w") as fh:

@@ -116,7 +116,7 @@ class IdentificationResult:
         import csv
 
         from pwmctl.output import write_outputs
-        from pwmctl.report import identification_bode_figure, identification_validation_figure, save_figure
+        from pwmctl.reports.figures import identification_bode_figure, identification_validation_figure, save_figure
 
         def write_json(path: str) -> None:
             with open(path, "w") as fh:

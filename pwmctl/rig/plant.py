@@ -200,8 +200,8 @@ class FullTrajectory:
         }
 
     def plot(self, fig: Any = None) -> Any:
-        """Plot the run (see :func:`pwmctl.report.full_trajectory_figure`)."""
-        from pwmctl.report import full_trajectory_figure
+        """Plot the run (see :func:`pwmctl.reports.figures.full_trajectory_figure`)."""
+        from pwmctl.reports.figures import full_trajectory_figure
 
         return full_trajectory_figure(self, fig)
 

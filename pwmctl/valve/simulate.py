@@ -287,7 +287,7 @@ class Trajectory:
 
     def plot(self, fig: Any = None) -> Any:
         """Plot what Fig. 3.3 shows: porting area, pump pressure, valve flow and load flow against time."""
-        from pwmctl.report import trajectory_figure
+        from pwmctl.reports.figures import trajectory_figure
 
         return trajectory_figure(self, fig)
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from pwmctl.html_report import (
+from pwmctl.reports.html import (
     RenderedFigure,
     document,
     escape,
@@ -21,7 +21,7 @@ from pwmctl.html_report import (
     table_html,
     versions_table,
 )
-from pwmctl.scenario_report import scenario_text
+from pwmctl.reports.scenario import scenario_text
 
 _CAPTIONS = {
     "sweep_histograms": ("Spread of the headline metrics", "Each metric over the finished runs, with the "

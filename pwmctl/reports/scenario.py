@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from pwmctl.html_report import (
+from pwmctl.params import BAR, LPM, MM
+from pwmctl.reports.html import (
     RenderedFigure,
     document,
     escape,
@@ -24,14 +25,13 @@ from pwmctl.html_report import (
     section,
     versions_table,
 )
-from pwmctl.params import BAR, LPM, MM
 from pwmctl.rig import kernel
 
 FIGURES = ("flow", "sleeve", "pressure")
 
 
 def _plt() -> Any:
-    from pwmctl.html_report import plt
+    from pwmctl.reports.html import plt
 
     return plt
 

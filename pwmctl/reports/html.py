@@ -1,6 +1,6 @@
 """Self-contained HTML reports: figures inlined as SVG, tables, escaped text; nothing is fetched from anywhere.
 
-The pieces the reports share (:mod:`pwmctl.linear_report`, :mod:`pwmctl.scenario_report`):
+The pieces the reports share (:mod:`pwmctl.reports.linear`, :mod:`pwmctl.reports.scenario`):
 
 * :func:`render_figure` draws a matplotlib figure once, into PNG bytes, an SVG file's text and an inline SVG
   fragment whose ids carry the figure's key (two inline SVGs in one page must not share ids);
