@@ -480,11 +480,10 @@ def _cmd_report(args: argparse.Namespace) -> None:
         point = initial_point(scenario, design.model)
         design.controller.reset(point.command, [point.load_flow, math.nan])
         controller = design.controller
-    run, lag = None, 0.0
-    if args.run:
-        run = load_run_step(args.run)
-    elif scenario is not None:
-        run = run_step_from_loop(run_on_scenario(scenario, controller), source=f"{scenario.name}, switched plant")
+    # The meter lag in the feedback path does not depend on where the switched-plant step comes from (--run or
+    # --scenario): it is the scenario's meter, else what the controller file records, else none.
+    lag = 0.0
+    if scenario is not None:
         lag = scenario.flow_sensor.time_constant
     elif args.controller is not None:
         # The loop that ran: y is the turbine meter's sample, so its lag is in the feedback path. The file
@@ -499,6 +498,11 @@ def _cmd_report(args: argparse.Namespace) -> None:
             lag = float(spec.get("sensor_time_constant_s") or 0.0)
     if args.meter_lag_ms is not None:
         lag = args.meter_lag_ms * 1e-3
+    run = None
+    if args.run:
+        run = load_run_step(args.run)
+    elif scenario is not None:
+        run = run_step_from_loop(run_on_scenario(scenario, controller), source=f"{scenario.name}, switched plant")
     analysis = analyze_loop(controller, model, sensor_time_constant=lag, ac_sweep=load_ac_sweep(model_path),
                             run=run, label=describe_controller(controller))
     files = write_loop_report(analysis, args.out)

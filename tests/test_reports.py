@@ -403,6 +403,26 @@ def test_cli_report_takes_the_meter_lag_the_controller_file_records(run_result, 
     loop = json.loads((out / "loop.json").read_text())
     assert loop["sensor_time_constant_s"] == pytest.approx(run_result.design.estimator.flow_time_constant)
     capsys.readouterr()
+    # The same loop with a run's step beside it: the run is only drawn, the lag and the margins are the same.
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    run_result.loop.write_csv(str(run_dir / "timeseries.csv"))
+    assert main(["report", "--model", str(MODEL_FILE), "--controller", str(tmp_path / "controller.json"),
+                 "--run", str(run_dir), "--out", str(tmp_path / "with-run")]) == 0
+    with_run = json.loads((tmp_path / "with-run" / "loop.json").read_text())
+    for key in ("sensor_time_constant_s", "gain_margin_db", "phase_margin_deg", "delay_margin_s", "max_sensitivity"):
+        assert with_run[key] == loop[key], key
+    # And straight from the scenario that designed it (its design, its meter): the same loop again.
+    scenarios = ROOT / "scenarios"
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "omara-rig.json").write_text((scenarios / "models" / "omara-rig.json").read_text())
+    short = tmp_path / "short.toml"
+    short.write_text((scenarios / "setpoint-step.toml").read_text().replace("duration_s = 3.0", "duration_s = 0.5"))
+    assert main(["report", "--scenario", str(short), "--out", str(tmp_path / "from-scenario")]) == 0
+    from_scenario = json.loads((tmp_path / "from-scenario" / "loop.json").read_text())
+    for key in ("sensor_time_constant_s", "gain_margin_db", "phase_margin_deg", "delay_margin_s", "max_sensitivity"):
+        assert from_scenario[key] == pytest.approx(loop[key], rel=1e-9), key
+    capsys.readouterr()
     kalman = {"kind": "kalman", "params": run_result.design.estimator.params()}
     (tmp_path / "kalman.json").write_text(json.dumps(kalman))
     assert main(["report", "--model", str(MODEL_FILE), "--controller", str(tmp_path / "kalman.json"),
