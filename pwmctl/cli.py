@@ -382,7 +382,7 @@ def _cmd_sweep(args: argparse.Namespace, scenario: Any) -> int:
     import importlib.util
     import signal
 
-    from pwmctl.closedloop.executors import run_sweep
+    from pwmctl.closedloop.executors import ExecutorError, run_sweep
 
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers {args.workers}: must be an integer >= 1")
@@ -398,7 +398,7 @@ def _cmd_sweep(args: argparse.Namespace, scenario: Any) -> int:
     except KeyboardInterrupt:
         print("pwmctl run: interrupted before the first run finished; nothing written", file=sys.stderr)
         return 130
-    except ImportError as exc:
+    except (ImportError, ExecutorError) as exc:
         raise CliError(str(exc)) from None
     if result.interrupted and bar.enabled and bar.tty:
         sys.stderr.write("\n")
@@ -440,6 +440,11 @@ def _cmd_sweep(args: argparse.Namespace, scenario: Any) -> int:
         print(f"pwmctl run: interrupted: kept the {result.completed} of {result.requested} runs that had "
               f"finished{kept}", file=sys.stderr)
         return 130
+    if s["completed"] and s["failed"] == s["completed"]:
+        first = next((row["error"] for row in result.rows if row.get("error")), "")
+        print(f"pwmctl run: error: every one of the {s['completed']} runs failed (the first: {first})",
+              file=sys.stderr)
+        return 1
     return 0
 
 # --- end of pwmctl run on a sweep ---------------------------------------------------------------------------

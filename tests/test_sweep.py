@@ -575,3 +575,34 @@ def test_ctrl_c_before_the_first_run_finished(mc_file, tmp_path, monkeypatch, ca
     monkeypatch.setattr(cli, "_Progress", Bar)
     assert main(["run", str(mc_file), "--out", str(tmp_path / "none"), "--workers", "1"]) == 130
     assert "nothing written" in capsys.readouterr().err and not (tmp_path / "none").exists()
+
+
+def test_a_script_without_a_main_guard_is_told_so_not_counted_as_failed_plants(tmp_path):
+    """The workers import the calling script; without the guard they die. That is the executor's failure."""
+    import subprocess
+    import sys
+
+    path = small_monte_carlo(tmp_path, runs=2)
+    script = tmp_path / "study.py"
+    script.write_text("from pwmctl.closedloop.executors import run_sweep\n"
+                      f"result = run_sweep({str(path)!r}, workers=2)\n"
+                      "print('summary', result.summary()['failed'])\n")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300,
+                          cwd=tmp_path)
+    assert done.returncode != 0
+    assert "summary" not in done.stdout  # no result with every run counted as failed
+    assert "ExecutorError" in done.stderr and 'if __name__ == "__main__":' in done.stderr
+
+
+def test_cli_a_study_whose_every_run_failed_exits_nonzero(mc_file, monkeypatch, capsys):
+    from pwmctl.closedloop import runner
+    from pwmctl.params import ParameterError
+
+    def failing(scenario, **kwargs):
+        raise ParameterError("no periodic state for this plant")
+
+    monkeypatch.setattr(runner, "run_scenario", failing)
+    assert main(["run", str(mc_file), "--workers", "1", "--quiet"]) == 1
+    captured = capsys.readouterr()
+    assert "4/4 runs (4 failed)" in captured.out
+    assert "every one of the 4 runs failed" in captured.err and "no periodic state" in captured.err

@@ -34,6 +34,10 @@ from pwmctl.closedloop.sweep_result import SweepResult
 from pwmctl.params import ParameterError
 
 
+class ExecutorError(RuntimeError):
+    """The executor failed (its worker processes could not start or died): no run's own failure."""
+
+
 def _ignore_sigint() -> None:
     """Worker initializer: Ctrl-C reaches the whole process group; only the parent handles it."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -77,11 +81,21 @@ def _run_processes(payload: Any, runs: Sequence[RunSpec], design: Any, done: Cal
     try:
         for run in runs:
             futures[pool.submit(run_one, payload, run, design)] = run
+        finished = 0
         for future in cf.as_completed(futures):
             try:
                 row = future.result()
-            except Exception as exc:  # a worker died (BrokenProcessPool): its runs fail, as rows
+            except cf.process.BrokenProcessPool as exc:
+                # The pool is gone and every pending run with it: the executor failed, not a plant. The usual
+                # cause is a script without a __main__ guard, whose workers re-run it on import and die.
+                raise ExecutorError(
+                    f"the local worker processes stopped after {finished} of {len(futures)} runs had finished "
+                    f"({' '.join(str(exc).split()) or type(exc).__name__}); a script that calls run_sweep must keep "
+                    'its top-level code under if __name__ == "__main__": (each worker imports the script), or '
+                    "pass workers=1 to run in this process") from None
+            except Exception as exc:  # the run raised in the worker: that run fails, as a row
                 row = _failed_row(futures[future], exc)
+            finished += 1
             done(row)
     except BaseException:
         _stop_pool(pool, list(futures))
@@ -175,6 +189,9 @@ def run_sweep(scenario: Scenario | str | Path, *, scheduler: Any = None, workers
         With a scheduler, when dask.distributed is not installed.
     ConnectionError
         When the scheduler cannot be reached.
+    ExecutorError
+        When the local worker processes cannot start or die (a script without a ``__main__`` guard, a killed
+        worker): the executor's failure, never counted as failed runs.
 
     """
     from pwmctl.closedloop.runner import design_controller
