@@ -89,6 +89,18 @@ def _options_from(args: argparse.Namespace) -> Any:
     return SolverOptions() if args.rtol is None else SolverOptions(rtol=args.rtol)
 
 
+def _announce_compilation(quiet: bool = False, full_plant: bool = True) -> None:
+    """Say so on stderr when this run will first compile the simulator (once per install, about half a minute)."""
+    if quiet:
+        return
+    from pwmctl.rig.kernel import kernels_compiled
+
+    if not kernels_compiled(full_plant):
+        about = "about 30 s" if full_plant else "about 10 s"
+        print(f"pwmctl: first run after install: compiling the simulator's kernels for this machine ({about}, "
+              "once; numba keeps them in its cache)", file=sys.stderr, flush=True)
+
+
 def _print_json(obj: Any) -> None:
     print(json.dumps(obj, indent=2, allow_nan=False))
 
@@ -110,6 +122,7 @@ def _cmd_cycle(args: argparse.Namespace) -> None:
     from pwmctl.valve.simulate import periodic_steady_state
 
     params = _params_from(args)
+    _announce_compilation(full_plant=params.extended)
     if params.extended:
         from pwmctl.rig.plant import periodic_full
 
@@ -146,6 +159,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     if (args.out is None) == (not args.json):
         raise CliError("give exactly one of --out DIR or --json")
     params = _params_from(args)
+    _announce_compilation(full_plant=params.extended)
     if params.extended:
         from pwmctl.rig.plant import simulate_full
 
@@ -203,6 +217,7 @@ def _cmd_map(args: argparse.Namespace) -> None:
     from pwmctl.valve.studies import map_studies
 
     params = _thesis_params(args)
+    _announce_compilation(args.quiet, full_plant=False)
     results = map_studies(
         params,
         positions=args.positions,
@@ -252,6 +267,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
 def _cmd_study(args: argparse.Namespace) -> None:
     from pwmctl.rig.plant import accumulator_study
 
+    _announce_compilation(args.quiet)
     if not args.json and args.out is None:
         raise CliError("give --json to print the rows, or --out DIR for CSV and PNG")
     params = _params_from(args)
@@ -280,6 +296,7 @@ def _cmd_study(args: argparse.Namespace) -> None:
 def _cmd_identify(args: argparse.Namespace) -> None:
     from pwmctl.identify.pipeline import identify
 
+    _announce_compilation(args.quiet)
     params = _params_from(args)
     bars: dict[str, _Progress] = {}
 
@@ -322,6 +339,7 @@ def _cmd_run(args: argparse.Namespace) -> int | None:
     if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
         raise CliError(f"--out {args.out!r} exists and is not a directory")
     scenario = load_scenario(args.scenario)
+    _announce_compilation(args.quiet)
     changes = {k: v for k, v in (("kind", args.controller), ("feedback", args.feedback)) if v is not None}
     if changes:
         spec = dataclasses.replace(scenario.controller, **changes)

@@ -1,4 +1,5 @@
 import json
+import os
 import subprocess
 import sys
 
@@ -114,3 +115,19 @@ def test_console_script_runs_as_a_process():
                           check=False)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["converged"] is True
+
+
+def test_a_cold_numba_cache_is_detected_and_announced(tmp_path, monkeypatch, capsys):
+    from pwmctl.rig import kernel
+
+    probe = "from pwmctl.rig.kernel import kernels_compiled; print(kernels_compiled(), kernels_compiled(False))"
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "empty-cache")}
+    cold = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, check=True)
+    assert cold.stdout.split() == ["False", "False"]  # a fresh install: nothing compiled yet
+    assert main(["cycle", "--json"]) == 0  # this process compiles (or loads) the valve's kernels
+    assert kernel.kernels_compiled(full_plant=False)
+    assert "compiling" not in capsys.readouterr().err
+    monkeypatch.setattr(kernel, "kernels_compiled", lambda full_plant=True: False)
+    assert main(["cycle", "--json"]) == 0
+    err = capsys.readouterr().err
+    assert "first run after install: compiling the simulator's kernels" in err and "about 10 s" in err

@@ -25,7 +25,16 @@ import math
 import numpy as np
 from numba import njit
 
-from pwmctl.valve.integrator import GAMMA, OK, RECORD_FULL, STEP_TOO_SMALL, TOO_MANY_STEPS, pump_stage, step_factor
+from pwmctl.valve.integrator import (
+    GAMMA,
+    OK,
+    RECORD_FULL,
+    STEP_TOO_SMALL,
+    TOO_MANY_STEPS,
+    pump_stage,
+    sort_small,
+    step_factor,
+)
 from pwmctl.valve.porting import SQRT2, porting_area_scalar
 
 # Indices of the constants vector.
@@ -452,7 +461,7 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
         nb = 0
         cand = np.array([0.0, d, 2.0 * st[S_X] - d, 2.0 * st[S_X], k[TRAVEL]]) if ideal_sleeve else np.array(
             [0.0, d, k[TRAVEL]])
-        cand.sort()
+        sort_small(cand)
         for cval in cand:
             if 0.0 <= cval <= k[TRAVEL] and (nb == 0 or cval > bps[nb - 1]):
                 bps[nb] = cval
@@ -652,3 +661,19 @@ def run_cycles(state0, commands, k, rtol, atol, max_steps):  # pragma: no cover 
         means[i, 2] = stats[:, F_INT_P].sum() / duration
         means[i, 3] = stats[:, F_INT_X].sum() / duration
     return OK, st, means
+
+
+def kernels_compiled(full_plant: bool = True) -> bool:
+    """Whether the compiled kernels a run needs are in numba's cache (False: the next call compiles them).
+
+    Numba compiles on first use and keeps the machine code in its cache; a fresh install has none, and compiling
+    the valve's and the rig's integrators takes about half a minute once (the valve's alone, about a third of
+    that). This only reads the cache's index.
+    """
+    from pwmctl.valve import integrator
+
+    try:
+        kernels = (integrator.periodic_cycle, integrator.integrate) + ((integrate_full,) if full_plant else ())
+        return all(len(f._cache._cache_file._load_index()) > 0 for f in kernels)
+    except Exception:  # numba's cache layout is not a public interface: when in doubt, say nothing
+        return True

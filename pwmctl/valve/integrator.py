@@ -116,10 +116,26 @@ def _step(t, p, h, mode, s_origin, t_origin, v, x, w, qp, kv, gc, pl, inv_c, rto
 
 
 @njit(cache=True)
+def sort_small(values):  # pragma: no cover - compiled
+    """Sort a handful of values in place (insertion sort).
+
+    The breakpoints of a cycle are five numbers at most; numba's general ``ndarray.sort`` costs seconds of
+    compilation on first use (its quicksort), this costs nothing.
+    """
+    for i in range(1, values.shape[0]):
+        v = values[i]
+        j = i - 1
+        while j >= 0 and values[j] > v:
+            values[j + 1] = values[j]
+            j -= 1
+        values[j + 1] = v
+
+
+@njit(cache=True)
 def _breakpoints(x, w, travel):  # pragma: no cover - compiled
     d = w * SQRT2
     cand = np.array([0.0, d, 2.0 * x - d, 2.0 * x, travel])
-    cand.sort()
+    sort_small(cand)
     out = np.empty(5)
     n = 0
     for c in cand:
