@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -18,6 +19,54 @@ EXPORT_TARGETS = ("c", "fmu")
 FMU_MODEL_NAME = "pwmctl_ctrl"
 
 
+#: Examples shown by ``pwmctl COMMAND --help``.
+EXAMPLES: dict[str, tuple[str, ...]] = {
+    "cycle": (
+        "pwmctl cycle --sleeve-factor 3.5 --load-pressure-bar 65 --shaft-rpm 1800",
+        "pwmctl cycle --preset omara-rig --json",
+    ),
+    "simulate": (
+        "pwmctl simulate --duration 0.05 --out out/fig3-3",
+        "pwmctl simulate --preset omara-rig --duration 2 --json",
+    ),
+    "map": (
+        "pwmctl map --out out/maps",
+        "pwmctl map --positions 11 --load-pressures-bar 20,65 --out out/quick",
+    ),
+    "calibrate": (
+        "pwmctl calibrate --sleeve-factor 3.5 --load-pressure-bar 65 --shaft-rpm 1800 --load-flow-ratio 0.3623",
+    ),
+    "study": (
+        "pwmctl study accumulator --json",
+        "pwmctl study accumulator --volumes-cc 125,250,500 --out out/acc",
+    ),
+    "identify": (
+        "pwmctl identify --out out/model",
+        "pwmctl identify --set load.needle_valve_area_mm2=1.0 --out out/m2",
+    ),
+    "run": (
+        "pwmctl run scenarios/setpoint-step.toml --out out/step",
+        "pwmctl run scenarios/load-disturbance.toml --controller mpc --json",
+    ),
+    "report": (
+        "pwmctl report --scenario scenarios/setpoint-step.toml --out out/loop",
+        "pwmctl report --model M.json --controller out/step/controller.json --run out/step --out out/loop",
+    ),
+    "export": (
+        "pwmctl export out/step/controller.json --out out/c",
+        "pwmctl export out/step/controller.json --target fmu --out out/fmu",
+    ),
+    "params": (
+        "pwmctl params",
+        "pwmctl params --preset omara-rig --json",
+    ),
+}
+
+
+def _examples(command: str) -> str:
+    return "examples:\n" + "".join(f"  {line}\n" for line in EXAMPLES[command])
+
+
 class CliError(Exception):
     """A user error that the CLI reports in one line."""
 
@@ -25,6 +74,12 @@ class CliError(Exception):
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:  # one line, not usage + message
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+class _SubParser(_Parser):
+    def __init__(self, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        super().__init__(**kwargs)
 
 
 def _float_list(text: str) -> list[float]:
@@ -47,17 +102,31 @@ def _assignment(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"{name.strip()} = {value!r} is not a number") from None
 
 
-def _plant_options(p: argparse.ArgumentParser, *, operating: bool = True) -> None:
-    p.add_argument("--preset", default="omara1992", help="parameter preset (default: omara1992)")
+def _plant_options(p: argparse.ArgumentParser, *, operating: bool = True, default_preset: str = "omara1992",
+                   rtol: bool = False) -> None:
+    """Add the options that choose the plant; ``rtol`` only where the command's integrator takes it."""
+    from pwmctl.params import PRESETS
+
+    base = preset(default_preset)
+    o = base.operating
+    p.add_argument("--preset", default=default_preset, metavar="NAME",
+                   help=f"parameter preset: {', '.join(sorted(PRESETS))} (default: {default_preset})")
     if operating:
-        p.add_argument("--sleeve-factor", type=float, help="sleeve (modulation) factor X = 2x/d")
-        p.add_argument("--load-pressure-bar", type=float, help="load pressure PL [bar]")
-        p.add_argument("--shaft-rpm", type=float, help="valve shaft speed [rpm]; the pump flow stays as preset")
-    p.add_argument("--compliance-scale", type=float, help="multiplies the compliance C = V/beta")
-    p.add_argument("--shaft-diameter-mm", type=float, help="valve shaft diameter D [mm]")
+        p.add_argument("--sleeve-factor", type=float, help="sleeve (modulation) factor X = 2x/d (default: the "
+                       f"preset's, {o.sleeve_factor:g} in {default_preset})")
+        p.add_argument("--load-pressure-bar", type=float, help="load pressure PL [bar] (default: the preset's, "
+                       f"{o.load_pressure / BAR:g} in {default_preset})")
+        p.add_argument("--shaft-rpm", type=float, help="valve shaft speed [rpm]; the pump flow stays as preset "
+                       f"(default: the preset's, {o.shaft_speed / RPM:g} in {default_preset})")
+    p.add_argument("--compliance-scale", type=float, help="multiplies the compliance C = V/beta (default 1)")
+    p.add_argument("--shaft-diameter-mm", type=float, help="valve shaft diameter D [mm] (default: the preset's, "
+                   f"{base.geometry.shaft_diameter / MM:g} in {default_preset})")
     p.add_argument("--set", dest="overrides", action="append", type=_assignment, default=[], metavar="NAME=VALUE",
-                   help="override any parameter by its listed name, e.g. circuit.pump_flow_lpm=13.32")
-    p.add_argument("--rtol", type=float, help="integrator relative tolerance (default 1e-2)")
+                   help="override any parameter by its listed name, e.g. circuit.pump_flow_lpm=13.32 "
+                   "(`pwmctl params` lists them)")
+    if rtol:
+        p.add_argument("--rtol", type=float, help="integrator relative tolerance, in [1e-13, 0.1] (default 1e-2; "
+                       "1e-6 for the full plant's periodic state)")
 
 
 def _params_from(args: argparse.Namespace) -> ValveParams:
@@ -86,7 +155,12 @@ def _thesis_params(args: argparse.Namespace) -> ValveParams:
 def _options_from(args: argparse.Namespace) -> Any:
     from pwmctl.valve.simulate import SolverOptions
 
-    return SolverOptions() if args.rtol is None else SolverOptions(rtol=args.rtol)
+    if args.rtol is None:
+        return SolverOptions()
+    try:
+        return SolverOptions(rtol=args.rtol)
+    except ParameterError:
+        raise CliError(f"--rtol {args.rtol!r}: must be a number in [1e-13, 0.1]") from None
 
 
 def _announce_compilation(quiet: bool = False, full_plant: bool = True) -> None:
@@ -126,7 +200,7 @@ def _cmd_cycle(args: argparse.Namespace) -> None:
     if params.extended:
         from pwmctl.rig.plant import periodic_full
 
-        result = periodic_full(params)
+        result = periodic_full(params) if args.rtol is None else periodic_full(params, rtol=_options_from(args).rtol)
         if args.json:
             _print_json({**result, "operating_point": _operating_dict(params)})
             return
@@ -580,24 +654,37 @@ def _cmd_export(args: argparse.Namespace) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser of ``pwmctl``."""
-    parser = _Parser(prog="pwmctl", description="PWM flow-control valve toolkit (Omara 1992).")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    from importlib.metadata import PackageNotFoundError, version
 
-    p = sub.add_parser("cycle", help="periodic steady state of one operating point")
-    _plant_options(p)
+    try:
+        release = version("pwmctl")
+    except PackageNotFoundError:  # pragma: no cover - running from a source tree that is not installed
+        release = "unknown (not installed)"
+    parser = _Parser(prog="pwmctl", description="PWM flow-control valve toolkit (Omara 1992).",
+                     epilog="examples:\n  pwmctl run scenarios/setpoint-step.toml --out out/step\n"
+                     "  pwmctl cycle --sleeve-factor 3.5 --load-pressure-bar 65\n  pwmctl COMMAND --help",
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"pwmctl {release}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_SubParser)
+
+    p = sub.add_parser("cycle", epilog=_examples("cycle"),
+                       help="periodic steady state of one operating point")
+    _plant_options(p, rtol=True)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_cycle)
 
-    p = sub.add_parser("simulate", help="transient run from t = 0: time series CSV and a Fig. 3.3 plot")
-    _plant_options(p)
+    p = sub.add_parser("simulate", epilog=_examples("simulate"),
+                       help="transient run from t = 0: time series CSV and a Fig. 3.3 plot")
+    _plant_options(p, rtol=True)
     p.add_argument("--duration", type=float, default=0.05, help="simulated time [s] (default 0.05)")
     p.add_argument("--initial-pressure-bar", type=float, default=0.0, help="pump pressure at t = 0 [bar]")
     p.add_argument("--out", help="output folder for timeseries.csv, timeseries.png, summary.json")
     p.add_argument("--json", action="store_true", help="write no files; print a JSON summary")
     p.set_defaults(func=_cmd_simulate)
 
-    p = sub.add_parser("map", help="the studies of Figs. 3.4, 3.5, 3.6, 3.9 and 3.10 as CSV and PNG")
-    _plant_options(p, operating=False)
+    p = sub.add_parser("map", epilog=_examples("map"),
+                       help="the studies of Figs. 3.4, 3.5, 3.6, 3.9 and 3.10 as CSV and PNG")
+    _plant_options(p, operating=False, rtol=True)
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--positions", type=int, default=21, help="normalized sleeve positions per curve (default 21)")
     p.add_argument("--load-pressures-bar", type=_float_list, default=[5, 20, 65, 100, 140],
@@ -611,15 +698,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_map)
 
-    p = sub.add_parser("calibrate", help="fit the porting travel per cycle to a reported QL/QP")
+    p = sub.add_parser("calibrate", epilog=_examples("calibrate"),
+                       help="fit the porting travel per cycle to a reported QL/QP")
     _plant_options(p)
     p.add_argument("--load-flow-ratio", type=float, required=True, help="reported QL/QP as a fraction")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_calibrate)
 
-    p = sub.add_parser("study", help="studies of the full plant: `study accumulator`")
+    p = sub.add_parser("study", epilog=_examples("study"),
+                       help="studies of the full plant: `study accumulator`")
     p.add_argument("name", choices=["accumulator"], help="which study")
-    _plant_options(p, operating=True)
+    _plant_options(p, default_preset="omara-rig")
     p.add_argument("--volumes-cc", type=_float_list, default=[50, 100, 125, 250, 500, 1000, 2000],
                    help="comma-separated accumulator volumes [cc]")
     p.add_argument("--out", help="output folder for accumulator.csv and accumulator.png")
@@ -627,13 +716,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_study)
 
-    p = sub.add_parser("identify", help="identify the cycle-averaged plant from experiments on the switched plant")
-    _plant_options(p)
+    p = sub.add_parser("identify", epilog=_examples("identify"),
+                       help="identify the cycle-averaged plant from experiments on the switched plant")
+    _plant_options(p, default_preset="omara-rig")
     p.add_argument("--out", required=True, help="output folder: model.json, frequency_response.csv, PNGs")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_identify)
 
-    p = sub.add_parser("run", help="run a scenario (TOML): tune, close the loop on the switched plant, measure")
+    p = sub.add_parser("run", epilog=_examples("run"),
+                       help="run a scenario (TOML): tune, close the loop on the switched plant, measure")
     p.add_argument("scenario", help="scenario file, e.g. scenarios/setpoint-step.toml")
     p.add_argument("--out", help="output folder: timeseries.csv, metrics.json, controller.json, report.html")
     p.add_argument("--controller", choices=["pi", "pid", "mpc"], help="override the scenario's controller.kind")
@@ -647,7 +738,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_run)
 
     # --- pwmctl report ---
-    p = sub.add_parser("report", help="linear analysis of a controller on the identified model: margins, Bode, "
+    p = sub.add_parser("report", epilog=_examples("report"),
+                       help="linear analysis of a controller on the identified model: margins, Bode, "
                        "Nyquist, root locus, step beside a switched-plant run (report.html)")
     p.add_argument("--model", help="identified model file (model.json of pwmctl identify); default with "
                    "--scenario: the scenario's model.file")
@@ -663,7 +755,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_report)
     # --- end of pwmctl report ---
 
-    p = sub.add_parser("export", help="export a controller file as C99 (pwmctl_ctrl.c/.h) or as an FMI 2.0 "
+    p = sub.add_parser("export", epilog=_examples("export"),
+                       help="export a controller file as C99 (pwmctl_ctrl.c/.h) or as an FMI 2.0 "
                        "co-simulation FMU (pwmctl_ctrl.fmu)")
     p.add_argument("controller", help="controller file (controller.json of pwmctl run)")
     p.add_argument("--target", default="c", metavar="{c,fmu}", help="c: pwmctl_ctrl.c and .h (default); fmu: "
@@ -671,7 +764,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_export)
 
-    p = sub.add_parser("params", help="list every parameter with its value and unit")
+    p = sub.add_parser("params", epilog=_examples("params"),
+                       help="list every parameter with its value and unit")
     _plant_options(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_params)
@@ -686,6 +780,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         code = args.func(args)
+        sys.stdout.flush()
+    except BrokenPipeError:  # the reader went away (`pwmctl ... --json | head`): not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit's own flush stays quiet
+        return 0
     except (ParameterError, CliError, SimulationError, OSError) as exc:
         print(f"pwmctl {args.command}: error: {exc}", file=sys.stderr)
         return 2

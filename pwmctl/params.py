@@ -8,6 +8,7 @@ carries that unit: ``geometry.shaft_diameter_mm``, ``circuit.pump_flow_lpm``, ``
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -417,7 +418,9 @@ def with_overrides(params: ValveParams, overrides: Mapping[str, float]) -> Valve
             if group in ("sleeve", "load", "drive") and getattr(params, group, None) is None:
                 raise ParameterError(f"parameter {key!r} is unknown: this preset has no {group} extension "
                                      "(the omara-rig preset has them all)")
-            raise ParameterError(f"parameter {key!r} is unknown; see `pwmctl params` for the names")
+            close = difflib.get_close_matches(key, sorted(known), n=3, cutoff=0.6)
+            hint = f"; did you mean {', '.join(close)}?" if close else ""
+            raise ParameterError(f"parameter {key!r} is unknown{hint} (`pwmctl params` lists the names)")
         group, name = key.split(".", 1)
         sub = getattr(params, group)
         fld = next(f for f in dataclasses.fields(sub) if display_name(f.name, f.metadata["unit"]) == name)

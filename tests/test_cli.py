@@ -131,3 +131,52 @@ def test_a_cold_numba_cache_is_detected_and_announced(tmp_path, monkeypatch, cap
     assert main(["cycle", "--json"]) == 0
     err = capsys.readouterr().err
     assert "first run after install: compiling the simulator's kernels" in err and "about 10 s" in err
+
+
+def test_a_closed_pipe_is_not_an_error():
+    """``pwmctl params --json | head``: the reader went away; no message, no error code."""
+    proc = subprocess.Popen([sys.executable, "-m", "pwmctl", "params", "--json"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.close()  # before the command writes: its first write meets a closed pipe
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 0
+    assert err == ""
+
+
+def test_help_lists_presets_defaults_and_examples(capsys):
+    for command in ("cycle", "identify", "run", "export"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        text = capsys.readouterr().out
+        assert "examples:\n  pwmctl " + command in text
+    with pytest.raises(SystemExit):
+        main(["identify", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "preset: omara-rig, omara1992 (default: omara-rig)" in text and "3.5 in omara-rig" in text
+    with pytest.raises(SystemExit) as stop:
+        main(["--version"])
+    assert stop.value.code == 0 and capsys.readouterr().out.startswith("pwmctl ")
+
+
+def test_rtol_is_offered_only_where_it_is_used_and_checked(capsys):
+    for command in (["params"], ["study", "accumulator", "--json"], ["identify", "--out", "x"],
+                    ["calibrate", "--load-flow-ratio", "0.3"]):
+        with pytest.raises(SystemExit) as stop:
+            main([*command, "--rtol", "1e-3"])
+        assert stop.value.code == 2
+        assert "unrecognized arguments: --rtol" in capsys.readouterr().err
+    for bad in ("nan", "-1", "1"):
+        assert main(["cycle", "--rtol", bad]) == 2
+        assert f"--rtol {float(bad)!r}: must be a number in [1e-13, 0.1]" in capsys.readouterr().err
+
+
+def test_a_mistyped_parameter_name_gets_the_close_matches(capsys):
+    assert main(["params", "--set", "circuit.pump_flow_lpn=3"]) == 2
+    assert "did you mean circuit.pump_flow_lpm" in capsys.readouterr().err
+
+
+def test_identify_and_study_default_to_the_rig():
+    from pwmctl.cli import build_parser
+
+    for argv in (["identify", "--out", "x"], ["study", "accumulator"]):
+        assert build_parser().parse_args(argv).preset == "omara-rig"
