@@ -778,8 +778,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    from pwmctl.threads import single_threaded_blas
+
     try:
-        code = args.func(args)
+        code = single_threaded_blas(args.func)(args)
         sys.stdout.flush()
     except BrokenPipeError:  # the reader went away (`pwmctl ... --json | head`): not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit's own flush stays quiet

@@ -23,6 +23,7 @@ from pwmctl.closedloop.metrics import loop_metrics
 from pwmctl.identify.experiments import settle_point
 from pwmctl.params import LPM, MM, ParameterError, ValveParams
 from pwmctl.rig.plant import periodic_full
+from pwmctl.threads import single_threaded_blas
 from pwmctl.valve.simulate import SimulationError
 
 
@@ -82,6 +83,7 @@ def run_from_point(scenario: Any, point: Any, controller: Any, *, estimator: Any
                     rate_limit=scenario.controller.rate_limit, progress=progress)
 
 
+@single_threaded_blas
 def design_controller(scenario: Any) -> Design:
     """Build the scenario's controller (and estimator) on its identified model."""
     spec = scenario.controller
@@ -207,6 +209,7 @@ def initial_point(scenario: Any, model: LinearModel, *, tol: float = 2e-3, max_i
                         load_flow=sol["mean_load_flow_lpm"] * LPM)
 
 
+@single_threaded_blas
 def run_scenario(scenario: Any, *, design: Design | None = None,
                  progress: Callable[[str, int, int], None] | None = None) -> ScenarioResult:
     """Design, settle and run ``scenario``; return the run with its metrics.

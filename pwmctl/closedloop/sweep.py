@@ -35,6 +35,7 @@ import numpy as np
 from pwmctl.closedloop.scenario import Scenario, SweepParameter
 from pwmctl.closedloop.scenario_file import load_scenario, scenario_from_dict, scenario_to_dict
 from pwmctl.params import ParameterError
+from pwmctl.threads import single_threaded_blas
 
 __all__ = [
     "RunSpec",
@@ -260,6 +261,7 @@ def _failed_row(run: RunSpec, exc: BaseException) -> dict[str, Any]:
             "error": f"{type(exc).__name__}: {text}", "metrics": {}}
 
 
+@single_threaded_blas
 def run_one(scenario: str | Path | Scenario | Mapping[str, Any], run: RunSpec | Mapping[str, Any],
             design: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Run one run of a sweep; a pure, picklable, top-level function (what the workers call).

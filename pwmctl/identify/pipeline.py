@@ -32,6 +32,7 @@ from pwmctl.identify.fitting import fit_model, nrmse_fit, simulate_model
 from pwmctl.identify.models import DelayedModel
 from pwmctl.output import json_ready
 from pwmctl.params import BAR, CC, LPM, MM, ParameterError, ValveParams
+from pwmctl.threads import single_threaded_blas
 
 # ---------------------------------------------------------------------------------------------------------------
 # The whole identification
@@ -158,6 +159,7 @@ def _gain_schedule(params: ValveParams, sleeve_factors: Sequence[float], needle_
     return rows
 
 
+@single_threaded_blas
 def identify(
     params: ValveParams,
     *,

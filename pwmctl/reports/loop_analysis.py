@@ -44,6 +44,7 @@ from controllers.model import INPUT_SCALE, OUTPUT_SCALE, LinearModel
 from controllers.tuning import frequency_grid
 from pwmctl.output import json_ready
 from pwmctl.params import LPM, ParameterError
+from pwmctl.threads import single_threaded_blas
 
 
 @dataclass(frozen=True)
@@ -357,6 +358,7 @@ def _margins(an_loop: Callable[[np.ndarray], np.ndarray], f: np.ndarray, Ts: flo
     return out
 
 
+@single_threaded_blas
 def analyze_loop(controller: Block, model: LinearModel, *, sensor_time_constant: float = 0.0,
                  ac_sweep: Sequence[Mapping[str, float]] = (), run: RunStep | None = None,
                  label: str | None = None) -> LoopAnalysis:

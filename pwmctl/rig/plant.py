@@ -18,6 +18,7 @@ import numpy as np
 
 from pwmctl.params import BAR, LPM, ParameterError, ValveParams
 from pwmctl.rig import kernel
+from pwmctl.threads import single_threaded_blas
 from pwmctl.valve import integrator
 
 
@@ -382,6 +383,7 @@ def steady_load_pressure(params: ValveParams) -> float:
     return float(brentq(mismatch, low, top, xtol=1e-6 * BAR))
 
 
+@single_threaded_blas
 def accumulator_study(params: ValveParams, volumes: Sequence[float], *, progress: Any = None
                       ) -> list[dict[str, float]]:
     """Trade-off of §2.4: load-flow ripple, hydraulic natural frequency and efficiency against accumulator volume.
