@@ -285,6 +285,40 @@ class _Progress:
             sys.stderr.flush()
 
 
+class _Stages:
+    """Progress of a command's stages on stderr, on a terminal and in a log alike.
+
+    A line per finished stage with its wall time; bars for the stages that count points; on a terminal the
+    running stage is named as it starts.
+    """
+
+    def __init__(self, label: str, enabled: bool = True, bars: Sequence[str] = ()) -> None:
+        self.label, self.enabled, self.bar_stages = label, enabled, set(bars)
+        self.tty = sys.stderr.isatty()
+        self.bars: dict[str, _Progress] = {}
+        self.started: dict[str, float] = {}
+        self.mark = time.perf_counter()  # when the last stage finished: where a stage first seen done began
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        if stage in self.bar_stages:
+            self.bars.setdefault(stage, _Progress(f"{self.label}: {stage}"))(done, total)
+            self.mark = time.perf_counter()
+            return
+        now = time.perf_counter()
+        if stage not in self.started:
+            self.started[stage] = now if done < total else self.mark
+            if self.tty and done < total:
+                sys.stderr.write(f"\r{self.label}: {stage} ...")
+                sys.stderr.flush()
+        if done == total:
+            back = "\r" if self.tty else ""
+            sys.stderr.write(f"{back}{self.label}: {stage} {now - self.started[stage]:.1f} s\n")
+            sys.stderr.flush()
+            self.mark = now
+
+
 def _cmd_map(args: argparse.Namespace) -> None:
     from pwmctl.output import write_outputs
     from pwmctl.reports.figures import save_figure, study_figure
@@ -372,13 +406,7 @@ def _cmd_identify(args: argparse.Namespace) -> None:
 
     _announce_compilation(args.quiet)
     params = _params_from(args)
-    bars: dict[str, _Progress] = {}
-
-    def progress(stage: str, done: int, total: int) -> None:
-        if args.quiet:
-            return
-        bars.setdefault(stage, _Progress(f"identify: {stage}"))(done, total)
-
+    progress = _Stages("identify", enabled=not args.quiet, bars=("static sweep", "step tests", "AC sweep"))
     result = identify(params, progress=progress)
     files = result.write(args.out)
     q = result.quality
@@ -425,12 +453,7 @@ def _cmd_run(args: argparse.Namespace) -> int | None:
     for flag, value in (("--workers", args.workers), ("--scheduler", args.scheduler)):
         if value is not None:
             raise CliError(f"{flag} {value}: {args.scenario} has no [sweep] table; {flag} is for sweeps")
-    bars: dict[str, _Progress] = {}
-
-    def progress(stage: str, done: int, total: int) -> None:
-        if not args.quiet and stage == "closed loop":
-            bars.setdefault(stage, _Progress(f"run {scenario.name}: {stage}"))(done, total)
-
+    progress = _Stages(f"run {scenario.name}", enabled=not args.quiet, bars=("closed loop",))
     result = run_scenario(scenario, progress=progress)
     m = result.metrics
 
@@ -442,10 +465,12 @@ def _cmd_run(args: argparse.Namespace) -> int | None:
         return write
 
     if args.out:
+        progress("report", 0, 1)
         files = write_outputs(args.out, {"timeseries.csv": result.loop.write_csv,
                                          "metrics.json": write_json(m),
                                          "controller.json": write_json(result.controller_file),
                                          "report.html": lambda path: write_scenario_report(result, path)})
+        progress("report", 1, 1)
     if args.json:
         _print_json(m)
         return

@@ -2,6 +2,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -180,3 +181,16 @@ def test_identify_and_study_default_to_the_rig():
 
     for argv in (["identify", "--out", "x"], ["study", "accumulator"]):
         assert build_parser().parse_args(argv).preset == "omara-rig"
+
+
+def test_run_shows_every_stage_in_a_log(tmp_path, capsys):
+    """Not on a terminal (a log): one line per stage with its time, the design and settle stages included."""
+    root = Path(__file__).resolve().parents[1] / "scenarios"
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "omara-rig.json").write_text((root / "models" / "omara-rig.json").read_text())
+    short = tmp_path / "short.toml"
+    short.write_text((root / "setpoint-step.toml").read_text().replace("duration_s = 3.0", "duration_s = 0.5"))
+    assert main(["run", str(short), "--out", str(tmp_path / "out")]) == 0
+    lines = capsys.readouterr().err.splitlines()
+    for stage in ("design", "settle", "closed loop", "report"):
+        assert any(line.startswith(f"run setpoint-step: {stage} ") and line.endswith(" s") for line in lines), stage
