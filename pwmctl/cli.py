@@ -237,18 +237,26 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     if params.extended:
         from pwmctl.rig.plant import simulate_full
 
+        periodic = args.start == "periodic"
+        if periodic and args.initial_pressure_bar:
+            raise CliError("--initial-pressure-bar is for --start rest; a periodic start takes its own state")
         traj = simulate_full(params, args.duration, initial_pressure=args.initial_pressure_bar * BAR,
-                             options=_options_from(args))
+                             options=_options_from(args), periodic_start=periodic)
         window = 1.0 if args.duration >= 1.5 else None
-        summary = {**traj.summary(window=window), "operating_point": _operating_dict(params)}
+        summary = {**traj.summary(window=window), "start": args.start, "operating_point": _operating_dict(params)}
+        plot = lambda path: save_figure(traj.plot(window=window), path)  # noqa: E731 - the same window
     else:
+        if args.start != "rest":
+            raise CliError(f"--start {args.start}: the thesis model starts from rest (a preset without extensions "
+                           "becomes periodic within the first cycle; `pwmctl cycle` gives that state)")
         traj = simulate(params, args.duration, initial_pressure=args.initial_pressure_bar * BAR,
                         options=_options_from(args))
         summary = {**traj.summary(), "operating_point": _operating_dict(params)}
+        plot = lambda path: save_figure(traj.plot(), path)  # noqa: E731
     if args.json:
         _print_json(summary)
         return
-    from pwmctl.reports.figures import save_figure
+    from pwmctl.reports.figures import save_figure  # only when writing: matplotlib is slow to import
 
     def write_summary(path: str) -> None:
         with open(path, "w") as fh:
@@ -256,10 +264,12 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
 
     files = write_outputs(args.out, {
         "timeseries.csv": traj.write_csv,
-        "timeseries.png": lambda path: save_figure(traj.plot(), path),
+        "timeseries.png": plot,
         "summary.json": write_summary,
     })
-    print(f"QL/QP = {100 * summary['load_flow_ratio']:.2f} %, efficiency = {100 * summary['efficiency']:.2f} %; "
+    where = (f" over t = {summary['averaged_from_s']:.3g}-{summary['averaged_to_s']:.3g} s"
+             if "averaged_from_s" in summary else "")
+    print(f"QL/QP = {100 * summary['load_flow_ratio']:.2f} %, efficiency = {100 * summary['efficiency']:.2f} %{where}; "
           f"wrote {', '.join(str(f) for f in files)}")
 
 
@@ -702,7 +712,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="transient run from t = 0: time series CSV and a Fig. 3.3 plot")
     _plant_options(p, rtol=True)
     p.add_argument("--duration", type=float, default=0.05, help="simulated time [s] (default 0.05)")
-    p.add_argument("--initial-pressure-bar", type=float, default=0.0, help="pump pressure at t = 0 [bar]")
+    p.add_argument("--initial-pressure-bar", type=float, default=0.0, help="pump pressure at t = 0 [bar], with "
+                   "--start rest (default 0)")
+    p.add_argument("--start", choices=["rest", "periodic"], default="rest", help="full plant: start from rest "
+                   "(default) or from its periodic steady state at the preset's command")
     p.add_argument("--out", help="output folder for timeseries.csv, timeseries.png, summary.json")
     p.add_argument("--json", action="store_true", help="write no files; print a JSON summary")
     p.set_defaults(func=_cmd_simulate)

@@ -271,3 +271,45 @@ def test_drive_validates_its_fields():
     with pytest.raises(Exception, match="drive.valve_on_pump_shaft"):
         PumpDrive(valve_on_pump_shaft=2)
     assert ValveParams().extended is False and preset("omara-rig").extended is True
+
+
+def test_the_plot_title_gives_the_summary_over_the_same_named_window(rig):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from pwmctl.rig.plant import simulate_full
+
+    traj = simulate_full(rig, 1.6)
+    s = traj.summary(window=1.0)
+    fig = traj.plot(window=1.0)
+    title = fig._suptitle.get_text()
+    assert f"over t = {s['averaged_from_s']:.3g}–{s['averaged_to_s']:.3g} s" in title
+    assert f"ripple {s['load_flow_ripple_lpm']:.3f} L/min" in title and f"η = {100 * s['efficiency']:.1f} %" in title
+    assert s["averaged_to_s"] - s["averaged_from_s"] == pytest.approx(s["averaged_over_s"])
+    assert s["averaged_over_s"] == pytest.approx(1.0, abs=1 / 60)
+
+
+def test_a_periodic_start_is_already_steady(rig):
+    from pwmctl.rig.plant import periodic_full, simulate_full
+
+    periodic = periodic_full(rig)
+    traj = simulate_full(rig, 0.5, periodic_start=True)
+    cycles = traj.cycles
+    flows = cycles[:, kernel.F_LOAD_VOLUME] / cycles[:, kernel.F_DURATION] / LPM
+    # The periodic state is found at rtol 1e-6, the run integrates at the default 1e-2: they agree to ~1e-5.
+    assert flows[0] == pytest.approx(periodic["mean_load_flow_lpm"], rel=1e-4)
+    assert np.ptp(flows[:-1]) < 5e-5 * flows[0]  # the same cycle over and over (the last may be cut short)
+    rest = simulate_full(rig, 0.5)
+    rest_flows = rest.cycles[:, kernel.F_LOAD_VOLUME] / rest.cycles[:, kernel.F_DURATION] / LPM
+    assert np.ptp(rest_flows[:-1]) > 100 * np.ptp(flows[:-1])  # from rest the load line still fills
+    with pytest.raises(ParameterError, match="periodic start"):
+        simulate_full(rig, 0.5, initial_pressure=10 * BAR, periodic_start=True)
+
+
+def test_simulate_cli_starts_periodic_and_names_its_window(capsys):
+    assert main(["simulate", "--preset", "omara-rig", "--duration", "2", "--start", "periodic", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["start"] == "periodic" and data["averaged_to_s"] == pytest.approx(2.0)
+    assert data["averaged_from_s"] == pytest.approx(1.0, abs=1 / 60)
+    assert main(["simulate", "--start", "periodic", "--json"]) == 2
+    assert "the thesis model starts from rest" in capsys.readouterr().err

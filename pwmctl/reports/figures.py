@@ -47,8 +47,12 @@ def trajectory_figure(traj: Trajectory, fig: Any = None) -> Any:
     return fig
 
 
-def full_trajectory_figure(traj: Any, fig: Any = None) -> Any:
-    """Time history of the full plant: porting area, pressures, flows and the sleeve position."""
+def full_trajectory_figure(traj: Any, fig: Any = None, *, window: float | None = None) -> Any:
+    """Time history of the full plant: porting area, pressures, flows and the sleeve position.
+
+    The title gives the run's summary over ``window`` (as :meth:`FullTrajectory.summary` takes it) and says which
+    interval that is; the interval is shaded on the load-flow axis.
+    """
     from pwmctl.rig.kernel import R_AREA, R_P, R_PLOAD, R_Q, R_QC, R_QV, R_X
 
     fig = fig or plt.figure(figsize=(8, 11))
@@ -71,8 +75,10 @@ def full_trajectory_figure(traj: Any, fig: Any = None) -> Any:
     axes[-1].set_xlabel("time [ms]")
     for ax in axes:
         ax.grid(True, alpha=0.3)
-    s = traj.summary()
-    fig.suptitle(f"mean load flow {s['mean_load_flow_lpm']:.3f} L/min, ripple {s['load_flow_ripple_lpm']:.3f} L/min, "
+    s = traj.summary(window=window)
+    axes[3].axvspan(s["averaged_from_s"] * 1e3, s["averaged_to_s"] * 1e3, color="C1", alpha=0.08, lw=0)
+    fig.suptitle(f"over t = {s['averaged_from_s']:.3g}–{s['averaged_to_s']:.3g} s (shaded): mean load flow "
+                 f"{s['mean_load_flow_lpm']:.3f} L/min, ripple {s['load_flow_ripple_lpm']:.3f} L/min p-p, "
                  f"load pressure {s['mean_load_pressure_bar']:.1f} bar, η = {100 * s['efficiency']:.1f} %", fontsize=9)
     fig.tight_layout()
     return fig

@@ -184,6 +184,8 @@ class FullTrajectory:
         return {
             "duration_s": float(t[-1] - t[0]),
             "averaged_over_s": float(dur),
+            "averaged_from_s": float(start),
+            "averaged_to_s": float(t[-1]),
             "mean_load_flow_lpm": float(sel[:, kernel.F_LOAD_VOLUME].sum() / dur / LPM),
             "load_flow_ripple_lpm": float((q.max() - q.min()) / LPM),
             "mean_load_pressure_bar": float(sel[:, kernel.F_INT_PLOAD].sum() / dur / BAR),
@@ -200,11 +202,14 @@ class FullTrajectory:
             "steps": int(self.cycle_table[:, kernel.F_STEPS].sum()),
         }
 
-    def plot(self, fig: Any = None) -> Any:
-        """Plot the run (see :func:`pwmctl.reports.figures.full_trajectory_figure`)."""
+    def plot(self, fig: Any = None, *, window: float | None = None) -> Any:
+        """Plot the run; the title gives :meth:`summary` over the same ``window`` and names it.
+
+        See :func:`pwmctl.reports.figures.full_trajectory_figure`.
+        """
         from pwmctl.reports.figures import full_trajectory_figure
 
-        return full_trajectory_figure(self, fig)
+        return full_trajectory_figure(self, fig, window=window)
 
     def columns(self) -> dict[str, np.ndarray]:
         """Return the time series in display units, keyed by CSV column name."""
@@ -317,7 +322,7 @@ def with_group(params: ValveParams, group: str, **changes: float) -> ValveParams
 
 
 def simulate_full(params: ValveParams, duration: float, *, initial_pressure: float = 0.0,
-                  options: Any = None) -> FullTrajectory:
+                  options: Any = None, periodic_start: bool = False) -> FullTrajectory:
     """Run the full plant for ``duration`` seconds at the preset's sleeve command and speeds.
 
     Parameters
@@ -331,12 +336,21 @@ def simulate_full(params: ValveParams, duration: float, *, initial_pressure: flo
         Pump pressure at t = 0 [Pa].
     options
         Solver tolerances.
+    periodic_start
+        Start from the plant's periodic steady state at its preset command (:func:`periodic_full`) rather than
+        from rest; ``initial_pressure`` must then be 0.
 
     """
     from pwmctl.valve.simulate import check_run
 
     check_run(params, duration, initial_pressure)
-    return run_full(params, [Hold(until=float(duration))], initial_pressure=initial_pressure, options=options)
+    state = None
+    if periodic_start:
+        if initial_pressure:
+            raise ParameterError(f"initial_pressure = {initial_pressure!r} Pa: a periodic start takes its own state")
+        state = periodic_full(params, with_state=True)["state"]
+    return run_full(params, [Hold(until=float(duration))], initial_pressure=initial_pressure, options=options,
+                    state=state)
 
 
 def delivered_flow(params: ValveParams, sleeve_position: float, load_pressure: float, options: Any = None) -> float:
