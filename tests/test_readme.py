@@ -33,3 +33,18 @@ def test_every_path_the_readme_names_exists():
     assert paths
     missing = sorted(p for p in paths if not (root / p).exists())
     assert not missing, missing
+
+
+def test_the_sensor_dropout_rows_state_the_overshoot_the_run_measures():
+    """The README's closed-loop table: the sensor-dropout PI row on the estimate, against a fresh run."""
+    from pwmctl.closedloop.runner import run_scenario
+    from pwmctl.closedloop.scenario_file import load_scenario
+
+    row = next(line for line in README.splitlines()
+               if line.startswith("| sensor-dropout | PI | estimate (flow + pressure) |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    metrics = run_scenario(load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "sensor-dropout.toml")
+                           ).metrics
+    assert cells[4] == f"{metrics['overshoot_pct']:.1f}"
+    assert cells[6] == f"{metrics['steady_state_error_pct']:.2f}"
+    assert (cells[5] == "") == (metrics["settling_time_s"] is None)
