@@ -313,3 +313,25 @@ def test_simulate_cli_starts_periodic_and_names_its_window(capsys):
     assert data["averaged_from_s"] == pytest.approx(1.0, abs=1 / 60)
     assert main(["simulate", "--start", "periodic", "--json"]) == 2
     assert "the thesis model starts from rest" in capsys.readouterr().err
+
+
+def test_a_failed_search_names_the_plant_not_a_solver_iterate(rig, monkeypatch):
+    """A periodic cycle that fails at one of Brent's trial pressures is reported as a trial, with the plant."""
+    from pwmctl.rig import plant
+    from pwmctl.valve.simulate import SimulationError
+
+    real = plant.delivered_flow
+
+    def fragile(params, x, pl, options=None):
+        if pl > 300 * BAR:
+            raise SimulationError(f"the step size fell below 1e-15 of the cycle period (operating point X = 3.5, "
+                                  f"PL = {pl / BAR:g} bar, 1800 rpm)")
+        return real(params, x, pl, options)
+
+    monkeypatch.setattr(plant, "delivered_flow", fragile)
+    with pytest.raises(SimulationError) as err:
+        steady_load_pressure(rig)
+    text = str(err.value)
+    assert "no steady load pressure for this plant (sleeve" in text and "needle 0.8 mm^2" in text
+    assert "trial load pressure" in text and "PL = " not in text
+    assert "the step size fell below" in text

@@ -370,6 +370,17 @@ def delivered_flow(params: ValveParams, sleeve_position: float, load_pressure: f
     return periodic_steady_state(thesis, options).mean_load_flow
 
 
+def describe_plant(params: ValveParams) -> str:
+    """Describe the plant's operating parameters in display units, for messages: sleeve, speeds, flow, needle."""
+    k = plant_constants(params)
+    parts = [f"sleeve {params.sleeve_position * 1e3:.4g} mm (X = {params.operating.sleeve_factor:.4g})",
+             f"pump flow {k[kernel.PUMP_FLOW] / LPM:.4g} L/min",
+             f"valve shaft {k[kernel.VALVE_SPEED] * 60 / (2 * math.pi):.4g} rpm"]
+    if params.load is not None:
+        parts.append(f"needle {params.load.needle_valve_area * 1e6:.4g} mm^2")
+    return ", ".join(parts)
+
+
 def steady_load_pressure(params: ValveParams) -> float:
     """Load pressure [Pa] at which the valve's mean delivered flow equals the needle valve's flow.
 
@@ -384,11 +395,21 @@ def steady_load_pressure(params: ValveParams) -> float:
     k = plant_constants(params)
     qp = k[kernel.PUMP_FLOW]
 
-    def mismatch(pl: float) -> float:
-        return delivered_flow(params, params.sleeve_position, pl) - k[kernel.NEEDLE_GAIN] * math.sqrt(pl)
-
     top = (qp / k[kernel.NEEDLE_GAIN]) ** 2
     low = 1.0 * BAR
+
+    def mismatch(pl: float) -> float:
+        from pwmctl.valve.simulate import SimulationError
+
+        try:
+            return delivered_flow(params, params.sleeve_position, pl) - k[kernel.NEEDLE_GAIN] * math.sqrt(pl)
+        except SimulationError as exc:
+            # The trial pressure is the search's, not the plant's: name the plant, and the trial as a trial.
+            reason = str(exc).split(" (operating point")[0]
+            raise SimulationError(
+                f"no steady load pressure for this plant ({describe_plant(params)}): the thesis model's periodic "
+                f"cycle failed at the search's trial load pressure {pl / BAR:.4g} bar (the search spans 1 bar to "
+                f"{top / BAR:.4g} bar, where the needle would pass the whole pump flow): {reason}") from None
     if top <= low or mismatch(low) < 0.0 or mismatch(top) > 0.0:
         raise ParameterError(
             f"load.needle_valve_area_mm2 = {params.load.needle_valve_area * 1e6:g}: no load pressure between "
