@@ -56,6 +56,12 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
         "pwmctl export out/step/controller.json --out out/c",
         "pwmctl export out/step/controller.json --target fmu --out out/fmu",
     ),
+    "scenario": (
+        "pwmctl scenario list",
+        "pwmctl scenario new my-step --from setpoint-step",
+        "pwmctl scenario check my-step.toml",
+        "pwmctl scenario schema > pwmctl-scenario.schema.json",
+    ),
     "params": (
         "pwmctl params",
         "pwmctl params --preset omara-rig --json",
@@ -440,6 +446,76 @@ def _cmd_params(args: argparse.Namespace) -> None:
           f"cycle period {params.cycle_period * 1e3:.4g} ms")
 
 
+def _scenario_file(text: str) -> Path:
+    """Return a scenario file's path, or the file of the built-in scenario of that name (``setpoint-step``)."""
+    from pwmctl.closedloop.builtin import builtin_scenario
+
+    path = Path(text)
+    if path.exists() or path.suffix == ".toml" or "/" in text:
+        return path
+    return builtin_scenario(text)
+
+
+def _cmd_scenario(args: argparse.Namespace) -> None:
+    from pwmctl.closedloop.builtin import builtin_scenario, builtin_scenarios
+    from pwmctl.closedloop.scenario_file import load_scenario
+
+    if args.action == "list":
+        for name in builtin_scenarios():
+            s = load_scenario(builtin_scenario(name))
+            print(f"{name:<24} {s.description}")
+        return
+    if args.action == "schema":
+        from pwmctl.closedloop.scenario_schema import scenario_schema
+
+        _print_json(scenario_schema())
+        return
+    if args.action == "check":
+        if args.name is None:
+            raise CliError("scenario check FILE: give the scenario file to check")
+        s = load_scenario(_scenario_file(args.name))
+        model = f"built-in model {s.model_builtin}" if s.model_builtin else f"model {s.model_path}"
+        kinds = ", ".join(d.kind for d in s.disturbances) or "none"
+        study = f"; a {s.sweep.mode} study of {len(s.sweep.parameters)} parameters" if s.sweep else ""
+        print(f"{s.path}: ok: {s.name}, {s.duration:g} s, {s.controller.kind} on the {s.controller.feedback}, "
+              f"plant {s.preset} ({len(s.overrides)} overrides), {model}, {len(s.reference.steps)} steps, "
+              f"{len(s.reference.ramps)} ramps, disturbances: {kinds}{study}")
+        return
+    # new
+    import re
+
+    if args.name is None or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", args.name):
+        raise CliError(f"scenario new NAME: NAME = {args.name!r}: must be a file stem of letters, digits, '_', '-', "
+                       "'.' (e.g. my-step)")
+    source = builtin_scenario(args.source)
+    target = Path(args.out) if args.out else Path(f"{args.name}.toml")
+    if target.is_dir():
+        target = target / f"{args.name}.toml"
+    if target.exists():
+        raise CliError(f"{target}: exists; scenario new does not overwrite (give another NAME or --out)")
+    from pwmctl.closedloop.scenario_file import KEYS_HELP
+
+    text = source.read_text()
+    lines = text.splitlines()
+    body = [line for line in lines if not line.startswith("name = ")]
+    header = [f"# {args.name}: made by `pwmctl scenario new {args.name} --from {args.source}`. Check it with",
+              f"# `pwmctl scenario check {target.name}`; run it with `pwmctl run {target.name}`.",
+              "# Every key a scenario may hold (defaults in brackets; * marks a required key):", "#"]
+    header += [f"#   {line}" if line.strip() else "#" for line in KEYS_HELP.splitlines()]
+    out = "\n".join([*header, "", f'name = "{args.name}"', *body]) + "\n"
+    from pwmctl.closedloop.scenario_file import scenario_from_text
+
+    scenario_from_text(out, target)  # the template must be a valid scenario where it is written
+    from pwmctl.output import write_outputs
+
+    def write(path: str) -> None:
+        Path(path).write_text(out)
+
+    folder = target.parent if str(target.parent) else Path(".")
+    write_outputs(folder, {target.name: write})
+    print(f"wrote {target} (from the built-in {args.source}); check it with `pwmctl scenario check {target}`")
+
+
 def _cmd_run(args: argparse.Namespace) -> int | None:
     import dataclasses
 
@@ -450,7 +526,7 @@ def _cmd_run(args: argparse.Namespace) -> int | None:
 
     if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
         raise CliError(f"--out {args.out!r} exists and is not a directory")
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(_scenario_file(args.scenario))
     _announce_compilation(args.quiet)
     changes = {k: v for k, v in (("kind", args.controller), ("feedback", args.feedback)) if v is not None}
     if changes:
@@ -489,10 +565,13 @@ def _cmd_run(args: argparse.Namespace) -> int | None:
         v = (m if source is None else source).get(key)
         return f"{label} {'-' if v is None else f'{v:.3g}'} {unit}".rstrip()
 
-    parts = [fmt("rise", "rise_time_s", "s"), fmt("overshoot", "overshoot_pct", "%"),
-             fmt("settling (2 %)", "settling_time_s", "s"), fmt("steady-state error", "steady_state_error_pct", "%"),
-             fmt("IAE", "iae", "(L/min) s"), fmt("ripple", "load_flow_ripple_lpm", "L/min"),
-             fmt("efficiency", "efficiency", "")]
+    parts = []
+    if scenario.reference.steps:  # a run without a reference step has no step response to describe
+        settling = "never" if m.get("settling_time_s") is None else f"{m['settling_time_s']:.3g} s"
+        parts += [fmt("rise", "rise_time_s", "s"), fmt("overshoot", "overshoot_pct", "%"),
+                  f"settling (2 %) {settling}"]
+    parts += [fmt("steady-state error", "steady_state_error_pct", "%"), fmt("IAE", "iae", "(L/min) s"),
+              fmt("ripple", "load_flow_ripple_lpm", "L/min"), fmt("efficiency", "efficiency", "")]
     for d in m.get("disturbances", []):
         parts.append(f"{d['kind']} at {d['at_s']:g} s: " + fmt("peak error", "peak_error_lpm", "L/min", d) + ", "
                      + fmt("recovery", "recovery_time_s", "s", d))
@@ -595,7 +674,7 @@ def _cmd_report(args: argparse.Namespace) -> None:
 
     if args.meter_lag_ms is not None and not args.meter_lag_ms >= 0:
         raise CliError(f"--meter-lag-ms {args.meter_lag_ms:g}: must be a number >= 0")
-    scenario = load_scenario(args.scenario) if args.scenario else None
+    scenario = load_scenario(_scenario_file(args.scenario)) if args.scenario else None
     if scenario is None and (args.model is None or args.controller is None):
         raise CliError("give --model and --controller, or --scenario (which designs its controller on its model)")
     model_path = args.model if args.model is not None else scenario.model_path
@@ -763,7 +842,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", epilog=_examples("run"),
                        help="run a scenario (TOML): tune, close the loop on the switched plant, measure")
-    p.add_argument("scenario", help="scenario file, e.g. scenarios/setpoint-step.toml")
+    p.add_argument("scenario", help="scenario file, e.g. scenarios/setpoint-step.toml, or a built-in scenario's name "
+                   "(setpoint-step; `pwmctl scenario list`)")
     p.add_argument("--out", help="output folder: timeseries.csv, metrics.json, controller.json, report.html")
     p.add_argument("--controller", choices=["pi", "pid", "mpc"], help="override the scenario's controller.kind")
     p.add_argument("--feedback", choices=["estimate", "measurement"], help="override controller.feedback")
@@ -801,6 +881,18 @@ def build_parser() -> argparse.ArgumentParser:
                    "pwmctl_ctrl.fmu, compiled with gcc against FMPy's FMI headers (pip install 'pwmctl[fmu]')")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser("scenario", epilog=_examples("scenario"),
+                       help="scenario files: list the built-in ones, make a new one from one, check one, print the "
+                       "JSON Schema of the format")
+    p.add_argument("action", choices=["list", "new", "check", "schema"], help="list: the built-in scenarios; new "
+                   "NAME: a commented copy of a built-in scenario; check FILE: read and check it; schema: the JSON "
+                   "Schema, for editors")
+    p.add_argument("name", nargs="?", help="new: the new scenario's name; check: the file (or a built-in name)")
+    p.add_argument("--from", dest="source", default="setpoint-step", metavar="BUILTIN",
+                   help="new: the built-in scenario to start from (default setpoint-step; `pwmctl scenario list`)")
+    p.add_argument("--out", help="new: the file or folder to write (default NAME.toml here)")
+    p.set_defaults(func=_cmd_scenario)
 
     p = sub.add_parser("params", epilog=_examples("params"),
                        help="list every parameter with its value and unit")

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from pwmctl.closedloop.builtin import builtin_model
 from pwmctl.closedloop.loop import PLANT_DISTURBANCES, SENSOR_DISTURBANCES
 from pwmctl.closedloop.rules import (
     ScenarioError,
@@ -647,6 +648,7 @@ class Scenario:
     reference: Reference
     disturbances: tuple[Disturbance, ...]
     sweep: SweepSpec | None = None  # what pwmctl.closedloop.sweep varies; a single run (run_scenario) ignores it
+    model_builtin: str | None = None  # [model] builtin: the shipped model's name (model_path is its file)
 
     def __post_init__(self) -> None:
         if not isinstance(self.path, Path):
@@ -674,6 +676,13 @@ class Scenario:
             raise ScenarioError(f"sweep = {self.sweep!r}: must be a SweepSpec or None")
         if self.params != with_overrides(PRESETS[self.preset], self.overrides):
             raise ScenarioError(f"params: must be plant.preset = {_value(self.preset)} with plant.set applied")
+        if self.model_builtin is not None:
+            try:
+                expected = builtin_model(self.model_builtin)
+            except ParameterError as exc:
+                raise _fail("model.builtin", self.model_builtin, str(exc).split("; ", 1)[-1]) from None
+            if Path(self.model_path).resolve() != expected:
+                raise ScenarioError(f"model_path: must be the built-in model {self.model_builtin!r}'s file")
         if not isinstance(self.model_path, Path) or not self.model_path.is_file():
             raise _fail("model.file", _model_file(self.model_path, self.path),
                         f"no such file {self.model_path} (a model file, relative to the scenario's folder)")

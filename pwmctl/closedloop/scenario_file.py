@@ -9,7 +9,7 @@ Keys (defaults in brackets; ``*`` marks a required key)::
 
     name [file stem], description [""], duration_s* (0, 600], seed [0] integer >= 0
     [plant]       preset*, set [{}] (dotted display names of `pwmctl params`, values in their unit)
-    [model]       file* (relative to the scenario's folder)
+    [model]       file (relative to the scenario's folder) | builtin (a shipped model: "omara-rig"), one of them*
     [controller]  kind* pi|pid|mpc, feedback [estimate]|measurement, sample_time_s [model's],
                   stroke_min_mm [0], stroke_max_mm [full stroke], rate_limit_mm_per_s [400]
     [controller.tuning]  method [ms-constrained]|loop-shaping, max_sensitivity [1.4],
@@ -42,10 +42,12 @@ import dataclasses
 import math
 import re
 import sys
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from pwmctl.closedloop.builtin import builtin_model, builtin_models
 from pwmctl.closedloop.rules import (
     _REQUIRED,
     ScenarioError,
@@ -98,6 +100,9 @@ if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - python 3.10
     import tomli as tomllib
+
+#: The keys of a scenario file, as the module docstring lists them (``pwmctl scenario new`` writes them in).
+KEYS_HELP = textwrap.dedent(__doc__.split("key)::\n", 1)[1].split("\n\nEvery problem")[0]).strip("\n")
 
 
 # --- reading ---------------------------------------------------------------------------------------------------
@@ -365,12 +370,23 @@ def scenario_from_dict(data: Mapping[str, Any], path: str | Path) -> Scenario:
     top = {name: root.read(rule if name != "name" else rule.within(default=path.stem)) for name, rule in
            _rules(Scenario)}
     preset_name, overrides, params = _read_plant(root)
-    model = root.table("model", required=True, allowed="a table with file")
-    model.only(["file"])
-    model_path = (path.parent / model.read(_MODEL_FILE)).resolve()
-    if not model_path.is_file():
-        raise model.error("file", model.data["file"], f"no such file {model_path} (a model file, relative to "
-                          "the scenario's folder)")
+    model = root.table("model", required=True, allowed="a table with file or builtin")
+    model.only(["file", "builtin"])
+    builtin = None
+    if "builtin" in model.data:
+        if "file" in model.data:
+            raise model.error("builtin", model.data["builtin"], "give file or builtin, not both")
+        builtin = model.read(_Rule("builtin", kind="choice", options=tuple(builtin_models())))
+        model_path = builtin_model(builtin)
+    else:
+        if "file" not in model.data:
+            raise model.missing("file", "a model file relative to the scenario's folder, or builtin = "
+                                + " | ".join(f'"{m}"' for m in builtin_models()))
+        model_path = (path.parent / model.read(_MODEL_FILE)).resolve()
+        if not model_path.is_file():
+            raise model.error("file", model.data["file"], f"no such file {model_path} (a model file, relative to "
+                              "the scenario's folder; or builtin = "
+                              + " | ".join(f'"{m}"' for m in builtin_models()) + ")")
     controller = _read_controller(root)
     estimator = _read_estimator(root)
     sensors = _read_sensors(root)
@@ -380,7 +396,7 @@ def scenario_from_dict(data: Mapping[str, Any], path: str | Path) -> Scenario:
     return Scenario(path=path, **top, preset=preset_name, overrides=overrides, params=params, model_path=model_path,
                     controller=controller, estimator=estimator, flow_sensor=sensors["flow"],
                     pressure_sensor=sensors["pressure"], reference=reference, disturbances=disturbances,
-                    sweep=sweep)
+                    sweep=sweep, model_builtin=builtin)
 
 
 def _toml_error(file: str, text: str, err: Exception) -> ScenarioError:
@@ -427,6 +443,12 @@ def load_scenario(path: str | Path) -> Scenario:
     except UnicodeDecodeError as e:
         line = raw[: e.start].count(b"\n") + 1
         raise ScenarioError(f"{path}: line {line}: invalid TOML (not UTF-8: {e.reason})") from None
+    return scenario_from_text(text, path)
+
+
+def scenario_from_text(text: str, path: str | Path) -> Scenario:
+    """Check a scenario given as TOML text; ``path`` is where it is (or will be), for messages and model files."""
+    path = Path(path)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -466,7 +488,7 @@ def scenario_to_dict(s: Scenario) -> dict[str, Any]:
     """
     out: dict[str, Any] = _dump(s)
     out["plant"] = {"preset": s.preset, **({"set": dict(s.overrides)} if s.overrides else {})}
-    out["model"] = {"file": _model_file(s.model_path, s.path)}
+    out["model"] = {"builtin": s.model_builtin} if s.model_builtin else {"file": _model_file(s.model_path, s.path)}
     out["controller"] = {**_dump(s.controller), "tuning": _dump(s.controller.tuning), "mpc": _dump(s.controller.mpc)}
     out["estimator"] = _dump(s.estimator)
     sensors = {name: _sensor_changes(getattr(s, f"{name}_sensor"), base) for name, base in _SENSOR_BASES.items()}
