@@ -182,7 +182,9 @@ def _announce_compilation(quiet: bool = False, full_plant: bool = True) -> None:
 
 
 def _print_json(obj: Any) -> None:
-    print(json.dumps(obj, indent=2, allow_nan=False))
+    from pwmctl.output import readable
+
+    print(json.dumps(readable(obj), indent=2, allow_nan=False))
 
 
 def _operating_dict(params: ValveParams) -> dict[str, float]:
@@ -265,8 +267,10 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     from pwmctl.reports.figures import save_figure  # only when writing: matplotlib is slow to import
 
     def write_summary(path: str) -> None:
+        from pwmctl.output import readable
+
         with open(path, "w") as fh:
-            json.dump(summary, fh, indent=2, allow_nan=False)
+            json.dump(readable(summary), fh, indent=2, allow_nan=False)
 
     files = write_outputs(args.out, {
         "timeseries.csv": traj.write_csv,
@@ -403,14 +407,14 @@ def _cmd_study(args: argparse.Namespace) -> None:
         return
     import csv
 
-    from pwmctl.output import write_outputs
+    from pwmctl.output import readable, write_outputs
     from pwmctl.reports.figures import accumulator_figure, save_figure
 
     def write_csv(path: str) -> None:
         with open(path, "w", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
             writer.writeheader()
-            writer.writerows(rows)
+            writer.writerows(readable(rows))
 
     files = write_outputs(args.out, {"accumulator.csv": write_csv,
                                      "accumulator.png": lambda path: save_figure(accumulator_figure(rows), path)})
@@ -521,7 +525,7 @@ def _cmd_run(args: argparse.Namespace) -> int | None:
 
     from pwmctl.closedloop.runner import run_scenario
     from pwmctl.closedloop.scenario_file import load_scenario
-    from pwmctl.output import json_ready, write_outputs
+    from pwmctl.output import json_ready, readable, write_outputs
     from pwmctl.reports.scenario import write_scenario_report
 
     if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
@@ -543,18 +547,18 @@ def _cmd_run(args: argparse.Namespace) -> int | None:
     result = run_scenario(scenario, progress=progress)
     m = result.metrics
 
-    def write_json(obj: object) -> Callable[[str], None]:
+    def write_json(obj: object, exact: bool) -> Callable[[str], None]:
         def write(path: str) -> None:
             with open(path, "w") as fh:
-                json.dump(json_ready(obj), fh, indent=1, allow_nan=False)
+                json.dump(json_ready(obj) if exact else readable(obj), fh, indent=1, allow_nan=False)
                 fh.write("\n")
         return write
 
     if args.out:
         progress("report", 0, 1)
         files = write_outputs(args.out, {"timeseries.csv": result.loop.write_csv,
-                                         "metrics.json": write_json(m),
-                                         "controller.json": write_json(result.controller_file),
+                                         "metrics.json": write_json(m, exact=False),
+                                         "controller.json": write_json(result.controller_file, exact=True),
                                          "report.html": lambda path: write_scenario_report(result, path)})
         progress("report", 1, 1)
     if args.json:

@@ -74,6 +74,25 @@ def json_ready(obj: Any) -> Any:
     return obj
 
 
+def readable(obj: Any) -> Any:
+    """Return ``obj`` as :func:`json_ready` does, with each float as a person writes it.
+
+    That is 15 significant digits (``50`` rather than ``49.99999999999999``, the last bits of a unit conversion)
+    and no ``-0``.
+
+    For reports of results (metrics, summaries, tables). Never for files a program reads back to the bit: a
+    controller or a model file keeps every digit.
+    """
+    obj = json_ready(obj)
+    if isinstance(obj, dict):
+        return {k: readable(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [readable(v) for v in obj]
+    if isinstance(obj, float):
+        return float(f"{obj:.15g}") + 0.0  # + 0.0 turns -0.0 into 0.0
+    return obj
+
+
 def write_columns_csv(path: str | Path, columns: Mapping[str, Any]) -> None:
     """Write equal-length columns as CSV, the column names as the header, values with 10 significant digits."""
     with open(path, "w", newline="") as fh:

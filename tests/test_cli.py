@@ -194,3 +194,14 @@ def test_run_shows_every_stage_in_a_log(tmp_path, capsys):
     lines = capsys.readouterr().err.splitlines()
     for stage in ("design", "settle", "closed loop", "report"):
         assert any(line.startswith(f"run setpoint-step: {stage} ") and line.endswith(" s") for line in lines), stage
+
+
+def test_numbers_are_written_as_a_person_reads_them(capsys, tmp_path):
+    from pwmctl.output import readable
+
+    assert readable({"v": 49.99999999999999, "z": -0.0, "n": [float("nan"), 1e-300]}) == {"v": 50.0, "z": 0.0,
+                                                                                           "n": [None, 1e-300]}
+    assert str(readable(-0.0)) == "0.0"
+    assert main(["study", "accumulator", "--volumes-cc", "50,250", "--json", "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert '"accumulator_volume_cc": 50.0' in text and "49.99999" not in text

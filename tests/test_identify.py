@@ -185,3 +185,19 @@ def test_the_shipped_rig_model_is_what_identification_gives_now(result):
         assert shipped["model"]["discrete"][key] == pytest.approx(fresh["model"]["discrete"][key], rel=1e-6)
     assert [r["magnitude"] for r in shipped["ac_sweep"]] == pytest.approx(
         [r["magnitude"] for r in fresh["ac_sweep"]], rel=1e-9)
+
+
+def test_the_identification_raises_no_warning_about_its_own_numbers():
+    """scipy's BadCoefficients came from normalizing a numerator to find poles: not a real problem, so none."""
+    import warnings
+
+    from scipy.signal import BadCoefficients
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", BadCoefficients)
+        small = identify(preset("omara-rig"), frequencies=(0.5, 1.0, 2.0), static_factors=(3.5,),
+                         needle_areas=(0.8e-6,), schedule_factors=(3.5,), step_factors=(3.5,),
+                         step_amplitudes=(1e-4,), prbs_seconds=1.0)
+        poles = np.roots(np.asarray(small.model.continuous.den[0][0], dtype=float))
+        assert small.model.dominant_pole == pytest.approx(max(poles.real))
+        assert small.model.dominant_pole < 0

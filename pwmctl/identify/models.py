@@ -200,7 +200,10 @@ class DelayedModel:
     @property
     def dominant_pole(self) -> float:
         """The slowest pole's real part [1/s] (negative)."""
-        return float(max(np.real(control.poles(self.continuous))))
+        # The roots of the denominator alone: control.poles on a transfer function normalizes the numerator too,
+        # and warns (scipy's BadCoefficients) about its vanishing leading terms, which do not touch the poles.
+        den = np.asarray(self.continuous.den[0][0], dtype=float)
+        return float(max(np.real(np.roots(den))))
 
     def to_dict(self) -> dict[str, Any]:
         """Return the model as JSON-friendly data (SI)."""
