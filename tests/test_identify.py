@@ -163,12 +163,24 @@ def test_written_model_loads_back_into_python_control(result, tmp_path):
         load_model(tmp_path / "bad.json")
 
 
-def test_identify_command_writes_its_files(tmp_path, capsys):
-    assert main(["identify", "--preset", "omara-rig", "--out", str(tmp_path), "--quiet"]) == 0
-    assert "validation fit" in capsys.readouterr().out
-    assert load_model(tmp_path / "model.json")["validation"]["fit_percent"] >= 90
+def test_identify_command_writes_its_files(result, tmp_path, capsys, monkeypatch):
+    # The command's own identification is the module's (same preset, same defaults): the CLI is tested on it
+    # rather than identifying the rig a second time (18 s).
+    from pwmctl.identify import pipeline
+
     assert main(["identify", "--preset", "omara1992", "--out", str(tmp_path / "x")]) == 2
     assert "load line" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    calls = []
+
+    def identified(params, progress=None):
+        calls.append(params)
+        return result
+
+    monkeypatch.setattr(pipeline, "identify", identified)
+    assert main(["identify", "--out", str(tmp_path), "--quiet"]) == 0  # the default preset is the rig
+    assert calls == [preset("omara-rig")]
+    assert "validation fit" in capsys.readouterr().out
+    assert load_model(tmp_path / "model.json")["validation"]["fit_percent"] >= 90
 
 
 def test_report_names_where_the_plant_is_not_linear(result):
