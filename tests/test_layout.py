@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # wing is allowed only into reports (figures and pages drawn from result objects, as python-control's plot()).
 RANK = {"params": 0, "output": 0, "threads": 0, "valve": 1, "rig": 2, "identify": 3, "controllers": 3, "closedloop": 4,
         "reports": 5, "export": 6, "cli": 7, "__main__": 8, "__init__": 0}
-TOP_LEVEL = {"__init__.py", "__main__.py", "cli.py", "params.py", "output.py", "threads.py"}
+TOP_LEVEL = {"__init__.py", "__main__.py", "params.py", "output.py", "threads.py"}
 
 
 def _wing(module: str) -> str | None:
@@ -42,7 +42,7 @@ def test_top_level_holds_only_the_face():
     modules = {p.name for p in (ROOT / "pwmctl").glob("*.py")}
     assert modules == TOP_LEVEL
     wings = {p.name for p in (ROOT / "pwmctl").iterdir() if p.is_dir() and (p / "__init__.py").exists()}
-    assert wings == {"valve", "rig", "identify", "closedloop", "reports", "export"}
+    assert wings == {"valve", "rig", "identify", "closedloop", "reports", "export", "cli"}
 
 
 def test_no_lower_wing_imports_a_higher_one():

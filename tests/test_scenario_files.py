@@ -52,7 +52,7 @@ def test_a_model_is_a_file_or_a_builtin_and_the_error_says_which(tmp_path, capsy
 
 
 def test_run_takes_a_builtin_scenario_by_name(capsys):
-    from pwmctl.cli import _scenario_file
+    from pwmctl.cli.common import _scenario_file
 
     assert _scenario_file("setpoint-step") == DATA / "setpoint-step.toml"
     assert _scenario_file("scenarios/setpoint-step.toml") == Path("scenarios/setpoint-step.toml")

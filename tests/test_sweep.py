@@ -17,9 +17,9 @@ from pwmctl.closedloop import sweep as sweep_module
 from pwmctl.closedloop.executors import run_sweep
 from pwmctl.closedloop.rules import ScenarioError
 from pwmctl.closedloop.runner import design_controller, run_scenario
-from pwmctl.closedloop.scenario import SweepCriteria
 from pwmctl.closedloop.scenario_file import load_scenario, scenario_from_dict, scenario_to_dict
 from pwmctl.closedloop.sweep import SEED_STRIDE, flat_metrics, run_one, run_variant, sweep_payload, sweep_runs
+from pwmctl.closedloop.sweep_spec import SweepCriteria
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 MC = SCENARIOS / "monte-carlo-robustness.toml"
@@ -526,14 +526,14 @@ def test_cli_runs_a_sweep_and_writes_it(mc_file, tmp_path, capsys):
 
 
 def test_cli_ctrl_c_writes_what_finished_and_exits_130(mc_file, tmp_path, monkeypatch, capsys):
-    from pwmctl import cli
+    from pwmctl.cli import loop_commands
 
     class Bar(Interrupt):
         def __init__(self, label, enabled=True):
             super().__init__(after=1)
             self.enabled, self.tty = enabled, False
 
-    monkeypatch.setattr(cli, "_Progress", Bar)
+    monkeypatch.setattr(loop_commands, "_Progress", Bar)
     out = tmp_path / "partial"
     assert main(["run", str(mc_file), "--out", str(out), "--workers", "1"]) == 130
     err = capsys.readouterr().err
@@ -560,7 +560,7 @@ def test_cli_scheduler_errors_are_one_line(mc_file, tmp_path, monkeypatch, capsy
 
 
 def test_ctrl_c_before_the_first_run_finished(mc_file, tmp_path, monkeypatch, capsys):
-    from pwmctl import cli
+    from pwmctl.cli import loop_commands
 
     result = run_sweep(load_scenario(mc_file), workers=2, progress=Interrupt(after=0))
     assert result.interrupted and result.completed == 0 and result.requested == 4
@@ -572,7 +572,7 @@ def test_ctrl_c_before_the_first_run_finished(mc_file, tmp_path, monkeypatch, ca
             super().__init__(after=0)
             self.enabled, self.tty = enabled, False
 
-    monkeypatch.setattr(cli, "_Progress", Bar)
+    monkeypatch.setattr(loop_commands, "_Progress", Bar)
     assert main(["run", str(mc_file), "--out", str(tmp_path / "none"), "--workers", "1"]) == 130
     assert "nothing written" in capsys.readouterr().err and not (tmp_path / "none").exists()
 

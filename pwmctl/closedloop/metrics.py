@@ -45,6 +45,18 @@ def interval_reference(r: np.ndarray) -> np.ndarray:
     return np.concatenate([r[:1], r[:-1]])
 
 
+def rise_instants(t: np.ndarray, y: np.ndarray, start: float, end: float, y_before: float, target: float
+                  ) -> tuple[float, float]:
+    """When the step's response first reaches 10 % and 90 % of the step [s, absolute]; NaN where it does not."""
+    sel = (t > start) & (t <= end)
+    size = target - y_before
+    if not np.any(sel) or size == 0:
+        return math.nan, math.nan
+    frac = (y[sel] - y_before) / size
+    ts = t[sel] - start  # as step_metrics takes them
+    return start + _first_time(ts, frac >= 0.1), start + _first_time(ts, frac >= 0.9)
+
+
 def step_metrics(t: np.ndarray, y: np.ndarray, start: float, end: float, y_before: float, target: float
                  ) -> dict[str, float]:
     """Rise time (10-90 %), overshoot [%], 2 % settling time and steady-state error [%] of one step.

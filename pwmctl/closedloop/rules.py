@@ -25,6 +25,7 @@ from pwmctl.params import (
     _range_text,
     display_name,
 )
+from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER
 
 if sys.version_info >= (3, 11):
     pass
@@ -264,3 +265,7 @@ def _param_problem(value: Any, meta: Mapping[str, Any]) -> tuple[float, str | No
     if not math.isfinite(si) or below or above or (meta["integer"] and si != int(si)):
         return math.nan, text
     return si, None
+
+
+#: The sensors a scenario's ``[sensors.*]`` tables start from (their display names are the keys).
+_SENSOR_BASES = {"flow": TURBINE_FLOW_METER, "pressure": PUMP_PRESSURE_TRANSDUCER}

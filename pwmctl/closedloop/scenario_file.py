@@ -50,6 +50,7 @@ from typing import Any
 from pwmctl.closedloop.builtin import builtin_model, builtin_models
 from pwmctl.closedloop.rules import (
     _REQUIRED,
+    _SENSOR_BASES,
     ScenarioError,
     _as_float,
     _key,
@@ -63,17 +64,12 @@ from pwmctl.closedloop.rules import (
     _value,
 )
 from pwmctl.closedloop.scenario import (
-    _DISTRIBUTION_KEYS,
-    _GRID_KEYS,
     _KIND,
     _MODEL_FILE,
     _PRESET,
     _SENSOR,
-    _SENSOR_BASES,
     _SENSOR_KINDS,
-    DEFAULT_SWEEP_CRITERIA,
     SENSORS,
-    SWEEP_DISTRIBUTIONS,
     ControllerSpec,
     Disturbance,
     EstimatorSpec,
@@ -82,11 +78,17 @@ from pwmctl.closedloop.scenario import (
     ReferenceRamp,
     ReferenceStep,
     Scenario,
+    TuningSpec,
+    _disturbance_rules,
+)
+from pwmctl.closedloop.sweep_spec import (
+    _DISTRIBUTION_KEYS,
+    _GRID_KEYS,
+    DEFAULT_SWEEP_CRITERIA,
+    SWEEP_DISTRIBUTIONS,
     SweepCriteria,
     SweepParameter,
     SweepSpec,
-    TuningSpec,
-    _disturbance_rules,
 )
 from pwmctl.params import (
     PRESETS,

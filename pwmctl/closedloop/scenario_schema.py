@@ -12,16 +12,14 @@ import math
 from typing import Any
 
 from pwmctl.closedloop.builtin import builtin_models
-from pwmctl.closedloop.rules import _REQUIRED, _param_fields, _Rule, _rules
+from pwmctl.closedloop.rules import _REQUIRED, _SENSOR_BASES, _param_fields, _Rule, _rules
 from pwmctl.closedloop.scenario import (
-    _DISTRIBUTION_KEYS,
     _DISTURBANCE_VALUES,
     _END,
     _KIND,
     _MODEL_FILE,
     _PRESET,
     _SENSOR,
-    _SENSOR_BASES,
     _START,
     _TIME,
     ControllerSpec,
@@ -31,11 +29,9 @@ from pwmctl.closedloop.scenario import (
     ReferenceRamp,
     ReferenceStep,
     Scenario,
-    SweepCriteria,
-    SweepParameter,
-    SweepSpec,
     TuningSpec,
 )
+from pwmctl.closedloop.sweep_spec import _DISTRIBUTION_KEYS, SweepCriteria, SweepParameter, SweepSpec
 from pwmctl.params import PRESETS, iter_parameters
 
 SCHEMA_ID = "https://pwmctl.invalid/scenario.schema.json"  # an identifier, not an address: nothing is fetched

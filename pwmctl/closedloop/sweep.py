@@ -32,8 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from pwmctl.closedloop.scenario import Scenario, SweepParameter
+from pwmctl.closedloop.scenario import Scenario
 from pwmctl.closedloop.scenario_file import load_scenario, scenario_from_dict, scenario_to_dict
+from pwmctl.closedloop.sweep_spec import SweepParameter
 from pwmctl.params import ParameterError
 from pwmctl.threads import single_threaded_blas
 

@@ -12,9 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from pwmctl.closedloop.scenario import Scenario, SweepCriteria
+from pwmctl.closedloop.scenario import Scenario
 from pwmctl.closedloop.scenario_file import scenario_to_dict
 from pwmctl.closedloop.sweep import RunSpec
+from pwmctl.closedloop.sweep_spec import SweepCriteria
 from pwmctl.output import json_ready
 
 #: Metrics for which a lower value is worse; every other metric is worse when higher (errors, overshoot,

@@ -154,21 +154,25 @@ def table_html(key: str, header: Sequence[str], rows: Iterable[Sequence[Any]], c
             f"<tbody>{''.join(body)}</tbody></table>")
 
 
-def mapping_table(key: str, data: Mapping[str, Any], caption: str = "") -> str:
+def mapping_table(key: str, data: Mapping[str, Any], caption: str = "",
+                  labels: Mapping[str, str] | None = None) -> str:
     """Return a two-column table of ``data``; a nested mapping or a list of mappings becomes a sub-table in its cell.
 
     Sub-tables are keyed ``KEY.name`` (and carry ``data-table`` too); a list of plain values is joined by commas.
+    ``labels`` gives the name shown for a key (a human name with its unit); the keys stay the table's ids.
     """
+    labels = labels or {}
     rows = []
-    for name, value in data.items():
-        sub = f"{key}.{name}"
+    for key_name, value in data.items():
+        sub = f"{key}.{key_name}"
+        name = labels.get(key_name, key_name)
         if isinstance(value, Mapping):
-            cell = mapping_table(sub, value) if value else "<td>–</td>"
+            cell = mapping_table(sub, value, labels=labels) if value else "<td>–</td>"
             rows.append((name, f"<td>{cell}</td>" if value else cell))
         elif isinstance(value, (list, tuple)) and value and all(isinstance(v, Mapping) for v in value):
             header = list(dict.fromkeys(k for v in value for k in v))
-            rows.append((name, "<td>" + table_html(sub, header, [[v.get(h) for h in header] for v in value])
-                         + "</td>"))
+            rows.append((name, "<td>" + table_html(sub, [labels.get(h, h) for h in header],
+                                                   [[v.get(h) for h in header] for v in value]) + "</td>"))
         elif isinstance(value, (list, tuple)):
             rows.append((name, "<td>" + escape(", ".join(format_value(v) for v in value) or "–") + "</td>"))
         else:

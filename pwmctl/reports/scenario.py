@@ -28,6 +28,52 @@ from pwmctl.reports.html import (
 from pwmctl.rig import kernel
 
 FIGURES = ("flow", "sleeve", "pressure")
+#: Every figure is drawn this wide [in], so that the page's figures line up.
+FIGURE_WIDTH = 9.0
+
+#: The names a person reads for the metrics' keys, with their units.
+METRIC_LABELS = {
+    "rise_time_s": "rise time 10–90 % [s]",
+    "overshoot_pct": "overshoot [%]",
+    "settling_time_s": "settling time 2 % [s]",
+    "steady_state_error_pct": "steady-state error [%]",
+    "steps": "reference steps",
+    "disturbances": "plant disturbances",
+    "iae": "IAE [(L/min) s]",
+    "iae_unit": "IAE unit",
+    "load_flow_ripple_lpm": "load-flow ripple, mean per cycle [L/min p-p]",
+    "load_flow_ripple_max_lpm": "load-flow ripple, largest cycle [L/min p-p]",
+    "efficiency": "efficiency (Eq. 3.23) [-]",
+    "efficiency_whole_run": "efficiency over the whole run [-]",
+    "efficiency_window_s": "efficiency window [s]",
+    "status_counts": "controller status (samples)",
+    "constraint_violations": "constraint violations (samples)",
+    "sample_time_s": "sample time [s]",
+    "controller": "controller",
+    "feedback": "feedback",
+    "estimator_sensors": "estimator sensors",
+    "initial_flow_lpm": "initial load flow [L/min]",
+    "tuning": "tuning",
+    "at_s": "at [s]",
+    "from_lpm": "from [L/min]",
+    "to_lpm": "to [L/min]",
+    "kind": "kind",
+    "peak_error_lpm": "peak error [L/min]",
+    "recovery_time_s": "recovery 2 % [s]",
+    "solve_time_median_ms": "solve time, median [ms]",
+    "solve_time_max_ms": "solve time, max [ms]",
+    "max_sensitivity": "Ms (max |S|)",
+    "max_complementary_sensitivity": "Mt (max |T|)",
+    "crossover_hz": "crossover [Hz]",
+    "phase_margin_deg": "phase margin [deg]",
+    "gain_margin_db": "gain margin [dB]",
+    "bandwidth_hz": "bandwidth [Hz]",
+    "sensor_time_constant_s": "meter lag in the loop [s]",
+}
+
+#: The tuning's achieved loop properties, in the order the page shows them near its top.
+DESIGN_ROWS = ("crossover_hz", "phase_margin_deg", "gain_margin_db", "max_sensitivity",
+               "max_complementary_sensitivity", "bandwidth_hz", "stable")
 
 
 def _plt() -> Any:
@@ -58,12 +104,39 @@ def ripple_band(cycle_table: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
             np.maximum.reduceat(table[:, kernel.F_Q_MAX], first))
 
 
+def _step_marks(ax: Any, result: Any) -> None:
+    """Each reference step's 2 % band, its 10 % and 90 % instants and the instant it settled, on the flow plot."""
+    from pwmctl.closedloop.metrics import BAND, rise_instants
+
+    s = result.loop.samples
+    t, y = s["t"], s["flow_true"]
+    end = t[-1]
+    steps = result.metrics.get("steps") or []
+    for i, step in enumerate(steps):
+        at, a, b = step["at_s"], step["from_lpm"] * LPM, step["to_lpm"] * LPM
+        until = steps[i + 1]["at_s"] if i + 1 < len(steps) else end
+        half = BAND * abs(b - a)
+        ax.fill_between([at, until], (b - half) / LPM, (b + half) / LPM, color="C2", alpha=0.12, lw=0,
+                        label="2 % band of the step" if i == 0 else None)
+        t10, t90 = rise_instants(t, y, at, until, a, b)
+        for when, text in ((t10, "10 %"), (t90, "90 %")):
+            if np.isfinite(when):
+                ax.axvline(when, color="C4", lw=0.8, ls=":")
+                ax.annotate(text, (when, (a + 0.1 * (b - a) if text == "10 %" else a + 0.9 * (b - a)) / LPM),
+                            fontsize=7, color="C4", xytext=(3, -10), textcoords="offset points")
+        settled = step.get("settling_time_s")
+        if settled is not None and np.isfinite(settled):
+            ax.axvline(at + settled, color="C2", lw=1.0, ls="-.")
+            ax.annotate(f"settled (2 %) at {at + settled:.3g} s", (at + settled, b / LPM), fontsize=7, color="C2",
+                        xytext=(3, 6), textcoords="offset points")
+
+
 def flow_figure(result: Any) -> Any:
-    """Load flow: true cycle mean, measured, estimated, the reference and the per-cycle ripple band."""
+    """Load flow: true cycle mean, measured, estimated, the reference, the ripple band and each step's marks."""
     plt = _plt()
     s = result.loop.samples
     t = s["t"]
-    fig, ax = plt.subplots(figsize=(9, 4.8))
+    fig, ax = plt.subplots(figsize=(FIGURE_WIDTH, 4.8))
     start, stop, low, high = ripple_band(result.loop.cycle_table)
     if start.size:
         edges = np.r_[start, stop[-1]]
@@ -75,6 +148,7 @@ def flow_figure(result: Any) -> Any:
     est = s["flow_estimated"]
     if np.any(np.isfinite(est)):
         ax.step(t, est / LPM, where="pre", color="C1", lw=1.0, label="estimated")
+    _step_marks(ax, result)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("load flow [L/min]")
     ax.grid(True, alpha=0.3)
@@ -90,7 +164,7 @@ def sleeve_figure(result: Any) -> Any:
     s = result.loop.samples
     t = s["t"]
     lo, hi = result.loop.stroke
-    fig, ax = plt.subplots(figsize=(9, 3.6))
+    fig, ax = plt.subplots(figsize=(FIGURE_WIDTH, 3.6))
     ax.step(t, s["command"] / MM, where="post", lw=1.2, label="command (held over the next interval)")
     ax.step(t, s["sleeve_position"] / MM, where="pre", lw=1.0, label="position (mean over the last interval)")
     for value, name in ((lo, "stroke min"), (hi, "stroke max")):
@@ -112,7 +186,7 @@ def pressure_figure(result: Any) -> Any:
     plt = _plt()
     s = result.loop.samples
     t = s["t"]
-    fig, ax = plt.subplots(figsize=(9, 3.6))
+    fig, ax = plt.subplots(figsize=(FIGURE_WIDTH, 3.6))
     ax.step(t, s["pump_pressure"] / BAR, where="pre", lw=1.2, label="pump (mean over the interval)")
     ax.step(t, s["load_pressure"] / BAR, where="pre", lw=1.2, label="load (mean over the interval)")
     ax.set_xlabel("time [s]")
@@ -124,20 +198,37 @@ def pressure_figure(result: Any) -> Any:
     return fig
 
 
-def scenario_figures(result: Any) -> list[RenderedFigure]:
-    """Return the report's figures, rendered, in :data:`FIGURES` order."""
+def scenario_figures(result: Any, *, png: bool = False) -> list[RenderedFigure]:
+    """Return the report's figures, rendered (as PNG too with ``png``), in :data:`FIGURES` order."""
     return [render_figure(flow_figure(result), "flow", "Load flow",
-                          "The cycle-mean true flow, the meter's samples, the estimate, the reference, and the band "
-                          "between each PWM cycle's smallest and largest instantaneous load flow.", png=False),
+                          "The cycle-mean true flow, the meter's samples, the estimate, the reference, the band "
+                          "between each PWM cycle's smallest and largest instantaneous load flow, and for each "
+                          "reference step its 2 % band, its 10 % and 90 % instants and where it settled.", png=png),
             render_figure(sleeve_figure(result), "sleeve", "Sleeve", "The controller's command and the sleeve's "
-                          "mean position, with the stroke limits.", png=False),
+                          "mean position, with the stroke limits.", png=png),
             render_figure(pressure_figure(result), "pressure", "Pressures", "Mean pump and load pressure over "
-                          "each sample interval.", png=False)]
+                          "each sample interval.", png=png)]
 
 
 def metrics_table(metrics: dict[str, Any]) -> str:
-    """Return the metrics as a table; nested tables and lists of rows become sub-tables (``metrics.NAME``)."""
-    return mapping_table("metrics", metrics)
+    """Return the metrics as a table with human names and units; nested tables become sub-tables (``metrics.NAME``)."""
+    return mapping_table("metrics", metrics, labels=METRIC_LABELS)
+
+
+def design_table(metrics: dict[str, Any]) -> str:
+    """Return the tuned loop's margins and peaks (on the identified model), or a note where there is no tuning."""
+    from pwmctl.reports.html import table_html
+
+    tuning = metrics.get("tuning") or {}
+    achieved = tuning.get("achieved") or {}
+    if not achieved:
+        return '<p class="note">No frequency-domain tuning (an MPC is designed by its weights and horizons).</p>'
+    rows = [[METRIC_LABELS.get(k, k), achieved[k]] for k in DESIGN_ROWS if k in achieved]
+    spec = tuning.get("spec") or {}
+    for k in ("max_sensitivity", "max_complementary_sensitivity"):
+        if k in spec:
+            rows.append([f"{METRIC_LABELS[k]} asked", spec[k]])
+    return table_html("design", ["property", "value"], rows)
 
 
 def scenario_text(scenario: Any) -> str:
@@ -177,7 +268,9 @@ def scenario_report_html(result: Any, figures: list[RenderedFigure] | None = Non
     figures = figures if figures is not None else scenario_figures(result)
     sc = result.scenario
     m = result.metrics
+    method = (m.get("tuning") or {}).get("method")
     parts = [
+        section("Design" + (f" ({method})" if method else ""), design_table(m), key="design"),
         section("Time plots", *(figure_html(f) for f in figures), key="time-plots"),
         section("Metrics", metrics_table(m), key="metrics"),
         section("Scenario", f'<p class="note">{escape(sc.path)}</p>',
@@ -204,3 +297,18 @@ def write_scenario_report(result: Any, path: str | Path) -> None:
     page = scenario_report_html(result)
     with open(path, "w", encoding="utf-8") as fh:
         fh.write(page)
+
+
+def scenario_report_writers(result: Any) -> dict[str, Any]:
+    """``{file name: writer}`` for :func:`pwmctl.output.write_outputs`: report.html and each figure's PNG and SVG."""
+    figures = scenario_figures(result, png=True)
+    page = scenario_report_html(result, figures)
+
+    def write_html(path: str) -> None:
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write(page)
+
+    writers: dict[str, Any] = {"report.html": write_html}
+    for fig in figures:
+        writers.update(fig.writers())
+    return writers

@@ -1,0 +1,234 @@
+"""The ``pwmctl`` command: a thin layer over the Python API. Units appear only here, in the option names.
+
+This module holds the parser and :func:`main`; the commands are in :mod:`pwmctl.cli.plant_commands` (the valve and
+the rig) and :mod:`pwmctl.cli.loop_commands` (the closed loop), what they share in :mod:`pwmctl.cli.common`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+
+from pwmctl.cli.common import CliError, _float_list, _Parser, _plant_options, _SubParser
+from pwmctl.cli.loop_commands import _cmd_export, _cmd_report, _cmd_run, _cmd_scenario
+from pwmctl.cli.plant_commands import (
+    _cmd_calibrate,
+    _cmd_cycle,
+    _cmd_identify,
+    _cmd_map,
+    _cmd_params,
+    _cmd_simulate,
+    _cmd_study,
+)
+from pwmctl.params import ParameterError
+
+#: Examples shown by ``pwmctl COMMAND --help``.
+EXAMPLES: dict[str, tuple[str, ...]] = {
+    "cycle": (
+        "pwmctl cycle --sleeve-factor 3.5 --load-pressure-bar 65 --shaft-rpm 1800",
+        "pwmctl cycle --preset omara-rig --json",
+    ),
+    "simulate": (
+        "pwmctl simulate --duration 0.05 --out out/fig3-3",
+        "pwmctl simulate --preset omara-rig --duration 2 --json",
+    ),
+    "map": (
+        "pwmctl map --out out/maps",
+        "pwmctl map --positions 11 --load-pressures-bar 20,65 --out out/quick",
+    ),
+    "calibrate": (
+        "pwmctl calibrate --sleeve-factor 3.5 --load-pressure-bar 65 --shaft-rpm 1800 --load-flow-ratio 0.3623",
+    ),
+    "study": (
+        "pwmctl study accumulator --json",
+        "pwmctl study accumulator --volumes-cc 125,250,500 --out out/acc",
+    ),
+    "identify": (
+        "pwmctl identify --out out/model",
+        "pwmctl identify --set load.needle_valve_area_mm2=1.0 --out out/m2",
+    ),
+    "run": (
+        "pwmctl run scenarios/setpoint-step.toml --out out/step",
+        "pwmctl run scenarios/load-disturbance.toml --controller mpc --json",
+    ),
+    "report": (
+        "pwmctl report --scenario scenarios/setpoint-step.toml --out out/loop",
+        "pwmctl report --model M.json --controller out/step/controller.json --run out/step --out out/loop",
+    ),
+    "export": (
+        "pwmctl export out/step/controller.json --out out/c",
+        "pwmctl export out/step/controller.json --target fmu --out out/fmu",
+    ),
+    "scenario": (
+        "pwmctl scenario list",
+        "pwmctl scenario new my-step --from setpoint-step",
+        "pwmctl scenario check my-step.toml",
+        "pwmctl scenario schema > pwmctl-scenario.schema.json",
+    ),
+    "params": (
+        "pwmctl params",
+        "pwmctl params --preset omara-rig --json",
+    ),
+}
+
+
+def _examples(command: str) -> str:
+    return "examples:\n" + "".join(f"  {line}\n" for line in EXAMPLES[command])
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the argument parser of ``pwmctl``."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        release = version("pwmctl")
+    except PackageNotFoundError:  # pragma: no cover - running from a source tree that is not installed
+        release = "unknown (not installed)"
+    parser = _Parser(prog="pwmctl", description="PWM flow-control valve toolkit (Omara 1992).",
+                     epilog="examples:\n  pwmctl run scenarios/setpoint-step.toml --out out/step\n"
+                     "  pwmctl cycle --sleeve-factor 3.5 --load-pressure-bar 65\n  pwmctl COMMAND --help",
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"pwmctl {release}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_SubParser)
+
+    p = sub.add_parser("cycle", epilog=_examples("cycle"),
+                       help="periodic steady state of one operating point")
+    _plant_options(p, rtol=True)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_cycle)
+
+    p = sub.add_parser("simulate", epilog=_examples("simulate"),
+                       help="transient run from t = 0: time series CSV and a Fig. 3.3 plot")
+    _plant_options(p, rtol=True)
+    p.add_argument("--duration", type=float, default=0.05, help="simulated time [s] (default 0.05)")
+    p.add_argument("--initial-pressure-bar", type=float, default=0.0, help="pump pressure at t = 0 [bar], with "
+                   "--start rest (default 0)")
+    p.add_argument("--start", choices=["rest", "periodic"], default="rest", help="full plant: start from rest "
+                   "(default) or from its periodic steady state at the preset's command")
+    p.add_argument("--out", help="output folder for timeseries.csv, timeseries.png, summary.json")
+    p.add_argument("--json", action="store_true", help="write no files; print a JSON summary")
+    p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("map", epilog=_examples("map"),
+                       help="the studies of Figs. 3.4, 3.5, 3.6, 3.9 and 3.10 as CSV and PNG")
+    _plant_options(p, operating=False, rtol=True)
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--positions", type=int, default=21, help="normalized sleeve positions per curve (default 21)")
+    p.add_argument("--load-pressures-bar", type=_float_list, default=[5, 20, 65, 100, 140],
+                   help="comma-separated load pressures [bar]")
+    p.add_argument("--shaft-speeds-rpm", type=_float_list, default=[900, 1800, 3600, 7200, 14400],
+                   help="comma-separated shaft speeds for Fig. 3.9 [rpm]")
+    p.add_argument("--shaft-diameters-mm", type=_float_list, default=[19.05, 38.1],
+                   help="comma-separated shaft diameters for Fig. 3.10 [mm]")
+    p.add_argument("--relief-pressure-bar", type=float,
+                   help="pump pressure of the meter-in and pressure-centering baselines (default: top load + 10)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_map)
+
+    p = sub.add_parser("calibrate", epilog=_examples("calibrate"),
+                       help="fit the porting travel per cycle to a reported QL/QP")
+    _plant_options(p)
+    p.add_argument("--load-flow-ratio", type=float, required=True, help="reported QL/QP as a fraction")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_calibrate)
+
+    p = sub.add_parser("study", epilog=_examples("study"),
+                       help="studies of the full plant: `study accumulator`")
+    p.add_argument("name", choices=["accumulator"], help="which study")
+    _plant_options(p, default_preset="omara-rig")
+    p.add_argument("--volumes-cc", type=_float_list, default=[50, 100, 125, 250, 500, 1000, 2000],
+                   help="comma-separated accumulator volumes [cc]")
+    p.add_argument("--out", help="output folder for accumulator.csv and accumulator.png")
+    p.add_argument("--json", action="store_true", help="print the rows as one JSON list; write nothing")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_study)
+
+    p = sub.add_parser("identify", epilog=_examples("identify"),
+                       help="identify the cycle-averaged plant from experiments on the switched plant")
+    _plant_options(p, default_preset="omara-rig")
+    p.add_argument("--out", required=True, help="output folder: model.json, frequency_response.csv, PNGs")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_identify)
+
+    p = sub.add_parser("run", epilog=_examples("run"),
+                       help="run a scenario (TOML): tune, close the loop on the switched plant, measure")
+    p.add_argument("scenario", help="scenario file, e.g. scenarios/setpoint-step.toml, or a built-in scenario's name "
+                   "(setpoint-step; `pwmctl scenario list`)")
+    p.add_argument("--out", help="output folder: timeseries.csv, metrics.json, controller.json, report.html")
+    p.add_argument("--controller", choices=["pi", "pid", "mpc"], help="override the scenario's controller.kind")
+    p.add_argument("--feedback", choices=["estimate", "measurement"], help="override controller.feedback")
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="a scenario with [sweep]: run it on this Dask scheduler "
+                   "(tcp://host:8786) instead of local processes")
+    p.add_argument("--workers", type=int, metavar="N", help="a scenario with [sweep]: local processes (default: "
+                   "one per core; 1 runs in this process)")
+    p.set_defaults(func=_cmd_run)
+
+    # --- pwmctl report ---
+    p = sub.add_parser("report", epilog=_examples("report"),
+                       help="linear analysis of a controller on the identified model: margins, Bode, "
+                       "Nyquist, root locus, step beside a switched-plant run (report.html)")
+    p.add_argument("--model", help="identified model file (model.json of pwmctl identify); default with "
+                   "--scenario: the scenario's model.file")
+    p.add_argument("--controller", help="controller file (controller.json of pwmctl run); default with "
+                   "--scenario: the controller the scenario designs")
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--run", help="a pwmctl run output folder: its step is shown beside the linear one")
+    source.add_argument("--scenario", help="a scenario file: the controller is run on its switched plant")
+    p.add_argument("--meter-lag-ms", type=float, help="flow meter lag in the feedback path [ms] (default: the "
+                   "scenario's meter with --scenario; else the lag the controller file records (its estimator's "
+                   "meter model, or the lag a PI/PID was tuned with); else none: H = 1/z)")
+    p.add_argument("--out", required=True, help="output folder: report.html, loop.json, PNG and SVG figures")
+    p.set_defaults(func=_cmd_report)
+    # --- end of pwmctl report ---
+
+    p = sub.add_parser("export", epilog=_examples("export"),
+                       help="export a controller file as C99 (pwmctl_ctrl.c/.h) or as an FMI 2.0 "
+                       "co-simulation FMU (pwmctl_ctrl.fmu)")
+    p.add_argument("controller", help="controller file (controller.json of pwmctl run)")
+    p.add_argument("--target", default="c", metavar="{c,fmu}", help="c: pwmctl_ctrl.c and .h (default); fmu: "
+                   "pwmctl_ctrl.fmu, compiled with gcc against FMPy's FMI headers (pip install 'pwmctl[fmu]')")
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser("scenario", epilog=_examples("scenario"),
+                       help="scenario files: list the built-in ones, make a new one from one, check one, print the "
+                       "JSON Schema of the format")
+    p.add_argument("action", choices=["list", "new", "check", "schema"], help="list: the built-in scenarios; new "
+                   "NAME: a commented copy of a built-in scenario; check FILE: read and check it; schema: the JSON "
+                   "Schema, for editors")
+    p.add_argument("name", nargs="?", help="new: the new scenario's name; check: the file (or a built-in name)")
+    p.add_argument("--from", dest="source", default="setpoint-step", metavar="BUILTIN",
+                   help="new: the built-in scenario to start from (default setpoint-step; `pwmctl scenario list`)")
+    p.add_argument("--out", help="new: the file or folder to write (default NAME.toml here)")
+    p.set_defaults(func=_cmd_scenario)
+
+    p = sub.add_parser("params", epilog=_examples("params"),
+                       help="list every parameter with its value and unit")
+    _plant_options(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_params)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``pwmctl``; return the exit code."""
+    from pwmctl.valve.simulate import SimulationError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from pwmctl.threads import single_threaded_blas
+
+    try:
+        code = single_threaded_blas(args.func)(args)
+        sys.stdout.flush()
+    except BrokenPipeError:  # the reader went away (`pwmctl ... --json | head`): not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit's own flush stays quiet
+        return 0
+    except (ParameterError, CliError, SimulationError, OSError) as exc:
+        print(f"pwmctl {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    return code or 0

@@ -1,0 +1,212 @@
+"""What every command shares: its one-line errors, the plant options, progress on stderr, units at the edge."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from pwmctl.params import BAR, MM, RPM, ParameterError, ValveParams, preset, with_overrides
+
+#: What ``pwmctl export --target`` writes, and the FMU's model name.
+EXPORT_TARGETS = ("c", "fmu")
+
+
+FMU_MODEL_NAME = "pwmctl_ctrl"
+
+
+class CliError(Exception):
+    """A user error that the CLI reports in one line."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # one line, not usage + message
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+class _SubParser(_Parser):
+    def __init__(self, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        super().__init__(**kwargs)
+
+
+def _float_list(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers") from None
+    if not values:
+        raise argparse.ArgumentTypeError("the list is empty")
+    return values
+
+
+def _assignment(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"{text!r} is not of the form dotted.name=value")
+    try:
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name.strip()} = {value!r} is not a number") from None
+
+
+def _plant_options(p: argparse.ArgumentParser, *, operating: bool = True, default_preset: str = "omara1992",
+                   rtol: bool = False) -> None:
+    """Add the options that choose the plant; ``rtol`` only where the command's integrator takes it."""
+    from pwmctl.params import PRESETS
+
+    base = preset(default_preset)
+    o = base.operating
+    p.add_argument("--preset", default=default_preset, metavar="NAME",
+                   help=f"parameter preset: {', '.join(sorted(PRESETS))} (default: {default_preset})")
+    if operating:
+        p.add_argument("--sleeve-factor", type=float, help="sleeve (modulation) factor X = 2x/d (default: the "
+                       f"preset's, {o.sleeve_factor:g} in {default_preset})")
+        p.add_argument("--load-pressure-bar", type=float, help="load pressure PL [bar] (default: the preset's, "
+                       f"{o.load_pressure / BAR:g} in {default_preset})")
+        p.add_argument("--shaft-rpm", type=float, help="valve shaft speed [rpm]; the pump flow stays as preset "
+                       f"(default: the preset's, {o.shaft_speed / RPM:g} in {default_preset})")
+    p.add_argument("--compliance-scale", type=float, help="multiplies the compliance C = V/beta (default 1)")
+    p.add_argument("--shaft-diameter-mm", type=float, help="valve shaft diameter D [mm] (default: the preset's, "
+                   f"{base.geometry.shaft_diameter / MM:g} in {default_preset})")
+    p.add_argument("--set", dest="overrides", action="append", type=_assignment, default=[], metavar="NAME=VALUE",
+                   help="override any parameter by its listed name, e.g. circuit.pump_flow_lpm=13.32 "
+                   "(`pwmctl params` lists them)")
+    if rtol:
+        p.add_argument("--rtol", type=float, help="integrator relative tolerance, in [1e-13, 0.1] (default 1e-2; "
+                       "1e-6 for the full plant's periodic state)")
+
+
+def _params_from(args: argparse.Namespace) -> ValveParams:
+    overrides: dict[str, float] = dict(args.overrides)
+    named = {
+        "operating.sleeve_factor": getattr(args, "sleeve_factor", None),
+        "operating.load_pressure_bar": getattr(args, "load_pressure_bar", None),
+        "operating.shaft_speed_rpm": getattr(args, "shaft_rpm", None),
+        "circuit.compliance_scale": args.compliance_scale,
+        "geometry.shaft_diameter_mm": args.shaft_diameter_mm,
+    }
+    overrides.update({k: v for k, v in named.items() if v is not None})
+    return with_overrides(preset(args.preset), overrides)
+
+
+def _thesis_params(args: argparse.Namespace) -> ValveParams:
+    """Parameters for the commands that use the thesis model (Eq. 3.22 alone): refuse extended presets."""
+    params = _params_from(args)
+    if params.extended:
+        names = [n for n in ("sleeve", "load", "drive") if getattr(params, n) is not None]
+        raise CliError(f"preset {args.preset!r} has the extensions {', '.join(names)}; `pwmctl {args.command}` "
+                       "uses the thesis model, so run the full plant with `pwmctl simulate` instead")
+    return params
+
+
+def _options_from(args: argparse.Namespace) -> Any:
+    from pwmctl.valve.simulate import SolverOptions
+
+    if args.rtol is None:
+        return SolverOptions()
+    try:
+        return SolverOptions(rtol=args.rtol)
+    except ParameterError:
+        raise CliError(f"--rtol {args.rtol!r}: must be a number in [1e-13, 0.1]") from None
+
+
+def _announce_compilation(quiet: bool = False, full_plant: bool = True) -> None:
+    """Say so on stderr when this run will first compile the simulator (once per install, about half a minute)."""
+    if quiet:
+        return
+    from pwmctl.rig.kernel import kernels_compiled
+
+    if not kernels_compiled(full_plant):
+        about = "about 30 s" if full_plant else "about 10 s"
+        print(f"pwmctl: first run after install: compiling the simulator's kernels for this machine ({about}, "
+              "once; numba keeps them in its cache)", file=sys.stderr, flush=True)
+
+
+def _print_json(obj: Any) -> None:
+    from pwmctl.output import readable
+
+    print(json.dumps(readable(obj), indent=2, allow_nan=False))
+
+
+def _operating_dict(params: ValveParams) -> dict[str, float]:
+    o, g = params.operating, params.geometry
+    return {
+        "sleeve_factor": o.sleeve_factor,
+        "load_pressure_bar": o.load_pressure / BAR,
+        "shaft_speed_rpm": o.shaft_speed / RPM,
+        "compliance_mm3_per_bar": params.circuit.compliance * BAR * 1e9,
+        "shaft_diameter_mm": g.shaft_diameter / MM,
+        "porting_travel_per_cycle_mm": g.porting_travel_per_cycle / MM,
+        "max_sleeve_factor": g.max_sleeve_factor,
+    }
+
+
+class _Progress:
+    """A progress bar on stderr: redrawn in place on a terminal, one closing line otherwise."""
+
+    def __init__(self, label: str, enabled: bool = True) -> None:
+        self.label = label
+        self.enabled = enabled
+        self.start = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        if self.tty or done == total:
+            width = 30
+            filled = int(width * done / total)
+            elapsed = time.perf_counter() - self.start
+            end = "\n" if done == total else ""
+            sys.stderr.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} "
+                             f"points, {elapsed:.1f} s{end}")
+            sys.stderr.flush()
+
+
+class _Stages:
+    """Progress of a command's stages on stderr, on a terminal and in a log alike.
+
+    A line per finished stage with its wall time; bars for the stages that count points; on a terminal the
+    running stage is named as it starts.
+    """
+
+    def __init__(self, label: str, enabled: bool = True, bars: Sequence[str] = ()) -> None:
+        self.label, self.enabled, self.bar_stages = label, enabled, set(bars)
+        self.tty = sys.stderr.isatty()
+        self.bars: dict[str, _Progress] = {}
+        self.started: dict[str, float] = {}
+        self.mark = time.perf_counter()  # when the last stage finished: where a stage first seen done began
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        if stage in self.bar_stages:
+            self.bars.setdefault(stage, _Progress(f"{self.label}: {stage}"))(done, total)
+            self.mark = time.perf_counter()
+            return
+        now = time.perf_counter()
+        if stage not in self.started:
+            self.started[stage] = now if done < total else self.mark
+            if self.tty and done < total:
+                sys.stderr.write(f"\r{self.label}: {stage} ...")
+                sys.stderr.flush()
+        if done == total:
+            back = "\r" if self.tty else ""
+            sys.stderr.write(f"{back}{self.label}: {stage} {now - self.started[stage]:.1f} s\n")
+            sys.stderr.flush()
+            self.mark = now
+
+
+def _scenario_file(text: str) -> Path:
+    """Return a scenario file's path, or the file of the built-in scenario of that name (``setpoint-step``)."""
+    from pwmctl.closedloop.builtin import builtin_scenario
+
+    path = Path(text)
+    if path.exists() or path.suffix == ".toml" or "/" in text:
+        return path
+    return builtin_scenario(text)

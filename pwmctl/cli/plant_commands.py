@@ -1,0 +1,213 @@
+"""The commands on the valve and the rig: cycle, simulate, map, calibrate, study, identify, params."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from pwmctl.cli.common import (
+    CliError,
+    _announce_compilation,
+    _operating_dict,
+    _options_from,
+    _params_from,
+    _print_json,
+    _Progress,
+    _Stages,
+    _thesis_params,
+)
+from pwmctl.params import BAR, MM, RPM, iter_parameters
+
+
+def _cmd_cycle(args: argparse.Namespace) -> None:
+    from pwmctl.valve.simulate import periodic_steady_state
+
+    params = _params_from(args)
+    _announce_compilation(full_plant=params.extended)
+    if params.extended:
+        from pwmctl.rig.plant import periodic_full
+
+        result = periodic_full(params) if args.rtol is None else periodic_full(params, rtol=_options_from(args).rtol)
+        if args.json:
+            _print_json({**result, "operating_point": _operating_dict(params)})
+            return
+        print(f"Periodic steady state of the full plant ({args.preset}): load flow "
+              f"{result['mean_load_flow_lpm']:.3f} L/min (ripple {result['load_flow_ripple_lpm']:.4f} L/min p-p) at "
+              f"{result['mean_load_pressure_bar']:.2f} bar, QL/QP = {100 * result['load_flow_ratio']:.2f} %, "
+              f"efficiency {100 * result['efficiency']:.2f} %, after {result['periodic_iterations']} Newton steps")
+        return
+    stats = periodic_steady_state(params, _options_from(args))
+    if args.json:
+        _print_json({**stats.to_dict(), "operating_point": _operating_dict(params)})
+        return
+    d = stats.to_dict()
+    o = params.operating
+    print(f"Periodic steady state at X = {o.sleeve_factor:g}, PL = {o.load_pressure / BAR:g} bar, "
+          f"{o.shaft_speed / RPM:g} rpm ({args.preset}):")
+    print(f"  load flow      QL/QP = {100 * d['load_flow_ratio']:.2f} %  ({d['mean_load_flow_lpm']:.3f} L/min)")
+    print(f"  efficiency     eta   = {100 * d['efficiency']:.2f} %  (Eq. 3.23)")
+    print(f"  pump pressure  mean {d['mean_pump_pressure_bar']:.2f} bar, "
+          f"{d['min_pump_pressure_bar']:.3f} to {d['max_pump_pressure_bar']:.2f} bar")
+    print(f"  dissipation    valve {d['valve_dissipation_w']:.1f} W, "
+          f"check valve {d['check_valve_dissipation_w']:.1f} W")
+    print(f"  solver         {d['steps']} steps, periodic after {d['periodic_iterations']} cycle map(s)")
+
+
+def _cmd_simulate(args: argparse.Namespace) -> None:
+    from pwmctl.output import write_outputs
+    from pwmctl.valve.simulate import simulate
+
+    if (args.out is None) == (not args.json):
+        raise CliError("give exactly one of --out DIR or --json")
+    params = _params_from(args)
+    _announce_compilation(full_plant=params.extended)
+    if params.extended:
+        from pwmctl.rig.plant import simulate_full
+
+        periodic = args.start == "periodic"
+        if periodic and args.initial_pressure_bar:
+            raise CliError("--initial-pressure-bar is for --start rest; a periodic start takes its own state")
+        traj = simulate_full(params, args.duration, initial_pressure=args.initial_pressure_bar * BAR,
+                             options=_options_from(args), periodic_start=periodic)
+        window = 1.0 if args.duration >= 1.5 else None
+        summary = {**traj.summary(window=window), "start": args.start, "operating_point": _operating_dict(params)}
+        plot = lambda path: save_figure(traj.plot(window=window), path)  # noqa: E731 - the same window
+    else:
+        if args.start != "rest":
+            raise CliError(f"--start {args.start}: the thesis model starts from rest (a preset without extensions "
+                           "becomes periodic within the first cycle; `pwmctl cycle` gives that state)")
+        traj = simulate(params, args.duration, initial_pressure=args.initial_pressure_bar * BAR,
+                        options=_options_from(args))
+        summary = {**traj.summary(), "operating_point": _operating_dict(params)}
+        plot = lambda path: save_figure(traj.plot(), path)  # noqa: E731
+    if args.json:
+        _print_json(summary)
+        return
+    from pwmctl.reports.figures import save_figure  # only when writing: matplotlib is slow to import
+
+    def write_summary(path: str) -> None:
+        from pwmctl.output import readable
+
+        with open(path, "w") as fh:
+            json.dump(readable(summary), fh, indent=2, allow_nan=False)
+
+    files = write_outputs(args.out, {
+        "timeseries.csv": traj.write_csv,
+        "timeseries.png": plot,
+        "summary.json": write_summary,
+    })
+    where = (f" over t = {summary['averaged_from_s']:.3g}-{summary['averaged_to_s']:.3g} s"
+             if "averaged_from_s" in summary else "")
+    print(f"QL/QP = {100 * summary['load_flow_ratio']:.2f} %, efficiency = {100 * summary['efficiency']:.2f} %{where}; "
+          f"wrote {', '.join(str(f) for f in files)}")
+
+
+def _cmd_map(args: argparse.Namespace) -> None:
+    from pwmctl.output import write_outputs
+    from pwmctl.reports.figures import save_figure, study_figure
+    from pwmctl.valve.studies import map_studies
+
+    params = _thesis_params(args)
+    _announce_compilation(args.quiet, full_plant=False)
+    results = map_studies(
+        params,
+        positions=args.positions,
+        load_pressures=[v * BAR for v in args.load_pressures_bar],
+        shaft_speeds=[v * RPM for v in args.shaft_speeds_rpm],
+        shaft_diameters=[v * MM for v in args.shaft_diameters_mm],
+        relief_pressure=None if args.relief_pressure_bar is None else args.relief_pressure_bar * BAR,
+        options=_options_from(args),
+        progress=_Progress("map", enabled=not args.quiet),
+    )
+    writers = {}
+    for name, result in results.items():
+        writers[f"{name}.csv"] = result.write_csv
+        writers[f"{name}.png"] = (lambda r: lambda path: save_figure(study_figure(r), path))(result)
+    files = write_outputs(args.out, writers)
+    print(f"wrote {len(files)} files to {args.out}")
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> None:
+    from pwmctl.valve.calibrate import calibrate_porting_travel
+
+    # The factor is what is fitted: start from one long enough to admit the requested sleeve factor.
+    overrides = [*args.overrides, ("geometry.porting_travel_factor", 20.0)]
+    base = _thesis_params(argparse.Namespace(**{**vars(args), "overrides": overrides}))
+    result = calibrate_porting_travel(base, args.load_flow_ratio)
+    out = {
+        "porting_travel_factor": result.porting_travel_factor,
+        "porting_travel_per_cycle_mm": result.porting_travel_per_cycle / MM,
+        "literal_travel_per_cycle_mm": result.literal_travel_per_cycle / MM,
+        "target_load_flow_ratio": result.target_load_flow_ratio,
+        "achieved_load_flow_ratio": result.achieved_load_flow_ratio,
+        "efficiency": result.efficiency,
+        "evaluations": result.evaluations,
+        "operating_point": _operating_dict(result.params),
+    }
+    if args.json:
+        _print_json(out)
+        return
+    print(f"porting_travel_factor = {out['porting_travel_factor']:.7g}: v*T = "
+          f"{out['porting_travel_per_cycle_mm']:.4f} mm per cycle against the literal pi*D/2 = "
+          f"{out['literal_travel_per_cycle_mm']:.4f} mm")
+    print(f"QL/QP = {100 * out['achieved_load_flow_ratio']:.4f} % (target {100 * args.load_flow_ratio:.4f} %), "
+          f"efficiency {100 * out['efficiency']:.2f} %; use it with "
+          f"--set geometry.porting_travel_factor={out['porting_travel_factor']:.7g}")
+
+
+def _cmd_study(args: argparse.Namespace) -> None:
+    from pwmctl.rig.plant import accumulator_study
+
+    _announce_compilation(args.quiet)
+    if not args.json and args.out is None:
+        raise CliError("give --json to print the rows, or --out DIR for CSV and PNG")
+    params = _params_from(args)
+    volumes = [v * 1e-6 for v in args.volumes_cc]
+    rows = accumulator_study(params, volumes,
+                             progress=_Progress("accumulator study", enabled=not args.quiet and not args.json))
+    if args.json:
+        _print_json(rows)
+        return
+    import csv
+
+    from pwmctl.output import readable, write_outputs
+    from pwmctl.reports.figures import accumulator_figure, save_figure
+
+    def write_csv(path: str) -> None:
+        with open(path, "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(readable(rows))
+
+    files = write_outputs(args.out, {"accumulator.csv": write_csv,
+                                     "accumulator.png": lambda path: save_figure(accumulator_figure(rows), path)})
+    print(f"wrote {', '.join(str(f) for f in files)}")
+
+
+def _cmd_identify(args: argparse.Namespace) -> None:
+    from pwmctl.identify.pipeline import identify
+
+    _announce_compilation(args.quiet)
+    params = _params_from(args)
+    progress = _Stages("identify", enabled=not args.quiet, bars=("static sweep", "step tests", "AC sweep"))
+    result = identify(params, progress=progress)
+    files = result.write(args.out)
+    q = result.quality
+    print(f"{result.model.name}: validation fit {result.validation['fit_percent']:.1f} %, "
+          f"sweep error up to {q['max_magnitude_error_db']:.1f} dB / {q['max_phase_error_deg']:.0f} deg in "
+          f"{q['band_hz'][0]:g}-{q['band_hz'][1]:g} Hz; wrote {len(files)} files to {args.out}")
+
+
+def _cmd_params(args: argparse.Namespace) -> None:
+    params = _params_from(args)
+    rows = list(iter_parameters(params))
+    if args.json:
+        _print_json({name: {"value": value, "unit": unit, "doc": doc} for name, value, unit, doc in rows})
+        return
+    width = max(len(r[0]) for r in rows)
+    for name, value, unit, doc in rows:
+        print(f"{name:<{width}}  {value:<12.7g} {unit:<12} {doc}")
+    g = params.geometry
+    print(f"# derived: compliance {params.circuit.compliance * BAR * 1e9:.4g} mm^3/bar, porting travel per cycle "
+          f"{g.porting_travel_per_cycle / MM:.4g} mm, max sleeve factor {g.max_sleeve_factor:.4g}, "
+          f"cycle period {params.cycle_period * 1e3:.4g} ms")
