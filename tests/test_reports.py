@@ -19,10 +19,10 @@ from controllers.mpc import MPCController
 from controllers.pid import PIDController
 from controllers.tuning import tune_pid
 from pwmctl.cli import main
+from pwmctl.closedloop import loop_analysis as la
 from pwmctl.closedloop.metrics import cycle_ripple
 from pwmctl.params import LPM, MM
 from pwmctl.reports import linear as lr
-from pwmctl.reports import loop_analysis as la
 from pwmctl.reports.scenario import ripple_band, scenario_report_html, write_scenario_report
 from pwmctl.rig import kernel
 from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 
 from controllers.model import load_linear_model
+from pwmctl.closedloop import loop_analysis as la
 from pwmctl.reports import linear as lr
-from pwmctl.reports import loop_analysis as la
 from pwmctl.reports import scenario as sr
 
 ROOT = Path(__file__).parents[1]

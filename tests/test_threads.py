@@ -17,10 +17,10 @@ def test_blas_runs_single_threaded_inside_and_is_restored_after():
 
 
 def test_the_heavy_entry_points_run_single_threaded():
+    from pwmctl.closedloop.loop_analysis import analyze_loop
     from pwmctl.closedloop.runner import design_controller, run_scenario
     from pwmctl.closedloop.sweep import run_one
     from pwmctl.identify.pipeline import identify
-    from pwmctl.reports.loop_analysis import analyze_loop
     from pwmctl.rig.plant import accumulator_study
 
     for func in (identify, run_scenario, design_controller, run_one, analyze_loop, accumulator_study):

@@ -221,9 +221,7 @@ def _cmd_sweep(args: argparse.Namespace, scenario: Any) -> int:
 def _cmd_report(args: argparse.Namespace) -> None:
     from controllers.base import load_controller
     from controllers.model import load_linear_model
-    from pwmctl.closedloop.scenario_file import load_scenario
-    from pwmctl.reports.linear import write_loop_report
-    from pwmctl.reports.loop_analysis import (
+    from pwmctl.closedloop.loop_analysis import (
         analyze_loop,
         describe_controller,
         load_ac_sweep,
@@ -231,6 +229,8 @@ def _cmd_report(args: argparse.Namespace) -> None:
         run_on_scenario,
         run_step_from_loop,
     )
+    from pwmctl.closedloop.scenario_file import load_scenario
+    from pwmctl.reports.linear import write_loop_report
 
     if args.meter_lag_ms is not None and not args.meter_lag_ms >= 0:
         raise CliError(f"--meter-lag-ms {args.meter_lag_ms:g}: must be a number >= 0")

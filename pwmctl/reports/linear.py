@@ -1,6 +1,6 @@
 """The linear analysis report: Bode, sensitivity, Nyquist, root locus, step, margins and poles of one loop.
 
-The analysis itself is :func:`pwmctl.reports.loop_analysis.analyze_loop`. :func:`write_loop_report` writes
+The analysis itself is :func:`pwmctl.closedloop.loop_analysis.analyze_loop`. :func:`write_loop_report` writes
 ``report.html`` (one self-contained file), ``loop.json`` and every figure as PNG and SVG, all or nothing.
 """
 
@@ -15,6 +15,7 @@ from typing import Any
 import control
 import numpy as np
 
+from pwmctl.closedloop.loop_analysis import LoopAnalysis
 from pwmctl.params import LPM, MM
 from pwmctl.reports.html import (
     RenderedFigure,
@@ -27,7 +28,6 @@ from pwmctl.reports.html import (
     table_html,
     versions_table,
 )
-from pwmctl.reports.loop_analysis import LoopAnalysis
 
 # --- figures -------------------------------------------------------------------------------------------------
 

@@ -1,4 +1,4 @@
-"""The linear analysis of a controller on the identified plant (its report is :mod:`pwmctl.reports.linear`).
+"""The linear analysis of a controller on an identified plant (its report is :mod:`pwmctl.reports.linear`).
 
 :func:`analyze_loop` takes any controller block and the identified model, linearizes the block exactly at the
 model's operating point (:mod:`controllers.linear`; the block is copied, reset there and settled, so that an
