@@ -188,6 +188,12 @@ def load_linear_model(path: str | Path) -> LinearModel:
         data = json.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ParameterError(f"{path}: cannot read a model ({exc})") from None
+    return linear_model_from_dict(data, str(path))
+
+
+def linear_model_from_dict(data: Any, source: str = "model") -> LinearModel:
+    """Build a :class:`LinearModel` from a model file's data (``operating_point`` and ``model.discrete``)."""
+    path = source
     try:
         disc = data["model"]["discrete"]
         op = data["operating_point"]

@@ -305,7 +305,10 @@ def test_a_sweep_run_is_the_scenarios_closed_loop(serial):
     s = serial.scenario
     run = serial.runs[2]
     direct = run_scenario(run_variant(s, run), design=design_controller(s))
-    assert flat_metrics({**direct.metrics, "tuning": None}) == serial.rows[2]["metrics"]
+    row = serial.rows[2]["metrics"]
+    # The row adds the loop's margins on the run's plant (test_each_run_carries_the_loop_margins_on_its_own_plant).
+    assert flat_metrics({**direct.metrics, "tuning": None}) == {k: v for k, v in row.items()
+                                                                 if not k.startswith("loop_")}
 
 
 def test_local_processes_give_the_serial_rows_bit_for_bit(mc_file, serial):
@@ -606,3 +609,31 @@ def test_cli_a_study_whose_every_run_failed_exits_nonzero(mc_file, monkeypatch, 
     captured = capsys.readouterr()
     assert "4/4 runs (4 failed)" in captured.out
     assert "every one of the 4 runs failed" in captured.err and "no periodic state" in captured.err
+
+
+def test_each_run_carries_the_loop_margins_on_its_own_plant(serial):
+    """A robustness study of a controller is half a study without its margins on each plant."""
+    from controllers.base import block_from_dict
+    from pwmctl.closedloop.loop_analysis import margins_on_plant
+    from pwmctl.closedloop.runner import design_controller
+
+    keys = ("loop_gain_margin_db", "loop_phase_margin_deg", "loop_delay_margin_s", "loop_max_sensitivity")
+    for row in serial.rows:
+        assert all(row["metrics"][k] is not None for k in keys), row["metrics"]
+        assert row["metrics"]["loop_gain_margin_db"] > 6 and 1.0 < row["metrics"]["loop_max_sensitivity"] < 2.0
+    # The margins differ from plant to plant, and the summary's worst case is the smallest margin, the largest Ms.
+    gms = [row["metrics"]["loop_gain_margin_db"] for row in serial.rows]
+    assert np.ptp(gms) > 0.01
+    s = serial.summary()["metrics"]
+    assert s["loop_gain_margin_db"]["worst"]["value"] == pytest.approx(min(gms))
+    assert s["loop_max_sensitivity"]["worst"]["value"] == pytest.approx(
+        max(row["metrics"]["loop_max_sensitivity"] for row in serial.rows))
+    # One run again, by hand: the nominal design on that run's plant, settled where the run started.
+    run = serial.rows[0]
+    variant = run_variant(serial.scenario, serial.runs[0])
+    law = block_from_dict(design_controller(serial.scenario).controller.to_dict())
+    from pwmctl.closedloop.runner import initial_point
+
+    point = initial_point(variant, design_controller(serial.scenario).model)
+    again = margins_on_plant(law, variant.params, point.command, sensor_time_constant=variant.flow_sensor.time_constant)
+    assert again["gain_margin_db"] == pytest.approx(run["metrics"]["loop_gain_margin_db"], rel=1e-9)

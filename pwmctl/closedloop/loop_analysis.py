@@ -451,3 +451,28 @@ def run_on_scenario(scenario: Any, controller: Block) -> Any:
     point = initial_point(scenario, load_linear_model(scenario.model_path))
     block.reset(point.command, [point.load_flow, math.nan])
     return run_from_point(scenario, point, block)
+
+
+#: The loop figures a robustness study reports per plant (and how each is worse: lower or higher).
+PLANT_MARGINS = ("gain_margin_db", "phase_margin_deg", "delay_margin_s", "max_sensitivity")
+
+
+def margins_on_plant(controller: Block, params: Any, command: float, *, sensor_time_constant: float = 0.0
+                     ) -> dict[str, float]:
+    """Margins of ``controller`` on one plant, from that plant's physics-based averaged model at ``command``.
+
+    The plant is settled at the sleeve position ``command`` [m] (:func:`pwmctl.identify.experiments.settle_point`)
+    and linearized by :func:`pwmctl.identify.averaged.averaged_model`; the loop is then analysed exactly as
+    ``pwmctl report`` does. Returns ``gain_margin_db``, ``phase_margin_deg``, ``delay_margin_s`` and
+    ``max_sensitivity`` (``inf`` for a margin that no crossover limits).
+    """
+    from controllers.model import linear_model_from_dict
+    from pwmctl.identify.averaged import averaged_model
+    from pwmctl.identify.experiments import settle_point
+    from pwmctl.identify.pipeline import operating_point_dict
+
+    point = settle_point(params, command)
+    data = {"operating_point": operating_point_dict(point), "model": averaged_model(point).to_dict()}
+    model = linear_model_from_dict(data, "the plant's averaged model")
+    analysis = analyze_loop(controller, model, sensor_time_constant=sensor_time_constant)
+    return {key: float(analysis.margins[key]) for key in PLANT_MARGINS}

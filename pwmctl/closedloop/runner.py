@@ -58,6 +58,7 @@ class ScenarioResult:
     loop: LoopResult
     metrics: dict[str, Any]
     controller_file: dict[str, Any]
+    initial: Any = None  # the InitialPoint the run started from (its command, flow, plant state)
 
 
 def controller_stroke(scenario: Any) -> tuple[float, float]:
@@ -256,4 +257,4 @@ def run_scenario(scenario: Any, *, design: Design | None = None,
     metrics["initial_flow_lpm"] = point.load_flow / LPM
     metrics["tuning"] = design.tuning.to_dict() if design.tuning is not None else None
     return ScenarioResult(scenario=scenario, design=design, loop=loop, metrics=metrics,
-                          controller_file=controller_file)
+                          controller_file=controller_file, initial=point)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import itertools
+import math
 import os
 import tempfile
 import time
@@ -304,8 +305,28 @@ def run_one(scenario: str | Path | Scenario | Mapping[str, Any], run: RunSpec | 
         result = run_scenario(variant, design=ready)
     except Exception as exc:  # one bad plant must not end the sweep
         return {**_failed_row(run, exc), "wall_time_s": time.perf_counter() - t0}
+    metrics = flat_metrics(result.metrics)
+    metrics.update(_plant_margins(variant, result))
     return {"index": run.index, "seed": run.seed, "parameters": dict(run.parameters), "status": "ok", "error": None,
-            "metrics": flat_metrics(result.metrics), "wall_time_s": time.perf_counter() - t0}
+            "metrics": metrics, "wall_time_s": time.perf_counter() - t0}
+
+
+def _plant_margins(variant: Scenario, result: Any) -> dict[str, Any]:
+    """``loop_<margin>`` of the run's controller on the run's plant (its averaged model at the run's start).
+
+    A plant the averaged model cannot describe there (below the accumulator's precharge, say) gives None for each,
+    and the run stands: its time-domain metrics are measured on the switched plant all the same.
+    """
+    from controllers.base import block_from_dict
+    from pwmctl.closedloop.loop_analysis import PLANT_MARGINS, margins_on_plant
+
+    law = block_from_dict(result.design.controller.to_dict())  # a fresh copy: the run's controller has moved on
+    try:
+        margins = margins_on_plant(law, variant.params, result.initial.command,
+                                   sensor_time_constant=variant.flow_sensor.time_constant)
+    except (ParameterError, ArithmeticError, ValueError, np.linalg.LinAlgError):
+        return {f"loop_{key}": None for key in PLANT_MARGINS}
+    return {f"loop_{key}": (value if math.isfinite(value) else None) for key, value in margins.items()}
 
 
 def _run_for_map(run: RunSpec, *, scenario: Mapping[str, Any], design: Mapping[str, Any] | None) -> dict[str, Any]:

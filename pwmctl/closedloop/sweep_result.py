@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import textwrap
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +21,8 @@ from pwmctl.output import json_ready
 
 #: Metrics for which a lower value is worse; every other metric is worse when higher (errors, overshoot,
 #: times, IAE, ripple, counts), except those in _NO_WORST.
-_LOWER_IS_WORSE = ("efficiency", "efficiency_whole_run")
+_LOWER_IS_WORSE = ("efficiency", "efficiency_whole_run", "loop_gain_margin_db", "loop_phase_margin_deg",
+                   "loop_delay_margin_s")
 _NO_WORST = ("initial_flow_lpm",)
 #: Metrics whose null means "never, within the run" (did not rise, settle or recover): the worst value.
 _NULL_IS_WORST = ("rise_time_s", "settling_time_s", "recovery_time_s")
@@ -32,6 +34,10 @@ _HEADLINE = {
     "iae": "IAE [(L/min) s]",
     "load_flow_ripple_lpm": "load-flow ripple [L/min]",
     "efficiency": "efficiency [-]",
+    "loop_gain_margin_db": "gain margin on the plant's averaged model [dB]",
+    "loop_phase_margin_deg": "phase margin on the plant's averaged model [deg]",
+    "loop_delay_margin_s": "delay margin on the plant's averaged model [s]",
+    "loop_max_sensitivity": "Ms on the plant's averaged model",
 }
 _SCATTER = ("overshoot_pct", "steady_state_error_pct", "settling_time_s")
 
@@ -286,7 +292,7 @@ class SweepResult:
             if missing:
                 what = "never" if metric.endswith(_NULL_IS_WORST) else "null"
                 ax.text(0.98, 0.6, f"{missing} {what}", transform=ax.transAxes, ha="right", fontsize=7, color="C3")
-            ax.set_xlabel(_HEADLINE[metric], fontsize=8)
+            ax.set_xlabel(textwrap.fill(_HEADLINE[metric], 34), fontsize=8)
             ax.set_ylabel("runs", fontsize=8)
             ax.tick_params(labelsize=7)
             ax.grid(True, alpha=0.3)
@@ -295,7 +301,12 @@ class SweepResult:
         labels = [n for n in s["robustness"] if n != "all"] + ["all"]
         fractions = [s["robustness"][n]["fraction"] or 0.0 for n in labels]
         ax.barh(range(len(labels)), fractions, color=["C0"] * (len(labels) - 1) + ["C2"])
-        ax.set_yticks(range(len(labels)), labels, fontsize=7)
+        ax.set_yticks(range(len(labels)), [n.replace("_", " ") for n in labels], fontsize=7)
+        for i, name in enumerate(labels):  # the count at the bar's end, inside it where the bar is long
+            r = s["robustness"][name]
+            inside = fractions[i] > 0.75
+            ax.text(fractions[i] + (-0.02 if inside else 0.02), i, f"{r['met']}/{r['of']}", va="center",
+                    ha="right" if inside else "left", fontsize=7, color="white" if inside else "black")
         ax.set_xlim(0.0, 1.0)
         ax.set_xlabel("fraction of runs meeting", fontsize=8)
         ax.tick_params(labelsize=7)

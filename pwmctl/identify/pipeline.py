@@ -44,6 +44,19 @@ DEFAULT_FREQUENCIES = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 3.0, 3.5, 4.0, 4.5, 
                        20.0, 25.0, 29.0)
 
 
+def operating_point_dict(pt: IdentificationPoint) -> dict[str, float]:
+    """Return the operating point as a model file writes it (display units)."""
+    return {
+        "sleeve_position_mm": pt.command / MM,
+        "sleeve_factor": 2 * pt.command / pt.params.geometry.diamond_diagonal,
+        "load_flow_lpm": pt.load_flow / LPM,
+        "load_pressure_bar": pt.load_pressure / BAR,
+        "needle_valve_area_mm2": pt.params.load.needle_valve_area / MM**2,
+        "accumulator_volume_cc": pt.params.load.accumulator_volume / CC,
+        "sample_time_s": pt.period,
+    }
+
+
 @dataclass
 class IdentificationResult:
     """Everything :func:`identify` measured and fitted; :meth:`write` saves it."""
@@ -69,15 +82,7 @@ class IdentificationResult:
     def _json(self) -> dict[str, Any]:
         pt = self.point
         return {
-            "operating_point": {
-                "sleeve_position_mm": pt.command / MM,
-                "sleeve_factor": 2 * pt.command / pt.params.geometry.diamond_diagonal,
-                "load_flow_lpm": pt.load_flow / LPM,
-                "load_pressure_bar": pt.load_pressure / BAR,
-                "needle_valve_area_mm2": pt.params.load.needle_valve_area / MM**2,
-                "accumulator_volume_cc": pt.params.load.accumulator_volume / CC,
-                "sample_time_s": pt.period,
-            },
+            "operating_point": operating_point_dict(pt),
             "model": self.model.to_dict(),
             "averaged_model": self.averaged.to_dict(),
             "order_selection": {"criterion": "BIC on the AC sweep (complex relative error, coherence-weighted)",

@@ -34,8 +34,11 @@ body { font-family: sans-serif; margin: 1.5em auto; padding: 0 1em; max-width: 7
 h1 { font-size: 1.5em; } h2 { font-size: 1.2em; margin-top: 1.6em; border-bottom: 1px solid #ccc; }
 figure { margin: 1em 0; } figure svg { max-width: 100%; height: auto; display: block; }
 figcaption { font-size: 0.9em; color: #555; }
-table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.9em; }
+table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.9em; display: block; max-width: 100%;
+        overflow-x: auto; }
+table table { display: table; }
 th, td { border: 1px solid #ccc; padding: 0.2em 0.6em; text-align: left; vertical-align: top; }
+td { overflow-wrap: anywhere; } td.text { white-space: pre-wrap; min-width: 20em; max-width: 48em; }
 th { background: #f3f3f3; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
 pre { background: #f7f7f7; border: 1px solid #ddd; padding: 0.8em; overflow-x: auto; font-size: 0.85em; }
 p.note { font-size: 0.9em; color: #555; }
@@ -138,7 +141,11 @@ def figure_html(fig: RenderedFigure) -> str:
 def _cell(value: Any) -> str:
     numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
     text = escape(format_value(value))
-    return f'<td class="num">{text}</td>' if numeric else f"<td>{text}</td>"
+    if numeric:
+        return f'<td class="num">{text}</td>'
+    if isinstance(value, str) and len(value) > 40:  # an error or a note: wrapped, readable, within the page
+        return f'<td class="text">{text}</td>'
+    return f"<td>{text}</td>"
 
 
 def table_html(key: str, header: Sequence[str], rows: Iterable[Sequence[Any]], caption: str = "",
