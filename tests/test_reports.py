@@ -429,3 +429,29 @@ def test_cli_report_takes_the_meter_lag_the_controller_file_records(run_result, 
                  "--out", str(tmp_path / "bad")]) == 2
     assert "is an estimator, not a controller" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_linear_report_figures_read_as_an_engineer_expects(analysis):
+    """Plant Bode in dB with phase of -G from 0 deg (G(0) < 0), phase ticks every 90 deg, a readable root locus."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    fig = lr.plant_bode_figure(analysis)
+    ax_m, ax_p = fig.axes[:2]
+    assert "dB" in ax_m.get_ylabel() and "−G" in ax_p.get_ylabel()
+    phase = ax_p.get_lines()[0].get_ydata()
+    assert abs(phase[0]) < 5.0  # -G at DC: 0 deg, lags below it
+    ticks = [t for t in ax_p.get_yticks() if ax_p.get_ylim()[0] <= t <= ax_p.get_ylim()[1]]
+    assert ticks and all(abs(t % 90.0) < 1e-9 for t in ticks)
+    loop = lr.loop_bode_figure(analysis)
+    assert all(abs(t % 90.0) < 1e-9 for t in loop.axes[1].get_yticks())
+    rl = lr.root_locus_figure(analysis)
+    main_ax = rl.axes[0]
+    poles = analysis.root_locus([1.0])[0]
+    (x0, x1), (y0, y1) = main_ax.get_xlim(), main_ax.get_ylim()
+    inside = [p for p in poles if abs(p) <= 1.5]
+    assert all(x0 <= p.real <= x1 and y0 <= p.imag <= y1 for p in inside)
+    assert main_ax.get_position().width > 1.5 * rl.axes[1].get_position().width  # the loop's panel is the big one
+    for f in (fig, loop, rl):
+        assert f.get_size_inches()[0] == lr.FIGURE_WIDTH
+        matplotlib.pyplot.close(f)

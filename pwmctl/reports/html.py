@@ -32,7 +32,7 @@ PACKAGES = ("pwmctl", "numpy", "scipy", "control", "casadi", "filterpy", "numba"
 _CSS = """
 body { font-family: sans-serif; margin: 1.5em auto; padding: 0 1em; max-width: 70em; color: #222; line-height: 1.4; }
 h1 { font-size: 1.5em; } h2 { font-size: 1.2em; margin-top: 1.6em; border-bottom: 1px solid #ccc; }
-figure { margin: 1em 0; } figure svg { max-width: 100%; height: auto; display: block; }
+figure { margin: 1em 0; } figure svg { width: 100%; height: auto; display: block; }
 figcaption { font-size: 0.9em; color: #555; }
 table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.9em; display: block; max-width: 100%;
         overflow-x: auto; }

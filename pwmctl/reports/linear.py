@@ -46,6 +46,28 @@ def _phase_deg(h: np.ndarray, start_near: float) -> np.ndarray:
     return ph - 360.0 * round((ph[0] - start_near) / 360.0)
 
 
+#: Every figure of the report is drawn this wide [in]; the page shows each at its full width.
+FIGURE_WIDTH = 10.0
+
+
+def _phase_axis(ax: Any) -> None:
+    """Phase ticks every 90 degrees."""
+    from matplotlib.ticker import MultipleLocator
+
+    ax.yaxis.set_major_locator(MultipleLocator(90.0))
+
+
+def _sign_convention(h: np.ndarray) -> tuple[np.ndarray, str]:
+    """Return the response as an engineer reads a reverse-acting element: -h where the DC gain is negative.
+
+    The valve's flow falls as the sleeve opens the bleed (G(0) < 0), so the controller's gain is negative too and
+    L = C H G is positive. Each is drawn as -G and -C, starting at 0 deg, and its label says so.
+    """
+    if h[0].real < 0:
+        return -h, "−"
+    return h, ""
+
+
 def _mark_nyquist(ax: Any, analysis: LoopAnalysis) -> None:
     ax.axvline(0.5 / analysis.sample_time, color="0.5", ls=":", lw=0.8)
 
@@ -54,29 +76,39 @@ def plant_bode_figure(analysis: LoopAnalysis) -> Any:
     """Bode plot of the identified plant in (L/min)/mm, with the switched plant's AC-sweep points."""
     plt = _plt()
     f = analysis.frequency
-    g = analysis.response(analysis.plant, f) * (MM / LPM)
-    fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(7.5, 6), sharex=True)
-    phase = _phase_deg(g, 180.0 if g[0].real < 0 else 0.0)
-    ax_m.loglog(f, np.abs(g), lw=1.2, label="identified model")
+    g, sign = _sign_convention(analysis.response(analysis.plant, f) * (MM / LPM))
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(FIGURE_WIDTH, 6), sharex=True)
+    phase = _phase_deg(g, 0.0)
+    ax_m.semilogx(f, 20 * np.log10(np.abs(g)), lw=1.2, label="identified model")
     ax_p.semilogx(f, phase, lw=1.2, label="identified model")
     if analysis.ac_sweep:
         pts = analysis.ac_sweep
         fs = np.array([p["frequency_hz"] for p in pts])
         mag = np.array([p["magnitude"] for p in pts])
         sig = np.array([p.get("magnitude_sigma", 0.0) or 0.0 for p in pts])
-        ph = np.array([p["phase_deg"] for p in pts])
+        ph = np.array([p["phase_deg"] for p in pts]) + (180.0 if sign else 0.0)
         ref = np.interp(np.log(fs), np.log(f), phase)
         ph = ph + 360.0 * np.round((ref - ph) / 360.0)
-        ax_m.errorbar(fs, mag, yerr=sig, fmt="o", ms=4, mfc="none", color="C3", label="switched plant, AC sweep")
+        db = 20 * np.log10(mag)
+        err = [db - 20 * np.log10(np.maximum(mag - sig, mag * 1e-3)), 20 * np.log10(mag + sig) - db]
+        ax_m.errorbar(fs, db, yerr=err, fmt="o", ms=4, mfc="none", color="C3", label="switched plant, AC sweep")
         ax_p.plot(fs, ph, "o", ms=4, mfc="none", color="C3", label="switched plant, AC sweep")
-    ax_m.set_ylabel("|G| [(L/min)/mm]")
-    ax_p.set_ylabel("phase [deg]")
+    ax_m.set_ylabel(f"|{sign}G| [dB re 1 (L/min)/mm]")
+    right = ax_m.secondary_yaxis("right", functions=(lambda d: 10 ** (d / 20),
+                                                     lambda v: 20 * np.log10(np.maximum(v, 1e-300))))
+    from matplotlib.ticker import LogLocator
+
+    right.yaxis.set_major_locator(LogLocator(subs=(1.0,)))
+    right.set_ylabel("[(L/min)/mm]")
+    ax_p.set_ylabel(f"phase of {sign}G [deg]")
+    _phase_axis(ax_p)
     ax_p.set_xlabel("frequency [Hz]")
     for ax in (ax_m, ax_p):
         _mark_nyquist(ax, analysis)
         ax.grid(True, which="both", alpha=0.3)
     ax_m.legend(fontsize=8)
-    fig.suptitle("Plant: sleeve command → cycle-mean load flow", fontsize=10)
+    note = " (G(0) < 0: shown as −G, the controller reverse-acting)" if sign else ""
+    fig.suptitle(f"Plant: sleeve command → cycle-mean load flow{note}", fontsize=10)
     fig.tight_layout()
     return fig
 
@@ -86,14 +118,19 @@ def controller_bode_figure(analysis: LoopAnalysis) -> Any:
     plt = _plt()
     f = analysis.frequency
     scale = LPM / MM
-    fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(7.5, 6), sharex=True)
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(FIGURE_WIDTH, 6), sharex=True)
+    signs = set()
     for sys, label in ((analysis.controller, "C: error → command"),
                        (analysis.reference_controller, "R: reference → command")):
         h = analysis.response(sys, f) * scale
-        ax_m.loglog(f, np.abs(h), lw=1.2, label=label)
-        ax_p.semilogx(f, _phase_deg(h, 180.0 if h[-1].real < 0 else 0.0), lw=1.2, label=label)
-    ax_m.set_ylabel("|C|, |R| [mm/(L/min)]")
-    ax_p.set_ylabel("phase [deg]")
+        # A PI's C(z) has its pole at z = 1: the low end is the integrator, its sign the gain's.
+        h, sign = (-h, "−") if h[-1].real < 0 or (h[0].real == 0 and h[0].imag > 0) else (h, "")
+        signs.add(sign)
+        ax_m.semilogx(f, 20 * np.log10(np.abs(h)), lw=1.2, label=f"{sign}{label}")
+        ax_p.semilogx(f, _phase_deg(h, 0.0 if h[-1].real >= 0 else 180.0), lw=1.2, label=f"{sign}{label}")
+    ax_m.set_ylabel("|C|, |R| [dB re 1 mm/(L/min)]")
+    ax_p.set_ylabel("phase [deg]" + (" (of −C, −R: reverse-acting)" if "−" in signs else ""))
+    _phase_axis(ax_p)
     ax_p.set_xlabel("frequency [Hz]")
     for ax in (ax_m, ax_p):
         _mark_nyquist(ax, analysis)
@@ -110,7 +147,7 @@ def loop_bode_figure(analysis: LoopAnalysis) -> Any:
     f = analysis.frequency
     L = analysis.loop_response(f)
     m = analysis.margins
-    fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(7.5, 6), sharex=True)
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(FIGURE_WIDTH, 6), sharex=True)
     ax_m.semilogx(f, 20 * np.log10(np.abs(L)), lw=1.2)
     ax_m.axhline(0.0, color="k", lw=0.6)
     phase = _phase_deg(L, 0.0)
@@ -128,6 +165,7 @@ def loop_bode_figure(analysis: LoopAnalysis) -> Any:
                      label=f"phase crossover {m['phase_crossover_hz']:.3g} Hz: GM {m['gain_margin_db']:.1f} dB")
     ax_m.set_ylabel("|L| [dB]")
     ax_p.set_ylabel("phase [deg]")
+    _phase_axis(ax_p)
     ax_p.set_xlabel("frequency [Hz]")
     for ax in (ax_m, ax_p):
         _mark_nyquist(ax, analysis)
@@ -144,7 +182,7 @@ def sensitivity_figure(analysis: LoopAnalysis) -> Any:
     f = analysis.frequency
     L = analysis.loop_response(f)
     m = analysis.margins
-    fig, ax = plt.subplots(figsize=(7.5, 4))
+    fig, ax = plt.subplots(figsize=(FIGURE_WIDTH, 4))
     ax.semilogx(f, 20 * np.log10(np.abs(1 / (1 + L))), lw=1.2, label=f"|S|, peak Ms = {m['max_sensitivity']:.3f}")
     ax.semilogx(f, 20 * np.log10(np.abs(L / (1 + L))), lw=1.2,
                 label=f"|T|, peak Mt = {m['max_complementary_sensitivity']:.3f}")
@@ -171,7 +209,7 @@ def nyquist_figure(analysis: LoopAnalysis) -> Any:
     f = analysis.frequency
     L = analysis.loop_response(f)
     m = analysis.margins
-    fig, ax = plt.subplots(figsize=(6.5, 6))
+    fig, ax = plt.subplots(figsize=(FIGURE_WIDTH, 6))
     ax.plot(L.real, L.imag, lw=1.2, label="L, 0 → Nyquist")
     ax.plot(L.real, -L.imag, lw=0.8, ls="--", color="C0", alpha=0.6, label="mirror")
     th = np.linspace(0, 2 * math.pi, 361)
@@ -202,7 +240,7 @@ def root_locus_figure(analysis: LoopAnalysis) -> Any:
     plt = _plt()
     gains = root_locus_gains(analysis)
     loci = analysis.root_locus(gains)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+    fig, axes = plt.subplots(1, 2, figsize=(FIGURE_WIDTH, 6), gridspec_kw={"width_ratios": [2.2, 1]})
     th = np.linspace(0, 2 * math.pi, 361)
     branches = root_locus_branches(loci)
     open_poles = analysis.root_locus([0.0])[0]
@@ -223,12 +261,19 @@ def root_locus_figure(analysis: LoopAnalysis) -> Any:
         ax.set_aspect("equal")
         ax.grid(True, alpha=0.3)
         ax.set_xlabel("Re z")
-    axes[0].set_xlim(-1.3, 1.3)
-    axes[0].set_ylim(-1.3, 1.3)
+    # The main panel: the loop's own poles (k = 1) and where they start (k = 0), framed with room around them;
+    # the whole unit disk, where everything crowds near z = 1, is the small panel.
+    pts = np.r_[open_poles, at_one]
+    pts = pts[np.abs(pts) <= 1.5]
+    cx, cy = 0.5 * (pts.real.max() + pts.real.min()), 0.0
+    half = max(0.6 * max(np.ptp(pts.real), 2 * np.abs(pts.imag).max()), 0.05)
+    axes[0].set_xlim(cx - half, min(cx + half, 1.3))
+    axes[0].set_ylim(cy - half, cy + half)
     axes[0].set_ylabel("Im z")
-    axes[1].set_xlim(0.6, 1.05)
-    axes[1].set_ylim(-0.25, 0.25)
-    axes[1].set_title("near z = 1", fontsize=9)
+    axes[0].set_title("the loop's poles", fontsize=9)
+    axes[1].set_xlim(-1.3, 1.3)
+    axes[1].set_ylim(-1.3, 1.3)
+    axes[1].set_title("the whole unit disk", fontsize=9)
     axes[0].legend(fontsize=7, loc="lower left")
     fig.suptitle(f"Root locus against the gain multiplier k on the controller ({analysis.label})", fontsize=10)
     return fig
@@ -262,7 +307,7 @@ def step_figure(analysis: LoopAnalysis, duration: float | None = None) -> Any:
         duration = float(run.t[-1]) if run is not None and run.t.size > 1 else 3.0
     t, y = analysis.step_response(duration)
     size = run.step if run is not None else LPM
-    fig, ax = plt.subplots(figsize=(7.5, 4))
+    fig, ax = plt.subplots(figsize=(FIGURE_WIDTH, 4))
     ax.axhline(size / LPM, color="k", lw=0.6, ls=":", label="reference step")
     ax.step(t, y / LPM, where="post", lw=1.2, label="linear closed loop (identified model)")
     if run is not None:
