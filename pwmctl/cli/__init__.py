@@ -78,19 +78,28 @@ def _examples(command: str) -> str:
     return "examples:\n" + "".join(f"  {line}\n" for line in EXAMPLES[command])
 
 
+class _Version(argparse.Action):
+    """``--version``: the installed release, looked up only when asked (the lookup scans the installed packages)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: object,
+                 option_string: str | None = None) -> None:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            release = version("pwmctl")
+        except PackageNotFoundError:  # pragma: no cover - a source tree that is not installed
+            release = "unknown (not installed)"
+        print(f"pwmctl {release}")
+        parser.exit(0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser of ``pwmctl``."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        release = version("pwmctl")
-    except PackageNotFoundError:  # pragma: no cover - running from a source tree that is not installed
-        release = "unknown (not installed)"
     parser = _Parser(prog="pwmctl", description="PWM flow-control valve toolkit (Omara 1992).",
                      epilog="examples:\n  pwmctl run scenarios/setpoint-step.toml --out out/step\n"
                      "  pwmctl cycle --sleeve-factor 3.5 --load-pressure-bar 65\n  pwmctl COMMAND --help",
                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--version", action="version", version=f"pwmctl {release}")
+    parser.add_argument("--version", action=_Version, nargs=0, help="print the release and exit")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_SubParser)
 
     p = sub.add_parser("cycle", epilog=_examples("cycle"),
