@@ -57,11 +57,15 @@ def signal_state_mask(block: Block) -> np.ndarray:
     a state named ``part.name`` of a composite block follows the part's own declaration.
     """
     mask = np.zeros(len(block.state_names), dtype=bool)
+    parts: dict[str, tuple[dict[str, int], np.ndarray]] = {}  # each part's mask once, not once per state of it
     for i, name in enumerate(block.state_names):
         head, dot, rest = name.partition(".")
         part = getattr(block, head, None) if dot else None
-        if isinstance(part, Block) and rest in part.state_names:
-            mask[i] = bool(signal_state_mask(part)[part.state_names.index(rest)])
+        if isinstance(part, Block) and head not in parts:
+            parts[head] = ({n: j for j, n in enumerate(part.state_names)}, signal_state_mask(part))
+        if isinstance(part, Block) and rest in parts[head][0]:
+            index, part_mask = parts[head]
+            mask[i] = bool(part_mask[index[rest]])
         elif block.signal_states is None:
             mask[i] = True
         else:

@@ -358,10 +358,23 @@ def _margins(an_loop: Callable[[np.ndarray], np.ndarray], f: np.ndarray, Ts: flo
     return out
 
 
+def controller_view(controller: Block, model: LinearModel) -> LinearView:
+    """Return the controller's exact linear view at the model's operating point, its estimator settled.
+
+    A copy of the block is reset at ``model.command0`` and ``model.flow0``, stepped until its linear view stops
+    changing (a Kalman estimator's covariance reaches its steady state) and linearized there.
+    """
+    block = block_from_dict(controller.to_dict(), source="controller")
+    y_op = [model.flow0, 0.0]  # the AC-coupled pressure transducer reads 0 at rest
+    block.reset(model.command0, y_op)
+    settle(block, model.flow0, y_op)
+    return linearize(block, model.flow0, y_op)
+
+
 @single_threaded_blas
 def analyze_loop(controller: Block, model: LinearModel, *, sensor_time_constant: float = 0.0,
                  ac_sweep: Sequence[Mapping[str, float]] = (), run: RunStep | None = None,
-                 label: str | None = None) -> LoopAnalysis:
+                 label: str | None = None, view: LinearView | None = None) -> LoopAnalysis:
     """Linearize ``controller`` at the model's operating point and analyse the sampled loop.
 
     Parameters
@@ -378,6 +391,10 @@ def analyze_loop(controller: Block, model: LinearModel, *, sensor_time_constant:
         A switched-plant step to show beside the linear one (:func:`run_step_from_loop`, :func:`load_run_step`).
     label
         A name for the titles (default: the controller's kind).
+    view
+        The controller's linear view (:func:`controller_view`), where the caller has it already: the same
+        controller on many plants (a robustness study) is linearized once. Its deviations do not depend on the
+        plant's operating point: the controller's own model, gains and covariances set them.
 
     """
     Ts = controller.sample_time
@@ -389,11 +406,8 @@ def analyze_loop(controller: Block, model: LinearModel, *, sensor_time_constant:
         model = model.resampled(int(round(factor)))
     if not (math.isfinite(sensor_time_constant) and sensor_time_constant >= 0):
         raise ParameterError(f"sensor_time_constant = {sensor_time_constant!r} s: must be a finite number >= 0")
-    block = block_from_dict(controller.to_dict(), source="controller")
-    y_op = [model.flow0, 0.0]  # the AC-coupled pressure transducer reads 0 at rest
-    block.reset(model.command0, y_op)
-    settle(block, model.flow0, y_op)
-    view = linearize(block, model.flow0, y_op)
+    if view is None:
+        view = controller_view(controller, model)
     G = plant_system(model)
     H = feedback_path(model.sample_time, sensor_time_constant)
     C = view.feedback_controller()
@@ -457,14 +471,14 @@ def run_on_scenario(scenario: Any, controller: Block) -> Any:
 PLANT_MARGINS = ("gain_margin_db", "phase_margin_deg", "delay_margin_s", "max_sensitivity")
 
 
-def margins_on_plant(controller: Block, params: Any, command: float, *, sensor_time_constant: float = 0.0
-                     ) -> dict[str, float]:
+def margins_on_plant(controller: Block, params: Any, command: float, *, sensor_time_constant: float = 0.0,
+                     view: LinearView | None = None) -> dict[str, float]:
     """Margins of ``controller`` on one plant, from that plant's physics-based averaged model at ``command``.
 
     The plant is settled at the sleeve position ``command`` [m] (:func:`pwmctl.identify.experiments.settle_point`)
     and linearized by :func:`pwmctl.identify.averaged.averaged_model`; the loop is then analysed exactly as
     ``pwmctl report`` does. Returns ``gain_margin_db``, ``phase_margin_deg``, ``delay_margin_s`` and
-    ``max_sensitivity`` (``inf`` for a margin that no crossover limits).
+    ``max_sensitivity`` (``inf`` for a margin that no crossover limits). ``view`` as :func:`analyze_loop` takes it.
     """
     from controllers.model import linear_model_from_dict
     from pwmctl.identify.averaged import averaged_model
@@ -474,5 +488,5 @@ def margins_on_plant(controller: Block, params: Any, command: float, *, sensor_t
     point = settle_point(params, command)
     data = {"operating_point": operating_point_dict(point), "model": averaged_model(point).to_dict()}
     model = linear_model_from_dict(data, "the plant's averaged model")
-    analysis = analyze_loop(controller, model, sensor_time_constant=sensor_time_constant)
+    analysis = analyze_loop(controller, model, sensor_time_constant=sensor_time_constant, view=view)
     return {key: float(analysis.margins[key]) for key in PLANT_MARGINS}

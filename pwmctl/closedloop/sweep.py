@@ -203,12 +203,16 @@ def run_variant(scenario: Scenario, run: RunSpec | Mapping[str, Any]) -> Scenari
 
 def design_payload(design: Any, scenario: Scenario | None = None) -> dict[str, Any]:
     """Return a design (:class:`pwmctl.closedloop.runner.Design`) as plain data; each run builds a copy from it."""
+    from pwmctl.closedloop.loop_analysis import controller_view
+
     separate = design.estimator is not None and design.controller is design.law
     return {"controller": design.controller.to_dict(),
             "estimator": design.estimator.to_dict() if separate else None,
             "model": design.model.to_dict(),
             "stroke": [float(design.stroke[0]), float(design.stroke[1])],
-            "cycle_period_s": None if scenario is None else scenario.params.cycle_period}
+            "cycle_period_s": None if scenario is None else scenario.params.cycle_period,
+            # The controller's linear view, once for the study: each run's margins on its plant reuse it.
+            "linear_view": controller_view(design.controller, design.model)}
 
 
 def _design_from(data: Mapping[str, Any]) -> Any:
@@ -306,12 +310,12 @@ def run_one(scenario: str | Path | Scenario | Mapping[str, Any], run: RunSpec | 
     except Exception as exc:  # one bad plant must not end the sweep
         return {**_failed_row(run, exc), "wall_time_s": time.perf_counter() - t0}
     metrics = flat_metrics(result.metrics)
-    metrics.update(_plant_margins(variant, result))
+    metrics.update(_plant_margins(variant, result, None if design is None else design.get("linear_view")))
     return {"index": run.index, "seed": run.seed, "parameters": dict(run.parameters), "status": "ok", "error": None,
             "metrics": metrics, "wall_time_s": time.perf_counter() - t0}
 
 
-def _plant_margins(variant: Scenario, result: Any) -> dict[str, Any]:
+def _plant_margins(variant: Scenario, result: Any, view: Any = None) -> dict[str, Any]:
     """``loop_<margin>`` of the run's controller on the run's plant (its averaged model at the run's start).
 
     A plant the averaged model cannot describe there (below the accumulator's precharge, say) gives None for each,
@@ -323,7 +327,7 @@ def _plant_margins(variant: Scenario, result: Any) -> dict[str, Any]:
     law = block_from_dict(result.design.controller.to_dict())  # a fresh copy: the run's controller has moved on
     try:
         margins = margins_on_plant(law, variant.params, result.initial.command,
-                                   sensor_time_constant=variant.flow_sensor.time_constant)
+                                   sensor_time_constant=variant.flow_sensor.time_constant, view=view)
     except (ParameterError, ArithmeticError, ValueError, np.linalg.LinAlgError):
         return {f"loop_{key}": None for key in PLANT_MARGINS}
     return {f"loop_{key}": (value if math.isfinite(value) else None) for key, value in margins.items()}
