@@ -1,7 +1,8 @@
-"""Writing result files all-or-nothing: every file goes to a temporary name first and is renamed at the end."""
+"""Writing result files as sets: all or nothing, never mixed with another run's, never beside stale files."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import os
@@ -11,9 +12,101 @@ from typing import Any
 
 import numpy as np
 
+#: The file in every output folder that names its set: which command wrote which files. A folder holds one
+#: command's complete set; the next write replaces exactly the files it names, never anything else.
+MANIFEST = ".pwmctl-outputs.json"
 
-def write_outputs(directory: str | Path, writers: Mapping[str, Callable[[str], None]]) -> list[Path]:
-    """Write each file of ``writers`` into ``directory``; on any failure, leave none of them behind.
+
+class OutputFolderError(OSError):
+    """An output folder that cannot take a set of outputs: the message names it and says why."""
+
+
+def _owner_alive(name: str) -> bool:
+    """Whether the process whose pid is in a staging name (``.OUT.PID.xxxx.partial``) is still running."""
+    parts = name.split(".")
+    try:
+        pid = int(parts[-3])
+    except (IndexError, ValueError):
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def _own_files(out: Path) -> set[str] | None:
+    """Return the names of an earlier pwmctl set in ``out`` (its manifest's), or None where it holds others too."""
+    import json
+
+    names = {p.name for p in out.iterdir()}
+    ours: set[str] = set()
+    if MANIFEST in names:
+        try:
+            ours = set(json.loads((out / MANIFEST).read_text())["files"]) | {MANIFEST}
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+    leftovers = {n for n in names if n.startswith(".") and n.endswith(".partial")}  # an older pwmctl's staging
+    return names if names <= ours | leftovers else None
+
+
+def check_output_folder(directory: str | Path, *, option: str = "--out") -> Path:
+    """Check, before any work, that ``directory`` can take a set of outputs; return it as a Path.
+
+    It must be a non-empty path; if it exists it must be a folder that is empty or holds only an earlier pwmctl
+    set (named by its manifest), which the new set will replace; where it does not exist, its nearest existing
+    parent must be a writable folder.
+    """
+    text = str(directory)
+    if not text.strip():
+        raise OutputFolderError(f"{option} {text!r}: give a folder name (an empty name would write into the "
+                                "current folder)")
+    out = Path(directory)
+    if out.exists():
+        if not out.is_dir():
+            raise OutputFolderError(f"{option} {text!r} exists and is not a directory")
+        if _own_files(out) is None:
+            foreign = sorted(p.name for p in out.iterdir())[:5]
+            raise OutputFolderError(f"{option} {text!r} holds files that no pwmctl command wrote there "
+                                    f"({', '.join(foreign)}{', ...' if len(foreign) == 5 else ''}): give a new or "
+                                    "empty folder (a folder of outputs holds one command's set, and nothing else)")
+        if not os.access(out, os.W_OK | os.X_OK) or not os.access(out.resolve().parent, os.W_OK | os.X_OK):
+            raise OutputFolderError(f"{option} {text!r}: the folder (or the one it is in) is not writable")
+        return out
+    ancestor = out.resolve().parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir() or not os.access(ancestor, os.W_OK | os.X_OK):
+        raise OutputFolderError(f"{option} {text!r}: cannot create the output folder: {str(ancestor)!r} is not a "
+                                "writable folder")
+    return out
+
+
+@contextlib.contextmanager
+def _publishing(parent: Path, name: str) -> Any:
+    """Hold the output folder's lock while a set is published into it (two writers publish one after the other)."""
+    import fcntl
+
+    with open(parent / f".{name}.lock", "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def write_outputs(directory: str | Path, writers: Mapping[str, Callable[[str], None]],
+                  command: str = "") -> list[Path]:
+    """Write the files of ``writers`` as one set in ``directory``: all of them or none, never mixed with another's.
+
+    The files are written into a private staging folder beside ``directory`` and published together: the staging
+    folder takes the place of ``directory`` (a rename) under a lock, so that a reader, another run writing to the
+    same folder, or a kill at any moment sees an earlier complete set, this complete set, or no folder, and never
+    a mixture. A folder that holds only an earlier pwmctl set is replaced by the new set; one that holds anything
+    else is refused (:func:`check_output_folder`). Staging folders left by a killed process are removed on the next
+    write beside them, by any command.
 
     Parameters
     ----------
@@ -21,6 +114,8 @@ def write_outputs(directory: str | Path, writers: Mapping[str, Callable[[str], N
         Output folder; created if missing.
     writers
         ``{file name: function(path)}``; each function writes its file at the path it is given.
+    command
+        What wrote the set, for its manifest (``MANIFEST``).
 
     Returns
     -------
@@ -28,30 +123,46 @@ def write_outputs(directory: str | Path, writers: Mapping[str, Callable[[str], N
         The files written.
 
     """
-    out = Path(directory)
-    if out.exists() and not out.is_dir():
-        raise NotADirectoryError(f"--out {str(out)!r} exists and is not a directory")
-    created = not out.exists()
+    import json
+    import shutil
+    import tempfile
+    import time
+
+    out = check_output_folder(directory)
+    parent = out.resolve().parent
     try:
-        out.mkdir(parents=True, exist_ok=True)
+        parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise OSError(f"cannot create the output folder {str(out)!r} ({exc.strerror or exc})") from None
-    staged: list[tuple[Path, Path]] = []
+        raise OutputFolderError(f"cannot create the output folder {str(out)!r} ({exc.strerror or exc})") from None
+    for stale in parent.glob(f".{out.name}.*.partial"):  # a killed writer's staging, or its replaced set
+        if not _owner_alive(stale.name):
+            shutil.rmtree(stale, ignore_errors=True)
+    if out.is_dir():
+        for stale in out.glob(".*.partial"):  # what an older pwmctl left inside the folder itself
+            stale.unlink(missing_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.{os.getpid()}.", suffix=".partial", dir=parent))
     try:
         for name, write in writers.items():
-            final = out / name
-            temp = out / f".{name}.partial"
-            staged.append((temp, final))
-            write(str(temp))
-        for temp, final in staged:
-            os.replace(temp, final)
+            if not name or "/" in name or name.startswith(".") or name == MANIFEST:
+                raise ValueError(f"output file name {name!r}: must be a plain, visible file name")
+            write(str(stage / name))
+        manifest = {"files": sorted(writers), "command": command, "pid": os.getpid(),
+                    "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        (stage / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
+        with _publishing(parent, out.name):
+            if out.exists():
+                if not out.is_dir() or _own_files(out) is None:  # changed since the check: someone else's now
+                    check_output_folder(out)
+                old = parent / f".{out.name}.{os.getpid()}.replaced.partial"
+                os.rename(out, old)
+                os.rename(stage, out)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.rename(stage, out)
     except BaseException:
-        for temp, _ in staged:
-            temp.unlink(missing_ok=True)
-        if created and not any(out.iterdir()):
-            out.rmdir()
+        shutil.rmtree(stage, ignore_errors=True)
         raise
-    return [final for _, final in staged]
+    return [out / name for name in writers]
 
 
 def json_ready(obj: Any) -> Any:

@@ -169,8 +169,10 @@ def test_mpc_fallback_is_flagged_and_the_loop_goes_on(monkeypatch):
 def test_cli_run_writes_its_files_and_the_controller_loads_back(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["run", str(SCENARIOS[0].parent / "setpoint-step.toml"), "--out", str(out), "--quiet"]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["controller.json", "metrics.json", "report.html",
-                                                     "timeseries.csv"]
+    figures = [f"{k}.{ext}" for k in ("flow", "pressure", "sleeve") for ext in ("png", "svg")]
+    names = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    assert names == sorted(["controller.json", "metrics.json", "report.html", "timeseries.csv", *figures])
+    assert sorted(json.loads((out / ".pwmctl-outputs.json").read_text())["files"]) == names  # the set, named
     html = (out / "report.html").read_text()
     assert html.count("data-figure=") >= 3 and 'data-table="metrics"' in html
     m = json.loads((out / "metrics.json").read_text())

@@ -341,7 +341,8 @@ def test_cli_export_writes_the_two_files(dropout_run, tmp_path, capsys):
     ctrl = tmp_path / "controller.json"
     ctrl.write_text(json.dumps(result.controller_file))
     assert main(["export", str(ctrl), "--target", "c", "--out", str(tmp_path / "c")]) == 0
-    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["pwmctl_ctrl.c", "pwmctl_ctrl.h"]
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == [".pwmctl-outputs.json", "pwmctl_ctrl.c",
+                                                                   "pwmctl_ctrl.h"]
     assert (tmp_path / "c" / "pwmctl_ctrl.c").read_text() == generate_c(block_from_dict(result.controller_file)
                                                                         ).files["pwmctl_ctrl.c"]
 

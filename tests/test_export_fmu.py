@@ -445,7 +445,7 @@ def test_cli_export_writes_the_fmu_or_refuses(fmus, runs, tmp_path, capsys, monk
     ctrl.write_text(json.dumps(runs["pi"].controller_file))
     out = tmp_path / "fmu"
     assert main(["export", str(ctrl), "--target", "fmu", "--out", str(out)]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["pwmctl_ctrl.fmu"]
+    assert sorted(p.name for p in out.iterdir()) == [".pwmctl-outputs.json", "pwmctl_ctrl.fmu"]
     assert validate_fmu(str(out / "pwmctl_ctrl.fmu")) == []
     guid = fmpy.read_model_description(str(out / "pwmctl_ctrl.fmu")).guid
     assert guid == fmpy.read_model_description(str(fmus["pi"][0])).guid  # the same FMU as build_fmu's

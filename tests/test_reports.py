@@ -306,7 +306,7 @@ def test_loop_report_is_all_or_nothing(analysis, rendered, tmp_path, monkeypatch
     assert not out.exists()
     out.mkdir()
     (out / "keep.txt").write_text("x")
-    with pytest.raises(RuntimeError):
+    with pytest.raises(OSError, match="keep.txt"):  # a folder with someone else's files is refused, untouched
         lr.write_loop_report(analysis, out)
     assert [p.name for p in out.iterdir()] == ["keep.txt"]
 

@@ -212,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", nargs="?", help="new: the new scenario's name; check: the file (or a built-in name)")
     p.add_argument("--from", dest="source", default="setpoint-step", metavar="BUILTIN",
                    help="new: the built-in scenario to start from (default setpoint-step; `pwmctl scenario list`)")
-    p.add_argument("--out", help="new: the file or folder to write (default NAME.toml here)")
+    p.add_argument("--to", help="new: the file or folder to write (default NAME.toml here)")
     p.set_defaults(func=_cmd_scenario)
 
     p = sub.add_parser("params", epilog=_examples("params"),
@@ -229,9 +229,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    from pwmctl.output import check_output_folder
     from pwmctl.threads import single_threaded_blas
 
     try:
+        if getattr(args, "out", None) is not None:
+            check_output_folder(args.out)  # before the work: a refusal after a minute of work helps nobody
         code = single_threaded_blas(args.func)(args)
         sys.stdout.flush()
     except BrokenPipeError:  # the reader went away (`pwmctl ... --json | head`): not an error of ours

@@ -54,11 +54,11 @@ def _cmd_scenario(args: argparse.Namespace) -> None:
         raise CliError(f"scenario new NAME: NAME = {args.name!r}: must be a file stem of letters, digits, '_', '-', "
                        "'.' (e.g. my-step)")
     source = builtin_scenario(args.source)
-    target = Path(args.out) if args.out else Path(f"{args.name}.toml")
+    target = Path(args.to) if args.to else Path(f"{args.name}.toml")
     if target.is_dir():
         target = target / f"{args.name}.toml"
     if target.exists():
-        raise CliError(f"{target}: exists; scenario new does not overwrite (give another NAME or --out)")
+        raise CliError(f"{target}: exists; scenario new does not overwrite (give another NAME or --to)")
     from pwmctl.closedloop.scenario_file import KEYS_HELP
 
     text = source.read_text()
@@ -72,13 +72,19 @@ def _cmd_scenario(args: argparse.Namespace) -> None:
     from pwmctl.closedloop.scenario_file import scenario_from_text
 
     scenario_from_text(out, target)  # the template must be a valid scenario where it is written
-    from pwmctl.output import write_outputs
+    # One file into a folder of the user's: written beside its name, then linked in (which fails if it exists).
+    import os
+    import tempfile
 
-    def write(path: str) -> None:
-        Path(path).write_text(out)
-
-    folder = target.parent if str(target.parent) else Path(".")
-    write_outputs(folder, {target.name: write})
+    fd, temp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent or ".")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(out)
+        os.link(temp, target)
+    except FileExistsError:
+        raise CliError(f"{target}: exists; scenario new does not overwrite (give another NAME or --to)") from None
+    finally:
+        os.unlink(temp)
     print(f"wrote {target} (from the built-in {args.source}); check it with `pwmctl scenario check {target}`")
 
 
@@ -232,6 +238,9 @@ def _cmd_report(args: argparse.Namespace) -> None:
     from pwmctl.closedloop.scenario_file import load_scenario
     from pwmctl.reports.linear import write_loop_report
 
+    if args.run and Path(args.run).resolve() == Path(args.out).resolve():
+        raise CliError(f"--out {args.out}: is the --run folder; the report would replace the run it reads (give "
+                       "another --out)")
     if args.meter_lag_ms is not None and not args.meter_lag_ms >= 0:
         raise CliError(f"--meter-lag-ms {args.meter_lag_ms:g}: must be a number >= 0")
     scenario = load_scenario(_scenario_file(args.scenario)) if args.scenario else None
