@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -232,15 +233,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pwmctl.output import check_output_folder
     from pwmctl.threads import single_threaded_blas
 
+    def terminated(signum: int, frame: object) -> None:  # TERM ends a command as Ctrl-C does
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, terminated)
+    except ValueError:  # not the main thread (main() called from a worker thread): leave TERM as it is
+        previous = None
     try:
         if getattr(args, "out", None) is not None:
             check_output_folder(args.out)  # before the work: a refusal after a minute of work helps nobody
         code = single_threaded_blas(args.func)(args)
         sys.stdout.flush()
+    except KeyboardInterrupt:
+        print(f"pwmctl {args.command}: interrupted; nothing written", file=sys.stderr)
+        return 130
+    except SystemError as exc:
+        # Ctrl-C inside compiled code can surface as "CPUDispatcher(...) returned a result with an exception set".
+        if isinstance(exc.__cause__ or exc.__context__, KeyboardInterrupt):
+            print(f"pwmctl {args.command}: interrupted; nothing written", file=sys.stderr)
+            return 130
+        raise
     except BrokenPipeError:  # the reader went away (`pwmctl ... --json | head`): not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit's own flush stays quiet
         return 0
     except (ParameterError, CliError, SimulationError, OSError) as exc:
         print(f"pwmctl {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return code or 0

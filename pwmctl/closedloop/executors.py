@@ -12,6 +12,7 @@ import math
 import multiprocessing
 import os
 import signal
+import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
@@ -38,9 +39,26 @@ class ExecutorError(RuntimeError):
     """The executor failed (its worker processes could not start or died): no run's own failure."""
 
 
-def _ignore_sigint() -> None:
-    """Worker initializer: Ctrl-C reaches the whole process group; only the parent handles it."""
+def _worker_init(parent_pid: int) -> None:
+    """Worker initializer: leave Ctrl-C to the parent, and die with it.
+
+    Ctrl-C reaches the whole process group; only the parent handles it. A worker's own parent is the forkserver,
+    not the process that runs the sweep, so a thread watches that process and ends the worker once it is gone
+    (killed, even by SIGKILL): no worker outlives the sweep holding its caller's stdout and stderr open.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def watch() -> None:
+        while True:
+            time.sleep(0.5)
+            try:
+                os.kill(parent_pid, 0)
+            except ProcessLookupError:
+                os._exit(1)
+            except PermissionError:  # pragma: no cover - the pid was reused by someone else's process
+                os._exit(1)
+
+    threading.Thread(target=watch, name="pwmctl-parent-watch", daemon=True).start()
 
 
 def _process_context() -> Any:
@@ -76,7 +94,8 @@ def _run_serial(payload: Any, runs: Sequence[RunSpec], design: Any, done: Callab
 
 def _run_processes(payload: Any, runs: Sequence[RunSpec], design: Any, done: Callable[[dict], None],
                    workers: int) -> None:
-    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=_process_context(), initializer=_ignore_sigint)
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=_process_context(), initializer=_worker_init,
+                                  initargs=(os.getpid(),))
     futures: dict[cf.Future, RunSpec] = {}
     try:
         for run in runs:
