@@ -205,3 +205,15 @@ def test_numbers_are_written_as_a_person_reads_them(capsys, tmp_path):
     assert main(["study", "accumulator", "--volumes-cc", "50,250", "--json", "--quiet"]) == 0
     text = capsys.readouterr().out
     assert '"accumulator_volume_cc": 50.0' in text and "49.99999" not in text
+
+
+def test_progress_in_a_log_gives_tenths_and_the_time_left(capsys):
+    from pwmctl.cli.common import _Progress
+
+    bar = _Progress("sweep x")
+    bar.tty = False
+    for done in range(0, 201):
+        bar(done, 200)
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 11 and lines[-1].startswith("sweep x 200/200 points")  # 0, 20, ..., 200
+    assert all("s left" in line for line in lines[1:-1]) and "left" not in lines[-1]

@@ -499,3 +499,57 @@ def test_non_table_data_and_inconsistent_programmatic_scenarios(tmp_path):
     with pytest.raises(ScenarioError, match=r"case\.toml: reference\.steps\[1\]\.at_s = 9\.0"):
         dataclasses.replace(s, reference=Reference(s.reference.initial, steps=(ReferenceStep(0.5, 5 * LPM),
                                                                                  ReferenceStep(9.0, 5 * LPM))))
+
+
+def _reference_by_events(ref, t):
+    """The reference applied event by event (the former implementation): the twin to check the binary search."""
+    t = np.asarray(t, dtype=float)
+    v = np.full(t.shape, ref.initial)
+    events = [(s.at, 0, s) for s in ref.steps] + [(r.start, 1, r) for r in ref.ramps]
+    current = ref.initial
+    for _, _, ev in sorted(events, key=lambda e: (e[0], e[1])):
+        if hasattr(ev, "at"):
+            v = np.where(t >= ev.at, ev.value, v)
+        else:
+            frac = np.clip((t - ev.start) / (ev.end - ev.start), 0.0, 1.0)
+            ramp = np.where(t >= ev.end, ev.value, current + (ev.value - current) * frac)
+            v = np.where(t >= ev.start, ramp, v)
+        current = ev.value
+    return v
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.booleans(), st.floats(0.05, 1.0), st.floats(0.05, 1.0), st.floats(1.0, 9.0)),
+                min_size=0, max_size=12),
+       st.floats(1.0, 9.0))
+def test_reference_binary_search_equals_the_events_applied_in_order(parts, initial):
+    from pwmctl.closedloop.scenario import Reference, ReferenceRamp, ReferenceStep
+    from pwmctl.params import LPM
+
+    steps, ramps, at = [], [], 0.0
+    for is_step, gap, length, value in parts:
+        at += gap
+        if is_step:
+            steps.append(ReferenceStep(at=at, value=value * LPM))
+        else:
+            ramps.append(ReferenceRamp(start=at, end=at + length, value=value * LPM))
+            at += length
+    ref = Reference(initial=initial * LPM, steps=tuple(steps), ramps=tuple(ramps))
+    t = np.r_[np.linspace(-1.0, at + 1.0, 997), [s.at for s in steps], [r.start for r in ramps],
+              [r.end for r in ramps]]
+    np.testing.assert_array_equal(ref.values(t), _reference_by_events(ref, t))  # to the bit
+
+
+def test_a_reference_with_ten_thousand_steps_is_cheap_per_call():
+    from pwmctl.closedloop.scenario import Reference, ReferenceStep
+    from pwmctl.params import LPM
+
+    steps = tuple(ReferenceStep(at=0.01 * (k + 1), value=(4.0 + (k % 3)) * LPM) for k in range(10_000))
+    ref = Reference(initial=4.5 * LPM, steps=steps)
+    t = np.linspace(0.0, 101.0, 5000)
+    v = ref.values(t)
+    k = np.clip(np.floor(t / 0.01 + 1e-9).astype(int) - 1, -1, 9999)
+    expected = np.where(k < 0, 4.5, 4.0 + (k % 3)) * LPM
+    np.testing.assert_allclose(v[np.abs(t / 0.01 - np.round(t / 0.01)) > 1e-6],
+                               expected[np.abs(t / 0.01 - np.round(t / 0.01)) > 1e-6])
+    assert ref._segments()[0].size == 10_001  # built once: the knots, not a loop over the steps per call

@@ -147,25 +147,38 @@ def _operating_dict(params: ValveParams) -> dict[str, float]:
 
 
 class _Progress:
-    """A progress bar on stderr: redrawn in place on a terminal, one closing line otherwise."""
+    """A progress bar on stderr: redrawn in place on a terminal; in a log, a line at each tenth and the last.
+
+    Past the first tenth it gives the time left at the rate so far, so that a long job says what it will cost.
+    """
 
     def __init__(self, label: str, enabled: bool = True) -> None:
         self.label = label
         self.enabled = enabled
         self.start = time.perf_counter()
         self.tty = sys.stderr.isatty()
+        self.logged = -1  # the last tenth written to a log
 
     def __call__(self, done: int, total: int) -> None:
-        if not self.enabled:
+        if not self.enabled or total <= 0:
             return
-        if self.tty or done == total:
+        tenth = int(10 * done / total)
+        if not (self.tty or done == total or tenth > self.logged):
+            return
+        self.logged = tenth
+        elapsed = time.perf_counter() - self.start
+        left = ""
+        if 0 < done < total and done >= max(1, total // 10):
+            left = f", about {elapsed * (total - done) / done:.0f} s left"
+        if self.tty:
             width = 30
             filled = int(width * done / total)
-            elapsed = time.perf_counter() - self.start
             end = "\n" if done == total else ""
             sys.stderr.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} "
-                             f"points, {elapsed:.1f} s{end}")
-            sys.stderr.flush()
+                             f"points, {elapsed:.1f} s{left}    {end}")
+        else:
+            sys.stderr.write(f"{self.label} {done}/{total} points, {elapsed:.1f} s{left}\n")
+        sys.stderr.flush()
 
 
 class _Stages:

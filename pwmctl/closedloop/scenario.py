@@ -142,21 +142,41 @@ class Reference:
                     raise _fail(f"steps[{i}].at_s", s.at, f"must not fall inside ramps[{j}] "
                                 f"(start_s = {_value(r.start)}, end_s = {_value(r.end)})")
 
-    def values(self, t: np.ndarray) -> np.ndarray:
-        """Evaluate the reference [m^3/s] at the times ``t`` [s] (any shape); before 0 it is the initial value."""
-        t = np.asarray(t, dtype=float)
-        v = np.full(t.shape, self.initial)
-        events = [(s.at, 0, s) for s in self.steps] + [(r.start, 1, r) for r in self.ramps]
+    def _segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Return the reference as segments from each knot on: knot [s], base value, change, its duration.
+
+        Built once (the reference is frozen): a step is a knot with no change after it, a ramp a knot with its
+        change over its duration and a knot at its end. A later knot at the same time wins, as a later event did.
+        """
+        cached = self.__dict__.get("_segments_cache")
+        if cached is not None:
+            return cached
+        knots, base, delta, span = [-math.inf], [self.initial], [0.0], [1.0]
         current = self.initial
+        events = [(s.at, 0, s) for s in self.steps] + [(r.start, 1, r) for r in self.ramps]
         for _, _, ev in sorted(events, key=lambda e: (e[0], e[1])):
             if isinstance(ev, ReferenceStep):
-                v = np.where(t >= ev.at, ev.value, v)
+                knots.append(ev.at), base.append(ev.value), delta.append(0.0), span.append(1.0)
             else:
-                frac = np.clip((t - ev.start) / (ev.end - ev.start), 0.0, 1.0)
-                ramp = np.where(t >= ev.end, ev.value, current + (ev.value - current) * frac)
-                v = np.where(t >= ev.start, ramp, v)
+                knots.append(ev.start), base.append(current), delta.append(ev.value - current)
+                span.append(ev.end - ev.start)
+                knots.append(ev.end), base.append(ev.value), delta.append(0.0), span.append(1.0)
             current = ev.value
-        return v
+        table = tuple(np.array(a, dtype=float) for a in (knots, base, delta, span))
+        object.__setattr__(self, "_segments_cache", table)
+        return table
+
+    def values(self, t: np.ndarray) -> np.ndarray:
+        """Evaluate the reference [m^3/s] at the times ``t`` [s] (any shape); before 0 it is the initial value.
+
+        O(log n) per time in the number of steps and ramps (a binary search on the knots).
+        """
+        t = np.asarray(t, dtype=float)
+        knots, base, delta, span = self._segments()
+        i = np.searchsorted(knots, t, side="right") - 1
+        i = np.clip(i, 0, len(knots) - 1)  # NaN times land on the first segment; the value stays NaN-free
+        frac = np.clip((t - knots[i]) / span[i], 0.0, 1.0)
+        return np.where(delta[i] == 0.0, base[i], base[i] + delta[i] * frac)
 
     def value(self, t: float) -> float:
         """Evaluate the reference [m^3/s] at time ``t`` [s]."""
