@@ -107,6 +107,9 @@ class KalmanFlowEstimator(Block):
         sensors = tuple(sensors)
         if not sensors or any(s not in SENSORS for s in sensors) or len(set(sensors)) != len(sensors):
             raise ControllerError(f"{k}.sensors = {list(sensors)!r}: must be a non-empty subset of {list(SENSORS)}")
+        if "flow" not in sensors:  # refused wherever the estimator comes from: a scenario or a controller file
+            raise ControllerError(f"{k}.sensors = {list(sensors)!r}: must include \"flow\" (the pressure channel "
+                                  "has no flow level: its offset is taken from its first sample)")
         self.model = model
         self.sensors = sensors
         self.flow_time_constant = check_number(k, "flow_time_constant", flow_time_constant, low=0.0)

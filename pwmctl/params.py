@@ -431,4 +431,21 @@ def with_overrides(params: ValveParams, overrides: Mapping[str, float]) -> Valve
             _check_value(group, fld.name, si, fld.metadata)  # raises: names the field, the value and the range
         grouped.setdefault(group, {})[fld.name] = int(si) if fld.metadata["integer"] and si == int(si) else si
     changes = {group: dataclasses.replace(getattr(params, group), **fields) for group, fields in grouped.items()}
-    return dataclasses.replace(params, **changes)
+    result = dataclasses.replace(params, **changes)
+    _refuse_overrides_without_effect(result, overrides)
+    return result
+
+
+def _refuse_overrides_without_effect(params: ValveParams, overrides: Mapping[str, float]) -> None:
+    """Refuse an override that this plant ignores: the user meant something the model will not do."""
+    drive = params.drive
+    if drive is None:
+        return
+    if "circuit.pump_flow_lpm" in overrides:
+        raise ParameterError(
+            f"circuit.pump_flow_lpm = {overrides['circuit.pump_flow_lpm']!r}: has no effect on this plant, whose "
+            "pump flow is its drive's (drive.displacement_cc_per_rev x drive.pump_speed_rpm); set those instead")
+    if drive.valve_on_pump_shaft and "operating.shaft_speed_rpm" in overrides:
+        raise ParameterError(
+            f"operating.shaft_speed_rpm = {overrides['operating.shaft_speed_rpm']!r}: has no effect on this plant, "
+            "whose valve shaft turns with the pump (drive.valve_on_pump_shaft = 1); set drive.pump_speed_rpm")

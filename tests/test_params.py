@@ -87,3 +87,42 @@ def test_unknown_override_and_preset_are_named(thesis):
 def test_listing_round_trips_through_overrides(thesis):
     listed = {name: value for name, value, _, _ in iter_parameters(thesis)}
     assert with_overrides(thesis, listed) == thesis
+
+
+def test_an_override_the_plant_ignores_is_refused():
+    from pwmctl.params import ParameterError, preset, with_overrides
+
+    rig = preset("omara-rig")  # its pump flow is its drive's
+    with pytest.raises(ParameterError, match="circuit.pump_flow_lpm = 13.0: has no effect"):
+        with_overrides(rig, {"circuit.pump_flow_lpm": 13.0})
+    shared = with_overrides(rig, {"drive.valve_on_pump_shaft": 1})
+    with pytest.raises(ParameterError, match="operating.shaft_speed_rpm = 1500.0: has no effect"):
+        with_overrides(shared, {"operating.shaft_speed_rpm": 1500.0})
+    assert with_overrides(preset("omara1992"), {"circuit.pump_flow_lpm": 13.0}).circuit.pump_flow > 0
+
+
+def test_map_refuses_non_finite_values(capsys):
+    from pwmctl.cli import main
+
+    assert main(["map", "--out", "unused", "--relief-pressure-bar", "nan"]) == 2
+    assert "relief_pressure_bar = nan: must be a finite number" in capsys.readouterr().err
+    assert main(["map", "--out", "unused", "--load-pressures-bar", "20,inf"]) == 2
+    assert "load_pressures_bar holds inf" in capsys.readouterr().err
+
+
+def test_an_estimator_on_the_pressure_alone_is_refused_from_a_controller_file(tmp_path, capsys):
+    import json
+
+    from controllers.kalman import KalmanFlowEstimator
+    from controllers.model import load_linear_model
+    from pwmctl.cli import main
+    from pwmctl.closedloop.builtin import builtin_model
+
+    model = load_linear_model(builtin_model("omara-rig"))
+    est = KalmanFlowEstimator(model, sensors=("flow", "pressure"), flow_time_constant=0.02,
+                              flow_variance=1e-12, pressure_variance=1e6)
+    data = {"kind": "kalman", "params": {**est.params(), "sensors": ["pressure"]}}
+    path = tmp_path / "kalman.json"
+    path.write_text(json.dumps(data, default=list))
+    assert main(["export", str(path), "--out", str(tmp_path / "c")]) == 2
+    assert 'must include "flow"' in capsys.readouterr().err and not (tmp_path / "c").exists()

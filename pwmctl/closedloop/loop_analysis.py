@@ -358,6 +358,16 @@ def _margins(an_loop: Callable[[np.ndarray], np.ndarray], f: np.ndarray, Ts: flo
     return out
 
 
+def _at_controller_rate(controller: Block, model: LinearModel) -> LinearModel:
+    """Return the model resampled exactly at the controller's rate (a whole number of PWM cycles)."""
+    Ts = controller.sample_time
+    factor = Ts / model.sample_time
+    if abs(factor - round(factor)) > 1e-6 * factor or round(factor) < 1:
+        raise ParameterError(f"controller sample_time = {Ts:g} s: must be a whole number of the model's "
+                             f"{model.sample_time:.6g} s")
+    return model.resampled(int(round(factor))) if round(factor) != 1 else model
+
+
 def controller_view(controller: Block, model: LinearModel) -> LinearView:
     """Return the controller's exact linear view at the model's operating point, its estimator settled.
 
@@ -397,13 +407,7 @@ def analyze_loop(controller: Block, model: LinearModel, *, sensor_time_constant:
         plant's operating point: the controller's own model, gains and covariances set them.
 
     """
-    Ts = controller.sample_time
-    factor = Ts / model.sample_time
-    if abs(factor - round(factor)) > 1e-6 * factor or round(factor) < 1:
-        raise ParameterError(f"controller sample_time = {Ts:g} s: must be a whole number of the model's "
-                             f"{model.sample_time:.6g} s")
-    if round(factor) != 1:
-        model = model.resampled(int(round(factor)))
+    model = _at_controller_rate(controller, model)
     if not (math.isfinite(sensor_time_constant) and sensor_time_constant >= 0):
         raise ParameterError(f"sensor_time_constant = {sensor_time_constant!r} s: must be a finite number >= 0")
     if view is None:
@@ -487,6 +491,11 @@ def margins_on_plant(controller: Block, params: Any, command: float, *, sensor_t
 
     point = settle_point(params, command)
     data = {"operating_point": operating_point_dict(point), "model": averaged_model(point).to_dict()}
-    model = linear_model_from_dict(data, "the plant's averaged model")
-    analysis = analyze_loop(controller, model, sensor_time_constant=sensor_time_constant, view=view)
-    return {key: float(analysis.margins[key]) for key in PLANT_MARGINS}
+    model = _at_controller_rate(controller, linear_model_from_dict(data, "the plant's averaged model"))
+    if view is None:
+        view = controller_view(controller, model)
+    L = view.feedback_controller() * feedback_path(model.sample_time, sensor_time_constant) * plant_system(model)
+    poles = np.linalg.eigvals(np.asarray(L.A) - np.asarray(L.B) @ np.asarray(L.C) / (1.0 + float(L.D[0, 0])))
+    f = _refined_grid(model, [np.linalg.eigvals(np.asarray(L.A)) if L.nstates else np.zeros(0), poles])
+    margins = _margins(lambda fq: frequency_response_hz(L, fq), f, model.sample_time)  # as analyze_loop finds them
+    return {key: float(margins[key]) for key in PLANT_MARGINS}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -147,12 +148,20 @@ def map_studies(
     """
     if not isinstance(positions, int) or positions < 2:
         raise ParameterError(f"positions = {positions!r} is not allowed; it must be a whole number >= 2")
-    for label, values in (("load_pressures_bar", load_pressures), ("shaft_speeds_rpm", shaft_speeds),
-                          ("compliance_scales", compliance_scales), ("shaft_diameters_mm", shaft_diameters)):
+    for label, values, scale in (("load_pressures_bar", load_pressures, BAR), ("shaft_speeds_rpm", shaft_speeds, RPM),
+                                 ("compliance_scales", compliance_scales, 1.0),
+                                 ("shaft_diameters_mm", shaft_diameters, MM)):
         if len(values) == 0:
             raise ParameterError(f"{label} is empty; give at least one value")
+        bad = [v for v in values if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+               or v <= 0]
+        if bad:
+            raise ParameterError(f"{label} holds {bad[0] / scale!r}: every value must be a finite number > 0")
     top = max(load_pressures)
     relief = top + 10.0 * BAR if relief_pressure is None else relief_pressure
+    if isinstance(relief, bool) or not isinstance(relief, (int, float)) or not math.isfinite(relief):
+        raise ParameterError(f"relief_pressure_bar = {relief_pressure / BAR!r}: must be a finite number of bar, at or "
+                             f"above the highest load pressure {top / BAR:g} bar")
     if relief < top:
         raise ParameterError(
             f"relief_pressure_bar = {relief / BAR:g} is below the highest load pressure {top / BAR:g} bar"
