@@ -73,3 +73,14 @@ def test_a_killed_sweep_leaves_no_process_behind(tmp_path, sig):
         assert proc.returncode == 130
     left = _wait_gone(mark)
     assert not left, f"still alive after the sweep was killed: {left}"
+
+
+def test_term_inside_compiled_code_is_one_line_too():
+    """A signal that lands inside the compiled kernel surfaces as a chain of SystemErrors: still one line, 130."""
+    mark = uuid.uuid4().hex
+    proc = _start(["cycle", "--preset", "omara-rig", "--shaft-rpm", "10"], mark)  # a long periodic search
+    time.sleep(4.0)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines() == ["pwmctl cycle: interrupted; nothing written"], err

@@ -249,8 +249,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"pwmctl {args.command}: interrupted; nothing written", file=sys.stderr)
         return 130
     except SystemError as exc:
-        # Ctrl-C inside compiled code can surface as "CPUDispatcher(...) returned a result with an exception set".
-        if isinstance(exc.__cause__ or exc.__context__, KeyboardInterrupt):
+        # Ctrl-C inside compiled code surfaces as "CPUDispatcher(...) returned a result with an exception set",
+        # caused by another SystemError (numba's unpickler), caused by the KeyboardInterrupt: walk the chain.
+        cause, seen = exc, 0
+        while cause is not None and not isinstance(cause, KeyboardInterrupt) and seen < 20:
+            cause, seen = cause.__cause__ or cause.__context__, seen + 1
+        if isinstance(cause, KeyboardInterrupt):
             print(f"pwmctl {args.command}: interrupted; nothing written", file=sys.stderr)
             return 130
         raise
