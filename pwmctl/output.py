@@ -129,6 +129,8 @@ def write_outputs(directory: str | Path, writers: Mapping[str, Callable[[str], N
     import time
 
     out = check_output_folder(directory)
+    if out.is_symlink():  # publish into the folder the link names; the link stays as it is
+        out = Path(os.path.realpath(out))
     parent = out.resolve().parent
     try:
         parent.mkdir(parents=True, exist_ok=True)

@@ -128,3 +128,12 @@ def test_report_refuses_to_write_over_the_run_it_reads(tmp_path, capsys):
     assert main(["report", "--model", "m.json", "--controller", "c.json", "--run", str(run), "--out", str(run)]) == 2
     assert "is the --run folder" in capsys.readouterr().err
     assert visible(run) == ["timeseries.csv"]
+
+
+def test_a_link_to_a_folder_is_written_through(tmp_path):
+    real = tmp_path / "real"
+    write_outputs(real, writers("A", ["a.csv"]))
+    link = tmp_path / "link"
+    link.symlink_to(real, target_is_directory=True)
+    write_outputs(link, writers("B", ["b.csv"]))
+    assert link.is_symlink() and visible(link) == ["b.csv"] and visible(real) == ["b.csv"]
