@@ -210,10 +210,16 @@ def test_numbers_are_written_as_a_person_reads_them(capsys, tmp_path):
 def test_progress_in_a_log_gives_tenths_and_the_time_left(capsys):
     from pwmctl.cli.common import _Progress
 
-    bar = _Progress("sweep x")
+    clock = iter(range(0, 10_000, 1))  # one second a run: a 200 s job
+    bar = _Progress("sweep x", clock=lambda: float(next(clock)))
     bar.tty = False
     for done in range(0, 201):
         bar(done, 200)
     lines = capsys.readouterr().err.splitlines()
-    assert len(lines) == 11 and lines[-1].startswith("sweep x 200/200 points")  # 0, 20, ..., 200
-    assert all("s left" in line for line in lines[1:-1]) and "left" not in lines[-1]
+    assert len(lines) == 10 and lines[-1].startswith("sweep x 200/200 points")  # 20, 40, ..., 200
+    assert all("s left" in line for line in lines[:-1]) and "left" not in lines[-1]
+    quick = _Progress("stage")
+    quick.tty = False
+    for done in range(0, 181):
+        quick(done, 180)
+    assert len(capsys.readouterr().err.splitlines()) == 1  # a stage of a fraction of a second: one line

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -147,26 +147,34 @@ def _operating_dict(params: ValveParams) -> dict[str, float]:
 
 
 class _Progress:
-    """A progress bar on stderr: redrawn in place on a terminal; in a log, a line at each tenth and the last.
+    """A progress bar on stderr: redrawn in place on a terminal, a few lines in a log.
 
+    In a log: the last line, and a line at each new tenth once ``LOG_EVERY_S`` have passed since the previous one
+    (a quick stage writes one line).
     Past the first tenth it gives the time left at the rate so far, so that a long job says what it will cost.
     """
 
-    def __init__(self, label: str, enabled: bool = True) -> None:
+    LOG_EVERY_S = 5.0
+
+    def __init__(self, label: str, enabled: bool = True, clock: Callable[[], float] = time.perf_counter) -> None:
         self.label = label
         self.enabled = enabled
-        self.start = time.perf_counter()
+        self.clock = clock
+        self.start = clock()
         self.tty = sys.stderr.isatty()
-        self.logged = -1  # the last tenth written to a log
+        self.logged = 0  # the last tenth written to a log
+        self.logged_at = self.start
 
     def __call__(self, done: int, total: int) -> None:
         if not self.enabled or total <= 0:
             return
+        now = self.clock()
         tenth = int(10 * done / total)
-        if not (self.tty or done == total or tenth > self.logged):
+        due = tenth > self.logged and now - self.logged_at >= self.LOG_EVERY_S
+        if not (self.tty or done == total or due):
             return
-        self.logged = tenth
-        elapsed = time.perf_counter() - self.start
+        self.logged, self.logged_at = tenth, now
+        elapsed = now - self.start
         left = ""
         if 0 < done < total and done >= max(1, total // 10):
             left = f", about {elapsed * (total - done) / done:.0f} s left"
