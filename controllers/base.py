@@ -72,10 +72,17 @@ def check_number(owner: str, name: str, value: Any, *, low: float = -math.inf, h
     else:
         ok = False
     if not ok:
-        lo = "(" if low_open else "["
-        hi = ")" if high_open else "]"
         kind = "an integer" if integer else "a finite number"
-        raise ControllerError(f"{owner}.{name} = {value!r}: must be {kind} in {lo}{low:g}, {high:g}{hi}")
+        if math.isfinite(low) and math.isfinite(high):
+            where = f" in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        elif math.isfinite(low):
+            where = f" {'>' if low_open else '>='} {low:g}"
+        elif math.isfinite(high):
+            where = f" {'<' if high_open else '<='} {high:g}"
+        else:
+            where = ""
+        got = f" (a {type(value).__name__}: write it without quotes)" if isinstance(value, str) else ""
+        raise ControllerError(f"{owner}.{name} = {value!r}: must be {kind}{where}{got}")
     return int(value) if integer else float(value)
 
 

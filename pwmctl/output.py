@@ -147,7 +147,10 @@ def write_outputs(directory: str | Path, writers: Mapping[str, Callable[[str], N
         for name, write in writers.items():
             if not name or "/" in name or name.startswith(".") or name == MANIFEST:
                 raise ValueError(f"output file name {name!r}: must be a plain, visible file name")
-            write(str(stage / name))
+            try:
+                write(str(stage / name))
+            except OSError as exc:  # a full disk, a quota: name the file the user asked for, not the staging
+                raise OutputFolderError(f"{out / name}: cannot write it ({exc.strerror or exc})") from None
         manifest = {"files": sorted(writers), "command": command, "pid": os.getpid(),
                     "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
         (stage / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")

@@ -427,9 +427,19 @@ def with_overrides(params: ValveParams, overrides: Mapping[str, float]) -> Valve
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ParameterError(f"{key} = {value!r} is not a number")
         si = value * UNITS[fld.metadata["unit"]][1]
-        if not math.isfinite(si):
-            _check_value(group, fld.name, si, fld.metadata)  # raises: names the field, the value and the range
+        if math.isfinite(value) and not math.isfinite(si):  # the value as given, not its overflowed SI
+            raise ParameterError(f"{key} = {value!r} is too large (it overflows in SI); allowed: "
+                                 f"{_range_text(fld.metadata)}")
+        if not math.isfinite(si):  # raises: names the field, the value and the range (the sleeve's is the porting's)
+            high = params.geometry.max_sleeve_factor if key == "operating.sleeve_factor" else None
+            _check_value(group, fld.name, si, fld.metadata, high=high)
         grouped.setdefault(group, {})[fld.name] = int(si) if fld.metadata["integer"] and si == int(si) else si
+    if "sleeve_factor" in grouped.get("operating", {}):
+        # Its real range is the porting range of this geometry (overridden or not), not the field's [0, inf).
+        geometry = dataclasses.replace(params.geometry, **grouped.get("geometry", {}))
+        meta = next(f for f in dataclasses.fields(OperatingPoint) if f.name == "sleeve_factor").metadata
+        _check_value("operating", "sleeve_factor", grouped["operating"]["sleeve_factor"], meta,
+                     high=geometry.max_sleeve_factor)
     changes = {group: dataclasses.replace(getattr(params, group), **fields) for group, fields in grouped.items()}
     result = dataclasses.replace(params, **changes)
     _refuse_overrides_without_effect(result, overrides)

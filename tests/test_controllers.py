@@ -161,7 +161,7 @@ def test_pid_round_trip_and_validation(model):
         assert twin.step(5.2 * LPM, y) == c.step(5.2 * LPM, y)
     with pytest.raises(ControllerError, match="share one sign"):
         PIController(model.sample_time, -1.0, 1.0, **LIMITS)
-    with pytest.raises(ControllerError, match=r"pid.stroke_max = 0.0: must be a finite number in \(0"):
+    with pytest.raises(ControllerError, match=r"pid.stroke_max = 0.0: must be a finite number > 0"):
         PIDController(model.sample_time, -1.0, -1.0, stroke_min=0.0, stroke_max=0.0, rate_limit=1.0)
     with pytest.raises(ControllerError, match="kind = 'lqg'"):
         block_from_dict({"kind": "lqg", "params": {}})
@@ -354,3 +354,15 @@ def test_pid_never_commands_nan_or_beyond_its_limits():
     for _ in range(200):  # and it still controls: back to a sane command after the storm
         u = c.step(5 * LPM, [5 * LPM, math.nan])
     assert c.status == 0
+
+
+def test_a_bad_parameter_is_told_what_it_is_and_the_real_range():
+    from controllers.base import ControllerError, check_number
+
+    with pytest.raises(ControllerError, match=r"pi.kp = '1.0': must be a finite number \(a str: write it without"):
+        check_number("pi", "kp", "1.0")
+    with pytest.raises(ControllerError) as err:
+        check_number("pi", "kp", float("inf"))
+    assert "[-inf, inf]" not in str(err.value)
+    with pytest.raises(ControllerError, match=r"pi.ts = -1: must be a finite number > 0$"):
+        check_number("pi", "ts", -1, low=0.0, low_open=True)

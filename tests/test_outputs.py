@@ -137,3 +137,15 @@ def test_a_link_to_a_folder_is_written_through(tmp_path):
     link.symlink_to(real, target_is_directory=True)
     write_outputs(link, writers("B", ["b.csv"]))
     assert link.is_symlink() and visible(link) == ["b.csv"] and visible(real) == ["b.csv"]
+
+
+def test_a_full_disk_names_the_file_and_leaves_nothing(tmp_path):
+    import errno
+
+    def full(path):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(OutputFolderError, match=r"out/metrics.json: cannot write it \(No space left on device\)"):
+        write_outputs(tmp_path / "out", {"report.html": writers("A", ["report.html"])["report.html"],
+                                         "metrics.json": full})
+    assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out.*.partial"))

@@ -126,3 +126,15 @@ def test_an_estimator_on_the_pressure_alone_is_refused_from_a_controller_file(tm
     path.write_text(json.dumps(data, default=list))
     assert main(["export", str(path), "--out", str(tmp_path / "c")]) == 2
     assert 'must include "flow"' in capsys.readouterr().err and not (tmp_path / "c").exists()
+
+
+def test_errors_name_the_value_as_given_and_the_real_range():
+    from pwmctl.params import ParameterError, preset, with_overrides
+
+    thesis = preset("omara1992")
+    with pytest.raises(ParameterError, match=r"operating.sleeve_factor = nan is not finite; allowed: \[0, 5.66"):
+        with_overrides(thesis, {"operating.sleeve_factor": math.nan})
+    with pytest.raises(ParameterError, match=r"circuit.bulk_modulus_bar = 1e\+308 is too large"):
+        with_overrides(thesis, {"circuit.bulk_modulus_bar": 1e308})
+    wide = with_overrides(thesis, {"geometry.shaft_diameter_mm": 38.1, "operating.sleeve_factor": 8.0})
+    assert wide.operating.sleeve_factor == 8.0  # the real range follows the overridden geometry

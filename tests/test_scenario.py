@@ -397,9 +397,9 @@ BAD = [
      ["unknown key disturbances[0].offset_bar", 'allowed for kind = "outlier", sensor = "flow": kind, sensor, '
       "at_s, offset_lpm"]),
     ("disturbance-missing-value", None, '\n[[disturbances]]\nkind = "needle"\nat_s = 1\n',
-     ["missing key disturbances[0].needle_valve_area_mm2", "a number > 0 mm^2"]),
+     ["missing key disturbances[0].needle_valve_area_mm2", "a number in (0, 1000] mm^2"]),
     ("disturbance-bad-value", None, needle(area="0"),
-     ["disturbances[0].needle_valve_area_mm2 = 0", "must be a number > 0 mm^2"]),
+     ["disturbances[0].needle_valve_area_mm2 = 0", "must be a number in (0, 1000] mm^2"]),
     ("disturbance-bad-sensor", None, '\n[[disturbances]]\nkind = "dropout"\nsensor = "level"\n',
      ['disturbances[0].sensor = "level"', 'must be one of "flow", "pressure"']),
     ("zero-outlier", None, '\n[[disturbances]]\nkind = "outlier"\nsensor = "flow"\nat_s = 1\noffset_lpm = 0\n',

@@ -110,3 +110,12 @@ def test_scenario_list_names_every_builtin(capsys):
     out = capsys.readouterr().out
     for name in builtin_scenarios():
         assert out.count(f"{name} ") >= 1
+
+
+def test_a_disturbance_beyond_any_rig_is_refused_naming_its_key(tmp_path, capsys):
+    text = builtin_scenario("load-disturbance").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("needle_valve_area_mm2 = 1.0", "needle_valve_area_mm2 = 1e308"))
+    assert main(["scenario", "check", str(bad)]) == 2
+    assert "disturbances[0].needle_valve_area_mm2 = 1e+308: must be a number in (0, 1000] mm^2" in \
+        capsys.readouterr().err

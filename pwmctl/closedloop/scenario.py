@@ -192,9 +192,12 @@ _SENSOR = _Rule("sensor", kind="choice", options=SENSORS)
 _START = _TIME.within(key="start_s")
 _END = _TIME.within(key="end_s")
 _DISTURBANCE_VALUES: dict[tuple[str, str | None], _Rule] = {
-    ("needle", None): _Rule("needle_valve_area_mm2", scale=UNITS["mm2"][1], unit="mm^2", low=0.0, low_open=True),
-    ("pump_speed", None): _Rule("pump_speed_rpm", scale=RPM, unit="rpm", low=0.0, low_open=True),
-    ("valve_speed", None): _Rule("valve_speed_rpm", scale=RPM, unit="rpm", low=0.0, low_open=True),
+    # Bounded far beyond any rig (the needle is 0.8 mm^2, the pipe's bore 79 mm^2; shafts turn at 1800 rpm): beyond
+    # that a value is a typo, and 1e308 would only end in an integrator failure that names no key.
+    ("needle", None): _Rule("needle_valve_area_mm2", scale=UNITS["mm2"][1], unit="mm^2", low=0.0, low_open=True,
+                            high=1000.0),
+    ("pump_speed", None): _Rule("pump_speed_rpm", scale=RPM, unit="rpm", low=0.0, low_open=True, high=100000.0),
+    ("valve_speed", None): _Rule("valve_speed_rpm", scale=RPM, unit="rpm", low=0.0, low_open=True, high=100000.0),
     # Bounded at 10x the instruments' spans (20 L/min, 400 bar): beyond that a value is a typo, and a 1e300
     # "noise" would only overflow the estimator.
     ("outlier", "flow"): _Rule("offset_lpm", scale=LPM, unit="L/min", nonzero=True, low=-200.0, high=200.0),
