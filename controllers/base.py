@@ -223,10 +223,12 @@ def save_controller(block: Block, path: str | Path) -> None:
 
 def load_controller(path: str | Path) -> Block:
     """Read a controller (or estimator) written by :func:`save_controller`."""
+    from pwmctl.output import read_json
+
     try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ControllerError(f"{path}: cannot read a controller ({exc})") from None
+        data = read_json(path, "controller")
+    except ParameterError as exc:
+        raise ControllerError(str(exc)) from None
     try:
         return block_from_dict(data, source=str(path))
     except ParameterError as exc:  # every message names the file

@@ -182,13 +182,9 @@ def balanced_realization(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, 
 
 def load_linear_model(path: str | Path) -> LinearModel:
     """Read ``model.json`` (from ``pwmctl identify``) into a :class:`LinearModel`."""
-    import json
+    from pwmctl.output import read_json
 
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ParameterError(f"{path}: cannot read a model ({exc})") from None
-    return linear_model_from_dict(data, str(path))
+    return linear_model_from_dict(read_json(path, "model"), str(path))
 
 
 def linear_model_from_dict(data: Any, source: str = "model") -> LinearModel:

@@ -1,4 +1,4 @@
-"""Writing result files as sets: all or nothing, never mixed with another run's, never beside stale files."""
+"""Writing result files as sets (all or nothing, never mixed with another run's), and reading JSON files back."""
 
 from __future__ import annotations
 
@@ -216,3 +216,21 @@ def write_columns_csv(path: str | Path, columns: Mapping[str, Any]) -> None:
         writer.writerow(list(columns))
         for row in zip(*columns.values()):
             writer.writerow([f"{v:.10g}" for v in row])
+
+
+def read_json(path: str | Path, what: str) -> Any:
+    """Read a JSON file that a user gives (a controller, a model); every problem is one ParameterError naming it.
+
+    The one JSON reader of the package: unreadable, not UTF-8, not JSON, or nested deeper than Python's parser
+    recurses (a crafted file of 100000 brackets) are all refused the same way.
+    """
+    import json
+
+    from pwmctl.params import ParameterError
+
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except RecursionError:
+        raise ParameterError(f"{path}: cannot read a {what} (nested too deeply to be one)") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ParameterError(f"{path}: cannot read a {what} ({exc})") from None

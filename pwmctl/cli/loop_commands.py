@@ -274,7 +274,9 @@ def _cmd_report(args: argparse.Namespace) -> None:
         if isinstance(controller, EstimatedController):
             lag = controller.estimator.flow_time_constant
         else:
-            spec = (json.loads(Path(args.controller).read_text()).get("tuning") or {}).get("spec") or {}
+            from pwmctl.output import read_json
+
+            spec = (read_json(args.controller, "controller").get("tuning") or {}).get("spec") or {}
             lag = float(spec.get("sensor_time_constant_s") or 0.0)
     if args.meter_lag_ms is not None:
         lag = args.meter_lag_ms * 1e-3

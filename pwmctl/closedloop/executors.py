@@ -11,6 +11,7 @@ import concurrent.futures as cf
 import math
 import multiprocessing
 import os
+import re
 import signal
 import threading
 import time
@@ -129,6 +130,10 @@ def _connect(scheduler: Any, timeout: float) -> tuple[Any, bool]:
         raise ImportError("a Dask scheduler needs dask.distributed: pip install 'pwmctl[dask]'") from None
     if isinstance(scheduler, distributed.Client):
         return scheduler, False
+    text = str(scheduler)
+    if not re.fullmatch(r"(?:tcp|tls|ucx|ws|wss)://[A-Za-z0-9_.\-\[\]:]+|[A-Za-z0-9_.\-\[\]]+:\d{1,5}", text):
+        raise ParameterError(f"scheduler = {text!r}: must be a Dask scheduler's address, such as tcp://host:8786 "
+                             "(protocol tcp, tls, ucx, ws or wss; a host; a port)")
     try:
         return distributed.Client(scheduler, timeout=timeout, set_as_default=False), True
     except (OSError, TimeoutError) as exc:

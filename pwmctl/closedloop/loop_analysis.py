@@ -26,7 +26,6 @@ PNG and SVG, all or nothing.
 
 from __future__ import annotations
 
-import json
 import math
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -42,7 +41,7 @@ from controllers.base import Block, block_from_dict
 from controllers.linear import LinearView, linearize, settle
 from controllers.model import INPUT_SCALE, OUTPUT_SCALE, LinearModel
 from controllers.tuning import frequency_grid
-from pwmctl.output import json_ready
+from pwmctl.output import json_ready, read_json
 from pwmctl.params import LPM, ParameterError
 from pwmctl.threads import single_threaded_blas
 
@@ -100,10 +99,7 @@ def load_run_step(directory: str | Path) -> RunStep | None:
 
 def load_ac_sweep(model_path: str | Path) -> list[dict[str, float]]:
     """Return the switched plant's AC-sweep points stored in a model file (``ac_sweep``; [] when it has none)."""
-    try:
-        data = json.loads(Path(model_path).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ParameterError(f"{model_path}: cannot read a model ({exc})") from None
+    data = read_json(model_path, "model")
     points = data.get("ac_sweep", []) if isinstance(data, Mapping) else []
     keys = ("frequency_hz", "magnitude", "phase_deg")
     if not isinstance(points, list) or not all(isinstance(p, Mapping) and all(k in p for k in keys) for p in points):

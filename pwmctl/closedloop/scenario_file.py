@@ -455,7 +455,12 @@ def scenario_from_text(text: str, path: str | Path) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise _toml_error(str(path), text, e) from None
-    return scenario_from_dict(data, path)
+    except RecursionError:  # the one TOML reader: a crafted file of nested arrays is refused here
+        raise ScenarioError(f"{path}: invalid TOML (nested too deeply to be a scenario)") from None
+    try:
+        return scenario_from_dict(data, path)
+    except RecursionError:
+        raise ScenarioError(f"{path}: nested too deeply to be a scenario") from None
 
 
 # --- writing ---------------------------------------------------------------------------------------------------

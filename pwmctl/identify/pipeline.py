@@ -30,7 +30,7 @@ from pwmctl.identify.experiments import (
 )
 from pwmctl.identify.fitting import fit_model, nrmse_fit, simulate_model
 from pwmctl.identify.models import DelayedModel
-from pwmctl.output import json_ready
+from pwmctl.output import json_ready, read_json
 from pwmctl.params import BAR, CC, LPM, MM, ParameterError, ValveParams
 from pwmctl.threads import single_threaded_blas
 
@@ -361,10 +361,7 @@ def load_model(path: str | Path) -> dict[str, Any]:
         ``averaged_discrete``, ``operating_point`` and ``validation``.
 
     """
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ParameterError(f"{path}: cannot read a model ({exc})") from None
+    data = read_json(path, "model")
     try:
         out: dict[str, Any] = {"operating_point": data["operating_point"], "validation": data["validation"]}
         for key, prefix in (("model", ""), ("averaged_model", "averaged_")):
