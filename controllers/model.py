@@ -24,6 +24,10 @@ INPUT_SCALE = MM  # m per model input unit
 OUTPUT_SCALE = LPM  # m^3/s per model output unit
 
 
+#: The largest model order accepted (states of the discrete model, delay included); the rig's is 6.
+MAX_ORDER = 16
+
+
 def lag_pole(sample_time: float, time_constant: float) -> float:
     """Pole a = exp(-Ts/tau) of a first-order lag sampled every Ts (0 for tau = 0: no lag)."""
     return math.exp(-sample_time / time_constant) if time_constant > 0 else 0.0
@@ -60,6 +64,10 @@ class LinearModel:
 
     def __post_init__(self) -> None:
         n = self.A.shape[0]
+        if n > MAX_ORDER:
+            raise ParameterError(f"model: order {n} exceeds {MAX_ORDER}: the identified rig needs 6, and the exported "
+                                 "C's memory per step grows with the order's square (an MPC's with the horizon too), "
+                                 "past what a HIL target's stack holds")
         if self.A.shape != (n, n) or self.B.shape != (n,) or self.C.shape != (n,):
             raise ParameterError(f"model: A {self.A.shape}, B {self.B.shape}, C {self.C.shape} do not fit")
         if not np.all(np.isfinite(self.A)) or max(abs(np.linalg.eigvals(self.A))) >= 1.0:

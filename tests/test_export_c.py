@@ -36,6 +36,7 @@ from pwmctl.export.verify import (
     stress_inputs,
     tolerance_kind,
 )
+from pwmctl.params import ParameterError
 
 SCENARIOS = Path(__file__).parents[1] / "scenarios"
 SHIPPED = sorted(p.name for p in SCENARIOS.glob("*.toml"))
@@ -414,3 +415,27 @@ def test_cli_export_to_an_impossible_folder_says_which(dropout_run, tmp_path, ca
 def test_generate_c_refuses_what_is_not_a_block():
     with pytest.raises(ExportError, match="handles pi, pid, kalman, mpc, estimated"):
         generate_c(object())
+
+
+def test_the_header_states_the_limits_and_the_stack_a_step_needs(dropout_run):
+    import re
+
+    result, _ = dropout_run
+    block = block_from_dict(result.controller_file)
+    header = generate_c(block).files["pwmctl_ctrl.h"]
+    law = block.law
+    for name, value in (("STROKE_MIN", law.stroke_min), ("STROKE_MAX", law.stroke_max),
+                        ("RATE_LIMIT", law.rate_limit)):
+        m = re.search(rf"#define PWMCTL_CTRL_{name} (\S+) ", header)
+        assert m and float.fromhex(m.group(1)) == value, name
+    stack = int(re.search(r"#define PWMCTL_CTRL_STACK_BYTES (\d+)", header).group(1))
+    assert 256 < stack < 16384  # the shipped PI on the estimate: a few kB
+
+
+def test_a_model_of_unreasonable_order_is_refused():
+    from controllers.model import MAX_ORDER, LinearModel
+
+    n = MAX_ORDER + 1
+    with pytest.raises(ParameterError, match=f"order {n} exceeds {MAX_ORDER}"):
+        LinearModel(A=np.eye(n) * 0.5, B=np.ones(n), C=np.ones(n), D=0.0, sample_time=1 / 60, command0=0.01,
+                    flow0=1e-4, load_pressure0=8e6, schedule_position=np.zeros(0), schedule_gain=np.zeros(0))
