@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from pwmctl.params import BAR
+from pwmctl.params import BAR, LPM
 
 from .base import (
     ESTIMATOR_ONLY,
@@ -56,6 +56,11 @@ from .model import INPUT_SCALE, OUTPUT_SCALE, LinearModel, lag_pole
 
 SENSORS = ("flow", "pressure")
 OUTLIER_PERSISTENCE = 3  # consecutive rejections after which a channel's sample is taken as real
+#: Samples beyond these are physically impossible, never a lasting change: the turbine meter's span (20 L/min,
+#: above any pump of the rig) and the pressure transducer's (+-200 bar, with room). Such a sample is rejected
+#: (status OUTLIER) and does not count towards OUTLIER_PERSISTENCE.
+PHYSICAL_FLOW_LIMIT = 20.0 * LPM
+PHYSICAL_PRESSURE_LIMIT = 400.0 * BAR
 # Least random walk of the pressure channel's offset [bar per sample]. The channel's model (the orifice slope
 # alone) misses the duty cycle's effect on the pressure sampled at the cycle's start: on the rig that adds up to
 # about 0.6 bar per cycle during a 1 L/min step. With a DC-coupled transducer (no leakage drift) and a smaller
@@ -200,13 +205,18 @@ class KalmanFlowEstimator(Block):
         kf.predict(u=np.array([[du]]))
         z_scaled = np.array([(z_all[Y_FLOW] - m.flow0) / OUTPUT_SCALE, z_all[Y_PRESSURE] / BAR])
         status = 0 if math.isfinite(u) else HELD
-        if "pressure" in self.sensors and not offset_known and math.isfinite(z_scaled[1]):
+        impossible = (not abs(z_all[Y_FLOW]) <= PHYSICAL_FLOW_LIMIT,
+                      not abs(z_all[Y_PRESSURE]) <= PHYSICAL_PRESSURE_LIMIT)
+        if "pressure" in self.sensors and not offset_known and math.isfinite(z_scaled[1]) and not impossible[1]:
             kf.x[self._n + 3, 0] = float(kf.H[1, :self._n + 3] @ kf.x[:self._n + 3, 0]) - z_scaled[1]
             offset_known = 1.0
             z_scaled[1] = math.nan  # used to set the offset; it carries no flow information yet
         use = []
         for i in self._channels:
             if not math.isfinite(z_scaled[i]):
+                continue
+            if impossible[i]:
+                status |= OUTLIER
                 continue
             h = kf.H[i]
             innovation = z_scaled[i] - float(h @ kf.x[:, 0])

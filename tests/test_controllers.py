@@ -366,3 +366,24 @@ def test_a_bad_parameter_is_told_what_it_is_and_the_real_range():
     assert "[-inf, inf]" not in str(err.value)
     with pytest.raises(ControllerError, match=r"pi.ts = -1: must be a finite number > 0$"):
         check_number("pi", "ts", -1, low=0.0, low_open=True)
+
+
+def test_a_physically_impossible_sample_is_never_a_lasting_change():
+    """Four flow samples of 1e300 took 17 minutes to recover from when taken as a lasting change; now: none."""
+    from controllers.base import OUTLIER
+    from controllers.kalman import PHYSICAL_FLOW_LIMIT, KalmanFlowEstimator
+    from controllers.model import load_linear_model
+    from pwmctl.closedloop.builtin import builtin_model
+
+    model = load_linear_model(builtin_model("omara-rig"))
+    est = KalmanFlowEstimator(model, sensors=("flow",), flow_time_constant=0.02, flow_variance=(0.05 * 1.6667e-5) ** 2)
+    est.reset(model.command0, [model.flow0, 0.0])
+    for _ in range(300):
+        est.step(model.command0, [model.flow0, 0.0])
+    settled = est.flow_estimate()
+    for value in (1e300, 1e300, 1e300, 1e300, 1e300, -1e300, 2 * PHYSICAL_FLOW_LIMIT):
+        est.step(model.command0, [value, 0.0])
+        assert est.status & OUTLIER
+    assert est.flow_estimate() == pytest.approx(settled, rel=1e-6)  # not moved: nothing was taken as real
+    est.step(model.command0, [model.flow0, 0.0])
+    assert not est.status & OUTLIER and est.flow_estimate() == pytest.approx(settled, rel=1e-6)

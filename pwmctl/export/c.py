@@ -47,7 +47,13 @@ from controllers.base import (
     STATUS_BITS,
     ControllerError,
 )
-from controllers.kalman import OUTLIER_PERSISTENCE, EstimatedController, KalmanFlowEstimator
+from controllers.kalman import (
+    OUTLIER_PERSISTENCE,
+    PHYSICAL_FLOW_LIMIT,
+    PHYSICAL_PRESSURE_LIMIT,
+    EstimatedController,
+    KalmanFlowEstimator,
+)
 from controllers.model import INPUT_SCALE, OUTPUT_SCALE
 from controllers.mpc import (
     ACTIVE_TOLERANCE,
@@ -226,7 +232,8 @@ def _kalman_part(block: KalmanFlowEstimator, p: str) -> _Part:
 '''
     offset_init = ""
     if use_pressure:
-        offset_init = f'''    if (s->offset_initialized == 0.0 && isfinite(z[1])) {{
+        limit = _hex(PHYSICAL_PRESSURE_LIMIT)
+        offset_init = f'''    if (s->offset_initialized == 0.0 && isfinite(z[1]) && fabs(pressure) <= {limit}) {{
         double acc = 0.0;
         for (i = 0; i < {N - 1}; i++) {{
             acc += {p}_H[{N} + i] * x[i];
@@ -389,6 +396,11 @@ static int {p}_step({p}_state *s, double u, double flow, double pressure, double
         const int ch = {p}_channels[c];
         double hx = 0.0, hph = 0.0, innovation, var;
         if (!isfinite(z[ch])) {{
+            continue;
+        }}
+        if (!(fabs(ch == 0 ? flow : pressure) <= (ch == 0 ? {_hex(PHYSICAL_FLOW_LIMIT)}
+                                                           : {_hex(PHYSICAL_PRESSURE_LIMIT)}))) {{
+            status |= {OUTLIER}; /* physically impossible: never a lasting change */
             continue;
         }}
         for (i = 0; i < N; i++) {{
