@@ -135,3 +135,17 @@ def test_simulate_rejects_bad_run_settings(thesis):
         simulate(thesis, 0.01, initial_pressure=math.nan)
     with pytest.raises(ParameterError, match="solver.rtol"):
         SolverOptions(rtol=2.0)
+
+
+def test_a_cycle_that_breaks_conservation_is_never_a_result(thesis):
+    import dataclasses
+
+    from pwmctl.params import LPM
+    from pwmctl.valve.simulate import SimulationError, check_physical, periodic_steady_state
+
+    good = periodic_steady_state(thesis)
+    assert check_physical(good, thesis) is good and abs(good.volume_balance_error) < 1e-12
+    for bad in (dataclasses.replace(good, volume_balance_error=-13.0),
+                dataclasses.replace(good, mean_valve_flow=160 * LPM)):
+        with pytest.raises(SimulationError, match="no physical periodic state at this operating point X = 3.5"):
+            check_physical(bad, thesis)

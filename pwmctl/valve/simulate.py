@@ -130,7 +130,32 @@ def periodic_steady_state(params: ValveParams, options: SolverOptions | None = N
     )
     if status != integrator.OK:
         raise SimulationError(f"{_STATUS_TEXT[status]} ({_describe(params)})")
-    return CycleStats.from_row(row, params, iterations=iterations, residual=residual)
+    return check_physical(CycleStats.from_row(row, params, iterations=iterations, residual=residual), params)
+
+
+#: A cycle whose volume balance is off by more than this fraction of the pumped volume is not a result (the
+#: integrator conserves volume to round-off: 1e-16 measured).
+BALANCE_TOLERANCE = 1e-9
+
+
+def check_physical(stats: CycleStats, params: ValveParams) -> CycleStats:
+    """Return ``stats`` if the cycle conserves volume and its flows are ones the pump can give; else refuse it.
+
+    A result that breaks conservation is never reported as a result: the integrator could not resolve this
+    operating point (its steps were too coarse for the cycle), whatever the periodic search said.
+    """
+    qp = stats.pump_flow
+    problems = []
+    if not abs(stats.volume_balance_error) <= BALANCE_TOLERANCE:
+        problems.append(f"the volume balance is off by {stats.volume_balance_error:.3g} of the pumped volume")
+    slack = 1e-6 * qp
+    if not -slack <= stats.mean_valve_flow <= qp + slack or not -slack <= stats.mean_load_flow <= qp + slack:
+        problems.append(f"its mean flows (valve {stats.mean_valve_flow / LPM:.4g}, load "
+                        f"{stats.mean_load_flow / LPM:.4g} L/min) are not within the pump's {qp / LPM:.4g} L/min")
+    if problems:
+        raise SimulationError(f"no physical periodic state at this {_describe(params)}: " + "; ".join(problems)
+                              + " (the integrator cannot resolve it; a smaller --rtol may)")
+    return stats
 
 
 def periodic_sweep(
@@ -176,9 +201,9 @@ def periodic_sweep(
         for i in range(stop - start):
             if status[i] != integrator.OK:
                 raise SimulationError(f"{_STATUS_TEXT[int(status[i])]} ({_describe(points[start + i])})")
-            results.append(
-                CycleStats.from_row(rows[i], points[start + i], iterations=iterations[i], residual=residual[i])
-            )
+            results.append(check_physical(
+                CycleStats.from_row(rows[i], points[start + i], iterations=iterations[i], residual=residual[i]),
+                points[start + i]))
         if progress is not None:
             progress(stop, n)
     return results
