@@ -245,19 +245,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             check_output_folder(args.out)  # before the work: a refusal after a minute of work helps nobody
         code = single_threaded_blas(args.func)(args)
         sys.stdout.flush()
-    except KeyboardInterrupt:
-        print(f"pwmctl {args.command}: interrupted; nothing written", file=sys.stderr)
-        return 130
-    except SystemError as exc:
+    except (KeyboardInterrupt, SystemError) as exc:
         # Ctrl-C inside compiled code surfaces as "CPUDispatcher(...) returned a result with an exception set",
         # caused by another SystemError (numba's unpickler), caused by the KeyboardInterrupt: walk the chain.
         cause, seen = exc, 0
         while cause is not None and not isinstance(cause, KeyboardInterrupt) and seen < 20:
             cause, seen = cause.__cause__ or cause.__context__, seen + 1
-        if isinstance(cause, KeyboardInterrupt):
-            print(f"pwmctl {args.command}: interrupted; nothing written", file=sys.stderr)
-            return 130
-        raise
+        if not isinstance(cause, KeyboardInterrupt):
+            raise
+        print(f"pwmctl {args.command}: interrupted; nothing written", file=sys.stderr)
+        return 130
     except BrokenPipeError:  # the reader went away (`pwmctl ... --json | head`): not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit's own flush stays quiet
         return 0

@@ -364,6 +364,13 @@ def _at_controller_rate(controller: Block, model: LinearModel) -> LinearModel:
     return model.resampled(int(round(factor))) if round(factor) != 1 else model
 
 
+def _loop_margins(L: Any, model: LinearModel) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Return the sampled loop's closed-loop poles, its refined frequency grid [Hz] and its margins on it."""
+    poles = np.linalg.eigvals(np.asarray(L.A) - np.asarray(L.B) @ np.asarray(L.C) / (1.0 + float(L.D[0, 0])))
+    f = _refined_grid(model, [np.linalg.eigvals(np.asarray(L.A)) if L.nstates else np.zeros(0), poles])
+    return poles, f, _margins(lambda fq: frequency_response_hz(L, fq), f, model.sample_time)
+
+
 def controller_view(controller: Block, model: LinearModel) -> LinearView:
     """Return the controller's exact linear view at the model's operating point, its estimator settled.
 
@@ -413,10 +420,7 @@ def analyze_loop(controller: Block, model: LinearModel, *, sensor_time_constant:
     C = view.feedback_controller()
     R = view.reference_to_command()
     L = C * H * G
-    poles = np.linalg.eigvals(np.asarray(L.A) - np.asarray(L.B) @ np.asarray(L.C) / (1.0 + float(L.D[0, 0])))
-    f = _refined_grid(model, [np.linalg.eigvals(np.asarray(L.A)) if L.nstates else np.zeros(0), poles])
-
-    margins = _margins(lambda fq: frequency_response_hz(L, fq), f, model.sample_time)
+    poles, f, margins = _loop_margins(L, model)
     margins["stable"] = bool(np.max(np.abs(poles)) < 1.0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -491,7 +495,5 @@ def margins_on_plant(controller: Block, params: Any, command: float, *, sensor_t
     if view is None:
         view = controller_view(controller, model)
     L = view.feedback_controller() * feedback_path(model.sample_time, sensor_time_constant) * plant_system(model)
-    poles = np.linalg.eigvals(np.asarray(L.A) - np.asarray(L.B) @ np.asarray(L.C) / (1.0 + float(L.D[0, 0])))
-    f = _refined_grid(model, [np.linalg.eigvals(np.asarray(L.A)) if L.nstates else np.zeros(0), poles])
-    margins = _margins(lambda fq: frequency_response_hz(L, fq), f, model.sample_time)  # as analyze_loop finds them
+    _, _, margins = _loop_margins(L, model)
     return {key: float(margins[key]) for key in PLANT_MARGINS}

@@ -220,3 +220,15 @@ def document(title: str, sections: Sequence[str], intro: str = "") -> str:
             f"<style>{_CSS}</style>\n</head>\n<body>\n<h1>{escape(title)}</h1>\n")
     lead = f"<p>{intro}</p>\n" if intro else ""
     return head + lead + "\n".join(sections) + "\n</body>\n</html>\n"
+
+
+def page_writers(page: str, figures: Sequence[RenderedFigure]) -> dict[str, Callable[[str], None]]:
+    """``{file name: writer}`` for :func:`pwmctl.output.write_outputs`: ``report.html`` and each figure's files."""
+    def write_html(path: str) -> None:
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write(page)
+
+    writers: dict[str, Callable[[str], None]] = {"report.html": write_html}
+    for fig in figures:
+        writers.update(fig.writers())
+    return writers

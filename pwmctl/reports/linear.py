@@ -23,6 +23,7 @@ from pwmctl.reports.html import (
     escape,
     figure_html,
     mapping_table,
+    page_writers,
     render_figure,
     section,
     table_html,
@@ -449,18 +450,13 @@ def loop_report_writers(analysis: LoopAnalysis) -> dict[str, Callable[[str], Non
     page = loop_report_html(analysis, figures)
     summary = analysis.to_dict()
 
-    def write_html(path: str) -> None:
-        with open(path, "w", encoding="utf-8") as fh:
-            fh.write(page)
-
     def write_json(path: str) -> None:
         with open(path, "w") as fh:
             json.dump(summary, fh, indent=1)
             fh.write("\n")
 
-    writers: dict[str, Callable[[str], None]] = {"report.html": write_html, "loop.json": write_json}
-    for fig in figures:
-        writers.update(fig.writers())
+    writers = page_writers(page, figures)
+    writers["loop.json"] = write_json  # after report.html: a failure there leaves nothing, as before
     return writers
 
 

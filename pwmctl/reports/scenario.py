@@ -21,6 +21,7 @@ from pwmctl.reports.html import (
     escape,
     figure_html,
     mapping_table,
+    page_writers,
     render_figure,
     section,
     versions_table,
@@ -302,13 +303,4 @@ def write_scenario_report(result: Any, path: str | Path) -> None:
 def scenario_report_writers(result: Any) -> dict[str, Any]:
     """``{file name: writer}`` for :func:`pwmctl.output.write_outputs`: report.html and each figure's PNG and SVG."""
     figures = scenario_figures(result, png=True)
-    page = scenario_report_html(result, figures)
-
-    def write_html(path: str) -> None:
-        with open(path, "w", encoding="utf-8") as fh:
-            fh.write(page)
-
-    writers: dict[str, Any] = {"report.html": write_html}
-    for fig in figures:
-        writers.update(fig.writers())
-    return writers
+    return page_writers(scenario_report_html(result, figures), figures)
