@@ -6,6 +6,7 @@ import contextlib
 import csv
 import math
 import os
+import sys
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,58 @@ def _own_files(out: Path) -> set[str] | None:
     return names if names <= ours | leftovers else None
 
 
+def _shortened(text: str) -> str:
+    return repr(text if len(text) <= 80 else text[:60] + "..." + text[-17:])
+
+
+def check_path(path: str | Path, what: str) -> Path:
+    """Check that ``path`` is one this filesystem can hold, before it is used; return it as a Path.
+
+    The one check of every path a user gives (a flag, a scenario's ``model.file``): a NUL byte, a name that
+    cannot be encoded, a component longer than the filesystem's NAME_MAX or a path longer than its PATH_MAX
+    are refused in one line naming ``what`` (``--out``, ``model.file``).
+
+    Raises
+    ------
+    OutputFolderError
+        Naming ``what``, the path (shortened) and why.
+
+    """
+    text = os.fspath(path)
+    if not isinstance(text, str):
+        text = os.fsdecode(text)
+    if "\0" in text:
+        raise OutputFolderError(f"{what} {_shortened(text)}: a path cannot hold a NUL character")
+    try:
+        raw = os.fsencode(text)
+    except UnicodeError:
+        raise OutputFolderError(f"{what} {_shortened(text)}: holds characters this filesystem's names cannot "
+                                f"encode ({sys.getfilesystemencoding()})") from None
+    name_max, path_max = 255, 4096
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        name_max = os.pathconf("/", "PC_NAME_MAX")
+        path_max = os.pathconf("/", "PC_PATH_MAX")
+    longest = max((len(part) for part in raw.split(b"/")), default=0)
+    if longest > name_max:
+        raise OutputFolderError(f"{what} {_shortened(text)}: a name in it is {longest} bytes long; this filesystem "
+                                f"allows at most {name_max}")
+    if len(raw) >= path_max:
+        raise OutputFolderError(f"{what} {_shortened(text)}: is {len(raw)} bytes long; this filesystem allows "
+                                f"paths of fewer than {path_max}")
+    return Path(text)
+
+
+def _probe_writable(folder: Path) -> str | None:
+    """Create and remove a folder in ``folder``: return why that failed, or None (access() misses /proc, FUSE)."""
+    import tempfile
+
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".pwmctl-probe.", suffix=".partial", dir=folder))
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
+
+
 def check_output_folder(directory: str | Path, *, option: str = "--out") -> Path:
     """Check, before any work, that ``directory`` can take a set of outputs; return it as a Path.
 
@@ -63,7 +116,7 @@ def check_output_folder(directory: str | Path, *, option: str = "--out") -> Path
     if not text.strip():
         raise OutputFolderError(f"{option} {text!r}: give a folder name (an empty name would write into the "
                                 "current folder)")
-    out = Path(directory)
+    out = check_path(directory, option)
     if out.exists():
         if not out.is_dir():
             raise OutputFolderError(f"{option} {text!r} exists and is not a directory")
@@ -72,15 +125,17 @@ def check_output_folder(directory: str | Path, *, option: str = "--out") -> Path
             raise OutputFolderError(f"{option} {text!r} holds files that no pwmctl command wrote there "
                                     f"({', '.join(foreign)}{', ...' if len(foreign) == 5 else ''}): give a new or "
                                     "empty folder (a folder of outputs holds one command's set, and nothing else)")
-        if not os.access(out, os.W_OK | os.X_OK) or not os.access(out.resolve().parent, os.W_OK | os.X_OK):
-            raise OutputFolderError(f"{option} {text!r}: the folder (or the one it is in) is not writable")
+        why = _probe_writable(out.resolve().parent) if os.access(out, os.W_OK | os.X_OK) else "not writable"
+        if why:
+            raise OutputFolderError(f"{option} {text!r}: the folder (or the one it is in) is not writable ({why})")
         return out
     ancestor = out.resolve().parent
     while not ancestor.exists():
         ancestor = ancestor.parent
-    if not ancestor.is_dir() or not os.access(ancestor, os.W_OK | os.X_OK):
+    why = _probe_writable(ancestor) if ancestor.is_dir() else "not a folder"
+    if why:
         raise OutputFolderError(f"{option} {text!r}: cannot create the output folder: {str(ancestor)!r} is not a "
-                                "writable folder")
+                                f"writable folder ({why})")
     return out
 
 

@@ -49,18 +49,56 @@ class ParameterError(ValueError):
     """A parameter has a value outside what it allows; the message names the parameter, value and range."""
 
 
+# The range a quantity of each display unit may take when its field gives none, in that unit: the smallest
+# positive value and the largest magnitude. These are wide (a 1 km line, 10,000 bar, 100,000 rpm), but finite:
+# a value beyond them is a typo or an attack, and past them the arithmetic of the model overflows or underflows
+# (a 1e308 mm shaft gives an infinite porting travel; a 1e-300 rpm shaft an infinite cycle period).
+PLAUSIBLE: dict[str, tuple[float, float]] = {
+    "m": (1.0e-3, 1.0e3),
+    "mm": (1.0e-3, 1.0e3),
+    "cc": (1.0e-3, 1.0e5),
+    "bar": (1.0e-3, 1.0e4),
+    "lpm": (1.0e-3, 1.0e4),
+    "rpm": (1.0, 1.0e5),
+    "pa": (1.0e-3, 1.0e12),
+    "kg_m3": (1.0, 1.0e5),
+    "bar_per_lpm": (1.0e-9, 1.0e6),
+    "kg": (1.0e-6, 1.0e3),
+    "n": (1.0e-6, 1.0e7),
+    "n_per_mm": (1.0e-6, 1.0e9),
+    "n_s_per_m": (1.0e-6, 1.0e7),
+    "hz": (1.0e-3, 1.0e6),
+    "cc_per_rev": (1.0e-3, 1.0e4),
+    "lpm_per_bar": (1.0e-12, 10.0),
+    "mm2": (1.0e-6, 1.0e3),
+    "": (1.0e-9, 1.0e12),
+}
+
+
 def _param(
     default: float,
     unit: str,
     doc: str,
     *,
-    low: float = 0.0,
-    high: float = math.inf,
+    low: float | None = None,
+    high: float | None = None,
     low_open: bool = True,
     high_open: bool = False,
     integer: bool = False,
 ) -> Any:
-    """Declare a parameter field: its display unit, its docstring and its allowed range (in SI)."""
+    """Declare a parameter field: its display unit, its docstring and its allowed range (in SI).
+
+    Without ``low``, a field is positive: above the unit's smallest plausible value (``PLAUSIBLE``), or at or
+    above 0 with ``low_open=False``. Without ``high``, it is at most the unit's largest plausible value; a ``low``
+    of -inf is minus that. Every range is finite, so that no accepted value overflows the model's arithmetic.
+    """
+    smallest, largest = (bound * UNITS[unit][1] for bound in PLAUSIBLE[unit])
+    if low is None:
+        low, low_open = (smallest, False) if low_open else (0.0, False)
+    elif math.isinf(low):
+        low, low_open = -largest, False
+    if high is None:
+        high = largest
     return field(
         default=default,
         metadata={
@@ -89,14 +127,25 @@ def _range_text(meta: Mapping[str, Any]) -> str:
     return f"{kind}{left}{lo:g}, {hi:g}{right} {UNITS[meta['unit']][0]}".rstrip(" -")
 
 
-def _check_value(owner: str, name: str, value: Any, meta: Mapping[str, Any], high: float | None = None) -> None:
+_LARGEST_INT = int(1.0e300)
+
+
+def _shortened_int(value: int) -> str:
+    text = str(value)
+    return text if len(text) <= 40 else f"{text[:20]}...({len(text)} digits)"
+
+
+def _check_value(owner: str, name: str, value: Any, meta: Mapping[str, Any], high: float | None = None, *,
+                 label: str | None = None) -> None:
     unit = meta["unit"]
     scale = UNITS[unit][1]
-    label = f"{owner}.{display_name(name, unit)}"
+    label = label or f"{owner}.{display_name(name, unit)}"
     if high is not None:
         meta = {**meta, "high": high}
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ParameterError(f"{label} = {value!r} is not a number; allowed: {_range_text(meta)}")
+    if isinstance(value, int) and abs(value) > _LARGEST_INT:  # beyond a float: no arithmetic may see it
+        raise ParameterError(f"{label} = {_shortened_int(value)} is too large; allowed: {_range_text(meta)}")
     shown = value / scale
     if not math.isfinite(value):
         raise ParameterError(f"{label} = {shown!r} is not finite; allowed: {_range_text(meta)}")
@@ -107,6 +156,21 @@ def _check_value(owner: str, name: str, value: Any, meta: Mapping[str, Any], hig
     above = value >= hi if meta["high_open"] else value > hi
     if below or above:
         raise ParameterError(f"{label} = {shown:g} is outside the allowed range {_range_text(meta)}")
+
+
+def check_field(kind: type, name: str, value: Any, *, label: str) -> None:
+    """Check one value (SI) against the range of field ``name`` of the parameter class ``kind``.
+
+    The one check of a field's value for inputs that are not yet a parameter set (a study's list of speeds).
+
+    Raises
+    ------
+    ParameterError
+        Naming ``label``, the value as given (in the field's display unit) and the range.
+
+    """
+    meta = next(f for f in dataclasses.fields(kind) if f.name == name).metadata
+    _check_value(kind.__name__, name, value, meta, label=label)
 
 
 def _validate_fields(obj: Any, owner: str) -> None:
@@ -134,9 +198,12 @@ class ValveGeometry:
         OMARA1992_PORTING_TRAVEL_FACTOR,
         "",
         "porting travel per cycle (v*T) over the literal pi*D/cycles_per_revolution; calibrated",
+        low=0.1,
+        high=20.0,  # the upper end of `pwmctl calibrate`'s search
     )
     cycles_per_revolution: int = _param(
-        2, "", "porting cycles per shaft revolution (two diamond holes)", low=1, low_open=False, integer=True
+        2, "", "porting cycles per shaft revolution (two diamond holes)", low=1, low_open=False, high=64,
+        integer=True
     )
 
     def __post_init__(self) -> None:
@@ -173,9 +240,11 @@ class Circuit:
 
     pump_flow: float = _param(12.0 * LPM, "lpm", "pump flow Qp, constant (§3.2)")
     pump_volume: float = _param(26.0 * CC, "cc", "volume V of pump body, valve chamber and tubes (§3.1)")
-    bulk_modulus: float = _param(1.5e9, "bar", "effective bulk modulus beta (§3.1)")
-    compliance_scale: float = _param(1.0, "", "multiplies the compliance C = V/beta (Fig. 3.6 doubles it)")
-    discharge_coefficient: float = _param(0.7, "", "orifice flow coefficient Cd (§3.2)", high=1.0)
+    bulk_modulus: float = _param(1.5e9, "bar", "effective bulk modulus beta (§3.1)", low=1.0 * BAR,
+                                 high=1.0e5 * BAR)
+    compliance_scale: float = _param(1.0, "", "multiplies the compliance C = V/beta (Fig. 3.6 doubles it)",
+                                     low=1.0e-3, high=1.0e3)
+    discharge_coefficient: float = _param(0.7, "", "orifice flow coefficient Cd (§3.2)", low=0.01, high=1.0)
     check_valve_resistance: float = _param(
         0.05 * BAR_PER_LPM, "bar_per_lpm", "check valve resistance Rc0 when open (§3.2)"
     )
@@ -219,7 +288,8 @@ class Sleeve:
     viscous_damping: float = _param(2.0, "n_s_per_m", "viscous damping b of the sleeve in its bore (assumed)",
                                     low_open=False)
     servo_frequency: float = _param(40.0, "hz", "natural frequency of the position loop (assumed)")
-    servo_damping: float = _param(0.7, "", "damping ratio of the position loop (assumed)")
+    servo_damping: float = _param(0.7, "", "damping ratio of the position loop (assumed)", low=0.01,
+                                   high=100.0)
     force_limit: float = _param(60.0, "n", "actuator force limit F_max (assumed)")
     stop_stiffness: float = _param(2.0e6, "n_per_mm", "end-stop contact stiffness (assumed)")
     stop_damping: float = _param(400.0, "n_s_per_m", "end-stop contact damping (assumed)", low_open=False)
@@ -250,7 +320,8 @@ class LoadLine:
     line_diameter: float = _param(10.0 * MM, "mm", "inner diameter of that line (1/2 in tube)")
     needle_valve_area: float = _param(0.8 * 1.0e-6, "mm2", "needle valve opening area (assumed; about 65 bar at "
                                       "a third of the pump flow)")
-    needle_discharge_coefficient: float = _param(0.7, "", "needle valve flow coefficient", high=1.0)
+    needle_discharge_coefficient: float = _param(0.7, "", "needle valve flow coefficient", low=0.01,
+                                                  high=1.0)
     end_accumulator_volume: float = _param(0.0, "cc", "accumulator at the needle valve's end of the line "
                                            "(0: none; the rig's 125 cc, position assumed)", low_open=False)
     end_precharge_pressure: float = _param(10.0 * BAR, "bar", "its precharge (assumed, as the other)")
@@ -426,6 +497,9 @@ def with_overrides(params: ValveParams, overrides: Mapping[str, float]) -> Valve
         fld = next(f for f in dataclasses.fields(sub) if display_name(f.name, f.metadata["unit"]) == name)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ParameterError(f"{key} = {value!r} is not a number")
+        if isinstance(value, int) and abs(value) > _LARGEST_INT:
+            raise ParameterError(f"{key} = {_shortened_int(value)} is too large; allowed: "
+                                 f"{_range_text(fld.metadata)}")
         si = value * UNITS[fld.metadata["unit"]][1]
         if math.isfinite(value) and not math.isfinite(si):  # the value as given, not its overflowed SI
             raise ParameterError(f"{key} = {value!r} is too large (it overflows in SI); allowed: "

@@ -45,13 +45,17 @@ def test_cycle_human_summary(capsys):
 
 @pytest.mark.parametrize("argv, names", [
     (["cycle", "--sleeve-factor", "9"], "operating.sleeve_factor = 9"),
-    (["cycle", "--load-pressure-bar", "-1"], "operating.load_pressure_bar = -1"),
-    (["cycle", "--compliance-scale", "0"], "circuit.compliance_scale = 0"),
+    (["cycle", "--load-pressure-bar", "-1"],
+     "argument --load-pressure-bar: -1 is outside the allowed range [0, 10000] bar"),
+    (["cycle", "--compliance-scale", "0"],
+     "argument --compliance-scale: 0 is outside the allowed range (0.001, 1000]"),
     (["cycle", "--set", "circuit.nope=1"], "circuit.nope"),
     (["cycle", "--preset", "x"], "preset = 'x'"),
-    (["cycle", "--set", "geometry.cycles_per_revolution=inf"], "geometry.cycles_per_revolution = inf"),
-    (["cycle", "--set", "geometry.cycles_per_revolution=nan"], "geometry.cycles_per_revolution = nan"),
-    (["simulate", "--duration", "1e20", "--json"], "duration = 1e+20 s"),
+    (["cycle", "--set", "geometry.cycles_per_revolution=inf"], "geometry.cycles_per_revolution = 'inf' is infinite"),
+    (["cycle", "--set", "geometry.cycles_per_revolution=nan"],
+     "geometry.cycles_per_revolution = 'nan' is not a number"),
+    (["simulate", "--duration", "1e20", "--json"],
+     "argument --duration: 1e20 is outside the allowed range (0, 3600] s"),
     (["calibrate", "--sleeve-factor", "0", "--load-flow-ratio", "0.3"], "operating.sleeve_factor = 0"),
 ])
 def test_bad_input_is_one_line_naming_it(capsys, argv, names):
@@ -146,29 +150,25 @@ def test_a_closed_pipe_is_not_an_error():
 
 def test_help_lists_presets_defaults_and_examples(capsys):
     for command in ("cycle", "identify", "run", "export"):
-        with pytest.raises(SystemExit):
-            main([command, "--help"])
+        assert main([command, "--help"]) == 0
         text = capsys.readouterr().out
         assert "examples:\n  pwmctl " + command in text
-    with pytest.raises(SystemExit):
-        main(["identify", "--help"])
+    assert main(["identify", "--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())
     assert "preset: omara-rig, omara1992 (default: omara-rig)" in text and "3.5 in omara-rig" in text
-    with pytest.raises(SystemExit) as stop:
-        main(["--version"])
-    assert stop.value.code == 0 and capsys.readouterr().out.startswith("pwmctl ")
+    assert main(["--version"]) == 0 and capsys.readouterr().out.startswith("pwmctl ")
 
 
 def test_rtol_is_offered_only_where_it_is_used_and_checked(capsys):
     for command in (["params"], ["study", "accumulator", "--json"], ["identify", "--out", "x"],
                     ["calibrate", "--load-flow-ratio", "0.3"]):
-        with pytest.raises(SystemExit) as stop:
-            main([*command, "--rtol", "1e-3"])
-        assert stop.value.code == 2
+        assert main([*command, "--rtol", "1e-3"]) == 2
         assert "unrecognized arguments: --rtol" in capsys.readouterr().err
-    for bad in ("nan", "-1", "1"):
+    for bad, why in (("nan", "'nan' is not a number; allowed: [1e-13, 0.1]"),
+                     ("-1", "-1 is outside the allowed range [1e-13, 0.1]"),
+                     ("1", "1 is outside the allowed range [1e-13, 0.1]")):
         assert main(["cycle", "--rtol", bad]) == 2
-        assert f"--rtol {float(bad)!r}: must be a number in [1e-13, 0.1]" in capsys.readouterr().err
+        assert f"argument --rtol: {why}" in capsys.readouterr().err
 
 
 def test_a_mistyped_parameter_name_gets_the_close_matches(capsys):

@@ -7,6 +7,7 @@ from pwmctl.params import (
     BAR,
     LPM,
     MM3_PER_BAR,
+    RPM,
     Circuit,
     OperatingPoint,
     ParameterError,
@@ -101,13 +102,23 @@ def test_an_override_the_plant_ignores_is_refused():
     assert with_overrides(preset("omara1992"), {"circuit.pump_flow_lpm": 13.0}).circuit.pump_flow > 0
 
 
-def test_map_refuses_non_finite_values(capsys):
+def test_map_refuses_non_finite_and_out_of_range_values(capsys):
     from pwmctl.cli import main
+    from pwmctl.valve.studies import map_studies
 
     assert main(["map", "--out", "unused", "--relief-pressure-bar", "nan"]) == 2
-    assert "relief_pressure_bar = nan: must be a finite number" in capsys.readouterr().err
+    assert "argument --relief-pressure-bar: 'nan' is not a number; allowed: (0, 10000] bar" in capsys.readouterr().err
     assert main(["map", "--out", "unused", "--load-pressures-bar", "20,inf"]) == 2
-    assert "load_pressures_bar holds inf" in capsys.readouterr().err
+    assert "argument --load-pressures-bar: 'inf' is infinite" in capsys.readouterr().err
+    assert main(["map", "--out", "unused", "--shaft-speeds-rpm", "900,1e-300"]) == 2
+    assert "1e-300 is outside the allowed range [1, 100000] rpm" in capsys.readouterr().err
+    # The API checks each list against the parameter it sets (the message names the list and the index).
+    with pytest.raises(ParameterError, match=r"shaft_speeds_rpm\[1\] = 1e-300 is outside the allowed range "
+                       r"\[1, 100000\] rpm"):
+        map_studies(ValveParams(), shaft_speeds=[900 * RPM, 1e-300 * RPM])
+    with pytest.raises(ParameterError, match=r"positions = 100000 is not allowed; it must be a whole number in "
+                       r"\[2, 1001\]"):
+        map_studies(ValveParams(), positions=100000)
 
 
 def test_an_estimator_on_the_pressure_alone_is_refused_from_a_controller_file(tmp_path, capsys):

@@ -556,7 +556,7 @@ def test_cli_scheduler_errors_are_one_line(mc_file, tmp_path, monkeypatch, capsy
     assert err.count("\n") == 1 and "pip install 'pwmctl[dask]'" in err and "tcp://127.0.0.1:9" in err
     monkeypatch.undo()
     assert main(["run", str(mc_file), "--workers", "0"]) == 2
-    assert "--workers 0: must be an integer >= 1" in capsys.readouterr().err
+    assert "argument --workers: 0 is outside the allowed range [1, 1024]" in capsys.readouterr().err
     assert main(["run", str(mc_file), "--workers", "2", "--scheduler", "tcp://127.0.0.1:9"]) == 2
     assert "--workers is for local processes" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()

@@ -12,7 +12,7 @@ import signal
 import sys
 from collections.abc import Sequence
 
-from pwmctl.cli.common import CliError, _float_list, _Parser, _plant_options, _SubParser
+from pwmctl.cli.common import CliError, _number, _number_list, _Parser, _plant_options, _SubParser
 from pwmctl.cli.loop_commands import _cmd_export, _cmd_report, _cmd_run, _cmd_scenario
 from pwmctl.cli.plant_commands import (
     _cmd_calibrate,
@@ -112,8 +112,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", epilog=_examples("simulate"),
                        help="transient run from t = 0: time series CSV and a Fig. 3.3 plot")
     _plant_options(p, rtol=True)
-    p.add_argument("--duration", type=float, default=0.05, help="simulated time [s] (default 0.05)")
-    p.add_argument("--initial-pressure-bar", type=float, default=0.0, help="pump pressure at t = 0 [bar], with "
+    p.add_argument("--duration", type=_number(0.0, 3600.0, "s", low_open=True),
+                   default=0.05, help="simulated time [s] (default 0.05)")
+    p.add_argument("--initial-pressure-bar", type=_number(0.0, 1.0e4, "bar"),
+                   default=0.0, help="pump pressure at t = 0 [bar], with "
                    "--start rest (default 0)")
     p.add_argument("--start", choices=["rest", "periodic"], default="rest", help="full plant: start from rest "
                    "(default) or from its periodic steady state at the preset's command")
@@ -125,14 +127,16 @@ def build_parser() -> argparse.ArgumentParser:
                        help="the studies of Figs. 3.4, 3.5, 3.6, 3.9 and 3.10 as CSV and PNG")
     _plant_options(p, operating=False, rtol=True)
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--positions", type=int, default=21, help="normalized sleeve positions per curve (default 21)")
-    p.add_argument("--load-pressures-bar", type=_float_list, default=[5, 20, 65, 100, 140],
+    p.add_argument("--positions", type=_number(2, 1001, integer=True),
+                   default=21, help="normalized sleeve positions per curve (default 21)")
+    p.add_argument("--load-pressures-bar", type=_number_list(0.0, 1.0e4, "bar", low_open=True),
+                   default=[5, 20, 65, 100, 140],
                    help="comma-separated load pressures [bar]")
-    p.add_argument("--shaft-speeds-rpm", type=_float_list, default=[900, 1800, 3600, 7200, 14400],
+    p.add_argument("--shaft-speeds-rpm", type=_number_list(1.0, 1.0e5, "rpm"), default=[900, 1800, 3600, 7200, 14400],
                    help="comma-separated shaft speeds for Fig. 3.9 [rpm]")
-    p.add_argument("--shaft-diameters-mm", type=_float_list, default=[19.05, 38.1],
+    p.add_argument("--shaft-diameters-mm", type=_number_list(1.0e-3, 1.0e3, "mm"), default=[19.05, 38.1],
                    help="comma-separated shaft diameters for Fig. 3.10 [mm]")
-    p.add_argument("--relief-pressure-bar", type=float,
+    p.add_argument("--relief-pressure-bar", type=_number(0.0, 1.0e4, "bar", low_open=True),
                    help="pump pressure of the meter-in and pressure-centering baselines (default: top load + 10)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_map)
@@ -140,7 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibrate", epilog=_examples("calibrate"),
                        help="fit the porting travel per cycle to a reported QL/QP")
     _plant_options(p)
-    p.add_argument("--load-flow-ratio", type=float, required=True, help="reported QL/QP as a fraction")
+    p.add_argument("--load-flow-ratio", type=_number(0.0, 1.0, low_open=True, high_open=True),
+                   required=True, help="reported QL/QP as a fraction")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_calibrate)
 
@@ -148,7 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="studies of the full plant: `study accumulator`")
     p.add_argument("name", choices=["accumulator"], help="which study")
     _plant_options(p, default_preset="omara-rig")
-    p.add_argument("--volumes-cc", type=_float_list, default=[50, 100, 125, 250, 500, 1000, 2000],
+    p.add_argument("--volumes-cc", type=_number_list(0.0, 1.0e5, "cc", low_open=True),
+                   default=[50, 100, 125, 250, 500, 1000, 2000],
                    help="comma-separated accumulator volumes [cc]")
     p.add_argument("--out", help="output folder for accumulator.csv and accumulator.png")
     p.add_argument("--json", action="store_true", help="print the rows as one JSON list; write nothing")
@@ -173,7 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--scheduler", metavar="ADDRESS", help="a scenario with [sweep]: run it on this Dask scheduler "
                    "(tcp://host:8786) instead of local processes")
-    p.add_argument("--workers", type=int, metavar="N", help="a scenario with [sweep]: local processes (default: "
+    p.add_argument("--workers", type=_number(1, 1024, integer=True),
+                   metavar="N", help="a scenario with [sweep]: local processes (default: "
                    "one per core; 1 runs in this process)")
     p.set_defaults(func=_cmd_run)
 
@@ -188,7 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
     source = p.add_mutually_exclusive_group()
     source.add_argument("--run", help="a pwmctl run output folder: its step is shown beside the linear one")
     source.add_argument("--scenario", help="a scenario file: the controller is run on its switched plant")
-    p.add_argument("--meter-lag-ms", type=float, help="flow meter lag in the feedback path [ms] (default: the "
+    p.add_argument("--meter-lag-ms", type=_number(0.0, 1.0e4, "ms"),
+                   help="flow meter lag in the feedback path [ms] (default: the "
                    "scenario's meter with --scenario; else the lag the controller file records (its estimator's "
                    "meter model, or the lag a PI/PID was tuned with); else none: H = 1/z)")
     p.add_argument("--out", required=True, help="output folder: report.html, loop.json, PNG and SVG figures")
@@ -224,13 +232,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: The arguments that name files or folders (by their dest), and how a message names each.
+_PATH_ARGUMENTS = {"scenario": "scenario", "model": "--model", "controller": "controller", "run": "--run",
+                   "to": "--to", "name": "name"}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``pwmctl``; return the exit code."""
     from pwmctl.valve.simulate import SimulationError
 
     parser = build_parser()
-    args = parser.parse_args(argv)
-    from pwmctl.output import check_output_folder
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # a refused argument (one line on stderr, 2), or --help / --version (0)
+        return exc.code if isinstance(exc.code, int) else 2
+    from pwmctl.output import check_output_folder, check_path
     from pwmctl.threads import single_threaded_blas
 
     def terminated(signum: int, frame: object) -> None:  # TERM ends a command as Ctrl-C does
@@ -241,6 +257,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError:  # not the main thread (main() called from a worker thread): leave TERM as it is
         previous = None
     try:
+        for dest, flag in _PATH_ARGUMENTS.items():  # every path given, checked once, before any use
+            if isinstance(getattr(args, dest, None), str):
+                check_path(getattr(args, dest), flag)
         if getattr(args, "out", None) is not None:
             check_output_folder(args.out)  # before the work: a refusal after a minute of work helps nobody
         code = single_threaded_blas(args.func)(args)

@@ -4,13 +4,25 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from pwmctl.params import BAR, MM, RPM, ParameterError, ValveParams, preset, with_overrides
+from pwmctl.params import (
+    BAR,
+    MM,
+    RPM,
+    Circuit,
+    OperatingPoint,
+    ParameterError,
+    ValveGeometry,
+    ValveParams,
+    preset,
+    with_overrides,
+)
 
 #: What ``pwmctl export --target`` writes, and the FMU's model name.
 EXPORT_TARGETS = ("c", "fmu")
@@ -34,14 +46,74 @@ class _SubParser(_Parser):
         super().__init__(**kwargs)
 
 
-def _float_list(text: str) -> list[float]:
+def _parse_number(text: str, *, integer: bool = False) -> float:
+    """Read a number as given on the command line; refuse NaN, infinities and values beyond a float."""
+    stripped = text.strip()
     try:
-        values = [float(v) for v in text.split(",") if v.strip()]
+        value = float(stripped)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers") from None
-    if not values:
-        raise argparse.ArgumentTypeError("the list is empty")
-    return values
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if math.isnan(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number")
+    if math.isinf(value):
+        kind = "infinite" if stripped.lstrip("+-").lower() in ("inf", "infinity") else "too large for a number"
+        raise argparse.ArgumentTypeError(f"{text!r} is {kind}")
+    if integer:
+        if value != int(value):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number")
+        return int(value)
+    return value
+
+
+def _number(low: float = -math.inf, high: float = math.inf, unit: str = "", *, low_open: bool = False,
+            high_open: bool = False, integer: bool = False) -> Callable[[str], float]:
+    """Make an argparse ``type``: a finite number in a range (given in the flag's own unit), refused in one line.
+
+    argparse prefixes the flag: ``argument --duration: '1e9' is outside the allowed range (0, 3600] s``.
+    """
+    left, right = "(" if low_open else "[", ")" if high_open or math.isinf(high) else "]"
+    bounded = math.isfinite(low) or math.isfinite(high)
+    span = f"{left}{low:g}, {high:g}{right} {unit}".rstrip()
+    allowed = f"; allowed: {'a whole number in ' if integer else ''}{span}" if bounded else ""
+
+    def parse(text: str) -> float:
+        try:
+            value = _parse_number(text, integer=integer)
+        except argparse.ArgumentTypeError as exc:
+            raise argparse.ArgumentTypeError(f"{exc}{allowed}") from None
+        below = value <= low if low_open else value < low
+        above = value >= high if high_open else value > high
+        if below or above:
+            raise argparse.ArgumentTypeError(f"{text} is outside the allowed range {span}")
+        return value
+
+    return parse
+
+
+def _field_number(kind: type, name: str) -> Callable[[str], float]:
+    """Make an argparse ``type`` for a flag that sets a parameter field: its range, in its display unit."""
+    import dataclasses
+
+    from pwmctl.params import UNITS
+
+    meta = next(f for f in dataclasses.fields(kind) if f.name == name).metadata
+    label, scale = UNITS[meta["unit"]]
+    return _number(meta["low"] / scale, meta["high"] / scale, label if meta["unit"] else "",
+                   low_open=meta["low_open"], high_open=meta["high_open"], integer=meta["integer"])
+
+
+def _number_list(low: float = -math.inf, high: float = math.inf, unit: str = "", *,
+                 low_open: bool = False) -> Callable[[str], list[float]]:
+    """Make an argparse ``type``: a comma-separated list of numbers, each checked as :func:`_number` checks one."""
+    one = _number(low, high, unit, low_open=low_open)
+
+    def parse(text: str) -> list[float]:
+        values = [one(v) for v in text.split(",") if v.strip()]
+        if not values:
+            raise argparse.ArgumentTypeError("the list is empty")
+        return values
+
+    return parse
 
 
 def _assignment(text: str) -> tuple[str, float]:
@@ -49,9 +121,9 @@ def _assignment(text: str) -> tuple[str, float]:
     if not sep:
         raise argparse.ArgumentTypeError(f"{text!r} is not of the form dotted.name=value")
     try:
-        return name.strip(), float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{name.strip()} = {value!r} is not a number") from None
+        return name.strip(), _parse_number(value)
+    except argparse.ArgumentTypeError as exc:
+        raise argparse.ArgumentTypeError(f"{name.strip()} = {exc}") from None
 
 
 def _plant_options(p: argparse.ArgumentParser, *, operating: bool = True, default_preset: str = "omara1992",
@@ -64,20 +136,25 @@ def _plant_options(p: argparse.ArgumentParser, *, operating: bool = True, defaul
     p.add_argument("--preset", default=default_preset, metavar="NAME",
                    help=f"parameter preset: {', '.join(sorted(PRESETS))} (default: {default_preset})")
     if operating:
-        p.add_argument("--sleeve-factor", type=float, help="sleeve (modulation) factor X = 2x/d (default: the "
+        p.add_argument("--sleeve-factor", type=_number(), help="sleeve (modulation) factor X = 2x/d (default: the "
                        f"preset's, {o.sleeve_factor:g} in {default_preset})")
-        p.add_argument("--load-pressure-bar", type=float, help="load pressure PL [bar] (default: the preset's, "
+        p.add_argument("--load-pressure-bar", type=_field_number(OperatingPoint, "load_pressure"),
+                       help="load pressure PL [bar] (default: the preset's, "
                        f"{o.load_pressure / BAR:g} in {default_preset})")
-        p.add_argument("--shaft-rpm", type=float, help="valve shaft speed [rpm]; the pump flow stays as preset "
+        p.add_argument("--shaft-rpm", type=_field_number(OperatingPoint, "shaft_speed"),
+                       help="valve shaft speed [rpm]; the pump flow stays as preset "
                        f"(default: the preset's, {o.shaft_speed / RPM:g} in {default_preset})")
-    p.add_argument("--compliance-scale", type=float, help="multiplies the compliance C = V/beta (default 1)")
-    p.add_argument("--shaft-diameter-mm", type=float, help="valve shaft diameter D [mm] (default: the preset's, "
+    p.add_argument("--compliance-scale", type=_field_number(Circuit, "compliance_scale"),
+                   help="multiplies the compliance C = V/beta (default 1)")
+    p.add_argument("--shaft-diameter-mm", type=_field_number(ValveGeometry, "shaft_diameter"),
+                   help="valve shaft diameter D [mm] (default: the preset's, "
                    f"{base.geometry.shaft_diameter / MM:g} in {default_preset})")
     p.add_argument("--set", dest="overrides", action="append", type=_assignment, default=[], metavar="NAME=VALUE",
                    help="override any parameter by its listed name, e.g. circuit.pump_flow_lpm=13.32 "
                    "(`pwmctl params` lists them)")
     if rtol:
-        p.add_argument("--rtol", type=float, help="integrator relative tolerance, in [1e-13, 0.1] (default 1e-2; "
+        p.add_argument("--rtol", type=_number(1e-13, 0.1),
+                       help="integrator relative tolerance, in [1e-13, 0.1] (default 1e-2; "
                        "1e-6 for the full plant's periodic state)")
 
 

@@ -160,8 +160,6 @@ def _cmd_sweep(args: argparse.Namespace, scenario: Any) -> int:
 
     from pwmctl.closedloop.executors import ExecutorError, run_sweep
 
-    if args.workers is not None and args.workers < 1:
-        raise CliError(f"--workers {args.workers}: must be an integer >= 1")
     if args.scheduler is not None:
         if args.workers is not None:
             raise CliError("--workers is for local processes; with --scheduler the cluster's workers run the sweep")
@@ -241,8 +239,6 @@ def _cmd_report(args: argparse.Namespace) -> None:
     if args.run and Path(args.run).resolve() == Path(args.out).resolve():
         raise CliError(f"--out {args.out}: is the --run folder; the report would replace the run it reads (give "
                        "another --out)")
-    if args.meter_lag_ms is not None and not args.meter_lag_ms >= 0:
-        raise CliError(f"--meter-lag-ms {args.meter_lag_ms:g}: must be a number >= 0")
     scenario = load_scenario(_scenario_file(args.scenario)) if args.scenario else None
     if scenario is None and (args.model is None or args.controller is None):
         raise CliError("give --model and --controller, or --scenario (which designs its controller on its model)")

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pwmctl.output import check_path
 from pwmctl.params import (
     UNITS,
     ParameterError,
@@ -148,6 +149,8 @@ class _Rule:
             text = "a non-empty array of distinct names from " + ", ".join(json.dumps(o) for o in self.options)
         elif self.kind == "name":
             text = "a non-empty string"
+        elif self.kind == "path":
+            text = "a file's path"
         else:
             text = "a string"
         return f"{text} ({self.note})" if self.note else text
@@ -171,6 +174,14 @@ class _Rule:
                   and len(set(v)) == len(v) and set(v) <= set(self.options))
         elif self.kind == "name":
             ok = isinstance(v, str) and v.strip() != ""
+        elif self.kind == "path":
+            if not isinstance(v, str) or not v.strip():
+                return "must be " + self.allowed()
+            try:  # the one check of a path (NUL, encoding, NAME_MAX, PATH_MAX)
+                check_path(v, "")
+            except OSError as exc:
+                return "must be " + self.allowed() + " this filesystem can hold (" + str(exc).split(": ", 1)[1] + ")"
+            ok = True
         else:
             ok = isinstance(v, str)
         return None if ok else "must be " + self.allowed()

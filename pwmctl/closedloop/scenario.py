@@ -369,7 +369,7 @@ class EstimatorSpec:
 # --- the scenario ----------------------------------------------------------------------------------------------
 
 _PRESET = _Rule("preset", kind="choice", options=tuple(sorted(PRESETS)))
-_MODEL_FILE = _Rule("file", kind="name")
+_MODEL_FILE = _Rule("file", kind="path")
 
 
 @dataclass(frozen=True)

@@ -54,7 +54,7 @@ def rule_schema(rule: _Rule) -> dict[str, Any]:
         out = {"enum": list(rule.options)}
     elif rule.kind == "subset":
         out = {"type": "array", "items": {"enum": list(rule.options)}, "uniqueItems": True, "minItems": 1}
-    elif rule.kind == "name":
+    elif rule.kind in ("name", "path"):
         out = {"type": "string", "minLength": 1}
     else:
         out = {"type": "string"}

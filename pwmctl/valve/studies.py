@@ -4,14 +4,23 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from pwmctl.params import BAR, MM, RPM, ParameterError, ValveParams
+from pwmctl.params import (
+    BAR,
+    MM,
+    RPM,
+    Circuit,
+    OperatingPoint,
+    ParameterError,
+    ValveGeometry,
+    ValveParams,
+    check_field,
+)
 from pwmctl.valve.baselines import bleed_off_efficiency, meter_in_efficiency, pressure_centering_efficiency
 from pwmctl.valve.cycles import CycleStats
 from pwmctl.valve.simulate import SolverOptions, periodic_sweep
@@ -20,6 +29,8 @@ DEFAULT_LOAD_PRESSURES = (5.0 * BAR, 20.0 * BAR, 65.0 * BAR, 100.0 * BAR, 140.0 
 DEFAULT_SHAFT_SPEEDS = (900.0 * RPM, 1800.0 * RPM, 3600.0 * RPM, 7200.0 * RPM, 14400.0 * RPM)
 DEFAULT_DIAMETERS = (19.05 * MM, 38.1 * MM)
 DEFAULT_COMPLIANCE_SCALES = (1.0, 2.0)
+#: The most sleeve positions, and values per list, that a map takes (its cost grows as their product).
+MAX_POSITIONS = 1001
 
 
 @dataclass(frozen=True)
@@ -146,22 +157,24 @@ def map_studies(
         ``fig3_10_shaft_diameter``.
 
     """
-    if not isinstance(positions, int) or positions < 2:
-        raise ParameterError(f"positions = {positions!r} is not allowed; it must be a whole number >= 2")
-    for label, values, scale in (("load_pressures_bar", load_pressures, BAR), ("shaft_speeds_rpm", shaft_speeds, RPM),
-                                 ("compliance_scales", compliance_scales, 1.0),
-                                 ("shaft_diameters_mm", shaft_diameters, MM)):
+    if isinstance(positions, bool) or not isinstance(positions, int) or not 2 <= positions <= MAX_POSITIONS:
+        raise ParameterError(f"positions = {positions!r} is not allowed; it must be a whole number in "
+                             f"[2, {MAX_POSITIONS}]")
+    # Each list is checked against the range of the parameter it sets, in one place (params.check_field).
+    for label, values, kind, name in (("load_pressures_bar", load_pressures, OperatingPoint, "load_pressure"),
+                                      ("shaft_speeds_rpm", shaft_speeds, OperatingPoint, "shaft_speed"),
+                                      ("compliance_scales", compliance_scales, Circuit, "compliance_scale"),
+                                      ("shaft_diameters_mm", shaft_diameters, ValveGeometry, "shaft_diameter")):
         if len(values) == 0:
             raise ParameterError(f"{label} is empty; give at least one value")
-        bad = [v for v in values if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
-               or v <= 0]
-        if bad:
-            raise ParameterError(f"{label} holds {bad[0] / scale!r}: every value must be a finite number > 0")
+        if len(values) > MAX_POSITIONS:
+            raise ParameterError(f"{label} holds {len(values)} values; at most {MAX_POSITIONS} are allowed")
+        for i, v in enumerate(values):
+            check_field(kind, name, v, label=f"{label}[{i}]")
     top = max(load_pressures)
+    if relief_pressure is not None:
+        check_field(OperatingPoint, "load_pressure", relief_pressure, label="relief_pressure_bar")
     relief = top + 10.0 * BAR if relief_pressure is None else relief_pressure
-    if isinstance(relief, bool) or not isinstance(relief, (int, float)) or not math.isfinite(relief):
-        raise ParameterError(f"relief_pressure_bar = {relief_pressure / BAR!r}: must be a finite number of bar, at or "
-                             f"above the highest load pressure {top / BAR:g} bar")
     if relief < top:
         raise ParameterError(
             f"relief_pressure_bar = {relief / BAR:g} is below the highest load pressure {top / BAR:g} bar"
