@@ -451,7 +451,9 @@ class MPCController(Block):
                 info["fallback_pi"] = 1.0
 
         command, limits = self._guard(command, u_prev)
-        s[self._i_int] = command - self.fallback_kp * error  # tracks the applied command: bumpless, no windup
+        integral = command - self.fallback_kp * error  # tracks the applied command: bumpless, no windup
+        if math.isfinite(integral):  # a huge reference overflows kp * error: keep the last (the state stays finite)
+            s[self._i_int] = integral
         s[self._i_u] = command
         self.status = status | limits
         self.info = info

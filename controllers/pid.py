@@ -142,7 +142,8 @@ class PIDController(Block):
             der = (tf * s[I_DER] + self.kd * (ed - s[I_EDPREV])) / (tf + Ts)
             # A derivative kick beyond a whole stroke moves nothing more; bounded, it cannot hold a huge value.
             s[I_DER] = min(max(der, -span), span) if math.isfinite(der) else 0.0
-        s[I_EDPREV] = ed
+        if math.isfinite(ed):  # r - flow of two huge finite values overflows: keep the last (the state stays finite)
+            s[I_EDPREV] = ed
         v = s[I_INT] + p + s[I_DER]
         if not math.isfinite(v):  # never a NaN command: hold, and say so
             self.status = HELD

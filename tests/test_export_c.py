@@ -230,7 +230,8 @@ def test_only_the_api_is_global_and_no_data_is_mutable(dropout_run, mpc_file, tm
                        capture_output=True, text=True)
         symbols = [line.split()[-2:] for line in subprocess.run(["nm", "--defined-only", str(obj)],
                                                                capture_output=True, text=True).stdout.splitlines()]
-        assert sorted(n for t, n in symbols if t.isupper()) == ["pwmctl_ctrl_init", "pwmctl_ctrl_step"], name
+        api = ["pwmctl_ctrl_init", "pwmctl_ctrl_step", "pwmctl_ctrl_valid"]
+        assert sorted(n for t, n in symbols if t.isupper()) == api, name
         assert not [n for t, n in symbols if t in "DdBbGgSs"], (name, symbols)
 
 

@@ -464,3 +464,70 @@ def test_cli_export_writes_the_fmu_or_refuses(fmus, runs, tmp_path, capsys, monk
     err = capsys.readouterr().err
     assert "pwmctl_ctrl.fmu" in err and "pip install" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "none").exists()
+
+
+def test_a_crafted_serialized_state_is_refused_and_changes_nothing(fmus, runs, tmp_path):
+    """A blob with this FMU's GUID and size but a state the controller cannot be in is refused in one message."""
+    import struct
+
+    for name in ("pi", "mpc"):
+        path, data = fmus[name]
+        rows = recorded_rows(runs, name)[:20]
+        Ts = block_from_dict(data).sample_time
+        calls = Calls()
+        slave, md = open_slave(path, tmp_path / name, calls)
+        start(slave, 0.0)
+        drive(slave, rows[:10], 0.0, Ts)
+        blob = bytes(slave.serializeFMUstate(slave.getFMUstate()))
+        header = len(md.guid)
+        names = block_from_dict(data).state_names  # the C state holds the Python block's state, in its order
+        command = header + 8 * names.index("law.u_prev" if name == "mpc" else "law.command")
+
+        def with_double(offset, value, blob=blob):
+            return blob[:offset] + struct.pack("d", value) + blob[offset + 8:]
+
+        # fmu_dynamic ends with steps (8 bytes), status, stop_defined, mode (4 each) and 4 bytes of padding.
+        crafted = {
+            "a NaN in the controller's state": (with_double(header, math.nan), "the controller's state is not"),
+            "a command 1 m off the stroke": (with_double(command, 1.0), "the controller's state is not"),
+            "a mode of none": (blob[:-8] + struct.pack("i", 77) + blob[-4:], "its mode is none of this FMU's"),
+            "a time before the start": (with_double(header + 8 * (len(names) + 5), -1.0), "before its start time"),
+        }
+        for what, (bad, why) in crafted.items():
+            before = len(calls.messages)
+            with pytest.raises(FMICallException):
+                slave.deSerializeFMUstate(bad)
+            message = calls.messages[-1][2]
+            assert len(calls.messages) == before + 1 and "not a state of this FMU: " in message, (name, what)
+            assert why in message, (name, what, message)
+        after, _ = drive(slave, rows[10:20], 10 * Ts, Ts)  # the instance was never touched
+        assert within_tolerance(after, python_replay(data, rows[:20])[0][10:], data)[0], name
+        slave.terminate()
+        slave.freeInstance()
+
+
+def test_a_huge_communication_step_is_bounded_and_says_where_it_stopped(fmus, runs, tmp_path):
+    """doStep(0, 1e9 s) would be 6e10 controller steps: it runs at most the bound and returns fmi2Discard."""
+    import time
+
+    from fmpy.fmi2 import fmi2LastSuccessfulTime
+
+    path, data = fmus["mpc"]
+    Ts = block_from_dict(data).sample_time
+    calls = Calls()
+    slave, _ = open_slave(path, tmp_path, calls)
+    start(slave, 0.0)
+    began = time.perf_counter()
+    with pytest.raises(FMICallException) as info:
+        slave.doStep(0.0, 1.0e9)
+    spent = time.perf_counter() - began
+    assert info.value.status == 2  # fmi2Discard: a part of the step was done
+    reached = slave.getRealStatus(fmi2LastSuccessfulTime)
+    assert reached == pytest.approx(100_000 * Ts, rel=1e-12)
+    assert "one call runs at most 100000" in calls.messages[-1][2] and calls.messages[-1][1] == "logStatusDiscard"
+    assert math.isfinite(slave.getReal([3])[0])
+    slave.doStep(reached, Ts)  # and it goes on from there, one sample at a time
+    assert slave.getRealStatus(fmi2LastSuccessfulTime) == pytest.approx(100_001 * Ts, rel=1e-12)
+    slave.terminate()
+    slave.freeInstance()
+    assert spent < 120.0  # 1e5 MPC steps; unbounded, this call ran for hours

@@ -335,3 +335,46 @@ def test_a_failed_search_names_the_plant_not_a_solver_iterate(rig, monkeypatch):
     assert "no steady load pressure for this plant (sleeve" in text and "needle 0.8 mm^2" in text
     assert "trial load pressure" in text and "PL = " not in text
     assert "the step size fell below" in text
+
+
+def test_a_full_plant_cycle_that_breaks_conservation_is_refused(rig, monkeypatch):
+    """The periodic search checks both volume balances of its cycle; a cycle that loses volume is never a result."""
+    from pwmctl.rig import plant
+    from pwmctl.valve.simulate import SimulationError
+
+    calls = []
+    real = plant.kernel.integrate_full
+
+    def losing_volume(*args):
+        status, end, table, rec, n = real(*args)
+        calls.append(1)
+        table = table.copy()
+        table[:, kernel.F_LOAD_VOLUME] *= 1.001  # the needle valve takes 0.1 % more than the load line had
+        return status, end, table, rec, n
+
+    assert plant.periodic_full(rig)["converged"]  # the real cycle balances (to 1e-9 of the pumped volume)
+    monkeypatch.setattr(plant.kernel, "integrate_full", losing_volume)
+    with pytest.raises(SimulationError, match=r"no physical periodic state of the full plant at this operating "
+                       r"point .*: the load line's volume balance is off by -0.000\d+ of the pumped volume"):
+        plant.periodic_full(rig)
+    assert calls
+
+
+def test_a_slow_shaft_search_says_its_cost_first_and_stops_at_its_limit(rig):
+    """10 rpm: a 3 s cycle; the search says what a Newton step costs before it starts, and keeps to its limit."""
+    import time
+
+    from pwmctl.params import with_overrides
+    from pwmctl.rig.plant import periodic_full
+    from pwmctl.valve.simulate import SimulationError
+
+    slow = with_overrides(rig, {"operating.shaft_speed_rpm": 10.0})
+    said = []
+    began = time.perf_counter()
+    with pytest.raises(SimulationError, match=r"at this operating point .* 10 rpm .*(would take at least|stopped at "
+                       r"its limit of 8 s).*pwmctl simulate"):
+        periodic_full(slow, time_limit=8.0, progress=lambda *a: said.append((a, time.perf_counter() - began)))
+    (step, most, residual, per_step), _ = said[0]
+    assert step == 0 and most == 30 and residual > 1e-9 and per_step > 1.0  # the cost, said before any step
+    # Bounded: at most the limit plus one cycle (a seventh of a step) and the set-up.
+    assert time.perf_counter() - began < 8.0 + per_step / 7 + 5.0

@@ -83,4 +83,8 @@ def test_term_inside_compiled_code_is_one_line_too():
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
-    assert err.strip().splitlines() == ["pwmctl cycle: interrupted; nothing written"], err
+    lines = err.strip().splitlines()
+    assert lines[-1] == "pwmctl cycle: interrupted; nothing written", err
+    # Before it: only what the search said of its cost and progress (a slow search says so), no traceback.
+    assert all(line.startswith(("pwmctl cycle: periodic search of the full plant: about",
+                                "pwmctl cycle: Newton step")) for line in lines[:-1]), err

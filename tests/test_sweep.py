@@ -4,6 +4,7 @@ import csv
 import itertools
 import json
 import math
+import re
 import shutil
 import time
 from pathlib import Path
@@ -536,6 +537,9 @@ def test_cli_ctrl_c_writes_what_finished_and_exits_130(mc_file, tmp_path, monkey
             super().__init__(after=1)
             self.enabled, self.tty = enabled, False
 
+        def start_sweep(self, runs, parallel, executor, simulated_s):  # what the sweep asks for: not shown here
+            pass
+
     monkeypatch.setattr(loop_commands, "_Progress", Bar)
     out = tmp_path / "partial"
     assert main(["run", str(mc_file), "--out", str(out), "--workers", "1"]) == 130
@@ -574,6 +578,9 @@ def test_ctrl_c_before_the_first_run_finished(mc_file, tmp_path, monkeypatch, ca
         def __init__(self, label, enabled=True):
             super().__init__(after=0)
             self.enabled, self.tty = enabled, False
+
+        def start_sweep(self, runs, parallel, executor, simulated_s):  # what the sweep asks for: not shown here
+            pass
 
     monkeypatch.setattr(loop_commands, "_Progress", Bar)
     assert main(["run", str(mc_file), "--out", str(tmp_path / "none"), "--workers", "1"]) == 130
@@ -637,3 +644,22 @@ def test_each_run_carries_the_loop_margins_on_its_own_plant(serial):
     point = initial_point(variant, design_controller(serial.scenario).model)
     again = margins_on_plant(law, variant.params, point.command, sensor_time_constant=variant.flow_sensor.time_constant)
     assert again["gain_margin_db"] == pytest.approx(run["metrics"]["loop_gain_margin_db"], rel=1e-9)
+
+
+def test_a_sweep_says_what_it_asks_for_and_its_cost_at_the_first_run(mc_file, tmp_path, capsys):
+    """In a log too: before the first run what it asks for, at the first finished run the whole sweep's time."""
+    assert main(["run", str(mc_file), "--workers", "1"]) == 0
+    err = capsys.readouterr().err.splitlines()
+    start = next(i for i, line in enumerate(err) if "runs of 1.5 s simulated, 1 at a time on serial" in line)
+    first = next(i for i, line in enumerate(err) if "the first run took" in line)
+    assert start < first and re.search(r"about \d+ s for all 4 runs \(4 waves of 1\)", err[first]), err
+
+
+def test_a_sweep_that_would_simulate_beyond_a_day_is_refused(mc_file, tmp_path):
+    text = mc_file.read_text().replace("runs = 4", "runs = 400").replace("duration_s = 1.5", "duration_s = 600.0")
+    path = tmp_path / "huge.toml"
+    path.write_text(text)
+    shutil.copytree(mc_file.parent / "models", tmp_path / "models")
+    with pytest.raises(ScenarioError, match=r"sweep = \"400 runs\": of duration_s = 600.0 simulate 2.4e\+05 s of "
+                       r"plant time; a sweep may simulate at most 200000 s"):
+        load_scenario(path)

@@ -223,6 +223,15 @@ def _operating_dict(params: ValveParams) -> dict[str, float]:
     }
 
 
+def _duration_text(seconds: float) -> str:
+    """Write a wall time as a user reads it: 45 s, 12 min, 3.5 h."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
 class _Progress:
     """A progress bar on stderr: redrawn in place on a terminal, a few lines in a log.
 
@@ -241,11 +250,33 @@ class _Progress:
         self.tty = sys.stderr.isatty()
         self.logged = 0  # the last tenth written to a log
         self.logged_at = self.start
+        self.parallel = 0  # a sweep's runs at a time (start_sweep); 0: not a sweep
+        self.estimated = False
+
+    def start_sweep(self, runs: int, parallel: int, executor: str, simulated_s: float) -> None:
+        """Say what a sweep asks for, before its first run; its first finished wave then gives the cost."""
+        self.parallel, self.start = parallel, self.clock()
+        if self.enabled:
+            sys.stderr.write(f"{self.label}: {runs} runs of {simulated_s:g} s simulated, {parallel} at a time on "
+                             f"{executor}; the first runs give the time it will take\n")
+            sys.stderr.flush()
+
+    def _estimate(self, done: int, total: int, elapsed: float) -> None:
+        """At the first finished run: the whole sweep's time at that pace, in waves of ``parallel`` runs."""
+        waves = -(-total // self.parallel)
+        wall = elapsed * waves
+        if self.tty:
+            sys.stderr.write("\r")
+        sys.stderr.write(f"{self.label}: the first run took {elapsed:.1f} s: about {_duration_text(wall)} for all "
+                         f"{total} runs ({waves} waves of {self.parallel})\n")
+        self.estimated = True
 
     def __call__(self, done: int, total: int) -> None:
         if not self.enabled or total <= 0:
             return
         now = self.clock()
+        if self.parallel and not self.estimated and 0 < done < total:
+            self._estimate(done, total, now - self.start)
         tenth = int(10 * done / total)
         due = tenth > self.logged and now - self.logged_at >= self.LOG_EVERY_S
         if not (self.tty or done == total or due):

@@ -168,7 +168,9 @@ def _cmd_sweep(args: argparse.Namespace, scenario: Any) -> int:
                            "(pip install 'pwmctl[dask]')")
     bar = _Progress(f"sweep {scenario.name}", enabled=not args.quiet and not args.json)
     try:
-        result = run_sweep(scenario, scheduler=args.scheduler, workers=args.workers, progress=bar)
+        result = run_sweep(scenario, scheduler=args.scheduler, workers=args.workers, progress=bar,
+                           on_start=lambda runs, parallel, executor: bar.start_sweep(runs, parallel, executor,
+                                                                                   scenario.duration))
     except KeyboardInterrupt:
         print("pwmctl run: interrupted before the first run finished; nothing written", file=sys.stderr)
         return 130

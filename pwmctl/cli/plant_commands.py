@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from pwmctl.cli.common import (
     CliError,
@@ -18,6 +19,30 @@ from pwmctl.cli.common import (
 )
 from pwmctl.params import BAR, MM, RPM, iter_parameters
 
+#: Seconds `pwmctl cycle` gives the full plant's periodic search (a 10 rpm shaft's would take ten minutes and fail).
+CYCLE_TIME_LIMIT = 120.0
+
+
+class _NewtonProgress:
+    """Say on stderr what a long periodic search of the full plant will cost, then a line per Newton step.
+
+    Silent when ten Newton steps (a long search) would take under ``quiet_below`` seconds: the usual case.
+    """
+
+    def __init__(self, command: str, quiet_below: float = 10.0) -> None:
+        self.command, self.quiet_below, self.loud = command, quiet_below, False
+
+    def __call__(self, step: int, most: int, residual: float, seconds: float) -> None:
+        if step == 0:
+            self.loud = 10 * seconds > self.quiet_below
+            if self.loud:
+                print(f"pwmctl {self.command}: periodic search of the full plant: about {seconds:.2g} s per Newton "
+                      f"step, at most {most} steps (up to {seconds * most / 60:.2g} min); residual {residual:.3g}, "
+                      "wanted 1e-9", file=sys.stderr, flush=True)
+        elif self.loud:
+            print(f"pwmctl {self.command}: Newton step {step}: residual {residual:.3g} after {seconds:.0f} s",
+                  file=sys.stderr, flush=True)
+
 
 def _cmd_cycle(args: argparse.Namespace) -> None:
     from pwmctl.valve.simulate import periodic_steady_state
@@ -27,7 +52,8 @@ def _cmd_cycle(args: argparse.Namespace) -> None:
     if params.extended:
         from pwmctl.rig.plant import periodic_full
 
-        result = periodic_full(params) if args.rtol is None else periodic_full(params, rtol=_options_from(args).rtol)
+        rtol = {} if args.rtol is None else {"rtol": _options_from(args).rtol}
+        result = periodic_full(params, progress=_NewtonProgress("cycle"), time_limit=CYCLE_TIME_LIMIT, **rtol)
         if args.json:
             _print_json({**result, "operating_point": _operating_dict(params)})
             return

@@ -176,7 +176,8 @@ def _cores() -> int:
 
 
 def run_sweep(scenario: Scenario | str | Path, *, scheduler: Any = None, workers: int | None = None,
-              progress: Callable[[int, int], None] | None = None, connect_timeout: float = 10.0) -> SweepResult:
+              progress: Callable[[int, int], None] | None = None, connect_timeout: float = 10.0,
+              on_start: Callable[[int, int, str], None] | None = None) -> SweepResult:
     """Run a scenario's sweep on local processes or a Dask cluster.
 
     Parameters
@@ -192,6 +193,9 @@ def run_sweep(scenario: Scenario | str | Path, *, scheduler: Any = None, workers
         Called as ``progress(done, total)``: once at the start, then after each finished run.
     connect_timeout
         Seconds to wait for the scheduler.
+    on_start
+        Called as ``on_start(runs, parallel, executor)`` once the executor is known and before the first run:
+        how many runs, how many run at once, and on what (so that a caller can say what the sweep will cost).
 
     Returns
     -------
@@ -256,6 +260,8 @@ def run_sweep(scenario: Scenario | str | Path, *, scheduler: Any = None, workers
             n = min(workers or _cores(), max(len(runs), 1))
             executor = "serial (this process)" if n == 1 else f"local processes ({n} workers)"
         try:
+            if on_start is not None:
+                on_start(len(runs), max(n, 1), executor)
             if progress is not None:
                 progress(0, len(runs))
             if client is not None:

@@ -370,6 +370,8 @@ class EstimatorSpec:
 
 _PRESET = _Rule("preset", kind="choice", options=tuple(sorted(PRESETS)))
 _MODEL_FILE = _Rule("file", kind="path")
+#: Most plant time a sweep may simulate (runs x duration_s): about a day of wall time on two cores.
+MAX_SWEEP_SIMULATED_S = 2.0e5
 
 
 @dataclass(frozen=True)
@@ -494,6 +496,11 @@ class Scenario:
         sw = self.sweep
         if sw is None:
             return
+        simulated = sw.size * self.duration
+        if simulated > MAX_SWEEP_SIMULATED_S:
+            raise _fail("sweep", f"{sw.size} runs", f"of duration_s = {_value(self.duration)} simulate "
+                        f"{simulated:.3g} s of plant time; a sweep may simulate at most {MAX_SWEEP_SIMULATED_S:g} s "
+                        "(fewer runs or a shorter duration; about a day on two cores)")
         for i, p in enumerate(sw.parameters):
             where = f"sweep.parameters[{i}]"
             fld = _sweep_field(self.preset, p.name)

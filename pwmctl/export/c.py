@@ -138,6 +138,8 @@ class _Part:
     code: str  # constants and the two functions
     #: a ``#include`` or preamble that must come first in the .c (the MPC's generated solver)
     preamble: str = ""
+    #: ``static int {p}_valid(const {p}_state *s)``: 1 where ``s`` is a state the block can be in
+    valid: str = ""
 
 
 # --- PI / PID ----------------------------------------------------------------------------------------------------
@@ -185,7 +187,9 @@ static int {p}_step({p}_state *s, double r, double flow, double pressure, double
     }}
     p = {_hex(kp)} * ({_hex(block.setpoint_weight)} * r - flow);
     ed = {_hex(block.derivative_weight)} * r - flow;
-{derivative}    s->derivative_input = ed;
+{derivative}    if (isfinite(ed)) {{ /* r - flow of two huge finite values overflows: keep the last */
+        s->derivative_input = ed;
+    }}
     v = s->integral + p + s->derivative;
     if (!isfinite(v)) {{
         *out = s->command;
@@ -210,7 +214,19 @@ static int {p}_step({p}_state *s, double r, double flow, double pressure, double
     return status;
 }}
 '''
-    return _Part(p, struct, code)
+    span = hi - lo
+    integral_bound = (f" && s->integral >= {_hex(lo - span)} && s->integral <= {_hex(hi + span)}"
+                      if lo - span <= st[0] <= hi + span else "")
+    derivative_bound = f" && fabs(s->derivative) <= {_hex(span)}" if kd != 0.0 and abs(st[1]) <= span else ""
+    valid = f'''/* What {p}_step keeps: finite values, the command within the stroke, the integral (and the
+   derivative) within their clamps. */
+static int {p}_valid(const {p}_state *s)
+{{
+    return isfinite(s->integral) && isfinite(s->derivative) && isfinite(s->derivative_input)
+           && s->command >= {_hex(lo)} && s->command <= {_hex(hi)}{integral_bound}{derivative_bound};
+}}
+'''
+    return _Part(p, struct, code, valid=valid)
 
 
 # --- Kalman estimator --------------------------------------------------------------------------------------------
@@ -446,7 +462,29 @@ static int {p}_step({p}_state *s, double u, double flow, double pressure, double
     return status;
 }}
 '''
-    return _Part(p, struct, code)
+    valid = f'''/* What {p}_step keeps: finite states, a covariance with a nonnegative diagonal, whole rejection counts
+   up to the persistence, and the offset flag 0 or 1. */
+static int {p}_valid(const {p}_state *s)
+{{
+    int i;
+    if (!{p}_finite(s->x, {N}) || !{p}_finite(s->P, {N * N})) {{
+        return 0;
+    }}
+    for (i = 0; i < {N}; i++) {{
+        if (s->P[i * {N + 1}] < 0.0) {{
+            return 0;
+        }}
+    }}
+    for (i = 0; i < 2; i++) {{
+        const double r = s->rejected[i];
+        if (!(r >= 0.0 && r <= {OUTLIER_PERSISTENCE}.0 && r == floor(r))) {{
+            return 0;
+        }}
+    }}
+    return s->offset_initialized == 0.0 || s->offset_initialized == 1.0;
+}}
+'''
+    return _Part(p, struct, code, valid=valid)
 
 
 # --- MPC ---------------------------------------------------------------------------------------------------------
@@ -934,7 +972,12 @@ static int {p}_step({p}_state *s, double r, double flow, double pressure, double
     if (fabs(command - u_prev) >= {_hex(max_step - ACTIVE_TOLERANCE)}) {{
         status |= {RATE_LIMITED};
     }}
-    s->pi_integral = command - {_hex(block.fallback_kp)} * error;
+    {{
+        const double integral = command - {_hex(block.fallback_kp)} * error;
+        if (isfinite(integral)) {{ /* a huge reference overflows kp * error: keep the last */
+            s->pi_integral = integral;
+        }}
+    }}
     s->u_prev = command;
     *out = command;
     return status;
@@ -947,7 +990,27 @@ static int {p}_step({p}_state *s, double r, double flow, double pressure, double
                 "#pragma GCC diagnostic ignored \"-Wunused-function\"\n#endif\n"
                 f"{solver_text}\n#if defined(__GNUC__)\n#pragma GCC diagnostic pop\n#endif\n"
                 "/* ---- end of casadi's code ---- */\n")
-    return _Part(p, struct, code, preamble)
+    valid = f'''/* What {p}_step keeps: finite values, the last command within the stroke, a whole plan age in
+   [0, {nu}]. */
+static int {p}_valid(const {p}_state *s)
+{{
+    int i;
+    for (i = 0; i < {n}; i++) {{
+        if (!isfinite(s->x_hat[i])) {{
+            return 0;
+        }}
+    }}
+    for (i = 0; i < {nu}; i++) {{
+        if (!isfinite(s->plan[i])) {{
+            return 0;
+        }}
+    }}
+    return isfinite(s->d_hat) && isfinite(s->pi_integral) && s->u_prev >= {_hex(block.stroke_min)}
+           && s->u_prev <= {_hex(block.stroke_max)} && s->plan_age >= 0.0 && s->plan_age <= {nu}.0
+           && s->plan_age == floor(s->plan_age);
+}}
+'''
+    return _Part(p, struct, code, preamble, valid)
 
 
 # --- assembly ----------------------------------------------------------------------------------------------------
@@ -992,7 +1055,13 @@ def _composite(block: EstimatedController) -> tuple[list[_Part], str, str, str]:
     return status;
 }}
 '''
-    return [law, est], struct, init, step
+    valid = f'''int pwmctl_ctrl_valid(const pwmctl_ctrl_state *s)
+{{
+    return s != 0 && pwmctl_law_valid(&s->law) && pwmctl_est_valid(&s->estimator)
+           && s->command >= {_hex(block.law.stroke_min)} && s->command <= {_hex(block.law.stroke_max)};
+}}
+'''
+    return [law, est], struct, init, step + "\n" + valid
 
 
 def _limits(block: Any) -> str:
@@ -1062,6 +1131,10 @@ def _header(kind: str, sample_time: float, inputs: tuple[Signal, ...], outputs: 
 void pwmctl_ctrl_init(pwmctl_ctrl_state *s);
 /* One sample: returns the status bits; out[] is always finite (a command always within the stroke). */
 int pwmctl_ctrl_step(pwmctl_ctrl_state *s, const double *in, double *out);
+/* 1 if *s is a state the controller can be in (finite values, the commands within the stroke, its counters and
+   flags in range), else 0. Check a state from outside (a file, a serialized FMU state) before stepping it: the
+   step's promises hold from such a state. */
+int pwmctl_ctrl_valid(const pwmctl_ctrl_state *s);
 
 #endif
 '''
@@ -1084,7 +1157,9 @@ def generate_c(block: Any) -> CExport:
         top_struct = "typedef pwmctl_block_state pwmctl_ctrl_state;\n"
         init = "void pwmctl_ctrl_init(pwmctl_ctrl_state *s)\n{\n    pwmctl_block_init(s);\n}\n"
         step = ("int pwmctl_ctrl_step(pwmctl_ctrl_state *s, const double *in, double *out)\n{\n"
-                "    return pwmctl_block_step(s, in[0], in[1], in[2], &out[0]);\n}\n")
+                "    return pwmctl_block_step(s, in[0], in[1], in[2], &out[0]);\n}\n\n"
+                "int pwmctl_ctrl_valid(const pwmctl_ctrl_state *s)\n{\n"
+                "    return s != 0 && pwmctl_block_valid(s);\n}\n")
     structs = "".join(f"typedef struct {{\n{q.struct}}} {q.prefix}_state;\n\n" for q in parts) + top_struct
     estimator = isinstance(block, KalmanFlowEstimator)
     inputs = ESTIMATOR_INPUTS if estimator else CONTROLLER_INPUTS
@@ -1094,7 +1169,7 @@ def generate_c(block: Any) -> CExport:
               + "#if defined(__clang__)\n#pragma STDC FP_CONTRACT OFF /* clang fuses by default even in -std=c99 */\n"
               + "#endif\n"
               + preamble + "#include <math.h>\n#include \"pwmctl_ctrl.h\"\n\n"
-              + "\n".join(q.code for q in parts) + "\n" + init + "\n" + step)
+              + "\n".join(q.code + "\n" + q.valid for q in parts) + "\n" + init + "\n" + step)
     solver = "casadi qrqp, generated by casadi's CodeGenerator" if preamble else ""
     limits = _limits(block)
     bound = stack_bound(source, _header(kind, block.sample_time, inputs, outputs, structs, limits))

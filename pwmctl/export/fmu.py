@@ -29,7 +29,9 @@ hold the last step's results until the next step. So:
   more delay than pwmctl's own loop (the price of no direct feedthrough);
 * with ``h < Ts`` some ``fmi2DoStep`` calls run no step and the outputs are held (``h = Ts/2``: one step every
   second call, on the inputs set at the half-sample point before it);
-* with ``h > Ts`` one call runs several steps on the same inputs.
+* with ``h > Ts`` one call runs several steps on the same inputs, at most ``PWMCTL_FMU_MAX_STEPS_PER_CALL``
+  (100,000; a ``-D`` at build time changes it): a longer step runs that many and returns ``fmi2Discard``, and
+  ``fmi2GetRealStatus(fmi2LastSuccessfulTime)`` gives the last sample reached, from which a master may go on.
 
 The sample count is an integer and ``t_k`` is compared with ``c + h`` to within ``tol = 1e-3 min(h, Ts)`` (plus
 a few ulps of the time): a ``fmi2DoStep`` runs the samples with ``t_k`` in ``(c + tol, c + h + tol]``, so
@@ -44,6 +46,9 @@ out of order): the call returns ``fmi2Error`` with a message to the logger and c
 always; ``fmi2SetDebugLogging`` switches ``logEvents`` (one message per controller step). ``fmi2Reset`` puts the
 state back at the exported operating point (``pwmctl_ctrl_init``). The state is plain data, so ``fmi2Get/SetFMUstate``
 and (de)serialization are provided (the serialized state is for this FMU on this platform: it starts with the GUID).
+A state given to ``fmi2SetFMUstate`` or ``fmi2DeSerializeFMUstate`` is checked before it is taken: its mode, times and
+step count, finite outputs and the controller's own check (``pwmctl_ctrl_valid``); one this FMU cannot be in is
+refused with ``fmi2Error``.
 Input derivatives, output derivatives, directional derivatives and asynchronous steps are not: those calls
 return ``fmi2Error``.
 """
@@ -289,6 +294,12 @@ _WRAPPER = r'''/* pwmctl_fmu.c: FMI 2.0 co-simulation interface of a pwmctl @KIN
 #define VR_STATUS (N_IN + N_OUT)
 #define TS PWMCTL_CTRL_SAMPLE_TIME
 #define STATE_HEADER (sizeof FMU_GUID - 1) /* a serialized state starts with the GUID */
+/* The most controller steps one fmi2DoStep runs: a longer step returns fmi2Discard at the last sample it reached
+   (fmi2GetRealStatus(fmi2LastSuccessfulTime) gives it), so that one call's work is bounded. Build with
+   -DPWMCTL_FMU_MAX_STEPS_PER_CALL=N to change it. */
+#ifndef PWMCTL_FMU_MAX_STEPS_PER_CALL
+#define PWMCTL_FMU_MAX_STEPS_PER_CALL 100000
+#endif
 
 static const double initial_out[N_OUT] = {@INITIAL@};
 
@@ -402,6 +413,45 @@ static void restart(fmu_instance *m)
 static double slack(const fmu_instance *m, double t, double h)
 {
     return 1e-3 * (h < TS ? h : TS) + 64.0 * DBL_EPSILON * (fabs(m->d.t_start) + fabs(t));
+}
+
+/* The slack of a state's step count, in samples (its time may end a step within the slack of an instant). */
+static double slack_steps(const fmu_dynamic *d)
+{
+    return 1e-3 + 64.0 * DBL_EPSILON * (fabs(d->t_start) + fabs(d->time)) / TS;
+}
+
+/* Why d is not a state this FMU can be in, or NULL: what fmi2SetFMUstate and fmi2DeSerializeFMUstate check
+   before they take a state from outside (the controller's own check is pwmctl_ctrl_valid). */
+static const char *invalid_state(const fmu_dynamic *d)
+{
+    int i;
+    if (d->mode != MODE_INSTANTIATED && d->mode != MODE_INITIALIZATION && d->mode != MODE_STEP
+        && d->mode != MODE_TERMINATED) {
+        return "its mode is none of this FMU's";
+    }
+    if (!isfinite(d->t_start) || !isfinite(d->time) || d->time < d->t_start) {
+        return "its times are not finite, or its time is before its start time";
+    }
+    if ((d->stop_defined != 0 && d->stop_defined != 1) || (d->stop_defined && !isfinite(d->stop_time))) {
+        return "its stop time is not a finite time";
+    }
+    if (d->steps < 0 || (double)d->steps > (d->time - d->t_start) / TS + 1.0 + slack_steps(d)) {
+        return "its step count does not match its times";
+    }
+    if (d->status < 0 || d->status > 0xffff) {
+        return "its status is not one the step returns";
+    }
+    for (i = 0; i < N_OUT; i++) {
+        if (!isfinite(d->out[i])) {
+            return "an output is not finite";
+        }
+    }
+    if (!pwmctl_ctrl_valid(&d->ctrl)) {
+        return "the controller's state is not one it can be in (pwmctl_ctrl_valid: a value not finite, a command "
+               "off the stroke, a counter or flag out of range)";
+    }
+    return NULL;
 }
 
 /* --- common functions ------------------------------------------------------------------------------------- */
@@ -706,11 +756,16 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate)
 fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate)
 {
     fmu_instance *m = instance(c, "fmi2SetFMUstate", MODE_ANY);
+    const char *why;
     if (m == NULL) {
         return fmi2Error;
     }
     if (FMUstate == NULL) {
         return fail(m, "fmi2SetFMUstate: FMUstate is NULL");
+    }
+    why = invalid_state((const fmu_dynamic *)FMUstate);
+    if (why != NULL) {
+        return fail(m, "fmi2SetFMUstate: not a state of this FMU: %s; the instance is unchanged", why);
     }
     memcpy(&m->d, FMUstate, sizeof(fmu_dynamic));
     return fmi2OK;
@@ -767,6 +822,8 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
                                    fmi2FMUstate *FMUstate)
 {
     fmu_instance *m = instance(c, "fmi2DeSerializeFMUstate", MODE_ANY);
+    fmu_dynamic probe;
+    const char *why;
     if (m == NULL) {
         return fmi2Error;
     }
@@ -775,6 +832,11 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
     }
     if (size != STATE_HEADER + sizeof(fmu_dynamic) || memcmp(serializedState, FMU_GUID, STATE_HEADER) != 0) {
         return fail(m, "fmi2DeSerializeFMUstate: not a state of this FMU (%lu bytes)", (unsigned long)size);
+    }
+    memcpy(&probe, serializedState + STATE_HEADER, sizeof(fmu_dynamic)); /* aligned, for the checks */
+    why = invalid_state(&probe);
+    if (why != NULL) {
+        return fail(m, "fmi2DeSerializeFMUstate: not a state of this FMU: %s", why);
     }
     if (*FMUstate == NULL) {
         *FMUstate = m->cb.allocateMemory(1, sizeof(fmu_dynamic));
@@ -832,6 +894,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
 {
     fmu_instance *m = instance(c, "fmi2DoStep", MODE_STEP);
     double end, tol, due;
+    long long limit;
     (void)noSetFMUStatePriorToCurrentPoint;
     if (m == NULL) {
         return fmi2Error;
@@ -854,13 +917,26 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     if (!(due < 4.0e15)) {
         return fail(m, "fmi2DoStep: %.17g s is too far from the start for a sample count", end);
     }
-    while ((double)m->d.steps < due) {
+    if (due - (double)m->d.steps > (double)PWMCTL_FMU_MAX_STEPS_PER_CALL) {
+        limit = m->d.steps + PWMCTL_FMU_MAX_STEPS_PER_CALL;
+    } else {
+        limit = (long long)due;
+    }
+    while (m->d.steps < limit) {
         m->d.status = pwmctl_ctrl_step(&m->d.ctrl, m->d.in, m->d.out);
         m->d.steps += 1;
         if (m->log_events) {
             fmu_log(m, fmi2OK, "logEvents", "step %lld at t = %.17g s: out[0] = %.17g, status %d", m->d.steps,
                     m->d.t_start + (double)m->d.steps * TS, m->d.out[0], m->d.status);
         }
+    }
+    if ((double)limit < due) { /* bounded: the last sample reached is the last successful time */
+        m->d.time = m->d.t_start + (double)m->d.steps * TS;
+        fmu_log(m, fmi2Discard, "logStatusDiscard", "fmi2DoStep: a step of %.17g s needs %.0f controller steps; "
+                "one call runs at most %d: stopped at t = %.17g s (fmi2LastSuccessfulTime)", communicationStepSize,
+                due - (double)(m->d.steps - PWMCTL_FMU_MAX_STEPS_PER_CALL), PWMCTL_FMU_MAX_STEPS_PER_CALL,
+                m->d.time);
+        return fmi2Discard;
     }
     m->d.time = end;
     return fmi2OK;
@@ -880,7 +956,7 @@ static fmi2Status no_status(fmi2Component c, const char *function, fmi2StatusKin
         return fmi2Error;
     }
     fmu_log(m, fmi2Discard, "logStatusDiscard", "%s: status kind %d is not available (fmi2DoStep never returns "
-            "fmi2Pending or fmi2Discard)", function, (int)s);
+            "fmi2Pending; after an fmi2Discard, fmi2LastSuccessfulTime says where it stopped)", function, (int)s);
     return fmi2Discard;
 }
 

@@ -24,7 +24,8 @@ from .c import CExport
 STRICT_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O2")
 SANITIZE_FLAGS = ("-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer")
 
-HARNESS_C = r'''/* pwmctl_harness.c: replays recorded inputs through pwmctl_ctrl_step, or times it. */
+HARNESS_C = r'''/* pwmctl_harness.c: replays recorded inputs through pwmctl_ctrl_step (checking every state it reaches
+   with pwmctl_ctrl_valid), or times it. */
 #define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
 #include <stdlib.h>
@@ -61,8 +62,16 @@ int main(int argc, char **argv)
     }
     if (passes <= 0) {
         pwmctl_ctrl_init(&s);
+        if (!pwmctl_ctrl_valid(&s)) {
+            fprintf(stderr, "pwmctl_harness: pwmctl_ctrl_valid refuses the initial state\n");
+            return 3;
+        }
         for (k = 0; k < count; k++) {
             int status = pwmctl_ctrl_step(&s, inputs[k], out);
+            if (!pwmctl_ctrl_valid(&s)) { /* every state a step reaches is one the check accepts */
+                fprintf(stderr, "pwmctl_harness: pwmctl_ctrl_valid refuses the state after step %ld\n", k + 1);
+                return 3;
+            }
             memcpy(row, out, sizeof out);
             row[PWMCTL_CTRL_N_OUT] = (double)status;
             fwrite(row, sizeof row, 1, stdout);

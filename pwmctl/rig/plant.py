@@ -9,7 +9,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -464,8 +465,49 @@ def accumulator_study(params: ValveParams, volumes: Sequence[float], *, progress
 _SHOOTING_STATES = (kernel.S_P, kernel.S_VA, kernel.S_Q, kernel.S_VB, kernel.S_X, kernel.S_V)
 
 
+# Why a periodic search of the full plant fails where it does: a slow shaft's cycle outlasts the load line's
+# filtering, and the one-cycle map turns strongly nonlinear (the check valve closes for part of each cycle).
+_FIRST_CYCLE_STEPS = 10**7  # the first cycle of a search, from the steady load pressure
+_STEP_MULTIPLE, _FEWEST_CYCLE_STEPS = 20, 100_000  # each later cycle: at most 20 times the first's steps
+_FEWEST_STEPS = 3  # Newton steps of the quickest search (from the steady load pressure, at the rig's speeds)
+_SLOW_HINT = ("; below a few hundred rpm the porting cycle outlasts the load line's filtering and may have no "
+              "periodic state that Newton shooting finds: run it from rest with `pwmctl simulate` instead")
+
+
+def _check_physical_cycle(table: np.ndarray, params: ValveParams) -> None:
+    """Refuse a full-plant cycle that breaks volume conservation or whose mean flows exceed the pump's.
+
+    Over one cycle the pump node takes in the pump's volume and gives it to the valve, the check valve, the leak
+    and its own compliance; the load side takes the check valve's volume and gives it to the needle valve and the
+    two nodes' stored volumes. Both balances hold to round-off where the integrator resolved the cycle.
+    """
+    from pwmctl.valve.simulate import BALANCE_TOLERANCE, SimulationError, _describe
+
+    f = kernel
+    pump = table[:, f.F_PUMP_VOLUME].sum()
+    stored_pump = params.circuit.compliance * (table[-1, f.F_P_END] - table[0, f.F_P_START])
+    check = table[:, f.F_CHECK_VOLUME].sum()
+    pump_side = (pump - table[:, f.F_VALVE_VOLUME].sum() - check - table[:, f.F_LEAK_VOLUME].sum()
+                 - stored_pump) / pump
+    load_side = (check - table[:, f.F_LOAD_VOLUME].sum() - (table[-1, f.F_VA_END] - table[0, f.F_VA_START])
+                 - (table[-1, f.F_VB_END] - table[0, f.F_VB_START])) / pump
+    problems = [f"the {side} volume balance is off by {error:.3g} of the pumped volume"
+                for side, error in (("pump node's", pump_side), ("load line's", load_side))
+                if not abs(error) <= BALANCE_TOLERANCE]
+    dur = table[:, f.F_DURATION].sum()
+    qp, slack = pump / dur, 1e-6 * pump / dur
+    flows = {"valve": table[:, f.F_VALVE_VOLUME].sum() / dur, "load": table[:, f.F_LOAD_VOLUME].sum() / dur}
+    if not all(-slack <= q <= qp + slack for q in flows.values()):
+        problems.append(f"its mean flows (valve {flows['valve'] / LPM:.4g}, load {flows['load'] / LPM:.4g} L/min) "
+                        f"are not within the pump's {qp / LPM:.4g} L/min")
+    if problems:
+        raise SimulationError(f"no physical periodic state of the full plant at this {_describe(params)}: "
+                              + "; ".join(problems) + " (the integrator cannot resolve it; a smaller --rtol may)")
+
+
 def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9, max_iterations: int = 30,
-                  with_state: bool = False) -> dict[str, Any]:
+                  with_state: bool = False, progress: Callable[[int, int, float, float], None] | None = None,
+                  time_limit: float | None = None) -> dict[str, Any]:
     """Periodic steady state of the full plant at its preset sleeve command and speeds.
 
     Newton shooting on the one-cycle map of (P, V_A, Q, V_B, x, v), with a finite-difference Jacobian: the
@@ -473,6 +515,27 @@ def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9,
     iteration would take thousands of cycles. It starts from the steady load pressure
     (:func:`steady_load_pressure`) and stops when the map moves the state by less than ``tol`` relative to
     each state's scale.
+
+    Parameters
+    ----------
+    params
+        The full plant and its operating point.
+    rtol, tol, max_iterations
+        The integrator's relative tolerance; the shooting's tolerance and its most Newton steps.
+    with_state
+        Also return the periodic state and the parameters at the steady load pressure.
+    time_limit
+        Seconds the search may take: refused at once when its first cycle says that even the fewest Newton steps
+        would take longer, stopped when the next step would pass it. None: no limit.
+    progress
+        Called as ``progress(step, max_iterations, residual, seconds)``: first (step 0) after the first cycle with
+        the estimated seconds of one Newton step, so that a caller can say what the search will cost before it
+        starts; then after each Newton step with the seconds spent so far.
+
+    Raises
+    ------
+    SimulationError
+        When the search fails, or its cycle breaks volume conservation (:func:`_check_physical_cycle`).
 
     Returns
     -------
@@ -482,7 +545,7 @@ def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9,
         ``params`` (``params`` with the load pressure at its steady value).
 
     """
-    from pwmctl.valve.simulate import SimulationError
+    from pwmctl.valve.simulate import SimulationError, _describe
 
     p = params
     if params.load is not None:
@@ -509,13 +572,19 @@ def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9,
         st[kernel.S_ANGLE] = 0.0
         return st
 
+    capacity = 4096  # the record's length, kept from cycle to cycle (a slow shaft's cycle needs a million steps)
+    # Steps one cycle may take: after the first cycle, a multiple of its count. A trial state far from the
+    # periodic one can collapse the step size; without a bound such a cycle took 1e8 steps (80 s, and a record
+    # of gigabytes) before it failed.
+    most_steps = _FIRST_CYCLE_STEPS
+
     def cycle(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        nonlocal capacity
         st = start(z)
-        capacity = 4096
         while True:
             status, end, table, rec, n = kernel.integrate_full(st, 0.0, p.cycle_period, x_cmd, k, rtol, 1e-4,
-                                                           capacity, 10**8)
-            if status != integrator.RECORD_FULL:
+                                                           capacity, most_steps)
+            if status != integrator.RECORD_FULL or capacity > most_steps:
                 break
             capacity *= 2
         if status != integrator.OK:
@@ -523,11 +592,28 @@ def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9,
         return end[idx], table, rec[:n]
 
     z = base[idx].copy()
+    began = time.perf_counter()
     fz, table, rec = cycle(z)
+    most_steps = max(_FEWEST_CYCLE_STEPS, _STEP_MULTIPLE * len(rec))
+    per_step = (len(idx) + 1) * (time.perf_counter() - began)  # a Newton step is len(idx) + 1 cycles, or more
+    if progress is not None:  # what the search will cost, before it starts
+        progress(0, max_iterations, float(np.max(np.abs((fz - z) / scale))), per_step)
+    if time_limit is not None and _FEWEST_STEPS * per_step > time_limit:
+        raise SimulationError(f"the periodic search of the full plant at this {_describe(p)} would take at least "
+                              f"{_FEWEST_STEPS * per_step:.0f} s ({per_step:.1f} s per Newton step, and it needs "
+                              f"{_FEWEST_STEPS} or more), over its limit of {time_limit:.0f} s{_SLOW_HINT}")
     for iteration in range(1, max_iterations + 1):  # noqa: B007 - the count is reported after the loop
         residual = (fz - z) / scale
         if np.max(np.abs(residual)) <= tol:
             break
+        spent = time.perf_counter() - began
+        if iteration > 1 and progress is not None:
+            progress(iteration - 1, max_iterations, float(np.max(np.abs(residual))), spent)
+        if time_limit is not None and spent + per_step > time_limit:
+            raise SimulationError(f"the periodic search of the full plant at this {_describe(p)} stopped at its "
+                                  f"limit of {time_limit:.0f} s after {iteration - 1} Newton steps (residual "
+                                  f"{np.max(np.abs(residual)):.3g}){_SLOW_HINT}")
+        deadline = math.inf if time_limit is None else began + time_limit
         jac = np.empty((len(idx), len(idx)))
         for j in range(len(idx)):
             dz = np.zeros(len(idx))
@@ -539,6 +625,10 @@ def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9,
         # and the residual falls.
         norm = np.max(np.abs(residual))
         for _ in range(12):
+            if time.perf_counter() + per_step / (len(idx) + 1) > deadline:  # one more cycle would pass the limit
+                raise SimulationError(f"the periodic search of the full plant at this {_describe(p)} stopped at "
+                                      f"its limit of {time_limit:.0f} s in Newton step {iteration} (residual "
+                                      f"{norm:.3g}){_SLOW_HINT}")
             try:
                 trial = z + step
                 f_trial, t_trial, r_trial = cycle(trial)
@@ -548,11 +638,13 @@ def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9,
                 pass
             step = 0.5 * step
         else:
-            raise SimulationError("the periodic-steady-state search of the full plant stalled (no Newton step "
-                                  "reduced the residual)")
+            raise SimulationError(f"the periodic-steady-state search of the full plant stalled at this "
+                                  f"{_describe(p)} (no Newton step reduced the residual {norm:.3g}){_SLOW_HINT}")
         z, fz, table, rec = trial, f_trial, t_trial, r_trial
     else:
-        raise SimulationError(f"no periodic steady state of the full plant within {max_iterations} Newton steps")
+        raise SimulationError(f"no periodic steady state of the full plant at this {_describe(p)} within "
+                              f"{max_iterations} Newton steps (residual {np.max(np.abs(residual)):.3g}){_SLOW_HINT}")
+    _check_physical_cycle(table, p)
     dur = table[:, kernel.F_DURATION].sum()
     q = rec[:, kernel.R_Q]
     pump_energy = table[:, kernel.F_PUMP_ENERGY].sum()
