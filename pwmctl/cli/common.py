@@ -90,6 +90,18 @@ def _number(low: float = -math.inf, high: float = math.inf, unit: str = "", *, l
     return parse
 
 
+def _sleeve_factor(text: str) -> float:
+    """Read ``--sleeve-factor``: its range is the plant's porting range, checked with the plant (NaN included)."""
+    stripped = text.strip()
+    try:
+        value = float(stripped)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if math.isinf(value) and stripped.lstrip("+-").lower() not in ("inf", "infinity"):
+        raise argparse.ArgumentTypeError(f"{text!r} is too large for a number")
+    return value  # NaN and inf go on to params, whose message gives this plant's range
+
+
 def _field_number(kind: type, name: str) -> Callable[[str], float]:
     """Make an argparse ``type`` for a flag that sets a parameter field: its range, in its display unit."""
     import dataclasses
@@ -136,7 +148,7 @@ def _plant_options(p: argparse.ArgumentParser, *, operating: bool = True, defaul
     p.add_argument("--preset", default=default_preset, metavar="NAME",
                    help=f"parameter preset: {', '.join(sorted(PRESETS))} (default: {default_preset})")
     if operating:
-        p.add_argument("--sleeve-factor", type=_number(), help="sleeve (modulation) factor X = 2x/d (default: the "
+        p.add_argument("--sleeve-factor", type=_sleeve_factor, help="sleeve (modulation) factor X = 2x/d (default: the "
                        f"preset's, {o.sleeve_factor:g} in {default_preset})")
         p.add_argument("--load-pressure-bar", type=_field_number(OperatingPoint, "load_pressure"),
                        help="load pressure PL [bar] (default: the preset's, "
