@@ -113,7 +113,7 @@ def test_a_hostile_number_on_any_flag_is_one_line_naming_the_flag(text, capsys):
             continue
         seen.add((command, flag))
         argv = [command] + (["accumulator"] if command == "study" else []) + [flag, text]
-        if command in ("map", "identify", "report", "export"):
+        if command in ("map", "identify", "report", "export", "simulate"):
             argv += ["--out", "never-written"]
         try:
             code = main(argv)
