@@ -115,6 +115,8 @@ def test_a_hostile_number_on_any_flag_is_one_line_naming_the_flag(text, capsys):
         argv = [command] + (["accumulator"] if command == "study" else []) + [flag, text]
         if command in ("map", "identify", "report", "export", "simulate"):
             argv += ["--out", "never-written"]
+        if command == "calibrate" and flag != "--load-flow-ratio":
+            argv += ["--load-flow-ratio", "0.3"]  # required
         try:
             code = main(argv)
         except BaseException as exc:  # a traceback, in the user's terms
