@@ -88,16 +88,17 @@ def _numeric_flags():
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     for command, p in sub.choices.items():
+        writes = any("--out" in a.option_strings for a in p._actions)
         for action in p._actions:
             if action.option_strings and action.type is not None:
-                yield command, action.option_strings[0], action.type
+                yield command, action.option_strings[0], action.type, writes
 
 
 def test_no_option_takes_a_bare_float_or_int():
     """A bare ``type=float`` takes 'nan', 'inf' and 1e999 silently: every numeric flag goes through one check."""
     flags = list(_numeric_flags())
     assert len(flags) > 20
-    for command, flag, kind in flags:
+    for command, flag, kind, _ in flags:
         assert kind not in (float, int), f"pwmctl {command} {flag} takes a bare {kind.__name__}"
 
 
@@ -106,14 +107,14 @@ def test_a_hostile_number_on_any_flag_is_one_line_naming_the_flag(text, capsys):
     from pwmctl.cli import main
 
     seen = set()
-    for command, flag, _ in _numeric_flags():
+    for command, flag, _, writes in _numeric_flags():
         if flag == "--set":
             continue
         if (command, flag) in seen:
             continue
         seen.add((command, flag))
         argv = [command] + (["accumulator"] if command == "study" else []) + [flag, text]
-        if command in ("map", "identify", "report", "export", "simulate"):
+        if writes and command != "run":  # a command that writes gets a folder (run reads its scenario first)
             argv += ["--out", "never-written"]
         if command == "calibrate" and flag != "--load-flow-ratio":
             argv += ["--load-flow-ratio", "0.3"]  # required
