@@ -167,12 +167,37 @@ class KalmanFlowEstimator(Block):
         kf.F, kf.B, kf.Q, kf.H, kf.R = F, Bu, Q, H, R
         self._kf = kf
         self._channels = [i for i, s in enumerate(SENSORS) if s in self.sensors]
+        self._steady_covariance = self._steady_state_covariance()
+
+    def _steady_state_covariance(self) -> np.ndarray:
+        """Return the covariance after an update in the steady-state filter: where every start begins.
+
+        The a priori covariance solves the filter's Riccati equation over the channels it reads (scipy's
+        ``solve_discrete_are`` on the dual system); one update gives the a posteriori one, which the first step
+        then predicts back to the steady a priori covariance. A start at a larger covariance gave the first
+        sample a gain several times the steady one: a single noisy meter sample at the start moved the command
+        2.3 mm (load-disturbance). Without the pressure channel the offset state is not observed: it is left
+        out of the equation and keeps its variance of (0.1 bar)^2 (it acts on nothing).
+        """
+        from scipy.linalg import solve_discrete_are
+
+        kf = self._kf
+        N = self._n + 4
+        keep = list(range(N)) if "pressure" in self.sensors else list(range(N - 1))
+        F, Q = kf.F[np.ix_(keep, keep)], kf.Q[np.ix_(keep, keep)]
+        H, R = kf.H[np.ix_(self._channels, keep)], kf.R[np.ix_(self._channels, self._channels)]
+        prior = solve_discrete_are(F.T, H.T, Q, R)
+        gain = prior @ H.T @ np.linalg.inv(H @ prior @ H.T + R)
+        posterior = (np.eye(len(keep)) - gain @ H) @ prior
+        P = np.diag(np.full(N, 0.1 ** 2))
+        P[np.ix_(keep, keep)] = 0.5 * (posterior + posterior.T)
+        return P
 
     # --- the Block interface ---------------------------------------------------------------------------------
 
     def reset(self, command: float, y: Any) -> None:
         """At rest at ``command`` [m]: the plant's steady state, the disturbance from the flow sample if present."""
-        m, n = self.model, self._n
+        m = self.model
         du = (command - m.command0) / INPUT_SCALE if math.isfinite(command) else 0.0
         x = m.steady_state(du)
         f_model = float(m.C @ x + m.D * du)
@@ -186,8 +211,7 @@ class KalmanFlowEstimator(Block):
         zp = yy[Y_PRESSURE] / BAR
         offset, known = (self.pressure_slope * f - zp, 1.0) if math.isfinite(zp) else (0.0, 0.0)
         X = np.concatenate([x, [d, f, f, offset]])
-        P = np.diag(np.r_[np.full(n, 1e-6), 0.3 ** 2, 0.01 ** 2, 0.01 ** 2, 0.1 ** 2])
-        self.state = np.concatenate([X, P.ravel(), [0.0, 0.0, known]])
+        self.state = np.concatenate([X, self._steady_covariance.ravel(), [0.0, 0.0, known]])
         self.status = 0
         self.info = {}
 
@@ -321,6 +345,11 @@ class EstimatedController(Block):
         nl, ne = len(self.law.state_names), len(self.estimator.state_names)
         self.law.set_state(self.state[:nl])
         self.estimator.set_state(self.state[nl:nl + ne])
+
+    @property
+    def last_command(self) -> float:
+        """Return the command issued last [m] (the law's, which the estimator takes as its input)."""
+        return float(self.state[-1])
 
     def check_state(self, state: np.ndarray) -> None:
         """Refuse a law state the law refuses, or a last command outside the law's stroke."""

@@ -387,3 +387,33 @@ def test_a_physically_impossible_sample_is_never_a_lasting_change():
     assert est.flow_estimate() == pytest.approx(settled, rel=1e-6)  # not moved: nothing was taken as real
     est.step(model.command0, [model.flow0, 0.0])
     assert not est.status & OUTLIER and est.flow_estimate() == pytest.approx(settled, rel=1e-6)
+
+
+@pytest.mark.parametrize("scenario", ["setpoint-step", "load-disturbance", "sensor-dropout"])
+def test_a_start_is_bumpless_a_noisy_first_sample_moves_the_command_as_a_steady_loop_would(scenario):
+    """Issue 15.4: the estimator starts at its steady-state covariance, so its first sample has the steady gain."""
+    from pwmctl.closedloop.builtin import builtin_scenario
+    from pwmctl.closedloop.runner import design_controller, initial_point
+    from pwmctl.closedloop.scenario_file import load_scenario
+
+    s = load_scenario(builtin_scenario(scenario))
+    design = design_controller(s)
+    point = initial_point(s, design.model)
+    controller = design.controller
+    if not isinstance(controller, EstimatedController):
+        pytest.skip(f"{scenario} runs no estimator")
+    sigma = math.sqrt(controller.estimator.flow_variance)
+    pressure = math.nan  # the meter alone (a pressure channel, where read, only lowers the steady gain further)
+
+    def command_change(settle: int) -> float:
+        controller.reset(point.command, [point.load_flow, pressure])
+        for _ in range(settle):  # the steady loop: exact samples of the steady flow
+            controller.step(point.load_flow, [point.load_flow, pressure])
+        before = controller.last_command
+        controller.step(point.load_flow, [point.load_flow + 3.0 * sigma, pressure])
+        return abs(controller.last_command - before)
+
+    steady = command_change(600)
+    first = command_change(0)
+    assert steady > 0.0
+    assert first <= 1.05 * steady, (first, steady)  # the old start (a large covariance) moved it several times more
