@@ -64,6 +64,8 @@ def check_number(owner: str, name: str, value: Any, *, low: float = -math.inf, h
                  low_open: bool = False, high_open: bool = False, integer: bool = False) -> float:
     """Validate one parameter; return it as float (or int). The error names owner.name, the value and the range."""
     ok_type = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if ok_type and isinstance(value, int) and abs(value) > int(1e300):  # beyond a float: never converted
+        ok_type = False
     if integer:
         ok_type = ok_type and float(value).is_integer()
     if ok_type:
@@ -82,7 +84,9 @@ def check_number(owner: str, name: str, value: Any, *, low: float = -math.inf, h
         else:
             where = ""
         got = f" (a {type(value).__name__}: write it without quotes)" if isinstance(value, str) else ""
-        raise ControllerError(f"{owner}.{name} = {value!r}: must be {kind}{where}{got}")
+        shown = (f"an integer of about {int(value.bit_length() * 0.30103) + 1} digits"
+                 if isinstance(value, int) and not isinstance(value, bool) and abs(value) > int(1e300) else repr(value))
+        raise ControllerError(f"{owner}.{name} = {shown}: must be {kind}{where}{got}")
     return int(value) if integer else float(value)
 
 

@@ -129,7 +129,11 @@ class KalmanFlowEstimator(Block):
                                  + [f"P{i}_{j}" for i in range(n + 4) for j in range(n + 4)]
                                  + ["rejected_flow", "rejected_pressure", "offset_initialized"])
         super().__init__(model.sample_time)
-        self._build()
+        try:
+            self._build()
+        except (OverflowError, FloatingPointError) as exc:  # a huge but finite noise level squared
+            raise ControllerError(f"{k}: a noise level overflows its variance ({exc}); check flow_variance, "
+                                  "pressure_variance, disturbance_rate and model_noise") from None
         self.reset(model.command0, [model.flow0, math.nan])
 
     def _build(self) -> None:
@@ -176,8 +180,9 @@ class KalmanFlowEstimator(Block):
         ``solve_discrete_are`` on the dual system); one update gives the a posteriori one, which the first step
         then predicts back to the steady a priori covariance. A start at a larger covariance gave the first
         sample a gain several times the steady one: a single noisy meter sample at the start moved the command
-        2.3 mm (load-disturbance). Without the pressure channel the offset state is not observed: it is left
-        out of the equation and keeps its variance of (0.1 bar)^2 (it acts on nothing).
+        2.7 mm on setpoint-step, 8.5 times what it moves in the steady loop. Without the pressure channel the
+        offset state is not observed: it is left out of the equation and keeps its variance of (0.1 bar)^2 (it
+        acts on nothing).
         """
         from scipy.linalg import solve_discrete_are
 
@@ -186,11 +191,21 @@ class KalmanFlowEstimator(Block):
         keep = list(range(N)) if "pressure" in self.sensors else list(range(N - 1))
         F, Q = kf.F[np.ix_(keep, keep)], kf.Q[np.ix_(keep, keep)]
         H, R = kf.H[np.ix_(self._channels, keep)], kf.R[np.ix_(self._channels, self._channels)]
-        prior = solve_discrete_are(F.T, H.T, Q, R)
-        gain = prior @ H.T @ np.linalg.inv(H @ prior @ H.T + R)
-        posterior = (np.eye(len(keep)) - gain @ H) @ prior
+        try:
+            prior = solve_discrete_are(F.T, H.T, Q, R)
+            gain = prior @ H.T @ np.linalg.inv(H @ prior @ H.T + R)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise ControllerError(f"{self.kind}: no steady-state covariance for these noise levels ({exc}); check "
+                                  "flow_variance, pressure_variance, disturbance_rate and model_noise") from None
+        a = np.eye(len(keep)) - gain @ H
+        posterior = a @ prior @ a.T + gain @ R @ gain.T  # Joseph form: symmetric, and no negative variance
         P = np.diag(np.full(N, 0.1 ** 2))
         P[np.ix_(keep, keep)] = 0.5 * (posterior + posterior.T)
+        diagonal = np.diag_indices(N)
+        P[diagonal] = np.maximum(P[diagonal], 0.0)  # a noise-free block's variance rounds to -1e-17: it is 0
+        if not np.all(np.isfinite(P)):
+            raise ControllerError(f"{self.kind}: the steady-state covariance is not finite for these noise levels "
+                                  "(check flow_variance, pressure_variance, disturbance_rate and model_noise)")
         return P
 
     # --- the Block interface ---------------------------------------------------------------------------------

@@ -57,7 +57,38 @@ def _shortened(text: str) -> str:
     return repr(text if len(text) <= 80 else text[:60] + "..." + text[-17:])
 
 
-def check_path(path: str | Path, what: str) -> Path:
+def path_problem(path: str | Path, *, room: int = 0) -> str | None:
+    """Say why ``path`` is not one this filesystem can hold (with ``room`` bytes to spare in its last name), or None."""
+    text = os.fspath(path)
+    if not isinstance(text, str):
+        text = os.fsdecode(text)
+    if "\0" in text:
+        return "a path cannot hold a NUL character"
+    try:
+        raw = os.fsencode(text)
+    except UnicodeError:
+        return f"holds characters this filesystem's names cannot encode ({sys.getfilesystemencoding()})"
+    name_max, path_max = 255, 4096
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        name_max = os.pathconf("/", "PC_NAME_MAX")
+        path_max = os.pathconf("/", "PC_PATH_MAX")
+    parts = raw.rstrip(b"/").split(b"/")
+    longest = max((len(part) for part in parts), default=0)
+    if longest > name_max:
+        return f"a name in it is {longest} bytes long; this filesystem allows at most {name_max}"
+    if room and parts and len(parts[-1]) > name_max - room:
+        return (f"its last name is {len(parts[-1])} bytes long; an output folder's may be at most {name_max - room} "
+                f"(its staging folder beside it adds {room})")
+    if len(raw) + room >= path_max:
+        return f"is {len(raw)} bytes long; this filesystem allows paths of fewer than {path_max - room} here"
+    return None
+
+
+#: Bytes a staging name adds to an output folder's name (``.NAME.PID.XXXXXXXX.partial``, ``.replaced.partial``).
+STAGING_ROOM = 40
+
+
+def check_path(path: str | Path, what: str, *, room: int = 0) -> Path:
     """Check that ``path`` is one this filesystem can hold, before it is used; return it as a Path.
 
     The one check of every path a user gives (a flag, a scenario's ``model.file``): a NUL byte, a name that
@@ -73,35 +104,29 @@ def check_path(path: str | Path, what: str) -> Path:
     text = os.fspath(path)
     if not isinstance(text, str):
         text = os.fsdecode(text)
-    if "\0" in text:
-        raise OutputFolderError(f"{what} {_shortened(text)}: a path cannot hold a NUL character")
-    try:
-        raw = os.fsencode(text)
-    except UnicodeError:
-        raise OutputFolderError(f"{what} {_shortened(text)}: holds characters this filesystem's names cannot "
-                                f"encode ({sys.getfilesystemencoding()})") from None
-    name_max, path_max = 255, 4096
-    with contextlib.suppress(OSError, ValueError, AttributeError):
-        name_max = os.pathconf("/", "PC_NAME_MAX")
-        path_max = os.pathconf("/", "PC_PATH_MAX")
-    longest = max((len(part) for part in raw.split(b"/")), default=0)
-    if longest > name_max:
-        raise OutputFolderError(f"{what} {_shortened(text)}: a name in it is {longest} bytes long; this filesystem "
-                                f"allows at most {name_max}")
-    if len(raw) >= path_max:
-        raise OutputFolderError(f"{what} {_shortened(text)}: is {len(raw)} bytes long; this filesystem allows "
-                                f"paths of fewer than {path_max}")
+    why = path_problem(text, room=room)
+    if why is not None:
+        raise OutputFolderError(f"{what} {_shortened(text)}: {why}")
     return Path(text)
 
 
-def _probe_writable(folder: Path) -> str | None:
-    """Create and remove a folder in ``folder``: return why that failed, or None (access() misses /proc, FUSE)."""
-    import tempfile
+def _probe_writable(folder: Path, name: str) -> str | None:
+    """Create and remove a folder in ``folder``: return why that failed, or None (access() misses /proc, FUSE).
 
+    The probe is named as a staging folder of ``name`` (``.NAME.PID.probe.partial``): if this process dies before
+    it is removed, the next write beside it removes it, as it does a dead writer's staging.
+    """
+    probe = folder / f".{name}.{os.getpid()}.probe.partial"
     try:
-        os.rmdir(tempfile.mkdtemp(prefix=".pwmctl-probe.", suffix=".partial", dir=folder))
+        probe.mkdir()
+    except FileExistsError:
+        pass
     except OSError as exc:
         return exc.strerror or str(exc)
+    try:
+        probe.rmdir()
+    except OSError:
+        pass  # removed by the next write beside it
     return None
 
 
@@ -116,7 +141,7 @@ def check_output_folder(directory: str | Path, *, option: str = "--out") -> Path
     if not text.strip():
         raise OutputFolderError(f"{option} {text!r}: give a folder name (an empty name would write into the "
                                 "current folder)")
-    out = check_path(directory, option)
+    out = check_path(directory, option, room=STAGING_ROOM)
     if out.exists():
         if not out.is_dir():
             raise OutputFolderError(f"{option} {text!r} exists and is not a directory")
@@ -125,14 +150,14 @@ def check_output_folder(directory: str | Path, *, option: str = "--out") -> Path
             raise OutputFolderError(f"{option} {text!r} holds files that no pwmctl command wrote there "
                                     f"({', '.join(foreign)}{', ...' if len(foreign) == 5 else ''}): give a new or "
                                     "empty folder (a folder of outputs holds one command's set, and nothing else)")
-        why = _probe_writable(out.resolve().parent) if os.access(out, os.W_OK | os.X_OK) else "not writable"
+        why = _probe_writable(out.resolve().parent, out.name) if os.access(out, os.W_OK | os.X_OK) else "not writable"
         if why:
             raise OutputFolderError(f"{option} {text!r}: the folder (or the one it is in) is not writable ({why})")
         return out
     ancestor = out.resolve().parent
     while not ancestor.exists():
         ancestor = ancestor.parent
-    why = _probe_writable(ancestor) if ancestor.is_dir() else "not a folder"
+    why = _probe_writable(ancestor, out.name) if ancestor.is_dir() else "not a folder"
     if why:
         raise OutputFolderError(f"{option} {text!r}: cannot create the output folder: {str(ancestor)!r} is not a "
                                 f"writable folder ({why})")
@@ -196,7 +221,10 @@ def write_outputs(directory: str | Path, writers: Mapping[str, Callable[[str], N
             shutil.rmtree(stale, ignore_errors=True)
     if out.is_dir():
         for stale in out.glob(".*.partial"):  # what an older pwmctl left inside the folder itself
-            stale.unlink(missing_ok=True)
+            if stale.is_dir() and not stale.is_symlink():
+                shutil.rmtree(stale, ignore_errors=True)
+            else:
+                stale.unlink(missing_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.{os.getpid()}.", suffix=".partial", dir=parent))
     try:
         for name, write in writers.items():

@@ -88,9 +88,10 @@ def _param(
 ) -> Any:
     """Declare a parameter field: its display unit, its docstring and its allowed range (in SI).
 
-    Without ``low``, a field is positive: above the unit's smallest plausible value (``PLAUSIBLE``), or at or
-    above 0 with ``low_open=False``. Without ``high``, it is at most the unit's largest plausible value; a ``low``
-    of -inf is minus that. Every range is finite, so that no accepted value overflows the model's arithmetic.
+    Without ``low``, a field is positive: at or above the unit's smallest plausible value (``PLAUSIBLE``), or at
+    or above 0 with ``low_open=False`` (the value may be 0). Without ``high``, it is at most the unit's largest
+    plausible value; a ``low`` of -inf is minus that. Every range is finite, so that no accepted value overflows
+    the model's arithmetic.
     """
     smallest, largest = (bound * UNITS[unit][1] for bound in PLAUSIBLE[unit])
     if low is None:
@@ -131,6 +132,10 @@ _LARGEST_INT = int(1.0e300)
 
 
 def _shortened_int(value: int) -> str:
+    """Write a huge integer short (Python refuses str() beyond 4300 digits): its sign, size and leading digits."""
+    digits = int(value.bit_length() * 0.30103) + 1
+    if digits > 4000:
+        return f"{'-' if value < 0 else ''}an integer of about {digits} digits"
     text = str(value)
     return text if len(text) <= 40 else f"{text[:20]}...({len(text)} digits)"
 

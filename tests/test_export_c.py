@@ -440,3 +440,22 @@ def test_a_model_of_unreasonable_order_is_refused():
     with pytest.raises(ParameterError, match=f"order {n} exceeds {MAX_ORDER}"):
         LinearModel(A=np.eye(n) * 0.5, B=np.ones(n), C=np.ones(n), D=0.0, sample_time=1 / 60, command0=0.01,
                     flow0=1e-4, load_pressure0=8e6, schedule_position=np.zeros(0), schedule_gain=np.zeros(0))
+
+
+def test_a_noise_free_estimator_starts_valid_and_hostile_noise_is_refused(tmp_path):
+    """model_noise = 0 is allowed: its steady covariance has zero (not -1e-17) variances, which the C accepts."""
+    from controllers.base import ControllerError
+    from controllers.kalman import KalmanFlowEstimator
+    from controllers.model import load_linear_model
+    from pwmctl.closedloop.builtin import builtin_model
+
+    model = load_linear_model(builtin_model("omara-rig"))
+    est = KalmanFlowEstimator(model, flow_time_constant=0.02, flow_variance=1e-12, model_noise=0.0)
+    assert np.all(np.diag(est.state[model.order + 4:].reshape(-1)[: (model.order + 4) ** 2]
+                          .reshape(model.order + 4, -1)) >= 0.0)
+    harness = build_harness(generate_c(est), tmp_path / "noise-free")
+    rows = np.column_stack([np.full(50, model.command0), np.full(50, model.flow0), np.full(50, np.nan)])
+    harness.replay(rows)  # raises if pwmctl_ctrl_valid refuses the initial state or any state after it
+    for key, value in (("flow_variance", 1e300), ("disturbance_rate", 1e100), ("model_noise", 1e200)):
+        with pytest.raises(ControllerError, match="noise level|steady-state covariance|must be"):
+            KalmanFlowEstimator(model, **{"flow_time_constant": 0.02, "flow_variance": 1e-12, key: value})

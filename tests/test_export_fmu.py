@@ -493,6 +493,12 @@ def test_a_crafted_serialized_state_is_refused_and_changes_nothing(fmus, runs, t
             "a mode of none": (blob[:-8] + struct.pack("i", 77) + blob[-4:], "its mode is none of this FMU's"),
             "a time before the start": (with_double(header + 8 * (len(names) + 5), -1.0), "before its start time"),
         }
+        steps_at = header + 8 * (len(names) + 7)  # after in[3], out[1], t_start, time, stop_time
+        steps = struct.unpack("q", blob[steps_at:steps_at + 8])[0]
+        for what, count in (("a step count one ahead of its time", steps + 1),
+                            ("a step count far behind its time", 0)):
+            crafted[what] = (blob[:steps_at] + struct.pack("q", count) + blob[steps_at + 8:],
+                             "its step count does not match its times")
         for what, (bad, why) in crafted.items():
             before = len(calls.messages)
             with pytest.raises(FMICallException):

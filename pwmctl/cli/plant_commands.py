@@ -37,7 +37,7 @@ class _NewtonProgress:
             self.loud = 10 * seconds > self.quiet_below
             if self.loud:
                 print(f"pwmctl {self.command}: periodic search of the full plant: about {seconds:.2g} s per Newton "
-                      f"step, at most {most} steps (up to {seconds * most / 60:.2g} min); residual {residual:.3g}, "
+                      f"step or more, at most {most} steps, within {CYCLE_TIME_LIMIT:.0f} s; residual {residual:.3g}, "
                       "wanted 1e-9", file=sys.stderr, flush=True)
         elif self.loud:
             print(f"pwmctl {self.command}: Newton step {step}: residual {residual:.3g} after {seconds:.0f} s",

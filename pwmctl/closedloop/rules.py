@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pwmctl.output import check_path
+from pwmctl.output import path_problem
 from pwmctl.params import (
     UNITS,
     ParameterError,
@@ -177,10 +177,9 @@ class _Rule:
         elif self.kind == "path":
             if not isinstance(v, str) or not v.strip():
                 return "must be " + self.allowed()
-            try:  # the one check of a path (NUL, encoding, NAME_MAX, PATH_MAX)
-                check_path(v, "")
-            except OSError as exc:
-                return "must be " + self.allowed() + " this filesystem can hold (" + str(exc).split(": ", 1)[1] + ")"
+            why = path_problem(v)  # the one check of a path (NUL, encoding, NAME_MAX, PATH_MAX)
+            if why is not None:
+                return "must be " + self.allowed() + f" this filesystem can hold ({why})"
             ok = True
         else:
             ok = isinstance(v, str)

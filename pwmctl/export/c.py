@@ -471,7 +471,7 @@ static int {p}_valid(const {p}_state *s)
         return 0;
     }}
     for (i = 0; i < {N}; i++) {{
-        if (s->P[i * {N + 1}] < 0.0) {{
+        if (!(s->P[i * {N + 1}] >= -1e-12)) {{ /* a variance; a noise-free one rounds to about -1e-17 */
             return 0;
         }}
     }}

@@ -300,6 +300,10 @@ _WRAPPER = r'''/* pwmctl_fmu.c: FMI 2.0 co-simulation interface of a pwmctl @KIN
 #ifndef PWMCTL_FMU_MAX_STEPS_PER_CALL
 #define PWMCTL_FMU_MAX_STEPS_PER_CALL 100000
 #endif
+#if PWMCTL_FMU_MAX_STEPS_PER_CALL < 1
+#error "PWMCTL_FMU_MAX_STEPS_PER_CALL must be a whole number >= 1"
+#endif
+#define MAX_STEPS_PER_CALL ((long long)(PWMCTL_FMU_MAX_STEPS_PER_CALL))
 
 static const double initial_out[N_OUT] = {@INITIAL@};
 
@@ -425,6 +429,7 @@ static double slack_steps(const fmu_dynamic *d)
    before they take a state from outside (the controller's own check is pwmctl_ctrl_valid). */
 static const char *invalid_state(const fmu_dynamic *d)
 {
+    double elapsed;
     int i;
     if (d->mode != MODE_INSTANTIATED && d->mode != MODE_INITIALIZATION && d->mode != MODE_STEP
         && d->mode != MODE_TERMINATED) {
@@ -436,7 +441,11 @@ static const char *invalid_state(const fmu_dynamic *d)
     if ((d->stop_defined != 0 && d->stop_defined != 1) || (d->stop_defined && !isfinite(d->stop_time))) {
         return "its stop time is not a finite time";
     }
-    if (d->steps < 0 || (double)d->steps > (d->time - d->t_start) / TS + 1.0 + slack_steps(d)) {
+    /* fmi2DoStep leaves steps = floor((time - t_start + tol) / TS), tol within slack_steps samples; a Discard
+       leaves time = t_start + steps TS. So steps is within [elapsed - 1, elapsed + slack], elapsed in samples. */
+    elapsed = (d->time - d->t_start) / TS;
+    if (d->steps < 0 || (double)d->steps > elapsed + slack_steps(d)
+        || (double)d->steps < elapsed - 1.0 - slack_steps(d)) {
         return "its step count does not match its times";
     }
     if (d->status < 0 || d->status > 0xffff) {
@@ -917,8 +926,8 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     if (!(due < 4.0e15)) {
         return fail(m, "fmi2DoStep: %.17g s is too far from the start for a sample count", end);
     }
-    if (due - (double)m->d.steps > (double)PWMCTL_FMU_MAX_STEPS_PER_CALL) {
-        limit = m->d.steps + PWMCTL_FMU_MAX_STEPS_PER_CALL;
+    if (due - (double)m->d.steps > (double)MAX_STEPS_PER_CALL) {
+        limit = m->d.steps + MAX_STEPS_PER_CALL;
     } else {
         limit = (long long)due;
     }
@@ -933,9 +942,8 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     if ((double)limit < due) { /* bounded: the last sample reached is the last successful time */
         m->d.time = m->d.t_start + (double)m->d.steps * TS;
         fmu_log(m, fmi2Discard, "logStatusDiscard", "fmi2DoStep: a step of %.17g s needs %.0f controller steps; "
-                "one call runs at most %d: stopped at t = %.17g s (fmi2LastSuccessfulTime)", communicationStepSize,
-                due - (double)(m->d.steps - PWMCTL_FMU_MAX_STEPS_PER_CALL), PWMCTL_FMU_MAX_STEPS_PER_CALL,
-                m->d.time);
+                "one call runs at most %lld: stopped at t = %.17g s (fmi2LastSuccessfulTime)", communicationStepSize,
+                due - (double)(m->d.steps - MAX_STEPS_PER_CALL), MAX_STEPS_PER_CALL, m->d.time);
         return fmi2Discard;
     }
     m->d.time = end;

@@ -474,6 +474,10 @@ _SLOW_HINT = ("; below a few hundred rpm the porting cycle outlasts the load lin
               "periodic state that Newton shooting finds: run it from rest with `pwmctl simulate` instead")
 
 
+class _OutOfTimeError(Exception):
+    """The periodic search's time limit passed (raised by its cycle, caught by the search)."""
+
+
 def _check_physical_cycle(table: np.ndarray, params: ValveParams) -> None:
     """Refuse a full-plant cycle that breaks volume conservation or whose mean flows exceed the pump's.
 
@@ -577,9 +581,12 @@ def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9,
     # periodic one can collapse the step size; without a bound such a cycle took 1e8 steps (80 s, and a record
     # of gigabytes) before it failed.
     most_steps = _FIRST_CYCLE_STEPS
+    deadline = math.inf  # set once the first cycle has run; every later cycle keeps to it (Jacobian, backtracking)
 
     def cycle(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         nonlocal capacity
+        if time.perf_counter() > deadline:
+            raise _OutOfTimeError
         st = start(z)
         while True:
             status, end, table, rec, n = kernel.integrate_full(st, 0.0, p.cycle_period, x_cmd, k, rtol, 1e-4,
@@ -602,48 +609,52 @@ def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9,
         raise SimulationError(f"the periodic search of the full plant at this {_describe(p)} would take at least "
                               f"{_FEWEST_STEPS * per_step:.0f} s ({per_step:.1f} s per Newton step, and it needs "
                               f"{_FEWEST_STEPS} or more), over its limit of {time_limit:.0f} s{_SLOW_HINT}")
-    for iteration in range(1, max_iterations + 1):  # noqa: B007 - the count is reported after the loop
-        residual = (fz - z) / scale
-        if np.max(np.abs(residual)) <= tol:
-            break
-        spent = time.perf_counter() - began
-        if iteration > 1 and progress is not None:
-            progress(iteration - 1, max_iterations, float(np.max(np.abs(residual))), spent)
-        if time_limit is not None and spent + per_step > time_limit:
-            raise SimulationError(f"the periodic search of the full plant at this {_describe(p)} stopped at its "
-                                  f"limit of {time_limit:.0f} s after {iteration - 1} Newton steps (residual "
-                                  f"{np.max(np.abs(residual)):.3g}){_SLOW_HINT}")
-        deadline = math.inf if time_limit is None else began + time_limit
-        jac = np.empty((len(idx), len(idx)))
-        for j in range(len(idx)):
-            dz = np.zeros(len(idx))
-            dz[j] = 1e-6 * scale[j]
-            jac[:, j] = ((cycle(z + dz)[0] - (z + dz)) / scale - residual) / 1e-6
-        step = np.linalg.lstsq(jac, -residual, rcond=None)[0] * scale
-        # Backtracking: a full Newton step can leave the physical states (a negative pump pressure, a line
-        # flow far beyond the pump's) where the kernel's step size collapses; halve it until the cycle runs
-        # and the residual falls.
-        norm = np.max(np.abs(residual))
-        for _ in range(12):
-            if time.perf_counter() + per_step / (len(idx) + 1) > deadline:  # one more cycle would pass the limit
-                raise SimulationError(f"the periodic search of the full plant at this {_describe(p)} stopped at "
-                                      f"its limit of {time_limit:.0f} s in Newton step {iteration} (residual "
-                                      f"{norm:.3g}){_SLOW_HINT}")
-            try:
-                trial = z + step
-                f_trial, t_trial, r_trial = cycle(trial)
-                if np.max(np.abs((f_trial - trial) / scale)) < norm:
-                    break
-            except SimulationError:
-                pass
-            step = 0.5 * step
+    if time_limit is not None:
+        deadline = began + time_limit
+    iteration, residual = 0, (fz - z) / scale
+    try:
+        for iteration in range(1, max_iterations + 1):  # noqa: B007 - the count is reported after the loop
+            residual = (fz - z) / scale
+            if np.max(np.abs(residual)) <= tol:
+                break
+            spent = time.perf_counter() - began
+            if iteration > 1 and progress is not None:
+                progress(iteration - 1, max_iterations, float(np.max(np.abs(residual))), spent)
+            if time_limit is not None and spent + per_step > time_limit:
+                raise SimulationError(f"the periodic search of the full plant at this {_describe(p)} stopped at its "
+                                      f"limit of {time_limit:.0f} s after {iteration - 1} Newton steps (residual "
+                                      f"{np.max(np.abs(residual)):.3g}){_SLOW_HINT}")
+            jac = np.empty((len(idx), len(idx)))
+            for j in range(len(idx)):
+                dz = np.zeros(len(idx))
+                dz[j] = 1e-6 * scale[j]
+                jac[:, j] = ((cycle(z + dz)[0] - (z + dz)) / scale - residual) / 1e-6
+            step = np.linalg.lstsq(jac, -residual, rcond=None)[0] * scale
+            # Backtracking: a full Newton step can leave the physical states (a negative pump pressure, a line
+            # flow far beyond the pump's) where the kernel's step size collapses; halve it until the cycle runs
+            # and the residual falls.
+            norm = np.max(np.abs(residual))
+            for _ in range(12):
+                try:
+                    trial = z + step
+                    f_trial, t_trial, r_trial = cycle(trial)
+                    if np.max(np.abs((f_trial - trial) / scale)) < norm:
+                        break
+                except SimulationError:
+                    pass
+                step = 0.5 * step
+            else:
+                raise SimulationError(f"the periodic-steady-state search of the full plant stalled at this "
+                                      f"{_describe(p)} (no Newton step reduced the residual {norm:.3g}){_SLOW_HINT}")
+            z, fz, table, rec = trial, f_trial, t_trial, r_trial
         else:
-            raise SimulationError(f"the periodic-steady-state search of the full plant stalled at this "
-                                  f"{_describe(p)} (no Newton step reduced the residual {norm:.3g}){_SLOW_HINT}")
-        z, fz, table, rec = trial, f_trial, t_trial, r_trial
-    else:
-        raise SimulationError(f"no periodic steady state of the full plant at this {_describe(p)} within "
-                              f"{max_iterations} Newton steps (residual {np.max(np.abs(residual)):.3g}){_SLOW_HINT}")
+            raise SimulationError(f"no periodic steady state of the full plant at this {_describe(p)} within "
+                                  f"{max_iterations} Newton steps (residual {np.max(np.abs(residual)):.3g})"
+                                  f"{_SLOW_HINT}")
+    except _OutOfTimeError:
+        raise SimulationError(f"the periodic search of the full plant at this {_describe(p)} stopped at its limit "
+                              f"of {time_limit:.0f} s in Newton step {iteration} (residual "
+                              f"{np.max(np.abs(residual)):.3g}){_SLOW_HINT}") from None
     _check_physical_cycle(table, p)
     dur = table[:, kernel.F_DURATION].sum()
     q = rec[:, kernel.R_Q]
