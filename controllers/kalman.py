@@ -192,8 +192,9 @@ class KalmanFlowEstimator(Block):
         F, Q = kf.F[np.ix_(keep, keep)], kf.Q[np.ix_(keep, keep)]
         H, R = kf.H[np.ix_(self._channels, keep)], kf.R[np.ix_(self._channels, self._channels)]
         try:
-            prior = solve_discrete_are(F.T, H.T, Q, R)
-            gain = prior @ H.T @ np.linalg.inv(H @ prior @ H.T + R)
+            with np.errstate(all="ignore"):  # a hostile noise level is refused below, not warned about
+                prior = solve_discrete_are(F.T, H.T, Q, R)
+                gain = prior @ H.T @ np.linalg.inv(H @ prior @ H.T + R)
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise ControllerError(f"{self.kind}: no steady-state covariance for these noise levels ({exc}); check "
                                   "flow_variance, pressure_variance, disturbance_rate and model_noise") from None

@@ -19,7 +19,8 @@ from pwmctl.cli.common import (
 )
 from pwmctl.params import BAR, MM, RPM, iter_parameters
 
-#: Seconds `pwmctl cycle` gives the full plant's periodic search (a 10 rpm shaft's would take ten minutes and fail).
+#: Seconds `pwmctl cycle`, `simulate --start periodic` and `study` give one periodic search of the full plant (a
+#: 10 rpm shaft's would take ten minutes and fail).
 CYCLE_TIME_LIMIT = 120.0
 
 
@@ -94,7 +95,8 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
         if periodic and args.initial_pressure_bar:
             raise CliError("--initial-pressure-bar is for --start rest; a periodic start takes its own state")
         traj = simulate_full(params, args.duration, initial_pressure=args.initial_pressure_bar * BAR,
-                             options=_options_from(args), periodic_start=periodic)
+                             options=_options_from(args), periodic_start=periodic,
+                             time_limit=CYCLE_TIME_LIMIT)
         window = 1.0 if args.duration >= 1.5 else None
         summary = {**traj.summary(window=window), "start": args.start, "operating_point": _operating_dict(params)}
         plot = lambda path: save_figure(traj.plot(window=window), path)  # noqa: E731 - the same window
@@ -189,7 +191,7 @@ def _cmd_study(args: argparse.Namespace) -> None:
         raise CliError("give --json to print the rows, or --out DIR for CSV and PNG")
     params = _params_from(args)
     volumes = [v * 1e-6 for v in args.volumes_cc]
-    rows = accumulator_study(params, volumes,
+    rows = accumulator_study(params, volumes, time_limit=CYCLE_TIME_LIMIT,
                              progress=_Progress("accumulator study", enabled=not args.quiet and not args.json))
     if args.json:
         _print_json(rows)

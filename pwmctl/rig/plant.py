@@ -323,7 +323,8 @@ def with_group(params: ValveParams, group: str, **changes: float) -> ValveParams
 
 
 def simulate_full(params: ValveParams, duration: float, *, initial_pressure: float = 0.0,
-                  options: Any = None, periodic_start: bool = False) -> FullTrajectory:
+                  options: Any = None, periodic_start: bool = False,
+                  time_limit: float | None = None) -> FullTrajectory:
     """Run the full plant for ``duration`` seconds at the preset's sleeve command and speeds.
 
     Parameters
@@ -340,6 +341,8 @@ def simulate_full(params: ValveParams, duration: float, *, initial_pressure: flo
     periodic_start
         Start from the plant's periodic steady state at its preset command (:func:`periodic_full`) rather than
         from rest; ``initial_pressure`` must then be 0.
+    time_limit
+        Seconds the periodic search may take (:func:`periodic_full`); None: no limit.
 
     """
     from pwmctl.valve.simulate import check_run
@@ -349,7 +352,7 @@ def simulate_full(params: ValveParams, duration: float, *, initial_pressure: flo
     if periodic_start:
         if initial_pressure:
             raise ParameterError(f"initial_pressure = {initial_pressure!r} Pa: a periodic start takes its own state")
-        state = periodic_full(params, with_state=True)["state"]
+        state = periodic_full(params, with_state=True, time_limit=time_limit)["state"]
     return run_full(params, [Hold(until=float(duration))], initial_pressure=initial_pressure, options=options,
                     state=state)
 
@@ -420,8 +423,8 @@ def steady_load_pressure(params: ValveParams) -> float:
 
 
 @single_threaded_blas
-def accumulator_study(params: ValveParams, volumes: Sequence[float], *, progress: Any = None
-                      ) -> list[dict[str, float]]:
+def accumulator_study(params: ValveParams, volumes: Sequence[float], *, progress: Any = None,
+                      time_limit: float | None = None) -> list[dict[str, float]]:
     """Trade-off of §2.4: load-flow ripple, hydraulic natural frequency and efficiency against accumulator volume.
 
     Each volume's periodic steady state of the full plant (:func:`periodic_full`) gives its ripple, efficiency
@@ -435,19 +438,24 @@ def accumulator_study(params: ValveParams, volumes: Sequence[float], *, progress
         Accumulator gas volumes [m^3], each > 0.
     progress
         ``progress(done, total)`` callback.
+    time_limit
+        Seconds each volume's periodic search may take (:func:`periodic_full`); None: no limit.
 
     """
+    from pwmctl.params import LoadLine, check_field
+
     if params.load is None:
         raise ParameterError("the accumulator study needs a load line (the omara-rig preset has one)")
     if len(volumes) == 0:
         raise ParameterError("accumulator volumes: give at least one")
-    for v in volumes:
-        if not (math.isfinite(v) and v > 0):
-            raise ParameterError(f"accumulator_volume_cc = {v * 1e6!r} is not allowed; it must be > 0")
+    for i, v in enumerate(volumes):  # against the field's own range, as every parameter is
+        check_field(LoadLine, "accumulator_volume", v, label=f"volumes_cc[{i}]")
+        if v == 0:
+            raise ParameterError(f"volumes_cc[{i}] = 0: the study needs an accumulator (a volume > 0)")
     rows = []
     for i, volume in enumerate(volumes):
         p = with_group(params, "load", accumulator_volume=volume)
-        s = periodic_full(p)
+        s = periodic_full(p, time_limit=time_limit)
         rows.append({
             "accumulator_volume_cc": volume * 1e6,
             "load_flow_ripple_lpm": s["load_flow_ripple_lpm"],
