@@ -152,6 +152,8 @@ def _check_value(owner: str, name: str, value: Any, meta: Mapping[str, Any], hig
     if isinstance(value, int) and abs(value) > _LARGEST_INT:  # beyond a float: no arithmetic may see it
         raise ParameterError(f"{label} = {_shortened_int(value)} is too large; allowed: {_range_text(meta)}")
     shown = value / scale
+    if math.isfinite(value) and not math.isfinite(shown):  # finite as given (in SI), beyond a float in its unit
+        raise ParameterError(f"{label} = {value!r} (SI) is far outside the allowed range {_range_text(meta)}")
     if not math.isfinite(value):
         raise ParameterError(f"{label} = {shown!r} is not finite; allowed: {_range_text(meta)}")
     if meta["integer"] and value != int(value):

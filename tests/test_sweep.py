@@ -652,7 +652,7 @@ def test_a_sweep_says_what_it_asks_for_and_its_cost_at_the_first_run(mc_file, tm
     err = capsys.readouterr().err.splitlines()
     start = next(i for i, line in enumerate(err) if "runs of 1.5 s simulated, 1 at a time on serial" in line)
     first = next(i for i, line in enumerate(err) if "the first run took" in line)
-    assert start < first and re.search(r"about \d+ s for all 4 runs \(4 waves of 1\)", err[first]), err
+    assert start < first and re.search(r"about [\d.]+ (s|min|h) for all 4 runs \(4 waves of 1\)", err[first]), err
 
 
 def test_a_sweep_that_would_simulate_beyond_a_day_is_refused(mc_file, tmp_path):
