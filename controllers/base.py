@@ -26,7 +26,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from pwmctl.params import ParameterError
+from pwmctl.params import _LARGEST_INT, ParameterError, _shortened_int
 
 #: Status bits of a step. 0 is OK.
 SATURATED = 1  # the command hit the stroke limits
@@ -64,7 +64,8 @@ def check_number(owner: str, name: str, value: Any, *, low: float = -math.inf, h
                  low_open: bool = False, high_open: bool = False, integer: bool = False) -> float:
     """Validate one parameter; return it as float (or int). The error names owner.name, the value and the range."""
     ok_type = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if ok_type and isinstance(value, int) and abs(value) > int(1e300):  # beyond a float: never converted
+    huge = ok_type and isinstance(value, int) and abs(value) > _LARGEST_INT  # beyond a float: never converted
+    if huge:
         ok_type = False
     if integer:
         ok_type = ok_type and float(value).is_integer()
@@ -84,8 +85,7 @@ def check_number(owner: str, name: str, value: Any, *, low: float = -math.inf, h
         else:
             where = ""
         got = f" (a {type(value).__name__}: write it without quotes)" if isinstance(value, str) else ""
-        shown = (f"an integer of about {int(value.bit_length() * 0.30103) + 1} digits"
-                 if isinstance(value, int) and not isinstance(value, bool) and abs(value) > int(1e300) else repr(value))
+        shown = _shortened_int(value) if huge else repr(value)
         raise ControllerError(f"{owner}.{name} = {shown}: must be {kind}{where}{got}")
     return int(value) if integer else float(value)
 

@@ -165,6 +165,11 @@ def _check_value(owner: str, name: str, value: Any, meta: Mapping[str, Any], hig
         raise ParameterError(f"{label} = {shown:g} is outside the allowed range {_range_text(meta)}")
 
 
+def field_metadata(kind: type, name: str) -> Mapping[str, Any]:
+    """Return the metadata (unit, doc, range) of field ``name`` of the parameter class ``kind``."""
+    return next(f for f in dataclasses.fields(kind) if f.name == name).metadata
+
+
 def check_field(kind: type, name: str, value: Any, *, label: str) -> None:
     """Check one value (SI) against the range of field ``name`` of the parameter class ``kind``.
 
@@ -176,8 +181,7 @@ def check_field(kind: type, name: str, value: Any, *, label: str) -> None:
         Naming ``label``, the value as given (in the field's display unit) and the range.
 
     """
-    meta = next(f for f in dataclasses.fields(kind) if f.name == name).metadata
-    _check_value(kind.__name__, name, value, meta, label=label)
+    _check_value(kind.__name__, name, value, field_metadata(kind, name), label=label)
 
 
 def _validate_fields(obj: Any, owner: str) -> None:
@@ -384,7 +388,7 @@ class ValveParams:
             value = getattr(self, name)
             if value is not None and not isinstance(value, kind):
                 raise ParameterError(f"{name} must be a {kind.__name__} or None, got {type(value).__name__}")
-        meta = next(f for f in dataclasses.fields(OperatingPoint) if f.name == "sleeve_factor").metadata
+        meta = field_metadata(OperatingPoint, "sleeve_factor")
         _check_value(
             "operating", "sleeve_factor", self.operating.sleeve_factor, meta, high=self.geometry.max_sleeve_factor
         )
@@ -518,7 +522,7 @@ def with_overrides(params: ValveParams, overrides: Mapping[str, float]) -> Valve
     if "sleeve_factor" in grouped.get("operating", {}):
         # Its real range is the porting range of this geometry (overridden or not), not the field's [0, inf).
         geometry = dataclasses.replace(params.geometry, **grouped.get("geometry", {}))
-        meta = next(f for f in dataclasses.fields(OperatingPoint) if f.name == "sleeve_factor").metadata
+        meta = field_metadata(OperatingPoint, "sleeve_factor")
         _check_value("operating", "sleeve_factor", grouped["operating"]["sleeve_factor"], meta,
                      high=geometry.max_sleeve_factor)
     changes = {group: dataclasses.replace(getattr(params, group), **fields) for group, fields in grouped.items()}

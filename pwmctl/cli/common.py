@@ -15,11 +15,13 @@ from pwmctl.params import (
     BAR,
     MM,
     RPM,
+    UNITS,
     Circuit,
     OperatingPoint,
     ParameterError,
     ValveGeometry,
     ValveParams,
+    field_metadata,
     preset,
     with_overrides,
 )
@@ -46,18 +48,22 @@ class _SubParser(_Parser):
         super().__init__(**kwargs)
 
 
-def _parse_number(text: str, *, integer: bool = False) -> float:
-    """Read a number as given on the command line; refuse NaN, infinities and values beyond a float."""
+def _parse_number(text: str, *, integer: bool = False, finite: bool = True) -> float:
+    """Read a number as given on the command line; refuse values beyond a float, and (``finite``) NaN and inf."""
     stripped = text.strip()
     try:
         value = float(stripped)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    written_inf = stripped.lstrip("+-").lower() in ("inf", "infinity")
+    if math.isinf(value) and not written_inf:
+        raise argparse.ArgumentTypeError(f"{text!r} is too large for a number")
+    if not finite:
+        return value
     if math.isnan(value):
         raise argparse.ArgumentTypeError(f"{text!r} is not a number")
     if math.isinf(value):
-        kind = "infinite" if stripped.lstrip("+-").lower() in ("inf", "infinity") else "too large for a number"
-        raise argparse.ArgumentTypeError(f"{text!r} is {kind}")
+        raise argparse.ArgumentTypeError(f"{text!r} is infinite")
     if integer:
         if value != int(value):
             raise argparse.ArgumentTypeError(f"{text!r} is not a whole number")
@@ -92,23 +98,12 @@ def _number(low: float = -math.inf, high: float = math.inf, unit: str = "", *, l
 
 def _sleeve_factor(text: str) -> float:
     """Read ``--sleeve-factor``: its range is the plant's porting range, checked with the plant (NaN included)."""
-    stripped = text.strip()
-    try:
-        value = float(stripped)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if math.isinf(value) and stripped.lstrip("+-").lower() not in ("inf", "infinity"):
-        raise argparse.ArgumentTypeError(f"{text!r} is too large for a number")
-    return value  # NaN and inf go on to params, whose message gives this plant's range
+    return _parse_number(text, finite=False)  # NaN and inf go on to params, whose message gives this plant's range
 
 
 def _field_number(kind: type, name: str) -> Callable[[str], float]:
     """Make an argparse ``type`` for a flag that sets a parameter field: its range, in its display unit."""
-    import dataclasses
-
-    from pwmctl.params import UNITS
-
-    meta = next(f for f in dataclasses.fields(kind) if f.name == name).metadata
+    meta = field_metadata(kind, name)
     label, scale = UNITS[meta["unit"]]
     return _number(meta["low"] / scale, meta["high"] / scale, label if meta["unit"] else "",
                    low_open=meta["low_open"], high_open=meta["high_open"], integer=meta["integer"])
