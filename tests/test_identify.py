@@ -197,6 +197,21 @@ def test_the_shipped_rig_model_is_what_identification_gives_now(result):
         assert shipped["model"]["discrete"][key] == pytest.approx(fresh["model"]["discrete"][key], rel=1e-6)
     assert [r["magnitude"] for r in shipped["ac_sweep"]] == pytest.approx(
         [r["magnitude"] for r in fresh["ac_sweep"]], rel=1e-9)
+    assert np.array(shipped["nonlinear_model"]["delivered_flow_lpm"]) == pytest.approx(
+        np.array(fresh["nonlinear_model"]["delivered_flow_lpm"]), rel=1e-9, abs=1e-12)
+
+
+def test_the_nonlinear_model_fits_where_the_linear_one_does_not(result):
+    """Large steps across the envelope and a step after the load has changed (issue 15, item 2)."""
+    records = result.nonlinear_validation
+    assert len(records) == 7
+    for r in records:
+        assert r["fit_nonlinear_percent"] >= 85.0, r["name"]
+        assert r["fit_nonlinear_percent"] > r["fit_linear_percent"] + 5.0, r["name"]
+        assert abs(r["final_error_nonlinear_lpm"]) < 0.03, r["name"]
+    far = [r for r in records if r["load_pressure_bar"] < 40]  # X = 4.5: 27 bar, far from the 80-bar point
+    assert far and all(r["fit_linear_percent"] < 0 for r in far)
+    assert result.nonlinear_table_check["max_interpolation_error_lpm"] < 0.03
 
 
 def test_the_identification_raises_no_warning_about_its_own_numbers():

@@ -2,7 +2,8 @@
 
 From sleeve-position command to mean load flow, on the full switched plant (:mod:`pwmctl.identify.experiments`);
 the models and their exact discrete form are in :mod:`pwmctl.identify.models`, the fitting in
-:mod:`pwmctl.identify.fitting`, the physics-based averaged model in :mod:`pwmctl.identify.averaged`.
+:mod:`pwmctl.identify.fitting`, the physics-based averaged model in :mod:`pwmctl.identify.averaged`, the
+nonlinear averaged model in :mod:`pwmctl.identify.nonlinear`.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from pwmctl.identify.experiments import (
 )
 from pwmctl.identify.fitting import fit_model, nrmse_fit, simulate_model
 from pwmctl.identify.models import DelayedModel
+from pwmctl.identify.nonlinear import NonlinearModel, nonlinear_model, table_check, validation_records
 from pwmctl.output import json_ready, read_json
 from pwmctl.params import BAR, CC, LPM, MM, ParameterError, ValveParams
 from pwmctl.threads import single_threaded_blas
@@ -37,6 +39,8 @@ from pwmctl.threads import single_threaded_blas
 # ---------------------------------------------------------------------------------------------------------------
 # The whole identification
 
+#: Per-sample series of a nonlinear validation record (drawn, not written into model.json).
+_RECORD_ARRAYS = ("t", "u", "y", "y_nonlinear", "y_linear")
 
 # Log-spaced, and denser from 3 to 8 Hz, where the load line's resonance (above the PWM Nyquist frequency on the
 # rig) aliases to at the cycle rate.
@@ -74,6 +78,9 @@ class IdentificationResult:
     quality: dict[str, Any]
     nonlinearity: list[str] = field(default_factory=list)
     candidate_models: dict[tuple[int, bool], DelayedModel] = field(default_factory=dict)
+    nonlinear: NonlinearModel | None = None
+    nonlinear_validation: list[dict[str, Any]] = field(default_factory=list)
+    nonlinear_table_check: dict[str, float] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         """Return the contents of ``model.json`` (a value that is not finite is written as null)."""
@@ -98,6 +105,15 @@ class IdentificationResult:
             # from model.json alone (magnitude in (L/min)/mm, as in frequency_response.csv).
             "ac_sweep": [{k: r[k] for k in ("frequency_hz", "magnitude", "phase_deg", "coherence",
                                             "magnitude_sigma")} for r in self.frequency_rows()],
+            **({} if self.nonlinear is None else {
+                "nonlinear_model": self.nonlinear.to_dict(),
+                "nonlinear_validation": {
+                    "note": "Fit of each model on records of the switched plant, over the window after the "
+                            "sleeve step: 100 (1 - |y - y_model| / |y - mean y|). The linear model is offset by "
+                            "the record's flow before the step (it has no needle input).",
+                    "table": self.nonlinear_table_check,
+                    "records": [{k: v for k, v in r.items() if k not in _RECORD_ARRAYS}
+                                for r in self.nonlinear_validation]}}),
         }
 
     def frequency_rows(self) -> list[dict[str, float]]:
@@ -122,7 +138,12 @@ class IdentificationResult:
         import csv
 
         from pwmctl.output import write_outputs
-        from pwmctl.reports.figures import identification_bode_figure, identification_validation_figure, save_figure
+        from pwmctl.reports.figures import (
+            identification_bode_figure,
+            identification_validation_figure,
+            nonlinear_validation_figure,
+            save_figure,
+        )
 
         def write_json(path: str) -> None:
             with open(path, "w") as fh:
@@ -143,6 +164,9 @@ class IdentificationResult:
             "gain_schedule.csv": table(self.schedule),
             "bode.png": lambda path: save_figure(identification_bode_figure(self), path),
             "validation.png": lambda path: save_figure(identification_validation_figure(self), path),
+            **({} if not self.nonlinear_validation else {
+                "nonlinear_validation.png": lambda path: save_figure(
+                    nonlinear_validation_figure(self.nonlinear_validation), path)}),
         })
 
 
@@ -275,10 +299,15 @@ def identify(
     schedule = _gain_schedule(params, schedule_factors, needle_areas)
     tick("gain schedule", 1, 1)
     notes = _nonlinearity(steps, static, schedule, sweep)
+    nonlinear = nonlinear_model(params, operating_point=point, progress=lambda d, n: tick("nonlinear model", d, n))
+    table = table_check(params, nonlinear)
+    records = validation_records(params, nonlinear, model.discrete,
+                                 progress=lambda d, n: tick("nonlinear validation", d, n))
     return IdentificationResult(point=point, model=model, averaged=averaged, candidates=candidates, sweep=sweep,
                                 static=static, steps=steps, validation=validation, estimation=estimation,
                                 schedule=schedule, quality=quality, nonlinearity=notes,
-                                candidate_models={key: m for key, (m, _) in models.items()})
+                                candidate_models={key: m for key, (m, _) in models.items()},
+                                nonlinear=nonlinear, nonlinear_validation=records, nonlinear_table_check=table)
 
 
 def _resonance_seeds(sweep: list[dict[str, Any]], T: float, f_line: float) -> list[float]:

@@ -208,3 +208,31 @@ def identification_validation_figure(result: Any) -> Any:
         ax.grid(True, alpha=0.3)
     fig.tight_layout()
     return fig
+
+
+def nonlinear_validation_figure(records: list[dict[str, Any]]) -> Any:
+    """Plot each validation record: the switched plant against the nonlinear and the linear averaged model."""
+    import numpy as np
+
+    n = len(records)
+    cols = 2
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(11, 2.6 * rows), squeeze=False)
+    for ax, r in zip(axes.ravel(), records):
+        t = np.asarray(r["t"])
+        ax.plot(t, np.asarray(r["y"]) / LPM, "k", lw=1.0, label="switched plant")
+        ax.plot(t, np.asarray(r["y_nonlinear"]) / LPM, "C1", lw=1.0,
+                label=f"nonlinear, fit {r['fit_nonlinear_percent']:.1f} %")
+        ax.plot(t, np.asarray(r["y_linear"]) / LPM, "C0--", lw=0.9,
+                label=f"linear, fit {r['fit_linear_percent']:.1f} %")
+        ax.set_title(f"{r['name']} ({r['load_pressure_bar']:.0f} bar)", fontsize=8)
+        ax.set_ylabel("load flow [L/min]", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in axes.ravel()[n:]:
+        ax.set_visible(False)
+    for ax in axes[-1]:
+        ax.set_xlabel("time [s]", fontsize=8)
+    fig.tight_layout()
+    return fig
