@@ -51,6 +51,15 @@ FORCE_ROUNDING = 0.01
 RK4_STEP = 0.5
 #: Least pressure [bar] the square roots see.
 PRESSURE_FLOOR = 1e-3
+#: The reduced model's state (quasi-static line) and its servo sub-steps per sample.
+N_REDUCED = 3
+REDUCED_SUBSTEPS = 4
+
+
+def _simpson_weights(m: int) -> list[float]:
+    """Composite Simpson weights for the mean over m (even) equal sub-intervals, m + 1 points."""
+    w = [1.0] + [4.0 if i % 2 else 2.0 for i in range(1, m)] + [1.0]
+    return [v / (3.0 * m) for v in w]
 
 
 def _positive(source: str, name: str, value: Any, *, zero: bool = False) -> float:
@@ -213,6 +222,67 @@ class NonlinearModel:
             mean = mean + (y1 + 2 * y2 + 2 * y3 + y4) / (6.0 * self.substeps)
         return ca.Function("averaged_step", [z, u, p], [zk, mean], ["z", "u", "p"], ["z_next", "flow"])
 
+    @cached_property
+    def reduced_step_function(self) -> ca.Function:
+        """Return the controllers' discrete step (zr, u, p) -> (zr next, mean load flow [L/min]); SX.
+
+        The line taken as quasi-static (its inertance's mode, about 50 Hz on the rig, lies above the sample
+        rate's Nyquist frequency): P_A = P_B = P, (C_A(P) + C_B(P)) dP/dt = q - theta kn sqrt(P), so the state is
+        zr = [x (mm), v (0.1 m/s), P (bar)]. The servo runs ``REDUCED_SUBSTEPS`` RK4 sub-steps; the delivered
+        flow is their Simpson mean over the sample at the sample's starting pressure, and the pressure takes
+        one RK4 step with it. Five table look-ups a sample instead of 4 x ``substeps``: each costs about 3 us
+        with its derivative, which is what an NMPC's sample budget is spent on.
+        """
+        z = ca.SX.sym("z", N_REDUCED)
+        u = ca.SX.sym("u")
+        p = ca.SX.sym("p", N_PARAM)
+        m = REDUCED_SUBSTEPS
+        h = self.sample_time / m
+        xc = u * MM
+
+        def servo(x: Any, v: Any) -> tuple[Any, Any]:
+            force = self._soft_saturation(self.servo_kp * (xc - x) - self.servo_kd * v) - self.viscous_damping * v
+            return v, force / self.mass
+
+        x, v = z[0] * MM, z[1] * 0.1
+        xs = [x]
+        for _ in range(m):
+            k1x, k1v = servo(x, v)
+            k2x, k2v = servo(x + 0.5 * h * k1x, v + 0.5 * h * k1v)
+            k3x, k3v = servo(x + 0.5 * h * k2x, v + 0.5 * h * k2v)
+            k4x, k4v = servo(x + h * k3x, v + h * k3v)
+            x = x + h / 6.0 * (k1x + 2 * k2x + 2 * k3x + k4x)
+            v = v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
+            xs.append(x)
+        weights = _simpson_weights(m)
+        q_mean = sum(w * self.delivered_flow_expression(xi / MM, z[2], p[1]) for w, xi in zip(weights, xs)) * LPM
+        kn = p[0] * self.needle_gain
+
+        def pressure_rate(pb: Any) -> tuple[Any, Any]:
+            pr = ca.fmax(pb, PRESSURE_FLOOR) * BAR
+            c = self._gas_compliance(pr, self.accumulator_volume, self.precharge_pressure, self.polytropic_exponent,
+                                     self.line_compliance)
+            if self.has_end_node:
+                c = c + self._gas_compliance(pr, self.end_volume, self.end_precharge_pressure,
+                                             self.polytropic_exponent, self.end_compliance)
+            load = kn * ca.sqrt(pr)
+            return (q_mean - load) / c / BAR, load / LPM
+
+        T = self.sample_time
+        r1, y1 = pressure_rate(z[2])
+        r2, y2 = pressure_rate(z[2] + 0.5 * T * r1)
+        r3, y3 = pressure_rate(z[2] + 0.5 * T * r2)
+        r4, y4 = pressure_rate(z[2] + T * r3)
+        pressure = z[2] + T / 6.0 * (r1 + 2 * r2 + 2 * r3 + r4)
+        flow = (y1 + 2 * y2 + 2 * y3 + y4) / 6.0
+        z_next = ca.vertcat(x / MM, v / 0.1, pressure)
+        return ca.Function("reduced_step", [z, u, p], [z_next, flow], ["z", "u", "p"], ["z_next", "flow"])
+
+    def reduce(self, z: np.ndarray) -> np.ndarray:
+        """Return the reduced state [x, v, P] of a full state (P: the needle end's pressure, the load's)."""
+        z = np.asarray(z, dtype=float)
+        return np.array([z[0], z[1], z[4] if self.has_end_node else z[2]])
+
     # -- numerical use -------------------------------------------------------------------------------------
 
     def delivered_flow(self, sleeve_position: float, load_pressure: float, pump_speed: float | None = None
@@ -252,19 +322,23 @@ class NonlinearModel:
         n = 1.0 if pump_speed is None else pump_speed / self.pump_speed0
         return np.array([theta, n])
 
-    def simulate(self, commands: np.ndarray, z0: np.ndarray, parameters: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, np.ndarray]:
+    def simulate(self, commands: np.ndarray, z0: np.ndarray, parameters: np.ndarray | None = None, *,
+                 reduced: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Run sample by sample: command [m] held over each sample; per-sample parameters (n, 2) or one row.
 
         Returns the states after each sample (n, 5; scaled) and the mean load flow over each sample [m^3/s].
+        ``reduced``: the controllers' model (:attr:`reduced_step_function`), from ``z0`` full or reduced.
         """
         u = np.asarray(commands, dtype=float).reshape(-1) / MM
         n = u.size
         if parameters is None:
             parameters = self.parameters()
         pp = np.broadcast_to(np.asarray(parameters, dtype=float), (n, N_PARAM))
-        run = self.step_function.mapaccum(n)
-        z, y = run(np.asarray(z0, dtype=float), u.reshape(1, -1), pp.T)
+        z0 = np.asarray(z0, dtype=float)
+        if reduced and z0.size == N_STATE:
+            z0 = self.reduce(z0)
+        run = (self.reduced_step_function if reduced else self.step_function).mapaccum(n)
+        z, y = run(z0, u.reshape(1, -1), pp.T)
         return np.array(z).T, np.array(y).ravel() * LPM
 
     # -- the file ------------------------------------------------------------------------------------------

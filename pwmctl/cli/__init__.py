@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from pwmctl.cli.common import CliError, _number, _number_list, _Parser, _plant_options, _SubParser
-from pwmctl.cli.loop_commands import _cmd_export, _cmd_report, _cmd_run, _cmd_scenario
+from pwmctl.cli.loop_commands import _cmd_export, _cmd_limit, _cmd_report, _cmd_run, _cmd_scenario
 from pwmctl.cli.plant_commands import (
     _cmd_calibrate,
     _cmd_cycle,
@@ -53,6 +53,10 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
     "run": (
         "pwmctl run scenarios/setpoint-step.toml --out out/step",
         "pwmctl run scenarios/load-disturbance.toml --controller mpc --json",
+    ),
+    "limit": (
+        "pwmctl limit setpoint-step --out out/limit",
+        "pwmctl limit scenarios/load-disturbance.toml --json",
     ),
     "report": (
         "pwmctl report --scenario scenarios/setpoint-step.toml --out out/loop",
@@ -177,12 +181,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--feedback", choices=["estimate", "measurement"], help="override controller.feedback")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--no-limit", action="store_true", help="skip the physical limit (pwmctl limit) and the "
+                   "metrics' *_vs_limit ratios: a few seconds less")
     p.add_argument("--scheduler", metavar="ADDRESS", help="a scenario with [sweep]: run it on this Dask scheduler "
                    "(tcp://host:8786) instead of local processes")
     p.add_argument("--workers", type=_number(1, 1024, integer=True),
                    metavar="N", help="a scenario with [sweep]: local processes (default: "
                    "one per core; 1 runs in this process)")
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("limit", epilog=_examples("limit"),
+                       help="the physical limit of a scenario: optimal sleeve commands on the nonlinear averaged "
+                       "model, replayed on the switched plant (limit.json, limit_timeseries.csv, limit.png)")
+    p.add_argument("scenario", help="scenario file or a built-in scenario's name")
+    p.add_argument("--out", help="output folder: limit.json, limit_timeseries.csv, limit.png")
+    p.add_argument("--json", action="store_true", help="print limit.json's contents")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_limit)
 
     # --- pwmctl report ---
     p = sub.add_parser("report", epilog=_examples("report"),

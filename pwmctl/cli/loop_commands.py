@@ -112,7 +112,16 @@ def _cmd_run(args: argparse.Namespace) -> int | None:
         if value is not None:
             raise CliError(f"{flag} {value}: {args.scenario} has no [sweep] table; {flag} is for sweeps")
     progress = _Stages(f"run {scenario.name}", enabled=not args.quiet, bars=("closed loop",))
-    result = run_scenario(scenario, progress=progress)
+    limit_note = ""
+    with_limit = not args.no_limit
+    if with_limit:
+        from pwmctl.output import read_json
+
+        if "nonlinear_model" not in read_json(scenario.model_path, "model"):
+            with_limit = False
+            limit_note = (f"; no physical limit: {scenario.model_path.name} has no nonlinear model "
+                          "(identify the plant again with pwmctl identify)")
+    result = run_scenario(scenario, progress=progress, limit=with_limit)
     m = result.metrics
 
     def write_json(obj: object, exact: bool) -> Callable[[str], None]:
@@ -149,8 +158,61 @@ def _cmd_run(args: argparse.Namespace) -> int | None:
                      + fmt("recovery", "recovery_time_s", "s", d))
     if "solve_time_median_ms" in m:
         parts.append(f"solve time median {m['solve_time_median_ms']:.3g} ms, max {m['solve_time_max_ms']:.3g} ms")
+    ratios = [f"{name} {m[key]:.2f}x" for name, key in (("rise", "rise_time_vs_limit"),
+                                                         ("settling", "settling_time_vs_limit"),
+                                                         ("recovery", "recovery_time_vs_limit"))
+              if m.get(key) is not None]
+    if ratios:
+        parts.append("against the physical limit: " + ", ".join(ratios))
     where = f"; wrote {len(files)} files to {args.out}" if args.out else ""
-    print(f"{scenario.name} ({m['controller']} on the {m['feedback']}): " + ", ".join(parts) + where)
+    print(f"{scenario.name} ({m['controller']} on the {m['feedback']}): " + ", ".join(parts) + where + limit_note)
+
+
+def _cmd_limit(args: argparse.Namespace) -> None:
+    from pwmctl.closedloop.limit import compute_limit
+    from pwmctl.closedloop.scenario_file import load_scenario
+    from pwmctl.output import readable, write_columns_csv, write_outputs
+    from pwmctl.reports.figures import save_figure
+    from pwmctl.reports.scenario import limit_figure
+
+    if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
+        raise CliError(f"--out {args.out!r} exists and is not a directory")
+    scenario = load_scenario(_scenario_file(args.scenario))
+    if scenario.sweep is not None:
+        raise CliError(f"{args.scenario}: has a [sweep] table; the physical limit is of one plant (give a scenario "
+                       "without [sweep])")
+    _announce_compilation(args.quiet)
+    progress = _Stages(f"limit {scenario.name}", enabled=not args.quiet, bars=())
+    progress("optimal control", 0, 1)
+    limit = compute_limit(scenario, progress=lambda d, n: progress("optimal control", d, n))
+    data = limit.to_json()
+    files: list[Any] = []
+    if args.out:
+        def write_json(path: str) -> None:
+            with open(path, "w") as fh:
+                json.dump(readable(data), fh, indent=1, allow_nan=False)
+                fh.write("\n")
+
+        files = write_outputs(args.out, {
+            "limit.json": write_json,
+            "limit_timeseries.csv": lambda path: write_columns_csv(path, limit.columns()),
+            "limit.png": lambda path: save_figure(limit_figure(limit), path)})
+    if args.json:
+        _print_json(data)
+        return
+    m = limit.metrics
+    parts = []
+    if scenario.reference.steps:
+        parts.append(f"rise {m['rise_time_s']:.3g} s, overshoot {m['overshoot_pct']:.2g} %, settling (2 %) "
+                     + ("never" if m.get("settling_time_s") is None else f"{m['settling_time_s']:.3g} s"))
+    for d in m.get("disturbances", []):
+        rec = d.get("recovery_time_s")
+        parts.append(f"{d['kind']} at {d['at_s']:g} s: peak error {d['peak_error_lpm']:.3g} L/min, recovery "
+                     + ("never" if rec is None else f"{rec:.3g} s"))
+    if not parts:
+        parts.append("no reference step and no plant disturbance: nothing to optimize")
+    where = f"; wrote {len(files)} files to {args.out}" if args.out else ""
+    print(f"{scenario.name}, physical limit on the switched plant: " + "; ".join(parts) + where)
 
 
 def _cmd_sweep(args: argparse.Namespace, scenario: Any) -> int:

@@ -59,6 +59,7 @@ class ScenarioResult:
     metrics: dict[str, Any]
     controller_file: dict[str, Any]
     initial: Any = None  # the InitialPoint the run started from (its command, flow, plant state)
+    limit: Any = None  # the scenario's physical limit (pwmctl.closedloop.limit.LimitResult), when computed
 
 
 def controller_stroke(scenario: Any) -> tuple[float, float]:
@@ -144,8 +145,12 @@ class InitialPoint:
 
 
 def initial_point(scenario: Any, model: LinearModel, *, tol: float = 2e-3, max_iterations: int = 12,
-                  accept: float = 0.03) -> InitialPoint:
+                  accept: float = 0.03, target: float | None = None, params: ValveParams | None = None,
+                  label: str | None = None) -> InitialPoint:
     """Find the full plant's periodic steady state whose mean load flow is the reference's initial value.
+
+    ``target`` [m^3/s] and ``params`` ask for another flow on another plant (default: the reference's initial
+    value on the scenario's plant); ``label`` names it in the error.
 
     Iterations on the sleeve command, from the model's linear guess, each on the exact periodic state
     (:func:`pwmctl.rig.plant.periodic_full`), until the flow is within ``tol`` (relative) of the reference:
@@ -158,14 +163,15 @@ def initial_point(scenario: Any, model: LinearModel, *, tol: float = 2e-3, max_i
     cannot close on the reference, the closest point within ``accept`` (relative) is taken; the controller
     removes the rest before the first event, and the metrics report the initial flow.
     """
-    r0 = scenario.reference.initial
-    x_max = scenario.params.full_stroke
+    r0 = scenario.reference.initial if target is None else target
+    plant = scenario.params if params is None else params
+    x_max = plant.full_stroke
 
     periodic = [True]  # the Newton search works on this plant (until it fails once)
 
     def flow_at(x: float) -> dict[str, Any]:
-        g = scenario.params.geometry
-        p = scenario.params.with_operating(sleeve_factor=2.0 * x / g.diamond_diagonal)
+        g = plant.geometry
+        p = plant.with_operating(sleeve_factor=2.0 * x / g.diamond_diagonal)
         if periodic[0]:
             try:
                 return periodic_full(p, with_state=True, rtol=1e-5, tol=1e-6, max_iterations=10)
@@ -175,7 +181,7 @@ def initial_point(scenario: Any, model: LinearModel, *, tol: float = 2e-3, max_i
                 # failure costs seconds. From then on, settle by a transient run: not exactly periodic, but the
                 # plant's own state at that command.
                 periodic[0] = False
-        point = settle_point(scenario.params, x, settle=6.0)
+        point = settle_point(plant, x, settle=6.0)
         return {"params": point.params, "state": point.state, "mean_load_flow_lpm": point.load_flow / LPM}
 
     x = min(max(model.command0 + (r0 - model.flow0) / model.gain_at(model.command0), 0.0), x_max)
@@ -204,7 +210,8 @@ def initial_point(scenario: Any, model: LinearModel, *, tol: float = 2e-3, max_i
         x = x_new
     err, x, sol = min(tried, key=lambda e: e[0])
     if err > accept * r0:
-        raise ParameterError(f"{scenario.path}: reference.initial_lpm = {r0 / LPM:g}: no steady sleeve position "
+        what = label or f"reference.initial_lpm = {r0 / LPM:g}"
+        raise ParameterError(f"{scenario.path}: {what}: no steady sleeve position "
                              f"within the stroke gives it (closest {sol['mean_load_flow_lpm']:.4g} L/min)")
     return InitialPoint(params=sol["params"], state=sol["state"], command=x,
                         load_flow=sol["mean_load_flow_lpm"] * LPM)
@@ -212,11 +219,13 @@ def initial_point(scenario: Any, model: LinearModel, *, tol: float = 2e-3, max_i
 
 @single_threaded_blas
 def run_scenario(scenario: Any, *, design: Design | None = None,
-                 progress: Callable[[str, int, int], None] | None = None) -> ScenarioResult:
+                 progress: Callable[[str, int, int], None] | None = None, limit: bool = False) -> ScenarioResult:
     """Design, settle and run ``scenario``; return the run with its metrics.
 
     With ``design`` (from :func:`design_controller`, e.g. on the nominal plant of a robustness study) that
-    design is used as it is: its controller is reset here, so pass a fresh one per run.
+    design is used as it is: its controller is reset here, so pass a fresh one per run. With ``limit`` the
+    scenario's physical limit is computed too (:func:`pwmctl.closedloop.limit.compute_limit`; its model file must
+    hold a nonlinear model), and the metrics get ``limit`` and the ``*_vs_limit`` ratios.
     """
     def tick(stage: str, done: int, total: int) -> None:
         if progress is not None:
@@ -256,5 +265,14 @@ def run_scenario(scenario: Any, *, design: Design | None = None,
     metrics["estimator_sensors"] = list(scenario.estimator.sensors) if scenario.estimator.enabled else []
     metrics["initial_flow_lpm"] = point.load_flow / LPM
     metrics["tuning"] = design.tuning.to_dict() if design.tuning is not None else None
+    limit_result = None
+    if limit:
+        from pwmctl.closedloop.limit import compute_limit, limit_summary, ratios_to_limit
+
+        tick("physical limit", 0, 1)
+        limit_result = compute_limit(scenario, linear=design.model, point=point)
+        metrics.update(ratios_to_limit(metrics, limit_result.metrics))
+        metrics["limit"] = limit_summary(limit_result.metrics)
+        tick("physical limit", 1, 1)
     return ScenarioResult(scenario=scenario, design=design, loop=loop, metrics=metrics,
-                          controller_file=controller_file, initial=point)
+                          controller_file=controller_file, initial=point, limit=limit_result)

@@ -177,6 +177,8 @@ def validation_records(params: ValveParams, model: NonlinearModel, linear: Any, 
         pp = np.column_stack([areas / model.needle_area, np.ones(n)])
         _, y_nl = model.simulate(u, z0, pp)
         y_nl = y_nl - z0_flow + point.load_flow
+        _, y_red = model.simulate(u, z0, pp, reduced=True)
+        y_red = y_red - z0_flow + point.load_flow
         before = y[at - 1]
         y_lin = before + np.asarray(control.forced_response(linear, U=u - x0).outputs).ravel()
         window = slice(at, n)
@@ -186,9 +188,10 @@ def validation_records(params: ValveParams, model: NonlinearModel, linear: Any, 
             "load_pressure_bar": point.load_pressure / BAR,
             "fit_nonlinear_percent": nrmse_fit(y[window], y_nl[window]),
             "fit_linear_percent": nrmse_fit(y[window], y_lin[window]),
+            "fit_reduced_percent": nrmse_fit(y[window], y_red[window]),
             "final_error_nonlinear_lpm": float(y_nl[-1] - y[-1]) / LPM,
             "final_error_linear_lpm": float(y_lin[-1] - y[-1]) / LPM,
-            "t": np.arange(1, n + 1) * T, "u": u, "y": y, "y_nonlinear": y_nl, "y_linear": y_lin,
+            "t": np.arange(1, n + 1) * T, "u": u, "y": y, "y_nonlinear": y_nl, "y_linear": y_lin, "y_reduced": y_red,
         })
         if progress:
             progress(i + 1, len(cases))

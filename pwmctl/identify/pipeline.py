@@ -40,7 +40,7 @@ from pwmctl.threads import single_threaded_blas
 # The whole identification
 
 #: Per-sample series of a nonlinear validation record (drawn, not written into model.json).
-_RECORD_ARRAYS = ("t", "u", "y", "y_nonlinear", "y_linear")
+_RECORD_ARRAYS = ("t", "u", "y", "y_nonlinear", "y_linear", "y_reduced")
 
 # Log-spaced, and denser from 3 to 8 Hz, where the load line's resonance (above the PWM Nyquist frequency on the
 # rig) aliases to at the cycle rate.

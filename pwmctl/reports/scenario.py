@@ -9,6 +9,7 @@ self-contained: figures inline as SVG, CSS inline, nothing fetched.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -149,6 +150,11 @@ def flow_figure(result: Any) -> Any:
     est = s["flow_estimated"]
     if np.any(np.isfinite(est)):
         ax.step(t, est / LPM, where="pre", color="C1", lw=1.0, label="estimated")
+    limit = getattr(result, "limit", None)
+    if limit is not None:
+        ls = limit.replay.samples
+        ax.step(ls["t"], ls["flow_true"] / LPM, where="pre", color="C3", lw=1.0, ls="-.",
+                label="physical limit (optimal commands, switched plant)")
     _step_marks(ax, result)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("load flow [L/min]")
@@ -195,6 +201,33 @@ def pressure_figure(result: Any) -> Any:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     fig.suptitle(f"{result.scenario.name}: pressures", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def limit_figure(limit: Any) -> Any:
+    """Plot the physical limit: the switched plant's flow under the optimal commands, the model's, the sleeve."""
+    plt = _plt()
+    s = limit.replay.samples
+    t = s["t"]
+    fig, (ax, ax_u) = plt.subplots(2, 1, figsize=(FIGURE_WIDTH, 6.0), sharex=True)
+    ax.step(t, s["reference"] / LPM, where="post", color="k", lw=1.0, ls="--", label="reference")
+    ax.step(t, s["flow_true"] / LPM, where="pre", color="C3", lw=1.4, label="switched plant (mean over each sample)")
+    ax.step(t, limit.flow_model / LPM, where="pre", color="C1", lw=1.0, ls=":", label="nonlinear averaged model")
+    ax.set_ylabel("load flow [L/min]")
+    ax.legend(fontsize=8)
+    ax_u.step(t, s["command"] / MM, where="post", color="C3", lw=1.0, label="optimal command")
+    ax_u.plot(t, s["sleeve_position"] / MM, color="C0", lw=0.9, label="sleeve (mean over each sample)")
+    lo, hi = limit.replay.stroke
+    for v in (lo, hi):
+        if math.isfinite(v):
+            ax_u.axhline(v / MM, color="0.5", lw=0.7, ls="--")
+    ax_u.set_ylabel("sleeve [mm]")
+    ax_u.set_xlabel("time [s]")
+    ax_u.legend(fontsize=8)
+    for a in (ax, ax_u):
+        a.grid(True, alpha=0.3)
+    fig.suptitle(f"{limit.scenario.name}: the physical limit", fontsize=10)
     fig.tight_layout()
     return fig
 
