@@ -16,17 +16,18 @@ the nonlinear estimator and the physical-limit computation read it from there. I
   C_B(P_B) dP_B/dt = Q - theta kn sqrt(P_B), the accumulators polytropic (p V^n = const). Without an end node,
   I dQ/dt = P_A - Q|Q|/(theta kn)^2. The output is the needle valve's flow, the load flow.
 
-Signals are scaled for the solvers: the state z = [x (mm), v (0.1 m/s), P_A (bar), Q (L/min), P_B (bar)], the
-input xc in mm, the parameters p = [theta (needle conductance over its nominal), n / n0 (pump speed over its
-nominal)]. A discrete step (:meth:`NonlinearModel.step_function`) is classical Runge-Kutta over one sample
-with ``substeps`` sub-steps and the load flow's mean over the sample as a quadrature, as the loop reports it.
-
-What it does not carry: the PWM's sampling of the sleeve at the closing edge (a delay of a few milliseconds, the
+Signals are scaled for the solvers: the state z = [x (mm), v (0.1 m/s), P_A (bar), Q (L/min), P_B (bar)], the input
+xc in mm, the parameters p = [theta (needle conductance over its nominal), n / n0 (pump speed over its nominal), d
+(an offset added to the delivered flow [L/min]: what an estimator uses for the table's error and for a pump-speed
+change it does not measure)]. A discrete step (:meth:`NonlinearModel.step_function`) is classical Runge-Kutta over
+one sample with ``substeps`` sub-steps and the load flow's mean over the sample as a quadrature, as the loop reports
+it. What it does not carry: the PWM's sampling of the sleeve at the closing edge (a delay of a few milliseconds, the
 linear models' ``delay_s``), the flow ripple, and any change of the valve shaft's own speed.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -44,7 +45,7 @@ STATE_SCALE = np.array([MM, 0.1, BAR, LPM, BAR])
 STATE_NAMES = ("sleeve_position", "sleeve_velocity", "load_node_pressure", "line_flow", "end_node_pressure")
 INPUT_SCALE = MM
 N_STATE = 5
-N_PARAM = 2  # needle conductance factor, pump speed ratio
+N_PARAM = 3  # needle conductance factor, pump speed ratio, delivered-flow offset [L/min]
 #: Rounding of the force limit, as a fraction of it.
 FORCE_ROUNDING = 0.01
 #: Largest |h * lambda| of a Runge-Kutta sub-step on the model's fastest mode.
@@ -187,7 +188,7 @@ class NonlinearModel:
         pa, q, pb = ca.fmax(z[2], PRESSURE_FLOOR) * BAR, z[3] * LPM, ca.fmax(z[4], PRESSURE_FLOOR) * BAR
         xc = u * MM
         force = self._soft_saturation(self.servo_kp * (xc - x) - self.servo_kd * v) - self.viscous_damping * v
-        delivered = self.delivered_flow_expression(z[0], z[2], p[1]) * LPM
+        delivered = (self.delivered_flow_expression(z[0], z[2], p[1]) + p[2]) * LPM
         ca_node = self._gas_compliance(pa, self.accumulator_volume, self.precharge_pressure,
                                        self.polytropic_exponent, self.line_compliance)
         kn = p[0] * self.needle_gain
@@ -229,9 +230,9 @@ class NonlinearModel:
         The line taken as quasi-static (its inertance's mode, about 50 Hz on the rig, lies above the sample
         rate's Nyquist frequency): P_A = P_B = P, (C_A(P) + C_B(P)) dP/dt = q - theta kn sqrt(P), so the state is
         zr = [x (mm), v (0.1 m/s), P (bar)]. The servo runs ``REDUCED_SUBSTEPS`` RK4 sub-steps; the delivered
-        flow is their Simpson mean over the sample at the sample's starting pressure, and the pressure takes
-        one RK4 step with it. Five table look-ups a sample instead of 4 x ``substeps``: each costs about 3 us
-        with its derivative, which is what an NMPC's sample budget is spent on.
+        flow is the Simpson mean over the sample (at its start, middle and end) at the sample's starting
+        pressure, and the pressure takes one RK4 step with it. Three table look-ups a sample instead of
+        4 x ``substeps``: each costs about 3 us with its derivative, which is what an NMPC's budget is spent on.
         """
         z = ca.SX.sym("z", N_REDUCED)
         u = ca.SX.sym("u")
@@ -254,8 +255,11 @@ class NonlinearModel:
             x = x + h / 6.0 * (k1x + 2 * k2x + 2 * k3x + k4x)
             v = v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
             xs.append(x)
-        weights = _simpson_weights(m)
-        q_mean = sum(w * self.delivered_flow_expression(xi / MM, z[2], p[1]) for w, xi in zip(weights, xs)) * LPM
+        # Simpson over the sample's two halves: the table at the start, the middle and the end of the sample.
+        weights = _simpson_weights(2)
+        points = [xs[0], xs[m // 2], xs[m]]
+        q_mean = (sum(w * self.delivered_flow_expression(xi / MM, z[2], p[1]) for w, xi in zip(weights, points))
+                  + p[2]) * LPM
         kn = p[0] * self.needle_gain
 
         def pressure_rate(pb: Any) -> tuple[Any, Any]:
@@ -277,6 +281,22 @@ class NonlinearModel:
         flow = (y1 + 2 * y2 + 2 * y3 + y4) / 6.0
         z_next = ca.vertcat(x / MM, v / 0.1, pressure)
         return ca.Function("reduced_step", [z, u, p], [z_next, flow], ["z", "u", "p"], ["z_next", "flow"])
+
+    def at_speed(self, speed_ratio: float = 1.0) -> NonlinearModel:
+        """Return the model with a two-axis table: the slice of the table at a pump speed ratio on its grid.
+
+        A two-axis B-spline costs about a quarter of a three-axis one (16 coefficients a look-up, not 64): what
+        an NMPC that does not measure the pump speed uses (its conductance state takes a speed change).
+        """
+        if self.speeds.size == 1:
+            return self
+        ratios = self.speeds / self.pump_speed0
+        i = int(np.argmin(np.abs(ratios - speed_ratio)))
+        if abs(ratios[i] - speed_ratio) > 1e-9:
+            grid = ", ".join(f"{r:g}" for r in ratios)
+            raise ParameterError(f"speed ratio {speed_ratio:g}: not on the table's grid ({grid})")
+        return dataclasses.replace(self, speeds=self.speeds[i:i + 1], flow=self.flow[:, :, i:i + 1],
+                                   pump_speed0=float(self.speeds[i]))
 
     def reduce(self, z: np.ndarray) -> np.ndarray:
         """Return the reduced state [x, v, P] of a full state (P: the needle end's pressure, the load's)."""
@@ -317,10 +337,10 @@ class NonlinearModel:
         return np.array([command / MM, 0.0, pa / BAR, q / LPM, pa / BAR])
 
     def parameters(self, needle_area: float | None = None, pump_speed: float | None = None) -> np.ndarray:
-        """Return the parameter vector p for a needle opening [m^2] and a pump speed [rad/s] (None: nominal)."""
+        """Return the parameters p for a needle opening [m^2], a pump speed [rad/s] (None: nominal), d = 0."""
         theta = 1.0 if needle_area is None else needle_area / self.needle_area
         n = 1.0 if pump_speed is None else pump_speed / self.pump_speed0
-        return np.array([theta, n])
+        return np.array([theta, n, 0.0])
 
     def simulate(self, commands: np.ndarray, z0: np.ndarray, parameters: np.ndarray | None = None, *,
                  reduced: bool = False) -> tuple[np.ndarray, np.ndarray]:

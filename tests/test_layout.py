@@ -7,9 +7,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # A wing may import, at module level, only wings of a lower rank (and itself). params, threads and output (which
 # may use params' errors) are the floor;
-# controllers stands beside identify (it imports only the floor). A lazy import (inside a function) of a higher
-# wing is allowed only into reports (figures and pages drawn from result objects, as python-control's plot()).
-RANK = {"params": 0, "threads": 0, "output": 0.5, "valve": 1, "rig": 2, "identify": 3, "controllers": 3,
+# controllers imports only the floor; identify, just above it, may build the controllers' model objects (the
+# nonlinear averaged model's equations are written once, in controllers/nonlinear_model.py, and identify tabulates
+# and validates them). A lazy import (inside a function) of a higher wing is allowed only into reports (figures and
+# pages drawn from result objects, as python-control's plot()).
+RANK = {"params": 0, "threads": 0, "output": 0.5, "valve": 1, "rig": 2, "controllers": 2.5, "identify": 3,
         "closedloop": 4, "reports": 5, "export": 6, "cli": 7, "__main__": 8, "__init__": 0}
 TOP_LEVEL = {"__init__.py", "__main__.py", "params.py", "output.py", "threads.py"}
 

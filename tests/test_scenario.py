@@ -69,8 +69,10 @@ def test_shipped_scenarios_load_and_round_trip(name):
     s = load_scenario(path)
     assert s.name == name and s.preset == "omara-rig"
     assert s.model_path == (SCENARIOS / "models" / "omara-rig.json").resolve()
-    assert s.controller.kind == ("mpc" if name.endswith("-mpc") else "pi")
-    assert s.controller.feedback == "estimate" and s.estimator.enabled
+    kind = name.rsplit("-", 1)[-1] if name.endswith(("-mpc", "-nmpc")) else "pi"
+    assert s.controller.kind == kind
+    # The NMPC reads the meter through its own EKF (it models the meter's lag); the others the linear estimate.
+    assert s.controller.feedback == ("measurement" if kind == "nmpc" else "estimate") and s.estimator.enabled
     assert 0 < s.duration <= 600
     assert all(0 < s.reference.value(t) < s.params.pump_flow for t in np.linspace(0, s.duration, 50))
     again = scenario_from_dict(scenario_to_dict(s), path)

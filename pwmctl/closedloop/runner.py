@@ -122,6 +122,22 @@ def design_controller(scenario: Any) -> Design:
                                    gain_schedule=m.gain_schedule, max_iter=m.max_iter,
                                    reference_time_constant=m.reference_time_constant,
                                    fallback_kp=tuning.controller.kp, fallback_ki=tuning.controller.ki, **limits)
+    elif spec.kind == "nmpc":
+        from controllers.nmpc import NMPCController
+        from controllers.nonlinear_model import load_nonlinear_model
+
+        fs = scenario.flow_sensor
+        variance = fs.noise_std**2 + fs.quantization**2 / 12.0
+        nm = spec.nmpc
+        # On the estimate, the EKF reads the linear estimator's flow (no meter lag left in it); on the measurement,
+        # the meter itself, whose lag it models.
+        law = NMPCController(load_nonlinear_model(scenario.model_path), horizon=nm.horizon,
+                             output_weight=nm.output_weight, move_weight=nm.move_weight,
+                             conductance_rate=nm.conductance_rate,
+                             flow_time_constant=0.0 if on_estimate else fs.time_constant,
+                             flow_variance=max(variance, (1e-4 * LPM) ** 2),
+                             outlier_sigma=scenario.estimator.outlier_sigma, stroke_min=lo, stroke_max=hi,
+                             rate_limit=spec.rate_limit)
     else:
         law = tuning.controller
     estimator = None

@@ -316,6 +316,20 @@ class MPCSpec:
 
 
 @dataclass(frozen=True)
+class NMPCSpec:
+    """Horizon, weights and the conductance's expected rate of change of the nonlinear MPC (controllers/nmpc.py)."""
+
+    horizon: int = _spec(_Rule("horizon", kind="integer", default=20, low=4, high=200))
+    output_weight: float = _spec(_Rule("output_weight", default=1.0, low=0.0, low_open=True))
+    move_weight: float = _spec(_Rule("move_weight", default=0.002, low=1e-6))
+    conductance_rate: float = _spec(_Rule("conductance_rate_per_s", default=0.05, unit="1/s", low=0.0,
+                                          low_open=True, high=100.0))
+
+    def __post_init__(self) -> None:
+        _check_rules(self)
+
+
+@dataclass(frozen=True)
 class ControllerSpec:
     """The controller: kind, feedback signal, sample time [s], stroke limits [m] and rate limit [m/s].
 
@@ -323,7 +337,7 @@ class ControllerSpec:
     ``stroke_max`` None the plant's full stroke.
     """
 
-    kind: str = _spec(_Rule("kind", kind="choice", options=("pi", "pid", "mpc")))
+    kind: str = _spec(_Rule("kind", kind="choice", options=("pi", "pid", "mpc", "nmpc")))
     feedback: str = _spec(_Rule("feedback", kind="choice", options=("estimate", "measurement"),
                                 default="estimate"))
     sample_time: float | None = _spec(_Rule("sample_time_s", default=None, unit="s", low=0.0, low_open=True))
@@ -334,11 +348,13 @@ class ControllerSpec:
                                     low_open=True))
     tuning: TuningSpec = field(default_factory=TuningSpec)
     mpc: MPCSpec = field(default_factory=MPCSpec)
+    nmpc: NMPCSpec = field(default_factory=NMPCSpec)
 
     def __post_init__(self) -> None:
         _check_rules(self)
         _need(self, "tuning", TuningSpec, "a TuningSpec")
         _need(self, "mpc", MPCSpec, "an MPCSpec")
+        _need(self, "nmpc", NMPCSpec, "an NMPCSpec")
         if self.stroke_min is not None and self.stroke_max is not None:
             _check(_rule(self, "stroke_min").within(high=self.stroke_max / MM, high_open=True,
                                                     note="below stroke_max_mm"), self.stroke_min)

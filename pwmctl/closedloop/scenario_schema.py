@@ -25,6 +25,7 @@ from pwmctl.closedloop.scenario import (
     ControllerSpec,
     EstimatorSpec,
     MPCSpec,
+    NMPCSpec,
     Reference,
     ReferenceRamp,
     ReferenceStep,
@@ -133,7 +134,8 @@ def scenario_schema() -> dict[str, Any]:
              "oneOf": [{"required": ["file"]}, {"required": ["builtin"]}]}
     reference = _table(Reference, {"steps": {"type": "array", "items": _table(ReferenceStep)},
                                    "ramps": {"type": "array", "items": _table(ReferenceRamp)}})
-    controller = _table(ControllerSpec, {"tuning": _table(TuningSpec), "mpc": _table(MPCSpec)})
+    controller = _table(ControllerSpec, {"tuning": _table(TuningSpec), "mpc": _table(MPCSpec),
+                                         "nmpc": _table(NMPCSpec)})
     sensors = {"type": "object", "additionalProperties": False,
                "properties": {name: _parameter_table(base) for name, base in _SENSOR_BASES.items()}}
     properties = {

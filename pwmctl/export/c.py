@@ -1143,6 +1143,10 @@ int pwmctl_ctrl_valid(const pwmctl_ctrl_state *s);
 def generate_c(block: Any) -> CExport:
     """Return the C99 export of ``block`` at its current state (its ``files`` are the .c and the .h)."""
     kind = getattr(block, "kind", None)
+    if kind == "nmpc" or (kind == "estimated" and getattr(block, "law", None) is not None
+                          and block.law.kind == "nmpc"):
+        raise ExportError("controller kind 'nmpc': its C export (casadi's generated code for the model and the QP "
+                          "beside the generated EKF) is not built yet; export an mpc, pi or pid controller")
     if kind not in SUPPORTED:
         raise ExportError(f"controller kind {kind!r}: the C export handles {', '.join(SUPPORTED)}")
     try:

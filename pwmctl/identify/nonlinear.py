@@ -174,7 +174,7 @@ def validation_records(params: ValveParams, model: NonlinearModel, linear: Any, 
         # The model starts at its own steady state: the table's flow at x0 differs from the plant's by its
         # interpolation error; that offset is removed, so the fit shows the dynamics.
         z0_flow = model.needle_flow(z0[2] * BAR if not model.has_end_node else z0[4] * BAR)
-        pp = np.column_stack([areas / model.needle_area, np.ones(n)])
+        pp = np.column_stack([areas / model.needle_area, np.ones(n), np.zeros(n)])
         _, y_nl = model.simulate(u, z0, pp)
         y_nl = y_nl - z0_flow + point.load_flow
         _, y_red = model.simulate(u, z0, pp, reduced=True)

@@ -1,0 +1,71 @@
+"""casadi functions compiled to machine code once per machine, and loaded from a cache after that.
+
+casadi evaluates an SX function in its virtual machine, about 15 ns an instruction; the same function generated
+as C (casadi's code generator) and compiled with ``-O2`` runs several times faster. An NMPC step spends its time
+there, so :func:`compiled` generates the C, compiles it into a shared library named by the SHA-256 of its source
+and loads it with ``casadi.external``. A second process finds the library and only loads it.
+
+The cache is ``$PWMCTL_CACHE_DIR`` or ``~/.cache/pwmctl/casadi``. A library is compiled into a temporary name
+and renamed into place, so two processes compiling the same function at once, or one killed while compiling,
+never leave a half-written library under the final name. Without a C compiler (``$CC``, else ``cc``), or when
+compiling fails, the function is used as it is, in the virtual machine: slower, the same numbers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+
+#: Set to "0" to never compile (the virtual machine only).
+ENVIRONMENT_SWITCH = "PWMCTL_COMPILE"
+
+
+def cache_dir() -> Path:
+    """Return the folder the compiled libraries are kept in."""
+    given = os.environ.get("PWMCTL_CACHE_DIR")
+    return Path(given) if given else Path.home() / ".cache" / "pwmctl" / "casadi"
+
+
+def _compiler() -> str | None:
+    cc = os.environ.get("CC", "cc")
+    return shutil.which(cc)
+
+
+def compiled(function: ca.Function) -> ca.Function:
+    """Return ``function`` compiled (from the cache, or compiled now); the function itself where that fails."""
+    if os.environ.get(ENVIRONMENT_SWITCH, "1") == "0":
+        return function
+    cc = _compiler()
+    if cc is None:
+        return function
+    name = function.name()
+    try:
+        folder = cache_dir()
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=folder, prefix=".gen-") as work:
+            source_name = f"{name}.c"
+            generator = ca.CodeGenerator(source_name, {"with_header": False})
+            generator.add(function)
+            cwd = os.getcwd()
+            os.chdir(work)
+            try:
+                generator.generate()
+            finally:
+                os.chdir(cwd)
+            source = Path(work) / source_name
+            digest = hashlib.sha256(source.read_bytes() + ca.__version__.encode()).hexdigest()[:24]
+            library = folder / f"{name}-{digest}.so"
+            if not library.exists():
+                partial = Path(work) / f"{name}.so"
+                subprocess.run([cc, "-O2", "-fPIC", "-shared", str(source), "-o", str(partial), "-lm"],
+                               check=True, capture_output=True, timeout=300)
+                os.replace(partial, library)  # atomic: a library under its final name is always whole
+        return ca.external(name, str(library))
+    except (OSError, subprocess.SubprocessError, RuntimeError):
+        return function

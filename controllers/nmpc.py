@@ -1,0 +1,475 @@
+"""Nonlinear MPC on the reduced cycle-averaged model: one real-time iteration per PWM cycle, with its own EKF.
+
+The prediction model is :attr:`controllers.nonlinear_model.NonlinearModel.reduced_step_function`: the sleeve
+servo (force-limited) and the load pressure behind the valve's tabulated mean delivered flow, state
+z = [x (mm), v (0.1 m/s), P (bar)], parameter theta (the needle's conductance over its nominal).
+
+Estimator (extended Kalman filter, the state [z, theta, meter]). The flow passed to step k is the turbine
+meter's sample at t_k: its first-order lag (time constant tau) driven by the mean load flow over the last
+interval, when u[k-1] was held, so ``meter[k] = a meter[k-1] + (1 - a) y_mean[k-1]`` with a = exp(-Ts/tau) is a
+state and the measurement is linear in it. theta is a random walk: a load change (the needle opening, a pump
+speed change, the table's own error) is absorbed there, so the loop is offset-free: at rest the EKF's
+innovation is zero, so the model's flow is the meter's, and the controller brings the model's flow to the
+reference. A missing sample only predicts (HELD); a sample more than ``outlier_sigma`` standard deviations
+from the prediction is refused (OUTLIER). The filter starts at its steady-state covariance (the DARE at the
+operating point), so the first sample moves the command no more than a later one would.
+
+Controller (real-time iteration: one Gauss-Newton SQP step, warm-started from the last plan, shifted). With
+the target command u_s (the model's static inverse: q(u_s, P_s) = r where theta kn sqrt(P_s) = r)::
+
+    min  sum_{i<N} w_y (y_i - r)^2 + sum_{i<N} w_u (u_i - u_{i-1})^2 + (z_N - z_s)' P_f (z_N - z_s)
+    s.t. stroke_min <= u_i <= stroke_max,  |u_i - u_{i-1}| <= rate_limit Ts,  u_{N-1} = u_s
+
+y and z_N linearized about the plan's own trajectory. The terminal treatment: the input is at its target by
+the end of the horizon, and P_f is the cost of the rest of the response with that input held (the discrete
+Lyapunov equation of the last stage's linearization), so the horizon is in effect infinite (Rawlings and
+Muske's construction for a stable plant). The QP (N - 1 variables) is solved by the dense dual active-set
+solver (:mod:`controllers.qp`), exact and bounded. When it fails the step takes the last plan, shifted, and
+flags FALLBACK. The command is clipped into the rate and stroke limits as a last guard on every path.
+
+The state vector is the whole memory (the casadi functions are caches).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import scipy.linalg as sla
+
+from pwmctl.params import BAR, LPM, MM
+
+from .base import (
+    FALLBACK,
+    HELD,
+    OUTLIER,
+    RATE_LIMITED,
+    SATURATED,
+    Block,
+    ControllerError,
+    check_keys,
+    check_number,
+    measurements,
+    register,
+)
+from .compiled import compiled
+from .nonlinear_model import N_REDUCED, NonlinearModel
+from .qp import solve_dense_qp
+
+#: The EKF's state: [x, v, P] of the model, theta, the meter [L/min]. The model's delivered-flow offset d is not
+#: one of them: with the meter alone it and theta are not both observable (a steady shift of theta, P and d
+#: together leaves the flow as it was), and the filter's Riccati equation has no solution with both.
+NX = 5
+#: Bounds of the estimated needle conductance (over its nominal).
+THETA_RANGE = (0.1, 10.0)
+#: Process noise of the EKF per sample on [x (mm), v (0.1 m/s), P (bar)]: the model's error, not the plant's.
+#: The pressure's is small on purpose: with the meter alone, P and theta are told apart only through the
+#: valve's weak dependence on P, and 0.05 bar a sample let the pair drift (P 102 bar against the plant's 88,
+#: theta 0.93), which misled the predictions after a load change.
+STATE_NOISE = (0.02, 0.02, 0.002)
+#: Samples on one side beyond the outlier gate that are taken as a load change, and the conductance's standard
+#: deviation then (over its nominal): the needle 0.8 -> 1.0 mm^2 is a jump of 0.25.
+OUTLIER_RUN = 2
+THETA_JUMP = 0.3
+#: The innovations' running average (weight per sample, level in standard deviations) that marks a slow change,
+#: and the conductance's standard deviation it then adds. Zero-mean innovations keep the average's standard
+#: deviation at sqrt(w / 2) = 0.22: a level of 1 is 4.5 of those.
+DRIFT_WEIGHT = 0.1
+DRIFT_LEVEL = 1.0
+THETA_DRIFT = 0.03
+#: Gauss-Newton iterations a step may take (one is the real-time iteration; more only while the plan moves by
+#: more than SQP_TOLERANCE mm: a linearization about a plan far from the optimum, after a load change, made one
+#: iteration alternate between two plans, 6.7 mm apart, for ten samples).
+SQP_ITERATIONS = 3
+SQP_TOLERANCE = 0.1
+#: Halvings of a Gauss-Newton step that does not lower the nonlinear cost, before the step is dropped; a step no
+#: larger than TRUSTED_STEP mm anywhere is taken without the search.
+LINE_SEARCH_HALVINGS = 2
+TRUSTED_STEP = 0.5
+#: Squarings of the terminal cost's Lyapunov sum (2^10 samples).
+LYAPUNOV_DOUBLINGS = 10
+#: Newton steps of the static inverse (the target command); 1e-9 mm after 8 on the rig's table.
+INVERSE_ITERATIONS = 12
+#: Constraint changes the QP may take, per variable.
+QP_ITERATIONS = 8
+#: Tolerance [m] for reporting a limit as active.
+ACTIVE_TOLERANCE = 1e-9
+
+_COV = slice(NX, NX + NX * NX)
+_LAST = NX + NX * NX
+_TARGET = _LAST + 1
+_PLAN = slice(_TARGET + 1, -2)  # plan0 .. plan{N-2}; then innovation_average and rejected_run
+
+_KEYS = ("horizon", "output_weight", "move_weight", "stroke_min", "stroke_max", "rate_limit", "flow_time_constant",
+         "flow_variance", "conductance_rate", "outlier_sigma")
+_REQUIRED = ("model", "stroke_min", "stroke_max", "rate_limit", "flow_time_constant", "flow_variance")
+
+
+@register
+class NMPCController(Block):
+    """Nonlinear MPC with an EKF on the reduced averaged model; see the module docstring.
+
+    Parameters
+    ----------
+    model
+        The nonlinear averaged model (``model.json``'s ``nonlinear_model``); its sample time is the controller's.
+    horizon
+        Prediction horizon N [samples], at least 4.
+    output_weight, move_weight
+        w_y per (L/min)^2 and w_u per mm^2 of move.
+    stroke_min, stroke_max, rate_limit
+        Command limits [m], [m/s].
+    flow_time_constant, flow_variance
+        The turbine meter's lag [s] and noise variance [(m^3/s)^2].
+    conductance_rate
+        The expected rate of change of the needle conductance, as a fraction of its nominal per second.
+    outlier_sigma
+        Innovation gate in standard deviations.
+
+    """
+
+    kind = "nmpc"
+    #: The linear view (controllers/linear.py) perturbs these; not the covariance or the outlier counters.
+    signal_states = ("x_mm", "v", "pressure_bar", "theta", "meter_lpm", "last_command", "target_command", "plan*")
+
+    def __init__(self, model: NonlinearModel, *, horizon: int = 20, output_weight: float = 1.0,
+                 move_weight: float = 0.002, stroke_min: float, stroke_max: float, rate_limit: float,
+                 flow_time_constant: float, flow_variance: float, conductance_rate: float = 0.05,
+                 outlier_sigma: float = 5.0) -> None:
+        k = self.kind
+        if not isinstance(model, NonlinearModel):
+            raise ControllerError(f"{k}.model: expected a NonlinearModel, got {type(model).__name__}")
+        self.model = model
+        self.horizon = int(check_number(k, "horizon", horizon, low=4, high=200, integer=True))
+        self.output_weight = check_number(k, "output_weight", output_weight, low=0.0, low_open=True)
+        self.move_weight = check_number(k, "move_weight", move_weight, low=1e-6 * self.output_weight)
+        self.stroke_min = check_number(k, "stroke_min", stroke_min, low=0.0)
+        self.stroke_max = check_number(k, "stroke_max", stroke_max, low=self.stroke_min, low_open=True,
+                                       high=model.stroke * (1 + 1e-12))
+        self.rate_limit = check_number(k, "rate_limit", rate_limit, low=0.0, low_open=True)
+        self.flow_time_constant = check_number(k, "flow_time_constant", flow_time_constant, low=0.0)
+        self.flow_variance = check_number(k, "flow_variance", flow_variance, low=0.0, low_open=True)
+        self.conductance_rate = check_number(k, "conductance_rate", conductance_rate, low=0.0, low_open=True)
+        self.outlier_sigma = check_number(k, "outlier_sigma", outlier_sigma, low=1.0, low_open=True)
+        super().__init__(model.sample_time)
+        n = self.horizon
+        self.state_names = tuple(["x_mm", "v", "pressure_bar", "theta", "meter_lpm"]
+                                 + [f"P{i}_{j}" for i in range(NX) for j in range(NX)]
+                                 + ["last_command", "target_command"] + [f"plan{i}" for i in range(n - 1)]
+                                 + ["innovation_average", "rejected_run"])
+        self.state = np.zeros(len(self.state_names))
+        self._functions()
+
+    # -- casadi functions (caches) --------------------------------------------------------------------------
+
+    def _functions(self) -> None:
+        m = self.model.at_speed(1.0)
+        F = m.reduced_step_function
+        z = ca.SX.sym("z", N_REDUCED)
+        u = ca.SX.sym("u")
+        w = ca.SX.sym("w", 2)  # theta, d
+        z_next, y = F(z, u, ca.vertcat(w[0], 1.0, w[1]))
+        out = ca.vertcat(z_next, y)
+        self._stage = ca.Function("nmpc_stage", [z, u, w], [z_next, y, ca.jacobian(out, ca.vertcat(z, u))])
+        self._simulation = ca.Function("nmpc_sim", [z, u, w], [z_next, y]).mapaccum(self.horizon)
+        # The two functions a step spends its time in, as machine code (controllers.compiled; the same numbers).
+        self._trajectory = compiled(self._stage.mapaccum(self.horizon))
+        self._simulation = compiled(self._simulation)
+        self._ekf_step = ca.Function("ekf_step", [z, u, w], [z_next, y, ca.jacobian(out, ca.vertcat(z, w))])
+        # The static inverse: x with q(x, P) = r, safeguarded Newton in a fixed number of steps (one call).
+        pa = ca.SX.sym("pa")
+        r = ca.SX.sym("r")
+        lo, hi = ca.SX.sym("lo"), ca.SX.sym("hi")
+        x = ca.SX.sym("x")
+        q = m.delivered_flow_expression(x, pa, 1.0)
+        q_of = ca.Function("q", [x, pa], [q, ca.jacobian(q, x)])
+        a, b, xk = lo, hi, ca.fmin(ca.fmax(0.5 * (lo + hi), lo), hi)
+        for _ in range(INVERSE_ITERATIONS):
+            qk, dqk = q_of(xk, pa)
+            a = ca.if_else(qk > r, xk, a)  # q falls as x rises: q(a) > r > q(b)
+            b = ca.if_else(qk > r, b, xk)
+            newton = xk - (qk - r) / ca.fmin(dqk, -1e-9)
+            xk = ca.if_else(ca.logic_and(newton > a, newton < b), newton, 0.5 * (a + b))
+        q_lo, _ = q_of(lo, pa)
+        q_hi, _ = q_of(hi, pa)
+        x_s = ca.if_else(r >= q_lo, lo, ca.if_else(r <= q_hi, hi, xk))
+        self._inverse = ca.Function("static_inverse", [r, pa, lo, hi], [x_s])
+
+    # -- pieces ---------------------------------------------------------------------------------------------
+
+    @property
+    def _meter_pole(self) -> float:
+        return math.exp(-self.sample_time / self.flow_time_constant) if self.flow_time_constant > 0 else 0.0
+
+    def _noise(self) -> np.ndarray:
+        theta_std = self.conductance_rate * self.sample_time
+        return np.diag(np.r_[np.square(STATE_NOISE), theta_std**2, (1e-3) ** 2])
+
+    def _measurement_variance(self) -> float:
+        return self.flow_variance / LPM**2
+
+    def _ekf_matrices(self, zr: np.ndarray, u_mm: float, theta: float) -> tuple[np.ndarray, float, np.ndarray]:
+        z_next, y, jac = self._ekf_step(zr, u_mm, [theta, 0.0])
+        a = self._meter_pole
+        J = np.asarray(jac, dtype=float)  # d[z_next; y]/d[z; theta; d]
+        Fm = np.eye(NX)
+        Fm[:3, :4] = J[:3, :4]
+        Fm[4, :4] = (1 - a) * J[3, :4]
+        Fm[4, 4] = a
+        return np.asarray(z_next, dtype=float).ravel(), float(y), Fm
+
+    def target_command(self, reference: float, theta: float) -> tuple[float, float]:
+        """Return the command [m] whose rest flow is ``reference`` [m^3/s] at conductance ``theta``, and its pressure.
+
+        The needle's law gives the pressure [Pa], the valve's table (monotone in x) the position: safeguarded
+        Newton, ``INVERSE_ITERATIONS`` steps. A reference beyond reach gets the stroke's end.
+        """
+        m = self.model
+        pb = (reference / (theta * m.needle_gain)) ** 2 / BAR
+        x = float(self._inverse(reference / LPM, pb, self.stroke_min / MM, self.stroke_max / MM))
+        return x * MM, pb * BAR
+
+    # -- the Block interface --------------------------------------------------------------------------------
+
+    def reset(self, command: float, y: Any) -> None:
+        """Put the EKF at rest at ``command`` with the conductance that passes the measured flow; plan held."""
+        y = measurements(y)
+        m = self.model
+        x = min(max(float(command), self.stroke_min), self.stroke_max)
+        flow = float(y[0]) if math.isfinite(y[0]) else m.delivered_flow(x, m.load_pressure0)
+        # The pressure at which the valve delivers the measured flow at this command; the needle's conductance
+        # that passes it there.
+        lo, hi = m.pressures[0], m.pressures[-1]
+        from scipy.optimize import brentq
+
+        def excess(pa: float) -> float:
+            return m.delivered_flow(x, pa) - flow
+
+        if excess(lo) <= 0 or excess(hi) >= 0:
+            pressure = m.load_pressure0
+        else:
+            pressure = float(brentq(excess, lo, hi, xtol=1e-6 * hi))
+        theta = min(max(flow / (m.needle_gain * math.sqrt(pressure)), THETA_RANGE[0]), THETA_RANGE[1])
+        s = np.zeros(len(self.state_names))
+        s[:NX] = [x / MM, 0.0, pressure / BAR, theta, flow / LPM]
+        # Steady-state covariance: the DARE of the filter at this point (a priori), then one update.
+        _, _, Fm = self._ekf_matrices(s[:3], x / MM, theta)
+        H = np.zeros((1, NX))
+        H[0, 4] = 1.0
+        R = np.array([[self._measurement_variance()]])
+        try:
+            prior = sla.solve_discrete_are(Fm.T, H.T, self._noise(), R)
+        except (ValueError, np.linalg.LinAlgError):
+            prior = np.eye(NX) * 1e-2
+        gain = prior @ H.T / (H @ prior @ H.T + R)
+        post = (np.eye(NX) - gain @ H) @ prior
+        s[_COV] = (0.5 * (post + post.T)).ravel()
+        s[_LAST] = x
+        s[_TARGET] = x
+        s[_PLAN] = x
+        s[-2:] = 0.0
+        self.state = s
+        # One evaluation of each function now: their first call allocates, and would count in the first step.
+        u_flat = np.full((1, self.horizon), x / MM)
+        w_flat = np.tile([[theta], [0.0]], (1, self.horizon))
+        self._trajectory(s[:3], u_flat, w_flat)
+        self._simulation(s[:3], u_flat, w_flat)
+        self.status = 0
+        self.info = {}
+
+    @property
+    def last_command(self) -> float:
+        """Return the command issued last [m]."""
+        return float(self.state[_LAST])
+
+    def step(self, u: float, y: Any) -> float:
+        """Take the reference [m^3/s] and the measurements; return the sleeve command [m]."""
+        started = time.perf_counter()
+        reference = float(u)
+        y = measurements(y)
+        s = self.state
+        status = 0
+        u_last = s[_LAST]
+        zr, theta, meter = s[:3].copy(), float(s[3]), float(s[4])
+        P = s[_COV].reshape(NX, NX)
+        # 1. EKF: predict over the last interval, then correct with the meter's sample.
+        z_pred, y_mean, Fm = self._ekf_matrices(zr, u_last / MM, theta)
+        a = self._meter_pole
+        xh = np.r_[z_pred, theta, a * meter + (1 - a) * y_mean]
+        P = Fm @ P @ Fm.T + self._noise()
+        flow = y[0]
+        run = float(s[-1])
+        drift = float(s[-2])
+        if math.isfinite(flow) and P[4, 4] >= 0.0:
+            S = P[4, 4] + self._measurement_variance()
+            innovation = flow / LPM - xh[4]
+            if abs(innovation) > self.outlier_sigma * math.sqrt(S):
+                # One sample off is an outlier; the same side OUTLIER_RUN times running is the load changing:
+                # open the conductance's variance and take the sample.
+                side = 1.0 if innovation > 0 else -1.0
+                run = run + side if run * side > 0 else side
+                if abs(run) >= OUTLIER_RUN:
+                    P[3, 3] += THETA_JUMP**2
+                    S = P[4, 4] + self._measurement_variance()
+                    run = 0.0
+                else:
+                    status |= OUTLIER
+            else:
+                run = 0.0
+                # A slow change (a pump speed, the table's error elsewhere) keeps the innovations on one side
+                # inside the gate: their normalized average, past DRIFT_LEVEL, opens theta's variance a little.
+                drift += DRIFT_WEIGHT * (innovation / math.sqrt(S) - drift)
+                if abs(drift) > DRIFT_LEVEL:
+                    P[3, 3] += THETA_DRIFT**2
+                    S = P[4, 4] + self._measurement_variance()
+                    drift = 0.0
+            if not status & OUTLIER:
+                K = P[:, 4] / S
+                xh = xh + K * innovation
+                IKH = np.eye(NX)
+                IKH[:, 4] -= K
+                P = IKH @ P @ IKH.T + np.outer(K, K) * self._measurement_variance()
+        else:
+            status |= HELD
+        xh[3] = min(max(xh[3], THETA_RANGE[0]), THETA_RANGE[1])
+        xh[2] = max(xh[2], 1e-3)
+        P = 0.5 * (P + P.T)
+        # 2. The target and the plan to linearize about.
+        u_s, p_s = self.target_command(reference, xh[3])
+        n = self.horizon
+        plan = np.r_[s[_PLAN][1:], u_s]  # the last plan, shifted; its end at the new target
+        plan = np.clip(plan, self.stroke_min, self.stroke_max)
+        u_nom = np.r_[plan[:n - 1], u_s] / MM
+        z_s = np.array([u_s / MM, 0.0, p_s / BAR])
+        w = np.array([xh[3], 0.0])
+        solved = None
+        for _ in range(SQP_ITERATIONS):
+            solved = self._solve(xh[:3], w, u_nom, u_last / MM, reference / LPM, z_s)
+            if solved is None:
+                break
+            moved = np.max(np.abs(solved - u_nom[:n - 1]))
+            u_nom = np.r_[solved, u_s / MM]
+            if moved <= SQP_TOLERANCE:
+                break
+        if solved is None:
+            status |= FALLBACK
+            plan_free = np.r_[s[_PLAN][1:], u_s][:n - 1]
+        else:
+            plan_free = solved * MM
+        cmd = float(plan_free[0])
+        step_max = self.rate_limit * self.sample_time
+        guarded = min(max(cmd, u_last - step_max, self.stroke_min), u_last + step_max, self.stroke_max)
+        if abs(guarded - u_last) >= step_max * (1 - 1e-9) - ACTIVE_TOLERANCE:
+            status |= RATE_LIMITED
+        if guarded <= self.stroke_min + ACTIVE_TOLERANCE or guarded >= self.stroke_max - ACTIVE_TOLERANCE:
+            status |= SATURATED
+        new = s.copy()
+        new[:NX] = xh
+        new[_COV] = P.ravel()
+        new[_LAST] = guarded
+        new[_TARGET] = u_s
+        new[_PLAN] = np.r_[plan_free[1:], u_s] if plan_free.size > 1 else u_s
+        new[-2] = drift
+        new[-1] = run
+        self.state = new
+        self.status = status
+        self.info = {"estimate": float(xh[4]) * LPM, "theta": float(xh[3]),
+                     "target_command": u_s, "solve_time_s": time.perf_counter() - started}
+        return guarded
+
+    def _cost(self, z0: np.ndarray, w: np.ndarray, u_all: np.ndarray, u_last: float, r: float, z_s: np.ndarray,
+              Pf: np.ndarray) -> float:
+        """Return the problem's cost on the nonlinear model for a whole plan ``u_all`` (mm, N values)."""
+        Z, Y = self._simulation(z0, u_all.reshape(1, -1), np.tile(np.reshape(w, (2, 1)), (1, self.horizon)))
+        Y = np.asarray(Y, dtype=float).ravel()
+        eN = np.asarray(Z, dtype=float)[:, -1] - z_s
+        moves = np.diff(np.r_[u_last, u_all])
+        return float(self.output_weight * np.sum((Y - r) ** 2) + self.move_weight * np.sum(moves**2)
+                     + eN @ Pf @ eN)
+
+    def _solve(self, z0: np.ndarray, w: np.ndarray, u_nom: np.ndarray, u_last: float, r: float,
+               z_s: np.ndarray) -> np.ndarray | None:
+        """One Gauss-Newton step of the condensed QP about ``u_nom`` (mm), with a backtracking line search.
+
+        Returns the free plan (N - 1 values, mm), or None when the QP fails. The step is halved (up to twice)
+        until the nonlinear cost falls: at a stroke end the table is flat, the linearization there sees no
+        effect of the sleeve, and full steps alternated between the two ends of the stroke.
+        """
+        n, nz = self.horizon, N_REDUCED
+        nf = n - 1
+        Z, Y, J = self._trajectory(z0, u_nom.reshape(1, -1), np.tile(np.reshape(w, (2, 1)), (1, n)))
+        Z = np.asarray(Z, dtype=float)
+        Y = np.asarray(Y, dtype=float).ravel()
+        J = np.asarray(J, dtype=float).reshape(nz + 1, n, nz + 1).transpose(1, 0, 2)  # stage, row, column
+        A, B, C, D = J[:, :nz, :nz], J[:, :nz, nz], J[:, nz, :nz], J[:, nz, nz]
+        # Sensitivities of the outputs and of the final state to the free commands (condensing).
+        Gy = np.zeros((n, nf))
+        M = np.zeros((nz, nf))
+        for i in range(n):
+            Gy[i] = C[i] @ M
+            M = A[i] @ M
+            if i < nf:
+                Gy[i, i] += D[i]
+                M[:, i] += B[i]
+        # Terminal cost: the output's squared deviation summed over the rest of the response with the input held,
+        # P = sum_k (A^k)' C'C A^k of the last stage, by doubling (its slowest mode, the load node, is about 0.99
+        # a sample on the rig: 2^10 samples leave 1e-5 of it).
+        Pf = np.outer(C[-1], C[-1])
+        Ak = A[-1]
+        if np.all(np.isfinite(Ak)) and np.max(np.abs(np.linalg.eigvals(Ak))) < 1.0:
+            for _ in range(LYAPUNOV_DOUBLINGS):
+                Pf = Pf + Ak.T @ Pf @ Ak
+                Ak = Ak @ Ak
+            Pf = self.output_weight * Pf
+        else:
+            Pf = np.zeros((nz, nz))
+        Dm = np.eye(n) - np.eye(n, k=-1)
+        Df = Dm[:, :nf]
+        moves_nom = Dm @ u_nom
+        moves_nom[0] -= u_last
+        wy, wu = self.output_weight, self.move_weight
+        eN = Z[:, -1] - z_s
+        H = 2 * (wy * Gy.T @ Gy + wu * Df.T @ Df + M.T @ Pf @ M)
+        g = 2 * (wy * Gy.T @ (Y - r) + wu * Df.T @ moves_nom + M.T @ Pf @ eN)
+        base = wy * np.sum((Y - r) ** 2) + wu * np.sum(moves_nom**2) + eN @ Pf @ eN
+        lo, hi = self.stroke_min / MM, self.stroke_max / MM
+        rate = self.rate_limit * self.sample_time / MM
+        free = u_nom[:nf]
+        sol = solve_dense_qp(0.5 * (H + H.T) + 1e-9 * np.eye(nf), g, Df, lo - free, hi - free, -rate - moves_nom,
+                             rate - moves_nom, QP_ITERATIONS * nf)
+        if not sol["success"] or not np.all(np.isfinite(sol["x"])):
+            return None
+        step = sol["x"]
+        if np.max(np.abs(step)) <= TRUSTED_STEP:  # a small step: the linearization holds, no search
+            return free + step
+        for _ in range(LINE_SEARCH_HALVINGS + 1):
+            trial = np.r_[free + step, u_nom[-1]]
+            if self._cost(z0, w, trial, u_last, r, z_s, Pf) < base:
+                return trial[:nf]
+            step = 0.5 * step
+        return free.copy()
+
+    # -- the file -------------------------------------------------------------------------------------------
+
+    def params(self) -> dict[str, Any]:
+        """Return the parameters, the model's table included (SI)."""
+        return {"model": self.model.to_dict(), "horizon": self.horizon, "output_weight": self.output_weight,
+                "move_weight": self.move_weight, "stroke_min": self.stroke_min, "stroke_max": self.stroke_max,
+                "rate_limit": self.rate_limit, "flow_time_constant": self.flow_time_constant,
+                "flow_variance": self.flow_variance, "conductance_rate": self.conductance_rate,
+                "outlier_sigma": self.outlier_sigma}
+
+    @classmethod
+    def from_params(cls, params: Mapping[str, Any]) -> NMPCController:
+        """Build the controller from :meth:`params`; every value is checked."""
+        check_keys(cls.kind, params, set(_KEYS) | {"model"}, set(_REQUIRED))
+        model = NonlinearModel.from_dict(params["model"], f"{cls.kind}.model")
+        return cls(model, **{k: params[k] for k in _KEYS if k in params})
+
+    def check_state(self, state: np.ndarray) -> None:
+        """Refuse a last command outside the stroke."""
+        self.check_in_stroke(state, "last_command", self.stroke_min, self.stroke_max)
