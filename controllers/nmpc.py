@@ -81,13 +81,15 @@ THETA_JUMP = 0.3
 DRIFT_WEIGHT = 0.1
 DRIFT_LEVEL = 1.0
 THETA_DRIFT = 0.03
-#: Gauss-Newton iterations a step may take (one is the real-time iteration; more only while the plan moves by
-#: more than SQP_TOLERANCE mm: a linearization about a plan far from the optimum, after a load change, made one
-#: iteration alternate between two plans, 6.7 mm apart, for ten samples).
-SQP_ITERATIONS = 3
+#: Gauss-Newton iterations a step may take: one, the real-time iteration. More (while the plan moved by more than
+#: SQP_TOLERANCE mm) changed no metric on the shipped NMPC scenarios and doubled the slowest step (6 -> 14 ms);
+#: what one iteration needed was the line search below, not more iterations.
+SQP_ITERATIONS = 1
 SQP_TOLERANCE = 0.1
 #: Halvings of a Gauss-Newton step that does not lower the nonlinear cost, before the step is dropped; a step no
-#: larger than TRUSTED_STEP mm anywhere is taken without the search.
+#: larger than TRUSTED_STEP mm anywhere is taken without the search. Without the search, after a load change full
+#: steps alternated for ten samples between two plans 6.7 mm apart (the table is flat at the stroke's ends, and a
+#: linearization there sees no effect of the sleeve).
 LINE_SEARCH_HALVINGS = 2
 TRUSTED_STEP = 0.5
 #: Squarings of the terminal cost's Lyapunov sum (2^10 samples).

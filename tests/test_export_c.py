@@ -39,7 +39,9 @@ from pwmctl.export.verify import (
 from pwmctl.params import ParameterError
 
 SCENARIOS = Path(__file__).parents[1] / "scenarios"
-SHIPPED = sorted(p.name for p in SCENARIOS.glob("*.toml"))
+#: The NMPC's C export is not built yet (issue 15, item 3): its scenarios are refused, by name, with a message.
+NOT_EXPORTED_YET = ("load-disturbance-nmpc.toml", "setpoint-step-nmpc.toml")
+SHIPPED = sorted(p.name for p in SCENARIOS.glob("*.toml") if p.name not in NOT_EXPORTED_YET)
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -69,6 +71,16 @@ def shipped_run(request):
 def test_every_shipped_scenario_runs_a_block_the_export_handles(shipped_run):
     name, result, _ = shipped_run
     assert result.controller_file["kind"] in SUPPORTED, name
+
+
+def test_only_the_nmpc_scenarios_are_not_exported_and_they_are_refused_plainly():
+    """The gap is the NMPC's alone, and an export of one says so instead of failing somewhere inside."""
+    for name in NOT_EXPORTED_YET:
+        assert load_scenario(SCENARIOS / name).controller.kind == "nmpc"
+    assert all(load_scenario(SCENARIOS / n).controller.kind != "nmpc" for n in SHIPPED)
+    result = run_scenario(load_scenario(SCENARIOS / NOT_EXPORTED_YET[1]))
+    with pytest.raises(ExportError, match="kind 'nmpc': its C export .* is not built yet"):
+        generate_c(block_from_dict(result.controller_file))
 
 
 @pytest.mark.parametrize("part", ["controller", "estimator", "law"])

@@ -1,0 +1,153 @@
+"""The nonlinear MPC (issue 15, items 3 and 4): its EKF, its constraints, its file, and the shipped scenarios."""
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controllers.base import FALLBACK, HELD, OUTLIER, ControllerError, block_from_dict
+from controllers.nmpc import NMPCController
+from controllers.nonlinear_model import load_nonlinear_model
+from pwmctl.closedloop.builtin import builtin_scenario
+from pwmctl.closedloop.runner import run_scenario
+from pwmctl.closedloop.scenario_file import load_scenario
+from pwmctl.params import LPM, MM
+
+SHIPPED = Path(__file__).parents[1] / "scenarios" / "models" / "omara-rig.json"
+
+METER_STD = 0.1 * LPM
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_nonlinear_model(SHIPPED)
+
+
+def nmpc(model, **changes):
+    kw = dict(stroke_min=0.0, stroke_max=model.stroke, rate_limit=0.4, flow_time_constant=0.02,
+              flow_variance=METER_STD**2)
+    kw.update(changes)
+    c = NMPCController(model, **kw)
+    c.reset(model.command0, [model.flow0, math.nan])
+    return c
+
+
+def test_the_start_is_bumpless(model):
+    """A single 3-sigma meter sample moves the first command no more than the same sample, long after the start."""
+    c = nmpc(model)
+    first = abs(c.step(model.flow0, [model.flow0 + 3 * METER_STD, math.nan]) - model.command0)
+    c = nmpc(model)
+    for _ in range(300):
+        c.step(model.flow0, [model.flow0, math.nan])
+    before = c.last_command
+    later = abs(c.step(model.flow0, [model.flow0 + 3 * METER_STD, math.nan]) - before)
+    assert later > 0
+    assert first <= 1.05 * later
+
+
+def test_commands_keep_to_the_stroke_and_the_rate_limit(model):
+    rng = np.random.default_rng(4)
+    c = nmpc(model, rate_limit=0.2)
+    u_prev = c.last_command
+    for _ in range(150):
+        r = rng.uniform(1.0, 12.0) * LPM
+        y = rng.uniform(0.5, 13.0) * LPM
+        u = c.step(r, [y, math.nan])
+        assert 0.0 <= u <= model.stroke
+        assert abs(u - u_prev) <= 0.2 * model.sample_time * (1 + 1e-9)
+        assert not c.status & FALLBACK
+        u_prev = u
+
+
+def test_a_missing_sample_predicts_and_a_lone_outlier_is_refused(model):
+    c = nmpc(model)
+    u = c.step(model.flow0, [math.nan, math.nan])
+    assert c.status & HELD and math.isfinite(u)
+    c = nmpc(model)
+    c.step(model.flow0, [model.flow0 + 2.0 * LPM, math.nan])
+    assert c.status & OUTLIER
+    assert c.info["theta"] == pytest.approx(c.state[3])
+    theta_before = c.state[3]
+    c.step(model.flow0, [model.flow0, math.nan])  # the next sample is back: it was one bad sample
+    assert not c.status & OUTLIER
+    assert abs(c.state[3] - theta_before) < 0.01
+
+
+def test_a_load_change_is_taken_within_a_few_cycles(model):
+    """The needle 0.8 -> 1.0 mm^2: the flow jumps 25 %; the conductance estimate follows within 5 samples."""
+    c = nmpc(model)
+    jumped = 1.25 * model.flow0
+    for _ in range(5):
+        c.step(model.flow0, [jumped, math.nan])
+    assert c.state[3] == pytest.approx(1.25, rel=0.15)
+
+
+def test_the_file_round_trips_and_issues_the_same_commands(model):
+    c = nmpc(model)
+    again = block_from_dict(c.to_dict())
+    rng = np.random.default_rng(2)
+    for k in range(40):
+        r = (5.5 if k > 5 else 4.77) * LPM
+        y = [model.flow0 + METER_STD * rng.standard_normal(), math.nan]
+        assert again.step(r, y) == c.step(r, y)
+
+
+@pytest.mark.parametrize("key, value", [("horizon", 3), ("horizon", 2.5), ("move_weight", -1.0),
+                                        ("conductance_rate", math.nan), ("outlier_sigma", 0.5)])
+def test_bad_settings_are_named(model, key, value):
+    with pytest.raises(ControllerError, match=f"nmpc.{key} = "):
+        nmpc(model, **{key: value})
+
+
+def test_the_compiled_functions_give_the_virtual_machines_numbers(tmp_path):
+    """Two implementations of one step: casadi's virtual machine and its generated C, compiled."""
+    code = ("import math, numpy as np\n"
+            "from controllers.nonlinear_model import load_nonlinear_model\n"
+            "from controllers.nmpc import NMPCController\n"
+            f"m = load_nonlinear_model({str(SHIPPED)!r})\n"
+            "c = NMPCController(m, stroke_min=0.0, stroke_max=m.stroke, rate_limit=0.4, flow_time_constant=0.02,"
+            " flow_variance=(1.6667e-6)**2)\n"
+            "c.reset(m.command0, [m.flow0, math.nan])\n"
+            "rng = np.random.default_rng(1)\n"
+            "print(type(c._trajectory).__name__, c._trajectory.is_a('External'))\n"
+            "print(repr([c.step(9.2e-5 if k > 3 else m.flow0, [m.flow0 + 1.6e-6 * rng.standard_normal(), math.nan])"
+            " for k in range(25)]))\n")
+    outs = {}
+    for compile_ in ("0", "1"):
+        env = {**os.environ, "PWMCTL_COMPILE": compile_, "PWMCTL_CACHE_DIR": str(tmp_path / "cache")}
+        run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True,
+                             timeout=600)
+        kind, values = run.stdout.splitlines()
+        outs[compile_] = (kind, np.array(eval(values)))  # noqa: S307 - our own repr of a list of floats
+    assert outs["0"][0].endswith("False") and outs["1"][0].endswith("True")
+    assert outs["1"][1] == pytest.approx(outs["0"][1], rel=1e-9, abs=1e-12)
+    assert np.ptp(outs["0"][1]) > 1 * MM  # the sequence moves the sleeve: the comparison is not of constants
+
+
+@pytest.fixture(scope="module")
+def step_run():
+    return run_scenario(load_scenario(builtin_scenario("setpoint-step-nmpc")), limit=True)
+
+
+def test_the_nmpc_step_is_near_the_physical_limit(step_run):
+    """Issue 15's targets for setpoint-step: rise within 1.5x the limit, overshoot 5 %, settling 1 s, error 0.5 %."""
+    m = step_run.metrics
+    assert m["rise_time_vs_limit"] <= 1.5
+    assert m["overshoot_pct"] <= 5.0
+    assert m["settling_time_s"] <= 1.0
+    assert m["steady_state_error_pct"] <= 0.5
+    assert m["constraint_violations"] == 0
+    assert m["status_counts"]["fallback"] == 0
+
+
+def test_the_nmpc_removes_a_load_change():
+    result = run_scenario(load_scenario(builtin_scenario("load-disturbance-nmpc")))
+    m = result.metrics
+    d = m["disturbances"][0]
+    assert d["recovery_time_s"] is not None and d["recovery_time_s"] < 3.0
+    assert d["steady_state_error_pct"] < 0.5
+    assert m["steady_state_error_pct"] < 0.5
