@@ -60,10 +60,17 @@ from .compiled import compiled
 from .nonlinear_model import N_REDUCED, NonlinearModel
 from .qp import solve_dense_qp
 
-#: The EKF's state: [x, v, P] of the model, theta, the meter [L/min]. The model's delivered-flow offset d is not
-#: one of them: with the meter alone it and theta are not both observable (a steady shift of theta, P and d
-#: together leaves the flow as it was), and the filter's Riccati equation has no solution with both.
-NX = 5
+#: The EKF's state: [x, v, P] of the model, theta, the delivered-flow offset d [L/min], the meter [L/min]. With
+#: the meter alone theta and d are not both observable at rest (a steady shift of theta, P and d together leaves
+#: the flow as it was): d is therefore not a random walk but decays (OFFSET_TIME_CONSTANT), and theta is what
+#: makes the loop offset-free. d is what a pump-speed change looks like (the delivered flow falls at once, the
+#: load flow follows through the accumulator); theta what a needle change looks like (the load flow jumps).
+NX = 6
+#: Correlation time of the offset d [s]: it hands a lasting change over to theta on this time scale. Measured on
+#: the shipped scenarios (meter noise 0.1 L/min): 2 s left the pump-speed change 1.4 % off at the end, 20 s let
+#: the offset's noise into the setpoint step (overshoot 6.4 %); 5 s, with d's rate at 0.2 (L/min)/s, keeps all
+#: within 1 % and 5 %.
+OFFSET_TIME_CONSTANT = 5.0
 #: Bounds of the estimated needle conductance (over its nominal).
 THETA_RANGE = (0.1, 10.0)
 #: Process noise of the EKF per sample on [x (mm), v (0.1 m/s), P (bar)]: the model's error, not the plant's.
@@ -107,7 +114,7 @@ _TARGET = _LAST + 1
 _PLAN = slice(_TARGET + 1, -2)  # plan0 .. plan{N-2}; then innovation_average and rejected_run
 
 _KEYS = ("horizon", "output_weight", "move_weight", "stroke_min", "stroke_max", "rate_limit", "flow_time_constant",
-         "flow_variance", "conductance_rate", "outlier_sigma")
+         "flow_variance", "conductance_rate", "disturbance_rate", "outlier_sigma")
 _REQUIRED = ("model", "stroke_min", "stroke_max", "rate_limit", "flow_time_constant", "flow_variance")
 
 
@@ -129,6 +136,8 @@ class NMPCController(Block):
         The turbine meter's lag [s] and noise variance [(m^3/s)^2].
     conductance_rate
         The expected rate of change of the needle conductance, as a fraction of its nominal per second.
+    disturbance_rate
+        The expected rate of change of the delivered-flow offset d [(m^3/s)/s].
     outlier_sigma
         Innovation gate in standard deviations.
 
@@ -136,12 +145,13 @@ class NMPCController(Block):
 
     kind = "nmpc"
     #: The linear view (controllers/linear.py) perturbs these; not the covariance or the outlier counters.
-    signal_states = ("x_mm", "v", "pressure_bar", "theta", "meter_lpm", "last_command", "target_command", "plan*")
+    signal_states = ("x_mm", "v", "pressure_bar", "theta", "offset_lpm", "meter_lpm", "last_command",
+                     "target_command", "plan*")
 
     def __init__(self, model: NonlinearModel, *, horizon: int = 20, output_weight: float = 1.0,
                  move_weight: float = 0.002, stroke_min: float, stroke_max: float, rate_limit: float,
                  flow_time_constant: float, flow_variance: float, conductance_rate: float = 0.05,
-                 outlier_sigma: float = 5.0) -> None:
+                 disturbance_rate: float = 0.2 * LPM, outlier_sigma: float = 5.0) -> None:
         k = self.kind
         if not isinstance(model, NonlinearModel):
             raise ControllerError(f"{k}.model: expected a NonlinearModel, got {type(model).__name__}")
@@ -156,10 +166,11 @@ class NMPCController(Block):
         self.flow_time_constant = check_number(k, "flow_time_constant", flow_time_constant, low=0.0)
         self.flow_variance = check_number(k, "flow_variance", flow_variance, low=0.0, low_open=True)
         self.conductance_rate = check_number(k, "conductance_rate", conductance_rate, low=0.0, low_open=True)
+        self.disturbance_rate = check_number(k, "disturbance_rate", disturbance_rate, low=0.0, low_open=True)
         self.outlier_sigma = check_number(k, "outlier_sigma", outlier_sigma, low=1.0, low_open=True)
         super().__init__(model.sample_time)
         n = self.horizon
-        self.state_names = tuple(["x_mm", "v", "pressure_bar", "theta", "meter_lpm"]
+        self.state_names = tuple(["x_mm", "v", "pressure_bar", "theta", "offset_lpm", "meter_lpm"]
                                  + [f"P{i}_{j}" for i in range(NX) for j in range(NX)]
                                  + ["last_command", "target_command"] + [f"plan{i}" for i in range(n - 1)]
                                  + ["innovation_average", "rejected_run"])
@@ -204,35 +215,42 @@ class NMPCController(Block):
     # -- pieces ---------------------------------------------------------------------------------------------
 
     @property
+    def _offset_pole(self) -> float:
+        return math.exp(-self.sample_time / OFFSET_TIME_CONSTANT)
+
+    @property
     def _meter_pole(self) -> float:
         return math.exp(-self.sample_time / self.flow_time_constant) if self.flow_time_constant > 0 else 0.0
 
     def _noise(self) -> np.ndarray:
         theta_std = self.conductance_rate * self.sample_time
-        return np.diag(np.r_[np.square(STATE_NOISE), theta_std**2, (1e-3) ** 2])
+        offset_std = self.disturbance_rate / LPM * self.sample_time
+        return np.diag(np.r_[np.square(STATE_NOISE), theta_std**2, offset_std**2, (1e-3) ** 2])
 
     def _measurement_variance(self) -> float:
         return self.flow_variance / LPM**2
 
-    def _ekf_matrices(self, zr: np.ndarray, u_mm: float, theta: float) -> tuple[np.ndarray, float, np.ndarray]:
-        z_next, y, jac = self._ekf_step(zr, u_mm, [theta, 0.0])
+    def _ekf_matrices(self, zr: np.ndarray, u_mm: float, theta: float, offset: float
+                      ) -> tuple[np.ndarray, float, np.ndarray]:
+        z_next, y, jac = self._ekf_step(zr, u_mm, [theta, offset])
         a = self._meter_pole
         J = np.asarray(jac, dtype=float)  # d[z_next; y]/d[z; theta; d]
         Fm = np.eye(NX)
-        Fm[:3, :4] = J[:3, :4]
-        Fm[4, :4] = (1 - a) * J[3, :4]
-        Fm[4, 4] = a
+        Fm[:3, :5] = J[:3, :5]
+        Fm[4, 4] = self._offset_pole
+        Fm[5, :5] = (1 - a) * J[3, :5]
+        Fm[5, 5] = a
         return np.asarray(z_next, dtype=float).ravel(), float(y), Fm
 
-    def target_command(self, reference: float, theta: float) -> tuple[float, float]:
+    def target_command(self, reference: float, theta: float, offset: float = 0.0) -> tuple[float, float]:
         """Return the command [m] whose rest flow is ``reference`` [m^3/s] at conductance ``theta``, and its pressure.
 
-        The needle's law gives the pressure [Pa], the valve's table (monotone in x) the position: safeguarded
-        Newton, ``INVERSE_ITERATIONS`` steps. A reference beyond reach gets the stroke's end.
+        The needle's law gives the pressure [Pa], the valve's table (monotone in x) plus the offset [L/min] the
+        position: safeguarded Newton, ``INVERSE_ITERATIONS`` steps. A reference beyond reach gets the stroke's end.
         """
         m = self.model
         pb = (reference / (theta * m.needle_gain)) ** 2 / BAR
-        x = float(self._inverse(reference / LPM, pb, self.stroke_min / MM, self.stroke_max / MM))
+        x = float(self._inverse(reference / LPM - offset, pb, self.stroke_min / MM, self.stroke_max / MM))
         return x * MM, pb * BAR
 
     # -- the Block interface --------------------------------------------------------------------------------
@@ -257,11 +275,11 @@ class NMPCController(Block):
             pressure = float(brentq(excess, lo, hi, xtol=1e-6 * hi))
         theta = min(max(flow / (m.needle_gain * math.sqrt(pressure)), THETA_RANGE[0]), THETA_RANGE[1])
         s = np.zeros(len(self.state_names))
-        s[:NX] = [x / MM, 0.0, pressure / BAR, theta, flow / LPM]
+        s[:NX] = [x / MM, 0.0, pressure / BAR, theta, 0.0, flow / LPM]
         # Steady-state covariance: the DARE of the filter at this point (a priori), then one update.
-        _, _, Fm = self._ekf_matrices(s[:3], x / MM, theta)
+        _, _, Fm = self._ekf_matrices(s[:3], x / MM, theta, 0.0)
         H = np.zeros((1, NX))
-        H[0, 4] = 1.0
+        H[0, 5] = 1.0
         R = np.array([[self._measurement_variance()]])
         try:
             prior = sla.solve_discrete_are(Fm.T, H.T, self._noise(), R)
@@ -277,7 +295,7 @@ class NMPCController(Block):
         self.state = s
         # One evaluation of each function now: their first call allocates, and would count in the first step.
         u_flat = np.full((1, self.horizon), x / MM)
-        w_flat = np.tile([[theta], [0.0]], (1, self.horizon))
+        w_flat = np.tile([[theta], [0.0]], (1, self.horizon))  # d = 0 at rest
         self._trajectory(s[:3], u_flat, w_flat)
         self._simulation(s[:3], u_flat, w_flat)
         self.status = 0
@@ -296,19 +314,19 @@ class NMPCController(Block):
         s = self.state
         status = 0
         u_last = s[_LAST]
-        zr, theta, meter = s[:3].copy(), float(s[3]), float(s[4])
+        zr, theta, offset, meter = s[:3].copy(), float(s[3]), float(s[4]), float(s[5])
         P = s[_COV].reshape(NX, NX)
         # 1. EKF: predict over the last interval, then correct with the meter's sample.
-        z_pred, y_mean, Fm = self._ekf_matrices(zr, u_last / MM, theta)
+        z_pred, y_mean, Fm = self._ekf_matrices(zr, u_last / MM, theta, offset)
         a = self._meter_pole
-        xh = np.r_[z_pred, theta, a * meter + (1 - a) * y_mean]
+        xh = np.r_[z_pred, theta, self._offset_pole * offset, a * meter + (1 - a) * y_mean]
         P = Fm @ P @ Fm.T + self._noise()
         flow = y[0]
         run = float(s[-1])
         drift = float(s[-2])
-        if math.isfinite(flow) and P[4, 4] >= 0.0:
-            S = P[4, 4] + self._measurement_variance()
-            innovation = flow / LPM - xh[4]
+        if math.isfinite(flow) and P[5, 5] >= 0.0:
+            S = P[5, 5] + self._measurement_variance()
+            innovation = flow / LPM - xh[5]
             if abs(innovation) > self.outlier_sigma * math.sqrt(S):
                 # One sample off is an outlier; the same side OUTLIER_RUN times running is the load changing:
                 # open the conductance's variance and take the sample.
@@ -316,7 +334,7 @@ class NMPCController(Block):
                 run = run + side if run * side > 0 else side
                 if abs(run) >= OUTLIER_RUN:
                     P[3, 3] += THETA_JUMP**2
-                    S = P[4, 4] + self._measurement_variance()
+                    S = P[5, 5] + self._measurement_variance()
                     run = 0.0
                 else:
                     status |= OUTLIER
@@ -327,13 +345,13 @@ class NMPCController(Block):
                 drift += DRIFT_WEIGHT * (innovation / math.sqrt(S) - drift)
                 if abs(drift) > DRIFT_LEVEL:
                     P[3, 3] += THETA_DRIFT**2
-                    S = P[4, 4] + self._measurement_variance()
+                    S = P[5, 5] + self._measurement_variance()
                     drift = 0.0
             if not status & OUTLIER:
-                K = P[:, 4] / S
+                K = P[:, 5] / S
                 xh = xh + K * innovation
                 IKH = np.eye(NX)
-                IKH[:, 4] -= K
+                IKH[:, 5] -= K
                 P = IKH @ P @ IKH.T + np.outer(K, K) * self._measurement_variance()
         else:
             status |= HELD
@@ -341,13 +359,13 @@ class NMPCController(Block):
         xh[2] = max(xh[2], 1e-3)
         P = 0.5 * (P + P.T)
         # 2. The target and the plan to linearize about.
-        u_s, p_s = self.target_command(reference, xh[3])
+        u_s, p_s = self.target_command(reference, xh[3], xh[4])
         n = self.horizon
         plan = np.r_[s[_PLAN][1:], u_s]  # the last plan, shifted; its end at the new target
         plan = np.clip(plan, self.stroke_min, self.stroke_max)
         u_nom = np.r_[plan[:n - 1], u_s] / MM
         z_s = np.array([u_s / MM, 0.0, p_s / BAR])
-        w = np.array([xh[3], 0.0])
+        w = np.array([xh[3], xh[4]])
         solved = None
         for _ in range(SQP_ITERATIONS):
             solved = self._solve(xh[:3], w, u_nom, u_last / MM, reference / LPM, z_s)
@@ -379,7 +397,7 @@ class NMPCController(Block):
         new[-1] = run
         self.state = new
         self.status = status
-        self.info = {"estimate": float(xh[4]) * LPM, "theta": float(xh[3]),
+        self.info = {"estimate": float(xh[5]) * LPM, "theta": float(xh[3]), "offset": float(xh[4]) * LPM,
                      "target_command": u_s, "solve_time_s": time.perf_counter() - started}
         return guarded
 
@@ -463,6 +481,7 @@ class NMPCController(Block):
                 "move_weight": self.move_weight, "stroke_min": self.stroke_min, "stroke_max": self.stroke_max,
                 "rate_limit": self.rate_limit, "flow_time_constant": self.flow_time_constant,
                 "flow_variance": self.flow_variance, "conductance_rate": self.conductance_rate,
+                "disturbance_rate": self.disturbance_rate,
                 "outlier_sigma": self.outlier_sigma}
 
     @classmethod

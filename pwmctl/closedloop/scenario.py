@@ -317,13 +317,15 @@ class MPCSpec:
 
 @dataclass(frozen=True)
 class NMPCSpec:
-    """Horizon, weights and the conductance's expected rate of change of the nonlinear MPC (controllers/nmpc.py)."""
+    """Horizon, weights and the EKF's disturbance rates of the nonlinear MPC (controllers/nmpc.py)."""
 
     horizon: int = _spec(_Rule("horizon", kind="integer", default=20, low=4, high=200))
     output_weight: float = _spec(_Rule("output_weight", default=1.0, low=0.0, low_open=True))
     move_weight: float = _spec(_Rule("move_weight", default=0.002, low=1e-6))
     conductance_rate: float = _spec(_Rule("conductance_rate_per_s", default=0.05, unit="1/s", low=0.0,
                                           low_open=True, high=100.0))
+    disturbance_rate: float = _spec(_Rule("disturbance_rate_lpm_per_s", default=0.2, scale=LPM, unit="(L/min)/s",
+                                          low=0.0, low_open=True, high=1000.0))
 
     def __post_init__(self) -> None:
         _check_rules(self)
