@@ -112,6 +112,8 @@ class Block(ABC):
     state_names: tuple[str, ...] = ()
     #: (linear view) fnmatch patterns of the states that carry the signal; None = all. See controllers/linear.py.
     signal_states: ClassVar[tuple[str, ...] | None] = None
+    #: (linear view) how still the view must be, relative, before :func:`controllers.linear.settle` stops.
+    settle_tolerance: ClassVar[float] = 1e-11
 
     def __init__(self, sample_time: float) -> None:
         self.sample_time = check_number(self.kind or "block", "sample_time_s", sample_time, low=0.0, low_open=True)

@@ -334,13 +334,14 @@ def _step_sizes(J: np.ndarray, n: int, values: np.ndarray, out_scale: float, rel
     return h
 
 
-def settle(block: Block, u: float, y: Any, *, check_every: int = 200, max_steps: int = 20000, tol: float = 1e-11
-           ) -> int:
+def settle(block: Block, u: float, y: Any, *, check_every: int = 200, max_steps: int = 20000,
+           tol: float | None = None) -> int:
     """Step ``block`` at constant ``u`` and ``y`` until its linear view stops changing; return the steps taken.
 
     This brings a Kalman estimator's covariance (held fixed by the view) to its steady state. Every
     ``check_every`` steps the block is linearized; it has settled when no entry of the view (in its state
-    units, see :attr:`LinearView.state_scale`) moved by more than ``tol`` relative to the largest.
+    units, see :attr:`LinearView.state_scale`) moved by more than ``tol`` relative to the largest (default: the
+    block's ``settle_tolerance``).
 
     Raises
     ------
@@ -355,6 +356,10 @@ def settle(block: Block, u: float, y: Any, *, check_every: int = 200, max_steps:
                  [view.D_u], view.D_y]
         return np.concatenate([np.ravel(p) for p in parts])
 
+    if tol is None:
+        tol = block.settle_tolerance
+        if getattr(block, "law", None) is not None:  # a law on an estimator: the looser of the two
+            tol = max(tol, block.law.settle_tolerance)
     last = signature()
     steps = 0
     while steps < max_steps:

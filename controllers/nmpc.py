@@ -35,7 +35,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, ClassVar
 
 import casadi as ca
 import numpy as np
@@ -144,6 +144,10 @@ class NMPCController(Block):
     """
 
     kind = "nmpc"
+    #: Its linear view is a finite-difference linearization through a QP solved to 1e-10, and its covariance creeps
+    #: (a few parts in 1e9 a thousand samples, along the nearly unobservable conductance-pressure direction): it
+    #: settles to 1e-7.
+    settle_tolerance: ClassVar[float] = 1e-7
     #: The linear view (controllers/linear.py) perturbs these; not the covariance or the outlier counters.
     signal_states = ("x_mm", "v", "pressure_bar", "theta", "offset_lpm", "meter_lpm", "last_command",
                      "target_command", "plan*")
@@ -287,7 +291,8 @@ class NMPCController(Block):
             prior = np.eye(NX) * 1e-2
         gain = prior @ H.T / (H @ prior @ H.T + R)
         post = (np.eye(NX) - gain @ H) @ prior
-        s[_COV] = (0.5 * (post + post.T)).ravel()
+        post = 0.5 * (post + post.T)
+        s[_COV] = post.ravel()
         s[_LAST] = x
         s[_TARGET] = x
         s[_PLAN] = x

@@ -663,3 +663,17 @@ def test_a_sweep_that_would_simulate_beyond_a_day_is_refused(mc_file, tmp_path):
     with pytest.raises(ScenarioError, match=r"sweep = \"400 runs\": of duration_s = 600.0 simulate 2.4e\+05 s of "
                        r"plant time; a sweep may simulate at most 200000 s"):
         load_scenario(path)
+
+
+def test_a_sweep_runs_the_nmpc_designed_on_the_nominal_plant(tmp_path):
+    """The NMPC goes through the sweep's plain-data design like any controller, and its linear view settles."""
+    path = small_monte_carlo(tmp_path, runs=2, **{'kind = "pi"': 'kind = "nmpc"',
+                                                  'feedback = "estimate"': 'feedback = "measurement"'})
+    result = run_sweep(load_scenario(path), workers=1)
+    assert result.completed == 2 and result.failed == 0
+    assert result.design["kind"] == "nmpc"
+    for row in result.rows:
+        m = row["metrics"]
+        assert row["status"] == "ok" and m["constraint_violations"] == 0
+        assert m["loop_phase_margin_deg"] is not None  # the margins of its linear view on the run's plant
+        assert m["solve_time_median_ms"] < 20.0
