@@ -111,10 +111,11 @@ ACTIVE_TOLERANCE = 1e-9
 _COV = slice(NX, NX + NX * NX)
 _LAST = NX + NX * NX
 _TARGET = _LAST + 1
-_PLAN = slice(_TARGET + 1, -2)  # plan0 .. plan{N-2}; then innovation_average and rejected_run
+_PLAN = slice(_TARGET + 1, -3)  # plan0 .. plan{N-2}; then reference_path_lpm, innovation_average, rejected_run
+_REFERENCE_PATH = -3
 
 _KEYS = ("horizon", "output_weight", "move_weight", "stroke_min", "stroke_max", "rate_limit", "flow_time_constant",
-         "flow_variance", "conductance_rate", "disturbance_rate", "outlier_sigma")
+         "flow_variance", "conductance_rate", "disturbance_rate", "outlier_sigma", "reference_time_constant")
 _REQUIRED = ("model", "stroke_min", "stroke_max", "rate_limit", "flow_time_constant", "flow_variance")
 
 
@@ -140,6 +141,8 @@ class NMPCController(Block):
         The expected rate of change of the delivered-flow offset d [(m^3/s)/s].
     outlier_sigma
         Innovation gate in standard deviations.
+    reference_time_constant
+        The reference path's time constant [s] (0: the reference itself over the whole horizon).
 
     """
 
@@ -155,7 +158,8 @@ class NMPCController(Block):
     def __init__(self, model: NonlinearModel, *, horizon: int = 20, output_weight: float = 1.0,
                  move_weight: float = 0.002, stroke_min: float, stroke_max: float, rate_limit: float,
                  flow_time_constant: float, flow_variance: float, conductance_rate: float = 0.05,
-                 disturbance_rate: float = 0.2 * LPM, outlier_sigma: float = 5.0) -> None:
+                 disturbance_rate: float = 0.2 * LPM, outlier_sigma: float = 5.0,
+                 reference_time_constant: float = 0.0) -> None:
         k = self.kind
         if not isinstance(model, NonlinearModel):
             raise ControllerError(f"{k}.model: expected a NonlinearModel, got {type(model).__name__}")
@@ -171,13 +175,15 @@ class NMPCController(Block):
         self.flow_variance = check_number(k, "flow_variance", flow_variance, low=0.0, low_open=True)
         self.conductance_rate = check_number(k, "conductance_rate", conductance_rate, low=0.0, low_open=True)
         self.disturbance_rate = check_number(k, "disturbance_rate", disturbance_rate, low=0.0, low_open=True)
+        self.reference_time_constant = check_number(k, "reference_time_constant", reference_time_constant, low=0.0,
+                                                    high=100.0)
         self.outlier_sigma = check_number(k, "outlier_sigma", outlier_sigma, low=1.0, low_open=True)
         super().__init__(model.sample_time)
         n = self.horizon
         self.state_names = tuple(["x_mm", "v", "pressure_bar", "theta", "offset_lpm", "meter_lpm"]
                                  + [f"P{i}_{j}" for i in range(NX) for j in range(NX)]
                                  + ["last_command", "target_command"] + [f"plan{i}" for i in range(n - 1)]
-                                 + ["innovation_average", "rejected_run"])
+                                 + ["reference_path_lpm", "innovation_average", "rejected_run"])
         self.state = np.zeros(len(self.state_names))
         self._functions()
 
@@ -296,6 +302,7 @@ class NMPCController(Block):
         s[_LAST] = x
         s[_TARGET] = x
         s[_PLAN] = x
+        s[_REFERENCE_PATH] = flow / LPM
         s[-2:] = 0.0
         self.state = s
         # One evaluation of each function now: their first call allocates, and would count in the first step.
@@ -370,10 +377,16 @@ class NMPCController(Block):
         plan = np.clip(plan, self.stroke_min, self.stroke_max)
         u_nom = np.r_[plan[:n - 1], u_s] / MM
         z_s = np.array([u_s / MM, 0.0, p_s / BAR])
+        # The reference path: a first-order approach to the reference from where the path was (none with a time
+        # constant of 0), over the horizon.
+        r_lpm = reference / LPM
+        a_r = math.exp(-self.sample_time / self.reference_time_constant) if self.reference_time_constant > 0 else 0.0
+        path_start = float(s[_REFERENCE_PATH])
+        path = r_lpm + (path_start - r_lpm) * a_r ** np.arange(1, n + 1)
         w = np.array([xh[3], xh[4]])
         solved = None
         for _ in range(SQP_ITERATIONS):
-            solved = self._solve(xh[:3], w, u_nom, u_last / MM, reference / LPM, z_s)
+            solved = self._solve(xh[:3], w, u_nom, u_last / MM, path, z_s)
             if solved is None:
                 break
             moved = np.max(np.abs(solved - u_nom[:n - 1]))
@@ -398,6 +411,7 @@ class NMPCController(Block):
         new[_LAST] = guarded
         new[_TARGET] = u_s
         new[_PLAN] = np.r_[plan_free[1:], u_s] if plan_free.size > 1 else u_s
+        new[_REFERENCE_PATH] = path[0]
         new[-2] = drift
         new[-1] = run
         self.state = new
@@ -486,7 +500,7 @@ class NMPCController(Block):
                 "move_weight": self.move_weight, "stroke_min": self.stroke_min, "stroke_max": self.stroke_max,
                 "rate_limit": self.rate_limit, "flow_time_constant": self.flow_time_constant,
                 "flow_variance": self.flow_variance, "conductance_rate": self.conductance_rate,
-                "disturbance_rate": self.disturbance_rate,
+                "disturbance_rate": self.disturbance_rate, "reference_time_constant": self.reference_time_constant,
                 "outlier_sigma": self.outlier_sigma}
 
     @classmethod

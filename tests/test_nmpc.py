@@ -151,3 +151,12 @@ def test_the_nmpc_removes_a_load_change():
     assert d["recovery_time_s"] is not None and d["recovery_time_s"] < 3.0
     assert d["steady_state_error_pct"] < 0.5
     assert m["steady_state_error_pct"] < 0.5
+
+
+def test_a_reference_path_makes_the_first_move_smaller(model):
+    """reference_time_constant > 0: the cost follows a first-order path to the new reference, not the step."""
+    moves = {}
+    for tau in (0.0, 0.2):
+        c = nmpc(model, reference_time_constant=tau)
+        moves[tau] = abs(c.step(5.5 * LPM, [model.flow0, math.nan]) - model.command0)
+    assert moves[0.2] < 0.8 * moves[0.0]

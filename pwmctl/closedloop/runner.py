@@ -134,6 +134,7 @@ def design_controller(scenario: Any) -> Design:
         law = NMPCController(load_nonlinear_model(scenario.model_path), horizon=nm.horizon,
                              output_weight=nm.output_weight, move_weight=nm.move_weight,
                              conductance_rate=nm.conductance_rate, disturbance_rate=nm.disturbance_rate,
+                             reference_time_constant=nm.reference_time_constant,
                              flow_time_constant=0.0 if on_estimate else fs.time_constant,
                              flow_variance=max(variance, (1e-4 * LPM) ** 2),
                              outlier_sigma=scenario.estimator.outlier_sigma, stroke_min=lo, stroke_max=hi,

@@ -326,6 +326,8 @@ class NMPCSpec:
                                           low_open=True, high=100.0))
     disturbance_rate: float = _spec(_Rule("disturbance_rate_lpm_per_s", default=0.2, scale=LPM, unit="(L/min)/s",
                                           low=0.0, low_open=True, high=1000.0))
+    reference_time_constant: float = _spec(_Rule("reference_time_constant_s", default=0.0, unit="s", low=0.0,
+                                                 high=100.0))
 
     def __post_init__(self) -> None:
         _check_rules(self)

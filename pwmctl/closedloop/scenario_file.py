@@ -18,7 +18,7 @@ Keys (defaults in brackets; ``*`` marks a required key)::
     [controller.mpc]     horizon [40], control_horizon [8], output_weight [1], move_weight [0.05],
                   gain_schedule [false], max_iter [100], reference_time_constant_s [0.3]
     [controller.nmpc]    horizon [20], output_weight [1], move_weight [0.002], conductance_rate_per_s [0.05],
-                  disturbance_rate_lpm_per_s [0.2]
+                  disturbance_rate_lpm_per_s [0.2], reference_time_constant_s [0]
                   (needs a model file with a nonlinear_model: pwmctl identify writes one)
     [estimator]   enabled [true], sensors [["flow"]], disturbance_rate_lpm_per_s [1], outlier_sigma [5]
     [sensors.flow], [sensors.pressure]   display names of FlowSensorParams / PressureSensorParams fields
