@@ -73,7 +73,9 @@ def nonlinear_model(params: ValveParams, *, operating_point: IdentificationPoint
     drive = params.drive
     n0 = drive.pump_speed if drive is not None else k[kernel.VALVE_SPEED]
     n_grid = n0 * np.asarray(speed_ratios, dtype=float) if drive is not None else np.array([n0])
-    tight = SolverOptions(rtol=1e-6, atol=1e-3)
+    # rtol 1e-5: 0.5 ms a periodic state against 1.5 ms at 1e-6, and 4e-7 L/min from it, against the
+    # interpolation's 0.02 L/min between grid points.
+    options = SolverOptions(rtol=1e-5, atol=1e-3)
     flow = np.empty((x_grid.size, p_grid.size, n_grid.size))
     total, done = flow.size, 0
     for c, n in enumerate(n_grid):
@@ -81,7 +83,7 @@ def nonlinear_model(params: ValveParams, *, operating_point: IdentificationPoint
                                                                                                    pump_speed=n))
         for b, pa in enumerate(p_grid):
             for a, x in enumerate(x_grid):
-                flow[a, b, c] = max(delivered_flow(plant, float(x), float(pa), tight), 0.0)
+                flow[a, b, c] = max(delivered_flow(plant, float(x), float(pa), options), 0.0)
                 done += 1
             if progress:
                 progress(done, total)
