@@ -7,7 +7,9 @@ and loads it with ``casadi.external``. A second process finds the library and on
 
 The cache is ``$PWMCTL_CACHE_DIR`` or ``~/.cache/pwmctl/casadi``. A library is compiled into a temporary name
 and renamed into place, so two processes compiling the same function at once, or one killed while compiling,
-never leave a half-written library under the final name. Without a C compiler (``$CC``, else ``cc``), or when
+never leave a half-written library under the final name; a library that does not load (another machine's, on a
+shared home) is compiled again. A compile killed outright leaves its temporary ``.gen-*`` folder behind (only disk).
+Without a C compiler (``$CC``, else ``cc``), or when
 compiling fails, the function is used as it is, in the virtual machine: slower, the same numbers.
 """
 
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -49,23 +52,24 @@ def compiled(function: ca.Function) -> ca.Function:
         folder = cache_dir()
         folder.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=folder, prefix=".gen-") as work:
-            source_name = f"{name}.c"
-            generator = ca.CodeGenerator(source_name, {"with_header": False})
+            generator = ca.CodeGenerator(f"{name}.c", {"with_header": False})
             generator.add(function)
-            cwd = os.getcwd()
-            os.chdir(work)
-            try:
-                generator.generate()
-            finally:
-                os.chdir(cwd)
-            source = Path(work) / source_name
-            digest = hashlib.sha256(source.read_bytes() + ca.__version__.encode()).hexdigest()[:24]
-            library = folder / f"{name}-{digest}.so"
-            if not library.exists():
-                partial = Path(work) / f"{name}.so"
-                subprocess.run([cc, "-O2", "-fPIC", "-shared", str(source), "-o", str(partial), "-lm"],
-                               check=True, capture_output=True, timeout=300)
-                os.replace(partial, library)  # atomic: a library under its final name is always whole
-        return ca.external(name, str(library))
+            source = Path(generator.generate(work + os.sep))  # into the temporary folder, no chdir
+            # The library depends on the source, casadi, the compiler and the machine: a shared home folder
+            # may hold another machine's libraries.
+            key = b"|".join([source.read_bytes(), ca.__version__.encode(), cc.encode(),
+                             platform.machine().encode(), platform.system().encode()])
+            library = folder / f"{name}-{hashlib.sha256(key).hexdigest()[:24]}.so"
+            for attempt in range(2):
+                if not library.exists() or attempt == 1:
+                    partial = Path(work) / f"{name}-{attempt}.so"
+                    subprocess.run([cc, "-O2", "-fPIC", "-shared", str(source), "-o", str(partial), "-lm"],
+                                   check=True, capture_output=True, timeout=300)
+                    os.replace(partial, library)  # atomic: a library under its final name is always whole
+                try:
+                    return ca.external(name, str(library))
+                except RuntimeError:
+                    if attempt == 1:
+                        raise  # a library it has just compiled does not load: use the function as it is
     except (OSError, subprocess.SubprocessError, RuntimeError):
         return function

@@ -101,6 +101,8 @@ LINE_SEARCH_HALVINGS = 2
 TRUSTED_STEP = 0.5
 #: Squarings of the terminal cost's Lyapunov sum (2^10 samples).
 LYAPUNOV_DOUBLINGS = 10
+#: Hewer iterations that refine the reset's Riccati solution to the filter's fixed point.
+RICCATI_REFINEMENT = 6
 #: Newton steps of the static inverse (the target command); 1e-9 mm after 8 on the rig's table.
 INVERSE_ITERATIONS = 12
 #: Constraint changes the QP may take, per variable.
@@ -147,9 +149,10 @@ class NMPCController(Block):
     """
 
     kind = "nmpc"
-    #: Its linear view is a finite-difference linearization through a QP solved to 1e-10, and its covariance creeps
-    #: (a few parts in 1e9 a thousand samples, along the nearly unobservable conductance-pressure direction): it
-    #: settles to 1e-7.
+    #: Its linear view is a finite-difference linearization through a QP solved to 1e-10, and at a constant input
+    #: its state still moves by parts in 1e8 over thousands of samples (measured: 5e-8 of the covariance in 2000,
+    #: with the covariance started at the filter's own fixed point), as the loop it closes with its model comes
+    #: to rest: it settles to 1e-7.
     settle_tolerance: ClassVar[float] = 1e-7
     #: The linear view (controllers/linear.py) perturbs these; not the covariance or the outlier counters.
     signal_states = ("x_mm", "v", "pressure_bar", "theta", "offset_lpm", "meter_lpm", "last_command",
@@ -166,7 +169,7 @@ class NMPCController(Block):
         self.model = model
         self.horizon = int(check_number(k, "horizon", horizon, low=4, high=200, integer=True))
         self.output_weight = check_number(k, "output_weight", output_weight, low=0.0, low_open=True)
-        self.move_weight = check_number(k, "move_weight", move_weight, low=1e-6 * self.output_weight)
+        self.move_weight = check_number(k, "move_weight", move_weight, low=1e-6)
         self.stroke_min = check_number(k, "stroke_min", stroke_min, low=0.0)
         self.stroke_max = check_number(k, "stroke_max", stroke_max, low=self.stroke_min, low_open=True,
                                        high=model.stroke * (1 + 1e-12))
@@ -295,8 +298,29 @@ class NMPCController(Block):
             prior = sla.solve_discrete_are(Fm.T, H.T, self._noise(), R)
         except (ValueError, np.linalg.LinAlgError):
             prior = np.eye(NX) * 1e-2
+        # Refine to the step's own fixed point (Hewer's iteration: the gain from the covariance, then the covariance
+        # of that gain from a Lyapunov equation; quadratic): the Riccati solver's answer for this nearly
+        # unobservable pair (the conductance against the pressure) is a few parts in 1e9 off it, and the filter
+        # would creep there over thousands of samples.
+        Q = self._noise()
+        for _ in range(RICCATI_REFINEMENT):
+            gain = prior[:, 5] / (prior[5, 5] + R[0, 0])
+            IKH = np.eye(NX)
+            IKH[:, 5] -= gain
+            closed = Fm @ IKH
+            try:
+                new = sla.solve_discrete_lyapunov(closed, Fm @ np.outer(gain, gain) @ Fm.T * R[0, 0] + Q)
+            except (ValueError, np.linalg.LinAlgError):
+                break
+            if not np.all(np.isfinite(new)):
+                break
+            done = np.max(np.abs(new - prior)) <= 1e-15 * np.max(np.abs(new))
+            prior = 0.5 * (new + new.T)
+            if done:
+                break
         gain = prior @ H.T / (H @ prior @ H.T + R)
-        post = (np.eye(NX) - gain @ H) @ prior
+        IKH = np.eye(NX) - gain @ H
+        post = IKH @ prior @ IKH.T + gain @ R @ gain.T
         post = 0.5 * (post + post.T)
         s[_COV] = post.ravel()
         s[_LAST] = x
@@ -345,7 +369,9 @@ class NMPCController(Block):
                 side = 1.0 if innovation > 0 else -1.0
                 run = run + side if run * side > 0 else side
                 if abs(run) >= OUTLIER_RUN:
-                    P[3, 3] += THETA_JUMP**2
+                    # The jump happened over the last interval: its variance enters before the prediction, so
+                    # that it reaches the meter's row (the gain depends on theta's covariance with the meter).
+                    P += np.outer(Fm[:, 3], Fm[:, 3]) * THETA_JUMP**2
                     S = P[5, 5] + self._measurement_variance()
                     run = 0.0
                 else:
@@ -356,7 +382,7 @@ class NMPCController(Block):
                 # inside the gate: their normalized average, past DRIFT_LEVEL, opens theta's variance a little.
                 drift += DRIFT_WEIGHT * (innovation / math.sqrt(S) - drift)
                 if abs(drift) > DRIFT_LEVEL:
-                    P[3, 3] += THETA_DRIFT**2
+                    P += np.outer(Fm[:, 3], Fm[:, 3]) * THETA_DRIFT**2
                     S = P[5, 5] + self._measurement_variance()
                     drift = 0.0
             if not status & OUTLIER:
@@ -484,13 +510,28 @@ class NMPCController(Block):
             return None
         step = sol["x"]
         if np.max(np.abs(step)) <= TRUSTED_STEP:  # a small step: the linearization holds, no search
-            return free + step
+            return self._feasible(free + step, u_last)
         for _ in range(LINE_SEARCH_HALVINGS + 1):
-            trial = np.r_[free + step, u_nom[-1]]
+            trial = np.r_[self._feasible(free + step, u_last), u_nom[-1]]
             if self._cost(z0, w, trial, u_last, r, z_s, Pf) < base:
                 return trial[:nf]
             step = 0.5 * step
-        return free.copy()
+        return self._feasible(free.copy(), u_last)
+
+    def _feasible(self, plan: np.ndarray, u_last: float) -> np.ndarray:
+        """Return ``plan`` (mm) inside the stroke and the rate limit from ``u_last``, entry by entry.
+
+        The QP's own answer already is, to its tolerance; a halved step or the shifted plan need not be (the
+        nominal plan starts from a command the last guard may have clipped), and the plan is the next
+        linearization's start.
+        """
+        lo, hi = self.stroke_min / MM, self.stroke_max / MM
+        rate = self.rate_limit * self.sample_time / MM
+        out = np.empty_like(plan)
+        previous = u_last
+        for i, value in enumerate(plan):
+            previous = out[i] = min(max(value, previous - rate, lo), previous + rate, hi)
+        return out
 
     # -- the file -------------------------------------------------------------------------------------------
 

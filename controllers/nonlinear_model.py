@@ -142,6 +142,20 @@ class NonlinearModel:
     pump_speed0: float
     substeps: int
 
+    def __post_init__(self) -> None:
+        # A model built directly (or by dataclasses.replace) is checked as one read from a file is.
+        if not isinstance(self.substeps, int) or isinstance(self.substeps, bool) or not 1 <= self.substeps <= 1000:
+            raise ParameterError(f"nonlinear_model.substeps = {self.substeps!r}: must be an integer in [1, 1000]")
+        grids = (np.asarray(self.positions).size, np.asarray(self.pressures).size, np.asarray(self.speeds).size)
+        if np.shape(self.flow) != grids or not np.all(np.isfinite(self.flow)):
+            raise ParameterError(f"nonlinear_model.delivered_flow: must be {grids[0]} x {grids[1]} x {grids[2]} "
+                                 "finite numbers (its grids)")
+        for name in ("sample_time", "mass", "servo_kp", "force_limit", "stroke", "polytropic_exponent",
+                     "line_compliance", "inertance", "needle_gain", "needle_area", "pump_speed0"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ParameterError(f"nonlinear_model.{name} = {value!r}: must be a finite number > 0")
+
     @property
     def has_end_node(self) -> bool:
         """True when the needle valve's end of the line has its own node (accumulator or compliance)."""
@@ -440,8 +454,8 @@ class NonlinearModel:
                 load_pressure0=pos_("operating_point.load_pressure_bar", op["load_pressure_bar"]) * BAR,
                 pump_speed0=pos_("operating_point.pump_speed_rpm", op["pump_speed_rpm"]) * (2 * math.pi / 60),
                 substeps=substeps)
-        except (KeyError, TypeError) as exc:
-            raise ParameterError(f"{source}: nonlinear_model is incomplete (missing or bad {exc}); re-identify the "
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ParameterError(f"{source}: nonlinear_model is incomplete or malformed ({exc}); re-identify the "
                                  "plant with pwmctl identify") from None
 
 

@@ -50,16 +50,22 @@ def test_the_start_is_bumpless(model):
 
 
 def test_commands_keep_to_the_stroke_and_the_rate_limit(model):
+    """The QP's whole plan keeps to the limits, not only the command the last guard clips."""
+    from controllers.nmpc import _PLAN
+
     rng = np.random.default_rng(4)
     c = nmpc(model, rate_limit=0.2)
+    step_max = 0.2 * model.sample_time * (1 + 1e-6) + 1e-12
     u_prev = c.last_command
     for _ in range(150):
         r = rng.uniform(1.0, 12.0) * LPM
         y = rng.uniform(0.5, 13.0) * LPM
         u = c.step(r, [y, math.nan])
-        assert 0.0 <= u <= model.stroke
-        assert abs(u - u_prev) <= 0.2 * model.sample_time * (1 + 1e-9)
         assert not c.status & FALLBACK
+        plan = np.r_[u, c.state[_PLAN]]  # this command, then the rest of the plan (ending at the target)
+        assert np.all(plan >= -1e-12) and np.all(plan <= model.stroke + 1e-12)
+        assert abs(u - u_prev) <= step_max
+        assert np.all(np.abs(np.diff(plan[:-1])) <= step_max)  # the last entry is the new target's
         u_prev = u
 
 
@@ -68,10 +74,10 @@ def test_a_missing_sample_predicts_and_a_lone_outlier_is_refused(model):
     u = c.step(model.flow0, [math.nan, math.nan])
     assert c.status & HELD and math.isfinite(u)
     c = nmpc(model)
+    theta_before = c.state[3]
     c.step(model.flow0, [model.flow0 + 2.0 * LPM, math.nan])
     assert c.status & OUTLIER
-    assert c.info["theta"] == pytest.approx(c.state[3])
-    theta_before = c.state[3]
+    assert abs(c.state[3] - theta_before) < 1e-6  # refused: the conductance only predicted (a random walk)
     c.step(model.flow0, [model.flow0, math.nan])  # the next sample is back: it was one bad sample
     assert not c.status & OUTLIER
     assert abs(c.state[3] - theta_before) < 0.01

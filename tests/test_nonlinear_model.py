@@ -1,6 +1,7 @@
 """The nonlinear cycle-averaged model (issue 15, item 2): its table, its steady states, its file entry."""
 
 import copy
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -75,13 +76,21 @@ def test_a_needle_opening_lowers_the_pressure_and_raises_the_flow(model):
 
 
 def test_the_servo_moves_the_sleeve_within_its_force_limit(model):
-    """A 10 mm step command: the force limit (60 N on 0.1 kg) bounds the acceleration to 600 m/s^2."""
+    """From rest, a sleeve pushed by at most F travels at most F/(2m) t^2: with 1 N on 0.1 kg, 1.39 mm a sample.
+
+    Without the limit the position loop (40 Hz) covers most of a 10 mm step in one sample; the nominal 60 N
+    model does (the bound there is 83 mm), and both end at the command.
+    """
     z0 = model.steady_state(model.command0)
-    z, _ = model.simulate(np.full(30, model.command0 - 10 * MM), z0)
-    v = z[:, 1] * 0.1
-    accel = np.diff(np.r_[0.0, v]) / model.sample_time
-    assert np.max(np.abs(accel)) <= model.force_limit / model.mass * 1.02
-    assert z[-1, 0] * MM == pytest.approx(model.command0 - 10 * MM, abs=0.01 * MM)
+    weak = dataclasses.replace(model, force_limit=1.0)
+    for m, bound in ((weak, 0.5 * 1.0 / model.mass * model.sample_time**2), (model, None)):
+        z, _ = m.simulate(np.full(200, model.command0 - 10 * MM), z0)
+        travelled = abs(z[0, 0] - z0[0]) * MM
+        if bound is not None:
+            assert travelled <= bound * 1.02
+        else:
+            assert travelled > 5 * MM
+        assert z[-1, 0] * MM == pytest.approx(model.command0 - 10 * MM, abs=0.01 * MM)
 
 
 def test_the_file_entry_round_trips_and_bad_values_are_named(model):

@@ -165,6 +165,8 @@ def _cmd_run(args: argparse.Namespace) -> int | None:
     if ratios:
         parts.append("against the physical limit: " + ", ".join(ratios))
     where = f"; wrote {len(files)} files to {args.out}" if args.out else ""
+    if m.get("limit_note"):
+        limit_note = "; " + m["limit_note"]
     print(f"{scenario.name} ({m['controller']} on the {m['feedback']}): " + ", ".join(parts) + where + limit_note)
 
 
@@ -201,14 +203,17 @@ def _cmd_limit(args: argparse.Namespace) -> None:
         _print_json(data)
         return
     m = limit.metrics
+
+    def shown(value: Any, unit: str, never: str = "-") -> str:
+        return never if value is None else f"{value:.3g} {unit}".rstrip()
+
     parts = []
     if scenario.reference.steps:
-        parts.append(f"rise {m['rise_time_s']:.3g} s, overshoot {m['overshoot_pct']:.2g} %, settling (2 %) "
-                     + ("never" if m.get("settling_time_s") is None else f"{m['settling_time_s']:.3g} s"))
+        parts.append(f"rise {shown(m.get('rise_time_s'), 's')}, overshoot {shown(m.get('overshoot_pct'), '%')}, "
+                     f"settling (2 %) {shown(m.get('settling_time_s'), 's', 'never')}")
     for d in m.get("disturbances", []):
-        rec = d.get("recovery_time_s")
-        parts.append(f"{d['kind']} at {d['at_s']:g} s: peak error {d['peak_error_lpm']:.3g} L/min, recovery "
-                     + ("never" if rec is None else f"{rec:.3g} s"))
+        parts.append(f"{d['kind']} at {d['at_s']:g} s: peak error {shown(d.get('peak_error_lpm'), 'L/min')}, "
+                     f"recovery {shown(d.get('recovery_time_s'), 's', 'never')}")
     if not parts:
         parts.append("no reference step and no plant disturbance: nothing to optimize")
     where = f"; wrote {len(files)} files to {args.out}" if args.out else ""

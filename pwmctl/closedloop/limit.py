@@ -220,21 +220,25 @@ def compute_limit(scenario: Any, *, model: NonlinearModel | None = None, linear:
     current = point.command
     rows: list[dict[str, Any]] = []
     for i, (at, kind, value) in enumerate(events):
-        k = int(math.ceil(at / Ts - 1e-9))  # the first sample at or after the event
+        # The first sample at or after the event; interval 0 holds the initial command (the loop's convention:
+        # the first command a block issues is held over interval 1), so an event at 0 is acted on from there.
+        k = max(int(math.ceil(at / Ts - 1e-9)), 1)
         k_next = n_total
         for later in events[i + 1:]:
-            k_next = min(k_next, int(math.ceil(later[0] / Ts - 1e-9)))
+            k_next = min(k_next, max(int(math.ceil(later[0] / Ts - 1e-9)), 1))
         window = min(k_next - k, int(round(WINDOW / Ts)))
-        if window < 4:
-            rows.append({"kind": kind, "at_s": at, "note": "too close to the next event or the run's end"})
-            continue
         z0 = model.steady_state(current, needle_area=p[0] * model.needle_area, pump_speed=p[1] * model.pump_speed0)
-        if kind == "step":
-            target = value
-        else:
+        # The plant and the target change with the event whether or not it gets a window of its own: the
+        # reference as it is after the event (steps and ramps alike), the plant after its disturbance.
+        target = ref.value(at)
+        if kind != "step":
             plant = plant_after(plant, kind, value)
             p = model.parameters(needle_area=plant.load.needle_valve_area,
                                  pump_speed=plant.drive.pump_speed if plant.drive is not None else None)
+        if window < 4:
+            rows.append({"kind": kind, "at_s": at, "note": "too close to the next event or the run's end: "
+                         "optimized with the next one"})
+            continue
         label = f"the physical limit at {at:g} s (target {target / LPM:.4g} L/min)"
         x_target = initial_point(scenario, linear, target=target, params=plant, label=label).command
         x_target = min(max(x_target, stroke[0]), stroke[1])
@@ -255,7 +259,9 @@ def compute_limit(scenario: Any, *, model: NonlinearModel | None = None, linear:
     steps = [(s.at, ref.value(s.at - 1e-9), s.value) for s in ref.steps]
     from pwmctl.closedloop.loop import PLANT_DISTURBANCES
 
-    disturbance_times = [(d.kind, d.start) for d in scenario.disturbances if d.kind in PLANT_DISTURBANCES]
+    # Only the disturbances the model carries have a limit (a valve-speed change is held through, not optimized).
+    disturbance_times = [(d.kind, d.start) for d in scenario.disturbances
+                         if d.kind in PLANT_DISTURBANCES and d.kind in MODELLED]
     metrics = loop_metrics(replay, steps, disturbance_times, ref.value)
     return LimitResult(scenario=scenario, commands=commands, flow_model=flow_model, replay=replay, metrics=metrics,
                        events=rows + skipped)
@@ -270,12 +276,18 @@ def limit_summary(metrics: dict[str, Any]) -> dict[str, Any]:
 
 
 def ratios_to_limit(metrics: dict[str, Any], limit: dict[str, Any]) -> dict[str, float | None]:
-    """Return a run's rise, settling and first recovery time over the limit's (None where either is missing)."""
+    """Return a run's rise, settling and recovery time over the limit's (None where either is missing).
+
+    The recovery is the limit's first disturbance's, against the run's recovery from that same disturbance.
+    """
     def ratio(a: Any, b: Any) -> float | None:
         return float(a) / float(b) if a is not None and b is not None and b > 0 and math.isfinite(a) else None
 
-    rec_run = next((d.get("recovery_time_s") for d in metrics.get("disturbances", [])), None)
-    rec_lim = next((d.get("recovery_time_s") for d in limit.get("disturbances", [])), None)
+    limited = limit.get("disturbances", [])
+    first = limited[0] if limited else None
+    rec_lim = first.get("recovery_time_s") if first else None
+    rec_run = next((d.get("recovery_time_s") for d in metrics.get("disturbances", [])
+                    if first and d.get("kind") == first.get("kind") and d.get("at_s") == first.get("at_s")), None)
     return {"rise_time_vs_limit": ratio(metrics.get("rise_time_s"), limit.get("rise_time_s")),
             "settling_time_vs_limit": ratio(metrics.get("settling_time_s"), limit.get("settling_time_s")),
             "recovery_time_vs_limit": ratio(rec_run, rec_lim)}

@@ -287,9 +287,14 @@ def run_scenario(scenario: Any, *, design: Design | None = None,
         from pwmctl.closedloop.limit import compute_limit, limit_summary, ratios_to_limit
 
         tick("physical limit", 0, 1)
-        limit_result = compute_limit(scenario, linear=design.model, point=point)
-        metrics.update(ratios_to_limit(metrics, limit_result.metrics))
-        metrics["limit"] = limit_summary(limit_result.metrics)
+        try:
+            limit_result = compute_limit(scenario, linear=design.model, point=point)
+        except (ParameterError, SimulationError) as exc:  # the run stands; the limit says why it is missing
+            metrics["limit"] = None
+            metrics["limit_note"] = f"no physical limit: {exc}"
+        else:
+            metrics.update(ratios_to_limit(metrics, limit_result.metrics))
+            metrics["limit"] = limit_summary(limit_result.metrics)
         tick("physical limit", 1, 1)
     return ScenarioResult(scenario=scenario, design=design, loop=loop, metrics=metrics,
                           controller_file=controller_file, initial=point, limit=limit_result)

@@ -475,6 +475,10 @@ class Scenario:
         if c.stroke_min is not None:
             rule = _rule(ControllerSpec, "stroke_min").within(high=top / MM, high_open=True, note=note)
             _check(rule, c.stroke_min, "controller.stroke_min_mm")
+        if c.kind == "nmpc" and c.sample_time is not None and abs(c.sample_time / self.params.cycle_period - 1) > 1e-6:
+            raise _fail("controller.sample_time_s", c.sample_time,
+                        f"the NMPC samples once per PWM cycle ({self.params.cycle_period:.6g} s at this plant's valve "
+                        "speed), as its averaged model does: leave the key out, or give that")
         if c.sample_time is not None:
             rule = _rule(ControllerSpec, "sample_time").within(high=self.duration, note="at most duration_s")
             _check(rule, c.sample_time, "controller.sample_time_s")
