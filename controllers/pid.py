@@ -129,25 +129,36 @@ class PIDController(Block):
         """One sample: reference ``u`` [m^3/s], measurements ``y``; returns the sleeve command [m]."""
         r = float(u)
         flow = float(measurements(y)[0])
-        s = self.state
         if not (math.isfinite(r) and math.isfinite(flow)):
-            self.status = HELD
-            return float(s[I_U])
+            return self._hold()
+        return self._update(r, flow, self.kp, self.ki, self.kd, self.filter_time, 0.0)
+
+    def _hold(self) -> float:
+        """Hold the last command, and say so: an input was missing or not finite."""
+        self.status = HELD
+        return float(self.state[I_U])
+
+    def _update(self, r: float, flow: float, kp: float, ki: float, kd: float, filter_time: float,
+                bias: float, integral_reference: float | None = None) -> float:
+        """Run the law's sample with these gains; ``bias`` [m] is added to the output before the limits.
+
+        ``integral_reference``: what the integral takes as its reference (default r).
+        """
+        s = self.state
         Ts = self.sample_time
-        p = self.kp * (self.setpoint_weight * r - flow)
+        p = kp * (self.setpoint_weight * r - flow)
         ed = self.derivative_weight * r - flow
         span = self.stroke_max - self.stroke_min
-        if self.kd != 0.0:
-            tf = self.filter_time
-            der = (tf * s[I_DER] + self.kd * (ed - s[I_EDPREV])) / (tf + Ts)
+        if kd != 0.0:
+            tf = filter_time
+            der = (tf * s[I_DER] + kd * (ed - s[I_EDPREV])) / (tf + Ts)
             # A derivative kick beyond a whole stroke moves nothing more; bounded, it cannot hold a huge value.
             s[I_DER] = min(max(der, -span), span) if math.isfinite(der) else 0.0
         if math.isfinite(ed):  # r - flow of two huge finite values overflows: keep the last (the state stays finite)
             s[I_EDPREV] = ed
-        v = s[I_INT] + p + s[I_DER]
+        v = s[I_INT] + p + s[I_DER] + bias
         if not math.isfinite(v):  # never a NaN command: hold, and say so
-            self.status = HELD
-            return float(s[I_U])
+            return self._hold()
         step_max = self.rate_limit * Ts
         lo, hi = s[I_U] - step_max, s[I_U] + step_max
         cmd = min(max(v, lo), hi)
@@ -155,7 +166,8 @@ class PIDController(Block):
         clipped = min(max(cmd, self.stroke_min), self.stroke_max)
         if clipped != cmd:
             status |= SATURATED
-        integral = s[I_INT] + self.ki * Ts * (r - flow) + (Ts / self.tracking_time) * (clipped - v)
+        ri = r if integral_reference is None else integral_reference
+        integral = s[I_INT] + ki * Ts * (ri - flow) + (Ts / self.tracking_time) * (clipped - v)
         if math.isfinite(integral):  # an overflowing input must not poison the state for good
             # Bounded as well: huge but finite inputs would otherwise wind it beyond what back-calculation
             # unwinds in any useful time. One stroke either side of the stroke leaves room for the bias that

@@ -177,7 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="scenario file, e.g. scenarios/setpoint-step.toml, or a built-in scenario's name "
                    "(setpoint-step; `pwmctl scenario list`)")
     p.add_argument("--out", help="output folder: timeseries.csv, metrics.json, controller.json, report.html")
-    p.add_argument("--controller", choices=["pi", "pid", "mpc", "nmpc"],
+    # the kinds of pwmctl.closedloop.scenario.CONTROLLER_KINDS (not imported: the CLI starts without numpy)
+    p.add_argument("--controller", choices=["pi", "pid", "scheduled-pi", "scheduled-pid", "mpc", "nmpc"],
                    help="override the scenario's controller.kind")
     p.add_argument("--feedback", choices=["estimate", "measurement"], help="override controller.feedback")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")

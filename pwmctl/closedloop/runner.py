@@ -6,6 +6,7 @@ always against the full switched plant.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,7 +22,7 @@ from controllers.tuning import TuningResult, tune_pid
 from pwmctl.closedloop.loop import PLANT_DISTURBANCES, LoopDisturbance, LoopResult, run_loop
 from pwmctl.closedloop.metrics import loop_metrics
 from pwmctl.identify.experiments import settle_point
-from pwmctl.params import LPM, MM, ParameterError, ValveParams
+from pwmctl.params import BAR, LPM, MM, ParameterError, ValveParams
 from pwmctl.rig.plant import periodic_full
 from pwmctl.threads import single_threaded_blas
 from pwmctl.valve.simulate import SimulationError
@@ -108,13 +109,17 @@ def design_controller(scenario: Any) -> Design:
     on_estimate = spec.feedback == "estimate"
     tau = 0.0 if on_estimate else scenario.flow_sensor.time_constant
     t = spec.tuning
-    pid_kind = "pid" if spec.kind == "pid" else "pi"
-    tuning = tune_pid(model, kind=pid_kind, method=t.method, max_sensitivity=t.max_sensitivity,
-                      max_complementary_sensitivity=t.max_complementary_sensitivity,
-                      phase_margin=t.phase_margin, crossover_frequency=t.crossover_frequency,
-                      setpoint_weight=t.setpoint_weight if spec.kind != "mpc" else 1.0,
-                      derivative_weight=t.derivative_weight, derivative_filter=t.derivative_filter,
-                      sensor_time_constant=tau, **limits)
+    pid_kind = "pid" if spec.kind in ("pid", "scheduled-pid") else "pi"
+
+    def tuned(plant: LinearModel) -> Any:
+        return tune_pid(plant, kind=pid_kind, method=t.method, max_sensitivity=t.max_sensitivity,
+                        max_complementary_sensitivity=t.max_complementary_sensitivity,
+                        phase_margin=t.phase_margin, crossover_frequency=t.crossover_frequency,
+                        setpoint_weight=t.setpoint_weight if spec.kind != "mpc" else 1.0,
+                        derivative_weight=t.derivative_weight, derivative_filter=t.derivative_filter,
+                        sensor_time_constant=tau, **limits)
+
+    tuning = tuned(model)
     if spec.kind == "mpc":
         m = spec.mpc
         law: Block = MPCController(model, horizon=m.horizon, control_horizon=m.control_horizon,
@@ -139,6 +144,8 @@ def design_controller(scenario: Any) -> Design:
                              flow_variance=max(variance, (1e-4 * LPM) ** 2),
                              outlier_sigma=scenario.estimator.outlier_sigma, stroke_min=lo, stroke_max=hi,
                              rate_limit=spec.rate_limit)
+    elif spec.kind in ("scheduled-pi", "scheduled-pid"):
+        law, tuning = _scheduled_law(scenario, model, tuned, tuning, limits)
     else:
         law = tuning.controller
     estimator = None
@@ -149,6 +156,49 @@ def design_controller(scenario: Any) -> Design:
     controller = EstimatedController(law, estimator) if on_estimate else law
     return Design(controller=controller, law=law, estimator=estimator, model=model,
                   tuning=tuning, stroke=(lo, hi))
+
+
+def _scheduled_law(scenario: Any, model: LinearModel, tuned: Callable[[LinearModel], Any], nominal: Any,
+                   limits: dict[str, float]) -> tuple[Block, Any]:
+    """Build the scheduled PI/PID: the same tuning at each knot's local model; its tuning record lists every knot."""
+    from controllers.nonlinear_model import load_nonlinear_model
+    from controllers.scheduled import (
+        ScheduledPIController,
+        ScheduledPIDController,
+        local_model,
+        schedule_knots,
+        static_map_from_model,
+    )
+
+    spec = scenario.controller
+    nonlinear = load_nonlinear_model(scenario.model_path)
+    smap = static_map_from_model(nonlinear)
+    sched = spec.schedule
+    knots = schedule_knots(model, smap, sched.points, sched.pressure_min, sched.pressure_max)
+    results = []
+    for pressure in knots:
+        try:
+            plant = local_model(model, nonlinear, float(pressure), model.flow0)
+            results.append(tuned(plant))
+        except ParameterError as exc:
+            raise ParameterError(f"{scenario.path}: controller.schedule: at the knot {pressure / BAR:.4g} bar: "
+                                 f"{exc}") from None
+    cls = ScheduledPIDController if spec.kind == "scheduled-pid" else ScheduledPIController
+    c0 = nominal.controller
+    reference_time_constant = sched.reference_time_constant
+    if reference_time_constant is None:
+        fc = nominal.achieved.get("crossover_hz", math.nan)
+        reference_time_constant = 1.0 / (2 * math.pi * fc) if math.isfinite(fc) and fc > 0 else 0.0
+    law = cls(model.sample_time, knots, [r.controller.kp for r in results], [r.controller.ki for r in results],
+              [r.controller.kd for r in results], static_map=smap, feedforward=sched.feedforward,
+              reference_time_constant=reference_time_constant, pressure0=model.load_pressure0,
+              setpoint_weight=c0.setpoint_weight, derivative_weight=c0.derivative_weight,
+              derivative_filter=c0.derivative_filter, **limits)
+    record = dataclasses.replace(nominal, controller=law, achieved={
+        **nominal.achieved, "schedule": [{"load_pressure_bar": float(p) / BAR, "kp": r.controller.kp,
+                                          "ki": r.controller.ki, "kd": r.controller.kd, **r.achieved}
+                                         for p, r in zip(knots, results)]})
+    return law, record
 
 
 @dataclass(frozen=True, eq=False)

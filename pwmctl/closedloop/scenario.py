@@ -295,6 +295,10 @@ class TuningSpec:
         _check_rules(self)
 
 
+#: The controller kinds a scenario can name.
+CONTROLLER_KINDS = ("pi", "pid", "scheduled-pi", "scheduled-pid", "mpc", "nmpc")
+
+
 @dataclass(frozen=True)
 class MPCSpec:
     """Horizons, weights and solver limit of the MPC."""
@@ -334,6 +338,28 @@ class NMPCSpec:
 
 
 @dataclass(frozen=True)
+class ScheduleSpec:
+    """The gain schedule of a scheduled PI/PID (controllers/scheduled.py): knots [Pa] and the feedforward."""
+
+    points: int = _spec(_Rule("points", kind="integer", default=5, low=1, high=20))
+    # None: 0.4x and 2.5x the identified load pressure (controllers.scheduled.schedule_knots)
+    pressure_min: float | None = _spec(_Rule("pressure_min_bar", default=None, scale=BAR, unit="bar", low=0.0,
+                                             low_open=True))
+    pressure_max: float | None = _spec(_Rule("pressure_max_bar", default=None, scale=BAR, unit="bar", low=0.0,
+                                             low_open=True))
+    feedforward: bool = _spec(_Rule("feedforward", kind="bool", default=True))
+    # None: 1/(2 pi f_c), f_c the nominal tuning's crossover (the closed loop's own time constant)
+    reference_time_constant: float | None = _spec(_Rule("reference_time_constant_s", default=None, unit="s",
+                                                        low=0.0, high=100.0))
+
+    def __post_init__(self) -> None:
+        _check_rules(self)
+        if self.pressure_min is not None and self.pressure_max is not None:
+            _check(_rule(self, "pressure_min").within(high=self.pressure_max / BAR, high_open=True,
+                                                      note="below pressure_max_bar"), self.pressure_min)
+
+
+@dataclass(frozen=True)
 class ControllerSpec:
     """The controller: kind, feedback signal, sample time [s], stroke limits [m] and rate limit [m/s].
 
@@ -341,7 +367,7 @@ class ControllerSpec:
     ``stroke_max`` None the plant's full stroke.
     """
 
-    kind: str = _spec(_Rule("kind", kind="choice", options=("pi", "pid", "mpc", "nmpc")))
+    kind: str = _spec(_Rule("kind", kind="choice", options=CONTROLLER_KINDS))
     feedback: str = _spec(_Rule("feedback", kind="choice", options=("estimate", "measurement"),
                                 default="estimate"))
     sample_time: float | None = _spec(_Rule("sample_time_s", default=None, unit="s", low=0.0, low_open=True))
@@ -353,9 +379,11 @@ class ControllerSpec:
     tuning: TuningSpec = field(default_factory=TuningSpec)
     mpc: MPCSpec = field(default_factory=MPCSpec)
     nmpc: NMPCSpec = field(default_factory=NMPCSpec)
+    schedule: ScheduleSpec = field(default_factory=ScheduleSpec)
 
     def __post_init__(self) -> None:
         _check_rules(self)
+        _need(self, "schedule", ScheduleSpec, "a ScheduleSpec")
         _need(self, "tuning", TuningSpec, "a TuningSpec")
         _need(self, "mpc", MPCSpec, "an MPCSpec")
         _need(self, "nmpc", NMPCSpec, "an NMPCSpec")

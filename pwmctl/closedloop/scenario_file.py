@@ -10,8 +10,8 @@ Keys (defaults in brackets; ``*`` marks a required key)::
     name [file stem], description [""], duration_s* (0, 600], seed [0] integer >= 0
     [plant]       preset*, set [{}] (dotted display names of `pwmctl params`, values in their unit)
     [model]       file (relative to the scenario's folder) | builtin (a shipped model: "omara-rig"), one of them*
-    [controller]  kind* pi|pid|mpc|nmpc, feedback [estimate]|measurement, sample_time_s [model's],
-                  stroke_min_mm [0], stroke_max_mm [full stroke], rate_limit_mm_per_s [400]
+    [controller]  kind* pi|pid|scheduled-pi|scheduled-pid|mpc|nmpc, feedback [estimate]|measurement,
+                  sample_time_s [model's], stroke_min_mm [0], stroke_max_mm [full stroke], rate_limit_mm_per_s [400]
     [controller.tuning]  method [ms-constrained]|loop-shaping, max_sensitivity [1.4],
                   max_complementary_sensitivity [1], phase_margin_deg [60],
                   crossover_hz [1], setpoint_weight [1], derivative_weight [0], derivative_filter [10]
@@ -20,6 +20,9 @@ Keys (defaults in brackets; ``*`` marks a required key)::
     [controller.nmpc]    horizon [20], output_weight [1], move_weight [0.002], conductance_rate_per_s [0.05],
                   disturbance_rate_lpm_per_s [0.2], reference_time_constant_s [0]
                   (needs a model file with a nonlinear_model: pwmctl identify writes one)
+    [controller.schedule]  points [5], pressure_min_bar [0.4x the model's], pressure_max_bar [2.5x],
+                  feedforward [true], reference_time_constant_s [1/(2 pi crossover)]   (scheduled-pi|pid;
+                  tuned as [controller.tuning] at each knot; needs a nonlinear_model too)
     [estimator]   enabled [true], sensors [["flow"]], disturbance_rate_lpm_per_s [1], outlier_sigma [5]
     [sensors.flow], [sensors.pressure]   display names of FlowSensorParams / PressureSensorParams fields
     [reference]   initial_lpm*, steps [[]] {at_s, to_lpm}, ramps [[]] {start_s, end_s, to_lpm}
@@ -82,6 +85,7 @@ from pwmctl.closedloop.scenario import (
     ReferenceRamp,
     ReferenceStep,
     Scenario,
+    ScheduleSpec,
     TuningSpec,
     _disturbance_rules,
 )
@@ -245,10 +249,10 @@ def _read_sensors(root: _Table) -> dict[str, Any]:
 
 def _read_controller(root: _Table) -> ControllerSpec:
     table = root.table("controller", required=True, allowed="a table with kind and, optionally, "
-                       + ", ".join(_keys(ControllerSpec, "tuning", "mpc", "nmpc")[1:]))
-    table.only(_keys(ControllerSpec, "tuning", "mpc", "nmpc"))
+                       + ", ".join(_keys(ControllerSpec, "tuning", "mpc", "nmpc", "schedule")[1:]))
+    table.only(_keys(ControllerSpec, "tuning", "mpc", "nmpc", "schedule"))
     kwargs = table.read_fields(ControllerSpec)
-    for name, cls in (("tuning", TuningSpec), ("mpc", MPCSpec), ("nmpc", NMPCSpec)):
+    for name, cls in (("tuning", TuningSpec), ("mpc", MPCSpec), ("nmpc", NMPCSpec), ("schedule", ScheduleSpec)):
         sub = table.table(name)
         sub.only(_keys(cls))
         kwargs[name] = sub.build(cls, **sub.read_fields(cls))
@@ -501,7 +505,7 @@ def scenario_to_dict(s: Scenario) -> dict[str, Any]:
     out["plant"] = {"preset": s.preset, **({"set": dict(s.overrides)} if s.overrides else {})}
     out["model"] = {"builtin": s.model_builtin} if s.model_builtin else {"file": _model_file(s.model_path, s.path)}
     out["controller"] = {**_dump(s.controller), "tuning": _dump(s.controller.tuning), "mpc": _dump(s.controller.mpc),
-                         "nmpc": _dump(s.controller.nmpc)}
+                         "nmpc": _dump(s.controller.nmpc), "schedule": _dump(s.controller.schedule)}
     out["estimator"] = _dump(s.estimator)
     sensors = {name: _sensor_changes(getattr(s, f"{name}_sensor"), base) for name, base in _SENSOR_BASES.items()}
     sensors = {name: changes for name, changes in sensors.items() if changes}

@@ -30,6 +30,7 @@ from pwmctl.closedloop.scenario import (
     ReferenceRamp,
     ReferenceStep,
     Scenario,
+    ScheduleSpec,
     TuningSpec,
 )
 from pwmctl.closedloop.sweep_spec import _DISTRIBUTION_KEYS, SweepCriteria, SweepParameter, SweepSpec
@@ -135,7 +136,7 @@ def scenario_schema() -> dict[str, Any]:
     reference = _table(Reference, {"steps": {"type": "array", "items": _table(ReferenceStep)},
                                    "ramps": {"type": "array", "items": _table(ReferenceRamp)}})
     controller = _table(ControllerSpec, {"tuning": _table(TuningSpec), "mpc": _table(MPCSpec),
-                                         "nmpc": _table(NMPCSpec)})
+                                         "nmpc": _table(NMPCSpec), "schedule": _table(ScheduleSpec)})
     sensors = {"type": "object", "additionalProperties": False,
                "properties": {name: _parameter_table(base) for name, base in _SENSOR_BASES.items()}}
     properties = {

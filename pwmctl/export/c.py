@@ -68,6 +68,11 @@ from controllers.qp import FEASIBILITY_TOLERANCE as DENSE_FEASIBILITY
 from pwmctl.params import BAR
 
 SUPPORTED = ("pi", "pid", "kalman", "mpc", "estimated")
+#: Kinds refused, with what their export needs. A scheduled PI/PID is a PIDController: without this it would
+#: be written out as the plain PID of its middle knot.
+NOT_EXPORTED_YET = {"nmpc": "casadi's generated code for the model and the QP beside the generated EKF",
+                    "scheduled-pi": "the load-pressure observer, the static map's table and the schedule",
+                    "scheduled-pid": "the load-pressure observer, the static map's table and the schedule"}
 
 
 class ExportError(ValueError):
@@ -1017,7 +1022,7 @@ static int {p}_valid(const {p}_state *s)
 
 
 def _part(block: Any, p: str) -> _Part:
-    if isinstance(block, PIDController):
+    if isinstance(block, PIDController) and block.kind in ("pi", "pid"):
         return _pid_part(block, p)
     if isinstance(block, KalmanFlowEstimator):
         return _kalman_part(block, p)
@@ -1143,10 +1148,10 @@ int pwmctl_ctrl_valid(const pwmctl_ctrl_state *s);
 def generate_c(block: Any) -> CExport:
     """Return the C99 export of ``block`` at its current state (its ``files`` are the .c and the .h)."""
     kind = getattr(block, "kind", None)
-    if kind == "nmpc" or (kind == "estimated" and getattr(block, "law", None) is not None
-                          and block.law.kind == "nmpc"):
-        raise ExportError("controller kind 'nmpc': its C export (casadi's generated code for the model and the QP "
-                          "beside the generated EKF) is not built yet; export an mpc, pi or pid controller")
+    law_kind = getattr(getattr(block, "law", None), "kind", None) if kind == "estimated" else kind
+    if law_kind in NOT_EXPORTED_YET:
+        raise ExportError(f"controller kind {law_kind!r}: its C export ({NOT_EXPORTED_YET[law_kind]}) is not built "
+                          "yet; export an mpc, pi or pid controller")
     if kind not in SUPPORTED:
         raise ExportError(f"controller kind {kind!r}: the C export handles {', '.join(SUPPORTED)}")
     try:
