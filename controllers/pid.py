@@ -131,6 +131,10 @@ class PIDController(Block):
         flow = float(measurements(y)[0])
         if not (math.isfinite(r) and math.isfinite(flow)):
             return self._hold()
+        return self._law_step(r, flow)
+
+    def _law_step(self, r: float, flow: float) -> float:
+        """Run the law on finite inputs: here with the constant gains (a scheduled PID chooses its own)."""
         return self._update(r, flow, self.kp, self.ki, self.kd, self.filter_time, 0.0)
 
     def _hold(self) -> float:

@@ -52,7 +52,7 @@ from pwmctl.params import BAR, LPM, MM, ParameterError
 
 from .base import ControllerError, check_keys, check_number, measurements, register
 from .model import LinearModel, lag_pole
-from .pid import I_DER, I_INT, I_U, PIDController
+from .pid import I_DER, I_EDPREV, I_INT, I_U, PIDController
 
 _STATE = ("integral", "derivative", "derivative_input", "command", "pressure_estimate", "kd_last",
           "reference_model")
@@ -123,26 +123,26 @@ class StaticMap:
         """The highest pressure the observer takes [Pa]: the table's end."""
         return float(self.pressures[-1])
 
-    def _pressure_cell(self, pressure: float) -> tuple[int, float]:
-        p = self.pressures
-        pr = min(max(pressure, p[0]), p[-1])
-        j = 0
-        while j < p.size - 2 and pr > p[j + 1]:
-            j += 1
-        return j, (pr - p[j]) / (p[j + 1] - p[j])
+    def clip_pressure(self, pressure: float) -> float:
+        """Return ``pressure`` [Pa] within the observer's range [pressure_low, pressure_high]."""
+        return min(max(pressure, self.pressure_low), self.pressure_high)
+
+    @staticmethod
+    def _cell(axis: np.ndarray, value: float) -> tuple[int, float]:
+        """Return the grid cell of ``value`` (its ends held) and the weight of the cell's upper node."""
+        v = min(max(value, axis[0]), axis[-1])
+        i = 0
+        while i < axis.size - 2 and v > axis[i + 1]:
+            i += 1
+        return i, (v - axis[i]) / (axis[i + 1] - axis[i])
 
     def _column(self, i: int, j: int, w: float) -> float:
         return (1.0 - w) * self.flow[i, j] + w * self.flow[i, j + 1]
 
     def flow_at(self, position: float, pressure: float) -> float:
         """Mean delivered flow [m^3/s] at a sleeve position [m] and load pressure [Pa]: bilinear, ends held."""
-        x = self.positions
-        xr = min(max(position, x[0]), x[-1])
-        i = 0
-        while i < x.size - 2 and xr > x[i + 1]:
-            i += 1
-        u = (xr - x[i]) / (x[i + 1] - x[i])
-        j, w = self._pressure_cell(pressure)
+        i, u = self._cell(self.positions, position)
+        j, w = self._cell(self.pressures, pressure)
         return (1.0 - u) * self._column(i, j, w) + u * self._column(i + 1, j, w)
 
     def position_for(self, flow: float, pressure: float) -> float:
@@ -151,7 +151,7 @@ class StaticMap:
         The first crossing from the low end (the map does not rise with x); beyond its range, the end that
         comes nearest.
         """
-        j, w = self._pressure_cell(pressure)
+        j, w = self._cell(self.pressures, pressure)
         x = self.positions
         q_prev = self._column(0, j, w)
         if flow >= q_prev:
@@ -177,7 +177,7 @@ class StaticMap:
                     result = p[j - 1] + (q_prev - flow) / (q_prev - q) * (p[j] - p[j - 1])
                     break
                 q_prev = q
-        return float(min(max(result, self.pressure_low), self.pressure_high))
+        return float(self.clip_pressure(result))
 
     def compliance(self, pressure: float) -> float:
         """dV/dP of the load node [m^3/Pa]: the oil, plus the gas of each accumulator above its precharge."""
@@ -344,6 +344,9 @@ class ScheduledPIDController(PIDController):
         sign = np.sign(kps[np.argmax(np.abs(kps))])
         if np.any(kps * sign < 0) or np.any(kis * sign < 0) or np.any(kds * sign < 0):
             raise ControllerError(f"{k}: every knot's kp, ki and kd must share one sign")
+        if self.kind == "scheduled-pi" and np.any(kds != 0):
+            raise ControllerError(f"{k}.schedule_kd = {schedule_kd!r}: a PI has no derivative (use "
+                                  "'scheduled-pid')")
         if np.any(kps == 0) and np.any(kds != 0):
             raise ControllerError(f"{k}.schedule_kp: 0 at a knot with kd != 0 (the derivative filter needs kp)")
         self.schedule_pressure, self.schedule_kp, self.schedule_ki, self.schedule_kd = knots, kps, kis, kds
@@ -356,7 +359,6 @@ class ScheduledPIDController(PIDController):
         # The PID's own checks and defaults (tracking time, limits) on the gains at the middle knot.
         mid = knots.size // 2
         super().__init__(sample_time, float(kps[mid]), float(kis[mid]), float(kds[mid]), **kwargs)
-        self.reset(0.5 * (self.stroke_min + self.stroke_max), [math.nan, math.nan])
 
     def gains_at(self, pressure: float) -> tuple[float, float, float]:
         """(kp, ki, kd) at a load pressure [Pa]: linear between knots, held beyond the ends."""
@@ -383,27 +385,23 @@ class ScheduledPIDController(PIDController):
         if flow > 1e-3 * LPM:  # the needle's conductance from the observer: P_r = P (r/Q)^2
             ratio = r / flow
             target = pressure * ratio * ratio
-        target = min(max(target, self.static_map.pressure_low), self.static_map.pressure_high)
-        return self.static_map.position_for(r, target)
+        return self.static_map.position_for(r, self.static_map.clip_pressure(target))
 
     # --- the Block interface ---------------------------------------------------------------------------------
 
     def reset(self, command: float, y: Any) -> None:
         """Bumpless start at ``command`` with the flow ``y[0]`` read (r taken equal to it)."""
-        if not hasattr(self, "static_map"):  # the PID's constructor resets before the schedule is set
-            self.state = np.zeros(len(_STATE))
-            return
         flow = float(measurements(y)[0])
         u = float(np.clip(command, self.stroke_min, self.stroke_max)) if math.isfinite(command) else self.stroke_min
         if math.isfinite(flow):
             pressure = self.static_map.pressure_for(u, flow)
         else:
-            pressure = min(max(self.pressure0, self.static_map.pressure_low), self.static_map.pressure_high)
+            pressure = self.static_map.clip_pressure(self.pressure0)
         kp, _, kd = self.gains_at(pressure)
         s = np.zeros(len(_STATE))
         if math.isfinite(flow):
             s[I_INT] = u - self.feedforward_command(flow, flow, pressure) - kp * (self.setpoint_weight - 1.0) * flow
-            s[2] = (self.derivative_weight - 1.0) * flow
+            s[I_EDPREV] = (self.derivative_weight - 1.0) * flow
         else:
             s[I_INT] = u - self.feedforward_command(self.static_map.flow_at(u, pressure), 0.0, pressure)
         s[I_U] = u
@@ -412,19 +410,15 @@ class ScheduledPIDController(PIDController):
         self.status = 0
         self.info = {}
 
-    def step(self, u: float, y: Any) -> float:
-        """One sample: reference ``u`` [m^3/s], measurements ``y``; returns the sleeve command [m]."""
-        r = float(u)
-        flow = float(measurements(y)[0])
+    def _law_step(self, r: float, flow: float) -> float:
+        """Observer, gains at its pressure, feedforward, then the PID's sample (finite inputs only)."""
         s = self.state
-        if not (math.isfinite(r) and math.isfinite(flow)):
-            return self._hold()
         smap = self.static_map
         pressure = s[I_P]
         rate = (smap.flow_at(s[I_U], pressure) - flow) / smap.compliance(pressure)
         pressure = pressure + self.sample_time * rate
         if math.isfinite(pressure):  # a huge finite flow sample overflows the rate: keep the last estimate
-            s[I_P] = min(max(pressure, smap.pressure_low), smap.pressure_high)
+            s[I_P] = smap.clip_pressure(pressure)
         kp, ki, kd = self.gains_at(s[I_P])
         if s[I_KD] != 0.0:  # the derivative's state is kd times a filtered difference: rescale it with kd
             s[I_DER] *= kd / s[I_KD]
@@ -474,13 +468,6 @@ class ScheduledPIController(ScheduledPIDController):
     """Gain-scheduled PI: a :class:`ScheduledPIDController` with kd = 0 at every knot."""
 
     kind = "scheduled-pi"
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        kd = kwargs.get("schedule_kd", args[4] if len(args) > 4 else None)
-        if kd is not None and np.any(np.asarray(kd, dtype=float) != 0):
-            raise ControllerError(f"scheduled-pi.schedule_kd = {kd!r}: a PI has no derivative (use "
-                                  "'scheduled-pid')")
-        super().__init__(*args, **kwargs)
 
 
 def schedule_knots(linear: LinearModel, smap: StaticMap, points: int, pressure_min: float | None = None,

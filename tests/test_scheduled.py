@@ -102,7 +102,8 @@ def test_a_static_map_checks_itself(smap):
 def test_the_middle_knot_is_the_plain_tuning_and_gains_blend_between_knots(models):
     linear, nonlinear = models
     s = scheduled("setpoint-step")
-    law = design_controller(s).law
+    design = design_controller(s)
+    law = design.law
     plain = tune_pid(linear, kind="pi", stroke_min=law.stroke_min, stroke_max=law.stroke_max,
                      rate_limit=law.rate_limit)
     knots = law.schedule_pressure
@@ -114,8 +115,7 @@ def test_the_middle_knot_is_the_plain_tuning_and_gains_blend_between_knots(model
     assert law.gains_at(mid)[0] == pytest.approx(0.5 * (law.schedule_kp[1] + law.schedule_kp[2]), rel=1e-12)
     assert law.gains_at(0.5 * knots[0])[0] == law.schedule_kp[0]  # held beyond the ends
     for name in ("max_sensitivity", "max_complementary_sensitivity"):  # every knot meets the specification
-        assert all(k[name] <= s.controller.tuning.__getattribute__(name) + 1e-6
-                   for k in design_controller(s).tuning.achieved["schedule"])
+        assert all(k[name] <= getattr(s.controller.tuning, name) + 1e-6 for k in design.tuning.achieved["schedule"])
 
 
 def test_the_observer_finds_the_switched_plants_load_pressure(load_run):
@@ -225,6 +225,16 @@ def test_bad_schedules_are_refused_with_the_key(models, smap, tmp_path):
     with pytest.raises(ScenarioError, match=r"controller\.schedule\.points = 0"):
         load_scenario(bad)
     assert 'kind = "scheduled-pi"' in text
+
+
+def test_the_command_line_offers_every_controller_kind_a_scenario_can_name():
+    """The CLI writes the kinds out (it starts without numpy): they must stay those of the scenario schema."""
+    from pwmctl.cli import build_parser
+    from pwmctl.closedloop.scenario import CONTROLLER_KINDS
+
+    run = next(a for a in build_parser()._subparsers._group_actions[0].choices["run"]._actions
+               if a.dest == "controller")
+    assert tuple(run.choices) == CONTROLLER_KINDS
 
 
 def test_knots_keep_to_the_observers_range(models, smap):
