@@ -8,7 +8,9 @@ in a closed-loop run against the switched plant (sensor-dropout.toml: a PI on an
 with a dropout and outliers; setpoint-step-mpc.toml: the MPC on a flow-only estimator). The MPC is also timed on
 open-loop inputs that keep its constraints active (ten stress sequences of pwmctl.export.verify, one after
 the other), and so is a slow-rate tuning (0.05 m/s, N = 80) on which qrqp often fails and the dense solver of
-controllers/qp.py takes the step. Each sequence is replayed ``--passes`` times from the initial
+controllers/qp.py takes the step. The NMPC (setpoint-step-nmpc.toml, on the flow meter with its own EKF) is timed
+on its closed-loop inputs and on the ten stress sequences, and beside it the Python step on the same inputs
+(in-process, one pass): the ratio is what the export buys. Each sequence is replayed ``--passes`` times from the initial
 state. The median is over all calls; the slowest step is the step of the sequence whose median over the passes
 is largest (the code's own worst case, repeatable from run to run); p99.9 and the worst single call include the
 machine's interruptions, which land on random passes and steps. About 20 ns of each figure is the clock's own.
@@ -31,7 +33,8 @@ from pwmctl.export.harness import build_harness
 from pwmctl.export.verify import pid_of, replayed_parts, stress_inputs
 
 SCENARIOS = Path(__file__).parents[1] / "scenarios"
-GOALS = {"pi": 1e-6, "pid": 1e-6, "kalman": 5e-6, "mpc": 100e-6}
+#: Per-step goals [s]; the NMPC's is issue 15's Python budget (median 2 ms of the 16.7 ms sample).
+GOALS = {"pi": 1e-6, "pid": 1e-6, "kalman": 5e-6, "mpc": 100e-6, "nmpc": 2e-3}
 
 
 def cases() -> list[tuple[str, str, object, np.ndarray]]:
@@ -57,7 +60,23 @@ def cases() -> list[tuple[str, str, object, np.ndarray]]:
                                       "move_weight": 0.01, "reference_time_constant": 0.0}}
     out.append(("MPC slow rate (dense QP), stress", "mpc", block_from_dict(slow), stress))
     out.append(("MPC on the estimator", "mpc", block_from_dict(f), py["controller"][0]))
+    nmpc_run = run_scenario(load_scenario(SCENARIOS / "setpoint-step-nmpc.toml"))
+    nmpc = block_from_dict(nmpc_run.controller_file)
+    out.append(("NMPC, closed loop", "nmpc", nmpc, replayed_parts(nmpc_run)["controller"][0]))
+    out.append(("NMPC, stress", "nmpc", nmpc, np.concatenate(
+        [stress_inputs(nmpc.model.flow0, 8e6, seed=seed) for seed in range(10)])))
     return out
+
+
+def python_median(block: object, inputs: np.ndarray) -> float:
+    """Median time [s] of the Python step on ``inputs`` (a fresh twin of ``block``, one pass)."""
+    twin = block_from_dict(block.to_dict())
+    times = []
+    for u, flow, pressure in inputs:
+        t = time.perf_counter()
+        twin.step(u, [flow, pressure])
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
 
 
 def main() -> None:
@@ -79,6 +98,10 @@ def main() -> None:
             goal = GOALS[goal_kind]
             print(f"{label:32s} {inputs.shape[0]:6d} {median * 1e6:7.3f}us {slowest * 1e6:7.3f}us "
                   f"{p999 * 1e6:7.3f}us {worst * 1e6:7.2f}us {goal * 1e6:5.0f}us {slowest / goal:12.3f}")
+            if goal_kind == "nmpc":
+                py = python_median(block, inputs)
+                print(f"{'':32s} the Python step on the same inputs: median {py * 1e6:7.1f}us, "
+                      f"{py / median:.0f}x the C's")
     print("median: of all calls; slowest: the slowest step of the sequence (its median over the passes: the "
           "worst case of the code,\nrepeatable); p99.9 and worst: of all calls, the machine's interruptions "
           "included (scattered over passes and steps)")

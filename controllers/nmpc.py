@@ -57,6 +57,8 @@ from .base import (
     register,
 )
 from .compiled import compiled
+from .kalman import PHYSICAL_FLOW_LIMIT
+from .mpc import MIN_MOVE_WEIGHT
 from .nonlinear_model import N_REDUCED, NonlinearModel
 from .qp import solve_dense_qp
 
@@ -99,16 +101,32 @@ SQP_TOLERANCE = 0.1
 #: linearization there sees no effect of the sleeve).
 LINE_SEARCH_HALVINGS = 2
 TRUSTED_STEP = 0.5
-#: Squarings of the terminal cost's Lyapunov sum (2^10 samples).
+#: Squarings of the terminal cost's Lyapunov sum (2^10 samples), and the largest entry of A^(2^10) for which
+#: the sum counts as converged (a mode of 0.998 a sample leaves 0.13 of itself: about 2 % of the squared sum).
 LYAPUNOV_DOUBLINGS = 10
+LYAPUNOV_REMAINDER = 0.1
+#: The lowest load pressure the EKF keeps, over the table's lowest pressure. Half of it lies where the model is
+#: smooth: above the model's own floor (1e-3 bar, below which its sqrt is cut) and below the table's edge, so that
+#: an estimate resting on this floor is not on a kink. Resting at 1e-3 bar, the needle's sqrt there and the cut
+#: made the EKF's covariance jump by a third with the rounding (found by the C export's comparison, on stress
+#: inputs that drove the estimate down).
+PRESSURE_FLOOR_RATIO = 0.5
 #: Hewer iterations that refine the reset's Riccati solution to the filter's fixed point.
 RICCATI_REFINEMENT = 6
 #: Newton steps of the static inverse (the target command); 1e-9 mm after 8 on the rig's table.
 INVERSE_ITERATIONS = 12
+#: The proximal weight on the Gauss-Newton step [per mm^2], on the QP's diagonal (Levenberg-Marquardt). Where
+#: the sleeve rests at a stroke end the outputs hardly depend on the plan's tail, and only the move weight held
+#: it (the Hessian's least eigenvalue 2.4e-5 against the output's 0.25): a plan that rounding moved, and that the
+#: next sample linearized about. Found by comparing the Python step with the C export's on stress inputs.
+PROXIMAL_WEIGHT = 1e-3
 #: Constraint changes the QP may take, per variable.
 QP_ITERATIONS = 8
 #: Tolerance [m] for reporting a limit as active.
 ACTIVE_TOLERANCE = 1e-9
+#: A command this close to a stroke end [m] is set to the end (the QP's rounding is 1e-14 m; a rate-limited
+#: move may then exceed the rate by this much, a thousandth of the fuzz tests' bound).
+SNAP_TOLERANCE = 1e-12
 
 _COV = slice(NX, NX + NX * NX)
 _LAST = NX + NX * NX
@@ -132,7 +150,7 @@ class NMPCController(Block):
     horizon
         Prediction horizon N [samples], at least 4.
     output_weight, move_weight
-        w_y per (L/min)^2 and w_u per mm^2 of move.
+        w_y per (L/min)^2 and w_u per mm^2 of move; w_u at least MIN_MOVE_WEIGHT (1e-3) times w_y.
     stroke_min, stroke_max, rate_limit
         Command limits [m], [m/s].
     flow_time_constant, flow_variance
@@ -169,7 +187,10 @@ class NMPCController(Block):
         self.model = model
         self.horizon = int(check_number(k, "horizon", horizon, low=4, high=200, integer=True))
         self.output_weight = check_number(k, "output_weight", output_weight, low=0.0, low_open=True)
-        self.move_weight = check_number(k, "move_weight", move_weight, low=1e-6)
+        # As the linear MPC's: a lighter move weight leaves the QP near-singular, and the plan then follows the
+        # rounding (measured: output_weight 1e3 against 0.002, a third of a stress sequence's steps were decided
+        # by it).
+        self.move_weight = check_number(k, "move_weight", move_weight, low=MIN_MOVE_WEIGHT * self.output_weight)
         self.stroke_min = check_number(k, "stroke_min", stroke_min, low=0.0)
         self.stroke_max = check_number(k, "stroke_max", stroke_max, low=self.stroke_min, low_open=True,
                                        high=model.stroke * (1 + 1e-12))
@@ -189,6 +210,9 @@ class NMPCController(Block):
                                  + ["reference_path_lpm", "innovation_average", "rejected_run"])
         self.state = np.zeros(len(self.state_names))
         self._functions()
+        # A block is always in a state it can step from (the export and a saved file check it): at rest at the
+        # model's operating point until it is reset elsewhere.
+        self.reset(model.command0, [model.flow0, math.nan])
 
     # -- casadi functions (caches) --------------------------------------------------------------------------
 
@@ -200,12 +224,19 @@ class NMPCController(Block):
         w = ca.SX.sym("w", 2)  # theta, d
         z_next, y = F(z, u, ca.vertcat(w[0], 1.0, w[1]))
         out = ca.vertcat(z_next, y)
-        self._stage = ca.Function("nmpc_stage", [z, u, w], [z_next, y, ca.jacobian(out, ca.vertcat(z, u))])
-        self._simulation = ca.Function("nmpc_sim", [z, u, w], [z_next, y]).mapaccum(self.horizon)
+        # Jacobians dense: the C export reads them as plain column-major arrays.
+        stage = ca.Function("nmpc_stage", [z, u, w], [z_next, y, ca.densify(ca.jacobian(out, ca.vertcat(z, u)))])
+        n = self.horizon
+        #: The four functions a step calls, as casadi built them: the C export generates its code from these.
+        self.functions = {
+            "trajectory": stage.mapaccum("nmpc_trajectory", n),
+            "simulation": ca.Function("nmpc_sim", [z, u, w], [z_next, y]).mapaccum("nmpc_simulation", n),
+            "ekf": ca.Function("nmpc_ekf", [z, u, w], [z_next, y, ca.densify(ca.jacobian(out, ca.vertcat(z, w)))]),
+        }
         # The two functions a step spends its time in, as machine code (controllers.compiled; the same numbers).
-        self._trajectory = compiled(self._stage.mapaccum(self.horizon))
-        self._simulation = compiled(self._simulation)
-        self._ekf_step = ca.Function("ekf_step", [z, u, w], [z_next, y, ca.jacobian(out, ca.vertcat(z, w))])
+        self._trajectory = compiled(self.functions["trajectory"])
+        self._simulation = compiled(self.functions["simulation"])
+        self._ekf_step = self.functions["ekf"]
         # The static inverse: x with q(x, P) = r, safeguarded Newton in a fixed number of steps (one call).
         pa = ca.SX.sym("pa")
         r = ca.SX.sym("r")
@@ -219,13 +250,21 @@ class NMPCController(Block):
             a = ca.if_else(qk > r, xk, a)  # q falls as x rises: q(a) > r > q(b)
             b = ca.if_else(qk > r, b, xk)
             newton = xk - (qk - r) / ca.fmin(dqk, -1e-9)
-            xk = ca.if_else(ca.logic_and(newton > a, newton < b), newton, 0.5 * (a + b))
+            # The bracket is closed: at an exact root (q = r) b is x itself and Newton stays there. (Open, it
+            # bisected away from the root and the rest of the iterations left up to 1e-3 mm of error, which the
+            # C export's comparison found as a jump of the target under a change of 1e-14 in the estimate.)
+            xk = ca.if_else(ca.logic_and(newton >= a, newton <= b), newton, 0.5 * (a + b))
         q_lo, _ = q_of(lo, pa)
         q_hi, _ = q_of(hi, pa)
         x_s = ca.if_else(r >= q_lo, lo, ca.if_else(r <= q_hi, hi, xk))
-        self._inverse = ca.Function("static_inverse", [r, pa, lo, hi], [x_s])
+        self._inverse = self.functions["inverse"] = ca.Function("nmpc_inverse", [r, pa, lo, hi], [x_s])
 
     # -- pieces ---------------------------------------------------------------------------------------------
+
+    @property
+    def pressure_floor(self) -> float:
+        """The lowest load pressure the EKF keeps [bar] (PRESSURE_FLOOR_RATIO of the table's lowest)."""
+        return PRESSURE_FLOOR_RATIO * self.model.table_pressure_min / BAR
 
     @property
     def _offset_pole(self) -> float:
@@ -343,7 +382,11 @@ class NMPCController(Block):
         return float(self.state[_LAST])
 
     def step(self, u: float, y: Any) -> float:
-        """Take the reference [m^3/s] and the measurements; return the sleeve command [m]."""
+        """Take the reference [m^3/s] and the measurements; return the sleeve command [m].
+
+        A reference that is not a number holds the last command (HELD) while the EKF goes on; one outside
+        [0, PHYSICAL_FLOW_LIMIT] is taken at that bound. A flow sample outside +-PHYSICAL_FLOW_LIMIT is missing.
+        """
         started = time.perf_counter()
         reference = float(u)
         y = measurements(y)
@@ -360,7 +403,7 @@ class NMPCController(Block):
         flow = y[0]
         run = float(s[-1])
         drift = float(s[-2])
-        if math.isfinite(flow) and P[5, 5] >= 0.0:
+        if math.isfinite(flow) and abs(flow) <= PHYSICAL_FLOW_LIMIT and P[5, 5] >= 0.0:
             S = P[5, 5] + self._measurement_variance()
             innovation = flow / LPM - xh[5]
             if abs(innovation) > self.outlier_sigma * math.sqrt(S):
@@ -394,8 +437,20 @@ class NMPCController(Block):
         else:
             status |= HELD
         xh[3] = min(max(xh[3], THETA_RANGE[0]), THETA_RANGE[1])
-        xh[2] = max(xh[2], 1e-3)
+        xh[2] = max(xh[2], self.pressure_floor)
         P = 0.5 * (P + P.T)
+        new = s.copy()
+        new[:NX] = xh
+        new[_COV] = P.ravel()
+        new[-2] = drift
+        new[-1] = run
+        if not math.isfinite(reference):  # no reference: the estimate goes on, the command and the plan hold
+            self.state = new
+            self.status = status | HELD
+            self.info = {"estimate": float(xh[5]) * LPM, "theta": float(xh[3]), "offset": float(xh[4]) * LPM,
+                         "target_command": float(s[_TARGET]), "solve_time_s": time.perf_counter() - started}
+            return float(u_last)
+        reference = min(max(reference, 0.0), PHYSICAL_FLOW_LIMIT)
         # 2. The target and the plan to linearize about.
         u_s, p_s = self.target_command(reference, xh[3], xh[4])
         n = self.horizon
@@ -429,17 +484,18 @@ class NMPCController(Block):
         guarded = min(max(cmd, u_last - step_max, self.stroke_min), u_last + step_max, self.stroke_max)
         if abs(guarded - u_last) >= step_max * (1 - 1e-9) - ACTIVE_TOLERANCE:
             status |= RATE_LIMITED
-        if guarded <= self.stroke_min + ACTIVE_TOLERANCE or guarded >= self.stroke_max - ACTIVE_TOLERANCE:
+        # A command within SNAP_TOLERANCE of a stroke end is that end: the QP leaves rounding there (parts in 1e14
+        # of a metre) that would otherwise reach the valve, and make a command of "0" depend on the arithmetic.
+        if guarded <= self.stroke_min + ACTIVE_TOLERANCE:
+            guarded = self.stroke_min if guarded <= self.stroke_min + SNAP_TOLERANCE else guarded
             status |= SATURATED
-        new = s.copy()
-        new[:NX] = xh
-        new[_COV] = P.ravel()
+        elif guarded >= self.stroke_max - ACTIVE_TOLERANCE:
+            guarded = self.stroke_max if guarded >= self.stroke_max - SNAP_TOLERANCE else guarded
+            status |= SATURATED
         new[_LAST] = guarded
         new[_TARGET] = u_s
         new[_PLAN] = np.r_[plan_free[1:], u_s] if plan_free.size > 1 else u_s
         new[_REFERENCE_PATH] = path[0]
-        new[-2] = drift
-        new[-1] = run
         self.state = new
         self.status = status
         self.info = {"estimate": float(xh[5]) * LPM, "theta": float(xh[3]), "offset": float(xh[4]) * LPM,
@@ -480,18 +536,7 @@ class NMPCController(Block):
             if i < nf:
                 Gy[i, i] += D[i]
                 M[:, i] += B[i]
-        # Terminal cost: the output's squared deviation summed over the rest of the response with the input held,
-        # P = sum_k (A^k)' C'C A^k of the last stage, by doubling (its slowest mode, the load node, is about 0.99
-        # a sample on the rig: 2^10 samples leave 1e-5 of it).
-        Pf = np.outer(C[-1], C[-1])
-        Ak = A[-1]
-        if np.all(np.isfinite(Ak)) and np.max(np.abs(np.linalg.eigvals(Ak))) < 1.0:
-            for _ in range(LYAPUNOV_DOUBLINGS):
-                Pf = Pf + Ak.T @ Pf @ Ak
-                Ak = Ak @ Ak
-            Pf = self.output_weight * Pf
-        else:
-            Pf = np.zeros((nz, nz))
+        Pf = self._terminal_cost(A[-1], C[-1])
         Dm = np.eye(n) - np.eye(n, k=-1)
         Df = Dm[:, :nf]
         moves_nom = Dm @ u_nom
@@ -504,8 +549,8 @@ class NMPCController(Block):
         lo, hi = self.stroke_min / MM, self.stroke_max / MM
         rate = self.rate_limit * self.sample_time / MM
         free = u_nom[:nf]
-        sol = solve_dense_qp(0.5 * (H + H.T) + 1e-9 * np.eye(nf), g, Df, lo - free, hi - free, -rate - moves_nom,
-                             rate - moves_nom, QP_ITERATIONS * nf)
+        sol = solve_dense_qp(0.5 * (H + H.T) + PROXIMAL_WEIGHT * np.eye(nf), g, Df, lo - free, hi - free,
+                             -rate - moves_nom, rate - moves_nom, QP_ITERATIONS * nf)
         if not sol["success"] or not np.all(np.isfinite(sol["x"])):
             return None
         step = sol["x"]
@@ -517,6 +562,24 @@ class NMPCController(Block):
                 return trial[:nf]
             step = 0.5 * step
         return self._feasible(free.copy(), u_last)
+
+    def _terminal_cost(self, a: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """Return the terminal weight: the output's squared deviation over the rest of the response, input held.
+
+        P = w_y sum_k (A^k)' c'c A^k of the last stage, by doubling (its slowest mode, the load node, is about
+        0.99 a sample on the rig: 2^10 samples leave 1e-5 of it). Where A^(2^10) is not below
+        LYAPUNOV_REMAINDER everywhere (a mode at or beyond 1 after a bad linearization), or anything overflows,
+        the sum has not converged and the weight is zero. (The test needs no eigenvalues: the C computes it alike.)
+        """
+        Pf = np.outer(c, c)
+        Ak = np.array(a, dtype=float)
+        with np.errstate(over="ignore", invalid="ignore"):
+            for _ in range(LYAPUNOV_DOUBLINGS):
+                Pf = Pf + Ak.T @ Pf @ Ak
+                Ak = Ak @ Ak
+        if np.all(np.isfinite(Pf)) and np.all(np.isfinite(Ak)) and np.max(np.abs(Ak)) <= LYAPUNOV_REMAINDER:
+            return self.output_weight * Pf
+        return np.zeros_like(Pf)
 
     def _feasible(self, plan: np.ndarray, u_last: float) -> np.ndarray:
         """Return ``plan`` (mm) inside the stroke and the rate limit from ``u_last``, entry by entry.
@@ -552,5 +615,35 @@ class NMPCController(Block):
         return cls(model, **{k: params[k] for k in _KEYS if k in params})
 
     def check_state(self, state: np.ndarray) -> None:
-        """Refuse a last command outside the stroke."""
+        """Refuse a state the step cannot reach: see :func:`state_problem`."""
         self.check_in_stroke(state, "last_command", self.stroke_min, self.stroke_max)
+        problem = self.state_problem(state)
+        if problem:
+            raise ControllerError(f"{self.kind}.state.{problem}")
+
+    def state_problem(self, state: np.ndarray) -> str:
+        """Return what is wrong with ``state`` (a name, its value and what is allowed), or "" when nothing is.
+
+        What the step keeps: finite values; the commands, the target and the plan within the stroke; the
+        conductance in THETA_RANGE; the pressure at least :attr:`pressure_floor`; the covariance's diagonal at least 0;
+        the outlier run a whole number below OUTLIER_RUN in size; the innovations' average at most DRIFT_LEVEL.
+        """
+        names = self.state_names
+        lo, hi = self.stroke_min, self.stroke_max
+        for name, value in zip(names, np.asarray(state, dtype=float)):
+            if not math.isfinite(value):
+                return f"{name} = {value!r}: must be finite"
+        checks = [("theta", *THETA_RANGE), ("pressure_bar", self.pressure_floor, math.inf),
+                  ("last_command", lo, hi), ("target_command", lo, hi),
+                  ("innovation_average", -DRIFT_LEVEL, DRIFT_LEVEL),
+                  ("rejected_run", -(OUTLIER_RUN - 1), OUTLIER_RUN - 1)]
+        checks += [(f"plan{i}", lo, hi) for i in range(self.horizon - 1)]
+        checks += [(f"P{i}_{i}", 0.0, math.inf) for i in range(NX)]
+        for name, low, high in checks:
+            value = float(state[names.index(name)])
+            if not low <= value <= high:
+                return f"{name} = {value!r}: must be within [{low!r}, {high!r}]"
+        run = float(state[names.index("rejected_run")])
+        if run != math.floor(run):
+            return f"rejected_run = {run!r}: must be a whole number"
+        return ""

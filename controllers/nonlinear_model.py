@@ -163,10 +163,37 @@ class NonlinearModel:
 
     # -- the pieces as casadi expressions (scaled signals) ------------------------------------------------
 
+    @staticmethod
+    def _extended(axis: np.ndarray) -> np.ndarray:
+        """``axis`` one grid step longer at each end."""
+        return np.r_[2 * axis[0] - axis[1], axis, 2 * axis[-1] - axis[-2]]
+
+    @cached_property
+    def _table_axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """The table's position [mm] and pressure [bar] axes, each one point longer at each end."""
+        return self._extended(self.positions / MM), self._extended(self.pressures / BAR)
+
+    @property
+    def table_pressure_min(self) -> float:
+        """The lowest pressure of the table's extended axis [Pa]: below it the table's flow is held (a kink)."""
+        return float(self._table_axes[1][0]) * BAR
+
     @cached_property
     def _table(self) -> ca.Function:
-        axes = [self.positions / MM, self.pressures / BAR]
+        """The delivered-flow table as a cubic B-spline, its position and pressure axes one point longer each end.
+
+        The added points continue the table linearly beyond its edges, so that the spline is smooth across them.
+        Clipped at the edges instead, the flow's derivative jumped to 0 exactly where the sleeve rests at a stroke
+        end: a sleeve state of 0 +- 1e-17 mm moved the gradient of the NMPC's Gauss-Newton QP by 5 % with the
+        rounding (found by comparing the Python step with the C export's); likewise a load pressure at the
+        table's lowest.
+        """
         values = self.flow / LPM
+        for axis in (0, 1):
+            first = np.take(values, [0], axis) * 2 - np.take(values, [1], axis)
+            last = np.take(values, [-1], axis) * 2 - np.take(values, [-2], axis)
+            values = np.concatenate([first, values, last], axis=axis)
+        axes = list(self._table_axes)
         if self.speeds.size > 1:
             axes.append(self.speeds / self.pump_speed0)
         else:
@@ -174,9 +201,13 @@ class NonlinearModel:
         return ca.interpolant("delivered_flow", "bspline", axes, values.ravel(order="F"))
 
     def delivered_flow_expression(self, x_mm: Any, pa_bar: Any, speed_ratio: Any) -> Any:
-        """Mean delivered flow [L/min] (casadi), its arguments clipped into the table."""
-        x = ca.fmin(ca.fmax(x_mm, self.positions[0] / MM), self.positions[-1] / MM)
-        pa = ca.fmin(ca.fmax(pa_bar, self.pressures[0] / BAR), self.pressures[-1] / BAR)
+        """Mean delivered flow [L/min] (casadi): the table; its arguments clipped into its axes.
+
+        The position and pressure axes reach one grid step beyond the table's own (:attr:`_table`).
+        """
+        positions, pressures = self._table_axes
+        x = ca.fmin(ca.fmax(x_mm, positions[0]), positions[-1])
+        pa = ca.fmin(ca.fmax(pa_bar, max(pressures[0], PRESSURE_FLOOR)), pressures[-1])
         if self.speeds.size > 1:
             n = ca.fmin(ca.fmax(speed_ratio, self.speeds[0] / self.pump_speed0),
                         self.speeds[-1] / self.pump_speed0)

@@ -2,9 +2,9 @@
 
 The proof of equality replays every shipped scenario's closed-loop run (against the switched plant) through the
 compiled step: the scenario's controller as shipped (a law on the estimator), its estimator alone and its law
-alone, each on the inputs it saw in the run. PID and MPC on the raw measurement, and the MPC with a gain
-schedule, are replayed on runs of their own. PI/PID and the estimator must agree to 1e-9 (relative), the MPC to
-1e-6; the statuses must be the same.
+alone, each on the inputs it saw in the run (an NMPC, whose EKF is its own, as a whole). PID and MPC on the raw
+measurement, and the MPC with a gain schedule, are replayed on runs of their own. PI/PID and the estimator must
+agree to 1e-9 (relative), the MPC and the NMPC to 1e-6; the statuses must be the same.
 """
 
 import ctypes
@@ -39,9 +39,7 @@ from pwmctl.export.verify import (
 from pwmctl.params import ParameterError
 
 SCENARIOS = Path(__file__).parents[1] / "scenarios"
-#: The NMPC's C export is not built yet (issue 15, item 3): its scenarios are refused, by name, with a message.
-NOT_EXPORTED_YET = ("load-disturbance-nmpc.toml", "setpoint-step-nmpc.toml")
-SHIPPED = sorted(p.name for p in SCENARIOS.glob("*.toml") if p.name not in NOT_EXPORTED_YET)
+SHIPPED = sorted(p.name for p in SCENARIOS.glob("*.toml"))
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -73,21 +71,21 @@ def test_every_shipped_scenario_runs_a_block_the_export_handles(shipped_run):
     assert result.controller_file["kind"] in SUPPORTED, name
 
 
-def test_only_the_nmpc_scenarios_are_not_exported_and_they_are_refused_plainly():
-    """The gap is the NMPC's alone, and an export of one says so instead of failing somewhere inside."""
-    for name in NOT_EXPORTED_YET:
-        assert load_scenario(SCENARIOS / name).controller.kind == "nmpc"
-    assert all(load_scenario(SCENARIOS / n).controller.kind != "nmpc" for n in SHIPPED)
-    result = run_scenario(load_scenario(SCENARIOS / NOT_EXPORTED_YET[1]))
-    with pytest.raises(ExportError, match="kind 'nmpc': its C export .* is not built yet"):
+@pytest.mark.parametrize("kind", ["scheduled-pi", "scheduled-pid"])
+def test_a_scheduled_controller_is_refused_plainly(kind):
+    """Its export is not built: it says so, instead of exporting the PI of its middle knot."""
+    s = load_scenario(SCENARIOS / "setpoint-step.toml")
+    result = run_scenario(dataclasses.replace(s, duration=0.6, controller=dataclasses.replace(s.controller, kind=kind)))
+    with pytest.raises(ExportError, match=f"kind '{kind}': its C export .* is not built yet"):
         generate_c(block_from_dict(result.controller_file))
 
 
 @pytest.mark.parametrize("part", ["controller", "estimator", "law"])
 def test_c_equals_python_on_every_shipped_scenario(shipped_run, part, tmp_path):
     name, result, expected = shipped_run
-    if part not in expected:
-        pytest.fail(f"{name}: a shipped scenario without an estimator; test its law as the controller")
+    if part not in expected:  # an NMPC carries its own EKF: the controller is the whole of it
+        assert result.controller_file["kind"] == "nmpc", f"{name}: a shipped scenario without an estimator"
+        return
     rows, out, statuses = expected[part]
     block = blocks_of(result.controller_file)[part]
     check_equal(block, rows, out, statuses, tmp_path)
@@ -173,6 +171,79 @@ def test_mpc_limits_and_fallback_paths_agree(mpc_file, tuning, tmp_path):
         assert dense > 0
 
 
+@pytest.fixture(scope="module")
+def nmpc_file():
+    run = run_scenario(dataclasses.replace(load_scenario(SCENARIOS / "setpoint-step-nmpc.toml"), duration=0.5))
+    return run.controller_file
+
+
+def well_conditioned_steps(data, rows, tolerance):
+    """How many leading steps of ``rows`` the Python NMPC itself reproduces, its start perturbed by 1e-13.
+
+    Past that step no two implementations can agree: the controller's own rounding decides. (On open-loop stress
+    sequences the EKF, fed flows that do not follow the commands, can be driven below the accumulator's
+    precharge, where the model's compliance switches 7000-fold and the plan follows the rounding.)
+    """
+    out, _ = replay(block_from_dict(data), rows)
+    twin = block_from_dict(data)
+    twin.state[:3] *= 1 + 1e-13
+    perturbed, _ = replay(twin, rows)
+    scale = output_scale(twin)
+    apart = np.abs(perturbed - out) / np.maximum(np.abs(out), 1e-9 * scale) > tolerance / 10
+    return int(np.argmax(apart)) if apart.any() else len(rows)
+
+
+@pytest.mark.parametrize("tuning", [{}, {"reference_time_constant": 0.1}, {"rate_limit": 0.05, "horizon": 12},
+                                    {"move_weight": 1e-3}, {"outlier_sigma": 2.0}],
+                         ids=["shipped", "reference-path", "slow-rate", "light-moves", "tight-gate"])
+def test_nmpc_limits_outliers_and_line_search_agree(nmpc_file, tuning, tmp_path):
+    """The NMPC on ten open-loop stress sequences (reference steps across the range, missing references and
+    samples, outliers), in tunings that bind the rate and take the line search and the outlier rules: C and Python
+    agree over every step on which the Python controller agrees with itself (see well_conditioned_steps), and
+    that is nearly all of them."""
+    data = json.loads(json.dumps(nmpc_file))
+    data["params"].update(tuning)
+    for key in ("state", "state_names"):  # a new tuning starts at its own reset, at the shipped operating point
+        data.pop(key)
+    block = block_from_dict(data)
+    command = nmpc_file["state"][nmpc_file["state_names"].index("last_command")]
+    block.reset(command, [block.model.flow0, math.nan])
+    data = block.to_dict()
+    harness = build_harness(generate_c(block), tmp_path)
+    bits, compared, total = 0, 0, 0
+    for seed in range(10):
+        rows = stress_inputs(block.model.flow0, 8e6, seed=seed)
+        out, statuses = replay(block_from_dict(data), rows)
+        c_out, c_status = harness.replay(rows)
+        k = well_conditioned_steps(data, rows, TOLERANCE["nmpc"])
+        worst = largest_relative_difference(c_out[:k, 0], out[:k], output_scale(block))
+        assert worst <= TOLERANCE["nmpc"], (seed, k, worst)
+        np.testing.assert_array_equal(c_status[:k], statuses[:k], err_msg=f"seed {seed}")
+        assert np.all(np.isfinite(c_out)) and np.all(c_out >= block.stroke_min) and np.all(c_out <= block.stroke_max)
+        bits |= np.bitwise_or.reduce(statuses[:k])
+        compared, total = compared + k, total + len(rows)
+    assert compared >= 0.9 * total, f"only {compared} of {total} steps are well conditioned"
+    assert bits & SATURATED and bits & RATE_LIMITED and bits & HELD and bits & OUTLIER, bits
+    probe, searches = block_from_dict(data), []
+    cost = probe._cost
+    probe._cost = lambda *args: searches.append(1) or cost(*args)
+    replay(probe, stress_inputs(block.model.flow0, 8e6, seed=0))
+    assert searches, "the line search was not taken"
+
+
+@pytest.mark.parametrize("name", ["setpoint-step.toml", "load-disturbance.toml", "sensor-dropout.toml"])
+def test_nmpc_in_closed_loop_on_the_other_scenarios_agrees(name, tmp_path):
+    """The NMPC in place of each scenario's controller, against the switched plant: dropouts, the load change
+    and the step, replayed through the C."""
+    s = load_scenario(SCENARIOS / name)
+    nmpc = load_scenario(SCENARIOS / "setpoint-step-nmpc.toml").controller
+    result = run_scenario(dataclasses.replace(s, controller=nmpc))
+    rows, out, statuses = replayed_parts(result)["controller"]
+    block = blocks_of(result.controller_file)["controller"]
+    assert block.kind == "nmpc"
+    check_equal(block, rows, out, statuses, tmp_path)
+
+
 def test_mpc_solves_are_short_at_the_limits(mpc_file):
     """In positions (stroke limits as bounds), no solve of the stress sequences fails or needs many iterations:
     written in moves, qrqp cycled to max_iter on singular steps at the stroke limits."""
@@ -230,11 +301,13 @@ def test_header_declares_the_api_with_units(dropout_run):
         assert "malloc" not in c and "calloc" not in c and "free(" not in c
 
 
-def test_only_the_api_is_global_and_no_data_is_mutable(dropout_run, mpc_file, tmp_path):
-    """nm of each kind's object: pwmctl_ctrl_init and _step are its only global symbols (casadi's solver
-    included), and it holds no writable data (.data or .bss, static or not): no mutable global state."""
+def test_only_the_api_is_global_and_no_data_is_mutable(dropout_run, mpc_file, nmpc_file, tmp_path):
+    """nm of each kind's object: pwmctl_ctrl_init and _step are its only global symbols (casadi's solver and
+    model functions included), and it holds no writable data (.data or .bss, static or not): no mutable global
+    state."""
     result, _ = dropout_run
-    blocks = {**blocks_of(result.controller_file), "mpc-estimated": block_from_dict(mpc_file)}
+    blocks = {**blocks_of(result.controller_file), "mpc-estimated": block_from_dict(mpc_file),
+              "nmpc": block_from_dict(nmpc_file)}
     for name, block in blocks.items():
         folder = write_sources(generate_c(block), tmp_path / name)
         obj = folder / "ctrl.o"
@@ -283,10 +356,11 @@ def channel(typical):
 
 
 @pytest.fixture(scope="module")
-def fuzz_targets(tmp_path_factory, dropout_run, mpc_file):
-    """ASan + UBSan harnesses for every kind: PI, PID, MPC, the estimator (both channels), and laws on it."""
+def fuzz_targets(tmp_path_factory, dropout_run, mpc_file, nmpc_file):
+    """ASan + UBSan harnesses for every kind: PI, PID, MPC, NMPC, the estimator (both channels), laws on it."""
     result, _ = dropout_run
     blocks = dict(blocks_of(result.controller_file))
+    blocks["nmpc"] = block_from_dict(nmpc_file)
     blocks["mpc-estimated"] = block_from_dict(mpc_file)
     blocks["mpc"] = block_from_dict(mpc_file["params"]["law"])
     blocks["pid"] = block_from_dict(pid_of(result.controller_file["params"]["law"], 0.01))
@@ -300,7 +374,7 @@ def limits(block):
     return law.stroke_min, law.stroke_max, law.rate_limit * law.sample_time
 
 
-@pytest.mark.parametrize("name", ["controller", "estimator", "law", "pid", "mpc", "mpc-estimated"])
+@pytest.mark.parametrize("name", ["controller", "estimator", "law", "pid", "mpc", "mpc-estimated", "nmpc"])
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_fuzzed_inputs_never_crash_never_leave_the_limits(fuzz_targets, name, data):
@@ -315,7 +389,9 @@ def test_fuzzed_inputs_never_crash_never_leave_the_limits(fuzz_targets, name, da
     lo, hi, step = limits(block)
     command = out[:, 0]
     assert np.all((command >= lo) & (command <= hi))
-    previous = np.concatenate([[block.state[-1] if block.kind != "mpc" else block.state[block._i_u]], command[:-1]])
+    last = {"mpc": "u_prev", "nmpc": "last_command"}.get(block.kind)
+    first = block.state[block.state_names.index(last)] if last else block.state[-1]
+    previous = np.concatenate([[first], command[:-1]])
     assert np.all(np.abs(command - previous) <= step * (1 + 1e-9))
     missing_reference = ~np.isfinite(rows[:, 0])
     assert np.all(status[missing_reference] & HELD)
@@ -330,7 +406,7 @@ def plausible(typical):
     return st.one_of(st.floats(-3 * typical, 3 * typical), st.sampled_from([math.nan, math.inf, -math.inf]))
 
 
-@pytest.mark.parametrize("name", ["controller", "estimator", "law", "pid", "mpc", "mpc-estimated"])
+@pytest.mark.parametrize("name", ["controller", "estimator", "law", "pid", "mpc", "mpc-estimated", "nmpc"])
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_fuzzed_plausible_inputs_give_the_python_outputs(fuzz_targets, name, data):
@@ -426,7 +502,7 @@ def test_cli_export_to_an_impossible_folder_says_which(dropout_run, tmp_path, ca
 
 
 def test_generate_c_refuses_what_is_not_a_block():
-    with pytest.raises(ExportError, match="handles pi, pid, kalman, mpc, estimated"):
+    with pytest.raises(ExportError, match="handles pi, pid, kalman, mpc, nmpc, estimated"):
         generate_c(object())
 
 

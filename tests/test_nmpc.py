@@ -103,6 +103,7 @@ def test_the_file_round_trips_and_issues_the_same_commands(model):
 
 
 @pytest.mark.parametrize("key, value", [("horizon", 3), ("horizon", 2.5), ("move_weight", -1.0),
+                                        ("move_weight", 1e-4),  # below 1e-3 of the output weight (1)
                                         ("conductance_rate", math.nan), ("outlier_sigma", 0.5)])
 def test_bad_settings_are_named(model, key, value):
     with pytest.raises(ControllerError, match=f"nmpc.{key} = "):
@@ -166,3 +167,31 @@ def test_a_reference_path_makes_the_first_move_smaller(model):
         c = nmpc(model, reference_time_constant=tau)
         moves[tau] = abs(c.step(5.5 * LPM, [model.flow0, math.nan]) - model.command0)
     assert moves[0.2] < 0.8 * moves[0.0]
+
+
+def test_a_sleeve_resting_at_a_stroke_end_sees_the_tables_slope(model):
+    """The table is continued beyond the stroke's ends: its slope at an end is the same from both sides, so a
+    sleeve resting there (0 +- rounding) does not switch the Gauss-Newton gradient on and off."""
+    import casadi as ca
+
+    x = ca.SX.sym("x")
+    q = model.delivered_flow_expression(x, model.load_pressure0 / 1e5, 1.0)
+    slope = ca.Function("slope", [x], [ca.jacobian(q, x)])
+    for end in (0.0, model.stroke / 1e-3):
+        below, at, above = (float(slope(end + d)) for d in (-1e-14, 0.0, 1e-14))
+        assert below == pytest.approx(at, rel=1e-9) and above == pytest.approx(at, rel=1e-9)
+        assert abs(at) > 0.0
+    grid = model.positions / 1e-3
+    for xi, pi in [(grid[0], 0), (grid[-1], 0), (grid[7], 5)]:  # the table still passes through its points
+        assert model.delivered_flow(xi * 1e-3, model.pressures[pi]) == pytest.approx(
+            model.flow[list(grid).index(xi), pi, model.speeds.size // 2], rel=1e-9, abs=1e-12)
+
+
+def test_the_static_inverse_stays_at_an_exact_root(model):
+    """A Newton step that lands on the root exactly (q = r) is kept: the bracket is closed. (Open, the inverse
+    bisected away from it and ended up to 1e-3 mm off.)"""
+    c = nmpc(model)
+    for r_lpm in (3.0, 4.5, 5.5, 7.0, 9.1666):
+        x, p = c.target_command(r_lpm * LPM, 0.99)
+        flow = model.delivered_flow(x, p) / LPM
+        assert flow == pytest.approx(r_lpm, abs=1e-9), r_lpm

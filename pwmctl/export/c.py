@@ -24,6 +24,8 @@ How each kind is written:
   active-set solver of :mod:`controllers.qp` is written out here step for step. Around them, the observer, the
   condensed prediction, the start from the last plan, the acceptance test, the fallback (the last feasible plan,
   then the PI) and the final guard are the Python step's. Nothing but libm is needed.
+* **NMPC**: :mod:`pwmctl.export.c_nmpc`: casadi's generated code of the controller's own model functions, and
+  around them the Python step (its EKF, the real-time iteration, the dense QP, the line search) written out.
 * **A law on the estimator** (``estimated``): both parts, the estimator first; one state struct holds both.
 """
 
@@ -67,11 +69,10 @@ from controllers.qp import DEPENDENCE_TOLERANCE as DENSE_DEPENDENCE
 from controllers.qp import FEASIBILITY_TOLERANCE as DENSE_FEASIBILITY
 from pwmctl.params import BAR
 
-SUPPORTED = ("pi", "pid", "kalman", "mpc", "estimated")
+SUPPORTED = ("pi", "pid", "kalman", "mpc", "nmpc", "estimated")
 #: Kinds refused, with what their export needs. A scheduled PI/PID is a PIDController: without this it would
 #: be written out as the plain PID of its middle knot.
-NOT_EXPORTED_YET = {"nmpc": "casadi's generated code for the model and the QP beside the generated EKF",
-                    "scheduled-pi": "the load-pressure observer, the static map's table and the schedule",
+NOT_EXPORTED_YET = {"scheduled-pi": "the load-pressure observer, the static map's table and the schedule",
                     "scheduled-pid": "the load-pressure observer, the static map's table and the schedule"}
 
 
@@ -495,22 +496,42 @@ static int {p}_valid(const {p}_state *s)
 # --- MPC ---------------------------------------------------------------------------------------------------------
 
 
-def _qp_solver_source(block: MPCController) -> tuple[str, int, int]:
-    """Return casadi's generated C of the block's own ``qrqp`` solver; its integer and real work sizes."""
+def casadi_source(functions: list[Any], file_name: str) -> str:
+    """Return casadi's generated C of ``functions``, every file-scope function made ``static``.
+
+    casadi defines its runtime and the functions' entry points with external linkage: made static, the export
+    links beside the user's code (which may have a function of the same name) with pwmctl_ctrl_* as its only
+    symbols.
+    """
     import casadi as ca
 
-    solver = block._solver
-    cg = ca.CodeGenerator("pwmctl_qp.c", {"with_header": False, "with_export": False, "main": False})
-    cg.add(solver)
-    # casadi defines its runtime and the solver's entry points with external linkage: made static, the export
-    # links beside the user's code (which may have an "mpc_qp" of its own) with pwmctl_ctrl_* as its only symbols.
+    cg = ca.CodeGenerator(file_name, {"with_header": False, "with_export": False, "main": False})
+    for function in functions:
+        cg.add(function)
     text = _FILE_SCOPE_FUNCTION.sub(r"static \1", cg.dump())
     left = [line for line in text.splitlines() if _ANY_FILE_SCOPE_FUNCTION.match(line)
             and not line.startswith(("static ", "#", "/*", " ", "\t", "return", "else", "case", "if", "for"))]
     if left:  # a casadi whose code this does not know: refuse rather than export clashing symbols
-        raise ExportError(f"casadi {ca.__version__}: its generated solver defines {left[0].strip()!r} in a way "
+        raise ExportError(f"casadi {ca.__version__}: its generated code defines {left[0].strip()!r} in a way "
                           "the export cannot make static; use a casadi this release knows (3.8)")
-    return text, int(solver.sz_iw()), int(solver.sz_w())
+    return text
+
+
+def casadi_preamble(text: str, what: str) -> str:
+    """Wrap casadi's generated ``text`` for the top of the .c: its unused parameters and functions are casadi's."""
+    return (f"/* ---- casadi's generated {what} (CasADi runtime code, MIT-0); the unused parameters and "
+            "functions are casadi's */\n"
+            "#if defined(__GNUC__)\n#pragma GCC diagnostic push\n"
+            "#pragma GCC diagnostic ignored \"-Wunused-parameter\"\n"
+            "#pragma GCC diagnostic ignored \"-Wunused-function\"\n#endif\n"
+            f"{text}\n#if defined(__GNUC__)\n#pragma GCC diagnostic pop\n#endif\n"
+            "/* ---- end of casadi's code ---- */\n")
+
+
+def _qp_solver_source(block: MPCController) -> tuple[str, int, int]:
+    """Return casadi's generated C of the block's own ``qrqp`` solver; its integer and real work sizes."""
+    solver = block._solver
+    return casadi_source([solver], "pwmctl_qp.c"), int(solver.sz_iw()), int(solver.sz_w())
 
 
 #: A function declared or defined at file scope in casadi's generated code, without ``static``.
@@ -520,100 +541,15 @@ _FILE_SCOPE_FUNCTION = re.compile(
 _ANY_FILE_SCOPE_FUNCTION = re.compile(r"^[A-Za-z_][\w \*]*\b[A-Za-z_]\w*\s*\(.*\)\s*\{?\s*$")
 
 
-def _mpc_part(block: MPCController, p: str) -> _Part:
-    m = block.model
-    n, N, nu = m.order, block.horizon, block.control_horizon
-    st = block.state
-    solver_text, sz_iw, sz_w = _qp_solver_source(block)
-    qp = block._solver.name()
-    Ts = block.sample_time
-    max_move = block.rate_limit * block.sample_time / INPUT_SCALE
-    max_step = block.rate_limit * Ts
-    has_path = block.reference_time_constant > 0.0
-    if block.gain_schedule and block.model.schedule_position.size:
-        xp, fp = block.model.schedule_position, block.model.schedule_gain
-        schedule = f'''{_array(f"{p}_sched_x", xp)}{_array(f"{p}_sched_g", fp)}
-/* model.gain_at(u)/model.dc_gain: numpy.interp in the schedule, its ends held */
-static double {p}_alpha(double u)
-{{
-    int j;
-    if (u <= {p}_sched_x[0]) {{
-        return {p}_sched_g[0] / {_hex(m.dc_gain)};
-    }}
-    if (u >= {p}_sched_x[{xp.size - 1}]) {{
-        return {p}_sched_g[{xp.size - 1}] / {_hex(m.dc_gain)};
-    }}
-    for (j = 0; j + 2 < {xp.size} && u >= {p}_sched_x[j + 1]; j++) {{
-    }}
-    return (({p}_sched_g[j + 1] - {p}_sched_g[j]) / ({p}_sched_x[j + 1] - {p}_sched_x[j]) * (u - {p}_sched_x[j])
-            + {p}_sched_g[j]) / {_hex(m.dc_gain)};
-}}
-'''
-    else:
-        schedule = f"static double {p}_alpha(double u)\n{{\n    (void)u;\n    return 1.0;\n}}\n"
-    ref_path = f'''    if ({int(has_path)}) {{
-        double y_now = 0.0;
-        for (i = 0; i < NX; i++) {{
-            y_now += {p}_C[i] * x[i];
-        }}
-        y_now = y_now + alpha * {_hex(m.D)} * du_prev + d;
-        for (i = 0; i < NH; i++) {{
-            ref[i] = y_now + (ref_step - y_now) * {p}_ref_path[i];
-        }}
-    }} else {{
-        for (i = 0; i < NH; i++) {{
-            ref[i] = ref_step;
-        }}
-    }}
-'''
-    struct = f'''    double x_hat[{n}];   /* model states (scaled) */
-    double d_hat;       /* output disturbance [m^3/s] */
-    double u_prev;      /* last command [m] */
-    double plan[{nu}];    /* last feasible moves [m] */
-    double plan_age;    /* samples since that plan ({nu} = none left) */
-    double pi_integral; /* the fallback PI's integral [m] */
-'''
-    code = f'''/* MPC: horizon {N}, control horizon {nu}, q = {block.output_weight!r}, rw = {block.move_weight!r},
-   stroke [{block.stroke_min!r}, {block.stroke_max!r}] m, rate {block.rate_limit!r} m/s,
-   gain schedule {"on" if block.gain_schedule else "off"}, T_ref {block.reference_time_constant!r} s. QP: casadi qrqp
-   (generated above), at most {block.max_iter} iterations. */
-{_array(f"{p}_A", m.A)}{_array(f"{p}_Bm", m.B)}{_array(f"{p}_C", m.C)}{_array(f"{p}_L", block.kalman_gain)}\
-{_array(f"{p}_Phi", block._Phi)}{_array(f"{p}_s0", block._s0)}{_array(f"{p}_H_out", block._H_out.T)}\
-{_array(f"{p}_H_move", block._H_move.T)}{_array(f"{p}_g_out", block._g_out)}{_array(f"{p}_ref_path", block._ref_path)}\
-{_array(f"{p}_diff_T", block._diff.T)}{_array(f"{p}_diff", block._diff)}{schedule}
-static void {p}_init({p}_state *s)
-{{
-{_fill("s->x_hat", st[:n])}    s->d_hat = {_hex(st[block._i_d])};
-    s->u_prev = {_hex(st[block._i_u])};
-{_fill("s->plan", st[block._i_plan:block._i_plan + nu])}    s->plan_age = {_hex(st[block._i_age])};
-    s->pi_integral = {_hex(st[block._i_int])};
-}}
+def _dense_qp_source(p: str, nv: int, na: int, rows: str, max_iter: int) -> str:
+    """Return the C of :func:`controllers.qp.solve_dense_qp` as ``{p}_dense``, with ``{p}_chol_solve``.
 
-/* Whether positions[] are finite and on their bounds, and their moves on theirs (MPCController._acceptable);
-   the moves then in moves[]. */
-static int {p}_acceptable(const double *positions, const double *lbx, const double *ubx, const double *lba,
-                          const double *uba, double *moves)
-{{
-    enum {{ NU = {nu} }};
-    double worst = 0.0;
-    int i;
-    for (i = 0; i < NU; i++) {{
-        if (!isfinite(positions[i])) {{
-            return 0;
-        }}
-        moves[i] = positions[i] - (i > 0 ? positions[i - 1] : 0.0);
-        worst = lbx[i] - positions[i] > worst ? lbx[i] - positions[i] : worst;
-        worst = positions[i] - ubx[i] > worst ? positions[i] - ubx[i] : worst;
-        worst = lba[i] - moves[i] > worst ? lba[i] - moves[i] : worst;
-        worst = moves[i] - uba[i] > worst ? moves[i] - uba[i] : worst;
-    }}
-    return worst <= {_hex(QP_TOLERANCE)};
-}}
-
-/* v = H^-1 v, with H = L L' (L lower, row-major). */
+    ``nv`` variables, ``na`` general constraint rows held in the constant row-major array ``rows``.
+    """
+    return f'''/* v = H^-1 v, with H = L L' (L lower, row-major). */
 static void {p}_chol_solve(const double *L, double *v)
 {{
-    enum {{ NU = {nu} }};
+    enum {{ NU = {nv} }};
     int i, k;
     for (i = 0; i < NU; i++) {{
         double sum = v[i];
@@ -632,11 +568,11 @@ static void {p}_chol_solve(const double *L, double *v)
 }}
 
 /* The dense dual active-set solver of controllers/qp.py (Goldfarb and Idnani), the same steps in the same order:
-   min 1/2 x'Hx + g'x, lbx <= x <= ubx, lba <= D x <= uba (D the differences). 1 on success. */
+   min 1/2 x'Hx + g'x, lbx <= x <= ubx, lba <= D x <= uba (D = {rows}, NA x NU). 1 on success. */
 static int {p}_dense(const double *h, const double *g, const double *lbx, const double *ubx, const double *lba,
                      const double *uba, double *x)
 {{
-    enum {{ NU = {nu}, NC = 4 * {nu}, MAX_ITER = {block.dense_iterations} }};
+    enum {{ NU = {nv}, NA = {na}, NC = 2 * {nv} + 2 * {na}, MAX_ITER = {max_iter} }};
     double L[NU * NU], c[NC * NU], b[NC], u[NU], hinv_cp[NU], hinv_n[NU * NU], m[NU * NU], r[NU], z[NU];
     int active[NU], is_active[NC], q = 0, iterations = 0, i, j, k;
     for (i = 0; i < NU; i++) {{ /* H = L L' (h is column-major; H is symmetric) */
@@ -661,14 +597,16 @@ static int {p}_dense(const double *h, const double *g, const double *lbx, const 
     for (i = 0; i < NC * NU; i++) {{
         c[i] = 0.0;
     }}
-    for (i = 0; i < NU; i++) {{ /* c_j'x >= b_j: x >= lbx, -x >= -ubx, D x >= lba, -D x >= -uba */
+    for (i = 0; i < NU; i++) {{ /* c_j'x >= b_j: x >= lbx, -x >= -ubx, then D x >= lba, -D x >= -uba */
         c[(2 * i) * NU + i] = 1.0;
         b[2 * i] = lbx[i];
         c[(2 * i + 1) * NU + i] = -1.0;
         b[2 * i + 1] = -ubx[i];
+    }}
+    for (i = 0; i < NA; i++) {{
         for (j = 0; j < NU; j++) {{
-            c[(2 * NU + 2 * i) * NU + j] = {p}_diff[i * NU + j];
-            c[(2 * NU + 2 * i + 1) * NU + j] = -{p}_diff[i * NU + j];
+            c[(2 * NU + 2 * i) * NU + j] = {rows}[i * NU + j];
+            c[(2 * NU + 2 * i + 1) * NU + j] = -{rows}[i * NU + j];
         }}
         b[2 * NU + 2 * i] = lba[i];
         b[2 * NU + 2 * i + 1] = -uba[i];
@@ -823,7 +761,101 @@ static int {p}_dense(const double *h, const double *g, const double *lbx, const 
     }}
 }}
 
-/* One QP solve, in positions: qrqp, and when its answer is not acceptable the dense solver (as
+'''
+
+
+def _mpc_part(block: MPCController, p: str) -> _Part:
+    m = block.model
+    n, N, nu = m.order, block.horizon, block.control_horizon
+    st = block.state
+    solver_text, sz_iw, sz_w = _qp_solver_source(block)
+    qp = block._solver.name()
+    Ts = block.sample_time
+    max_move = block.rate_limit * block.sample_time / INPUT_SCALE
+    max_step = block.rate_limit * Ts
+    has_path = block.reference_time_constant > 0.0
+    dense = _dense_qp_source(p, nu, nu, f"{p}_diff", block.dense_iterations)
+    if block.gain_schedule and block.model.schedule_position.size:
+        xp, fp = block.model.schedule_position, block.model.schedule_gain
+        schedule = f'''{_array(f"{p}_sched_x", xp)}{_array(f"{p}_sched_g", fp)}
+/* model.gain_at(u)/model.dc_gain: numpy.interp in the schedule, its ends held */
+static double {p}_alpha(double u)
+{{
+    int j;
+    if (u <= {p}_sched_x[0]) {{
+        return {p}_sched_g[0] / {_hex(m.dc_gain)};
+    }}
+    if (u >= {p}_sched_x[{xp.size - 1}]) {{
+        return {p}_sched_g[{xp.size - 1}] / {_hex(m.dc_gain)};
+    }}
+    for (j = 0; j + 2 < {xp.size} && u >= {p}_sched_x[j + 1]; j++) {{
+    }}
+    return (({p}_sched_g[j + 1] - {p}_sched_g[j]) / ({p}_sched_x[j + 1] - {p}_sched_x[j]) * (u - {p}_sched_x[j])
+            + {p}_sched_g[j]) / {_hex(m.dc_gain)};
+}}
+'''
+    else:
+        schedule = f"static double {p}_alpha(double u)\n{{\n    (void)u;\n    return 1.0;\n}}\n"
+    ref_path = f'''    if ({int(has_path)}) {{
+        double y_now = 0.0;
+        for (i = 0; i < NX; i++) {{
+            y_now += {p}_C[i] * x[i];
+        }}
+        y_now = y_now + alpha * {_hex(m.D)} * du_prev + d;
+        for (i = 0; i < NH; i++) {{
+            ref[i] = y_now + (ref_step - y_now) * {p}_ref_path[i];
+        }}
+    }} else {{
+        for (i = 0; i < NH; i++) {{
+            ref[i] = ref_step;
+        }}
+    }}
+'''
+    struct = f'''    double x_hat[{n}];   /* model states (scaled) */
+    double d_hat;       /* output disturbance [m^3/s] */
+    double u_prev;      /* last command [m] */
+    double plan[{nu}];    /* last feasible moves [m] */
+    double plan_age;    /* samples since that plan ({nu} = none left) */
+    double pi_integral; /* the fallback PI's integral [m] */
+'''
+    code = f'''/* MPC: horizon {N}, control horizon {nu}, q = {block.output_weight!r}, rw = {block.move_weight!r},
+   stroke [{block.stroke_min!r}, {block.stroke_max!r}] m, rate {block.rate_limit!r} m/s,
+   gain schedule {"on" if block.gain_schedule else "off"}, T_ref {block.reference_time_constant!r} s. QP: casadi qrqp
+   (generated above), at most {block.max_iter} iterations. */
+{_array(f"{p}_A", m.A)}{_array(f"{p}_Bm", m.B)}{_array(f"{p}_C", m.C)}{_array(f"{p}_L", block.kalman_gain)}\
+{_array(f"{p}_Phi", block._Phi)}{_array(f"{p}_s0", block._s0)}{_array(f"{p}_H_out", block._H_out.T)}\
+{_array(f"{p}_H_move", block._H_move.T)}{_array(f"{p}_g_out", block._g_out)}{_array(f"{p}_ref_path", block._ref_path)}\
+{_array(f"{p}_diff_T", block._diff.T)}{_array(f"{p}_diff", block._diff)}{schedule}
+static void {p}_init({p}_state *s)
+{{
+{_fill("s->x_hat", st[:n])}    s->d_hat = {_hex(st[block._i_d])};
+    s->u_prev = {_hex(st[block._i_u])};
+{_fill("s->plan", st[block._i_plan:block._i_plan + nu])}    s->plan_age = {_hex(st[block._i_age])};
+    s->pi_integral = {_hex(st[block._i_int])};
+}}
+
+/* Whether positions[] are finite and on their bounds, and their moves on theirs (MPCController._acceptable);
+   the moves then in moves[]. */
+static int {p}_acceptable(const double *positions, const double *lbx, const double *ubx, const double *lba,
+                          const double *uba, double *moves)
+{{
+    enum {{ NU = {nu} }};
+    double worst = 0.0;
+    int i;
+    for (i = 0; i < NU; i++) {{
+        if (!isfinite(positions[i])) {{
+            return 0;
+        }}
+        moves[i] = positions[i] - (i > 0 ? positions[i - 1] : 0.0);
+        worst = lbx[i] - positions[i] > worst ? lbx[i] - positions[i] : worst;
+        worst = positions[i] - ubx[i] > worst ? positions[i] - ubx[i] : worst;
+        worst = lba[i] - moves[i] > worst ? lba[i] - moves[i] : worst;
+        worst = moves[i] - uba[i] > worst ? moves[i] - uba[i] : worst;
+    }}
+    return worst <= {_hex(QP_TOLERANCE)};
+}}
+
+{dense}/* One QP solve, in positions: qrqp, and when its answer is not acceptable the dense solver (as
    MPCController._solve_qp). 1 on success, the moves then in moves[]. */
 static int {p}_solve(const double *h, const double *g, const double *lbx, const double *ubx, const double *lba,
                      const double *uba, const double *x0, const double *lam_x0, const double *lam_a0,
@@ -988,13 +1020,7 @@ static int {p}_step({p}_state *s, double r, double flow, double pressure, double
     return status;
 }}
 '''
-    preamble = ("/* ---- casadi's generated qrqp (CasADi runtime code, MIT-0); the unused parameters and "
-                "functions are casadi's */\n"
-                "#if defined(__GNUC__)\n#pragma GCC diagnostic push\n"
-                "#pragma GCC diagnostic ignored \"-Wunused-parameter\"\n"
-                "#pragma GCC diagnostic ignored \"-Wunused-function\"\n#endif\n"
-                f"{solver_text}\n#if defined(__GNUC__)\n#pragma GCC diagnostic pop\n#endif\n"
-                "/* ---- end of casadi's code ---- */\n")
+    preamble = casadi_preamble(solver_text, "qrqp")
     valid = f'''/* What {p}_step keeps: finite values, the last command within the stroke, a whole plan age in
    [0, {nu}]. */
 static int {p}_valid(const {p}_state *s)
@@ -1028,6 +1054,10 @@ def _part(block: Any, p: str) -> _Part:
         return _kalman_part(block, p)
     if isinstance(block, MPCController):
         return _mpc_part(block, p)
+    if getattr(block, "kind", None) == "nmpc":
+        from .c_nmpc import nmpc_part
+
+        return nmpc_part(block, p)
     raise ExportError(f"controller kind {getattr(block, 'kind', None)!r}: the C export handles "
                       f"{', '.join(SUPPORTED)}")
 
@@ -1151,7 +1181,7 @@ def generate_c(block: Any) -> CExport:
     law_kind = getattr(getattr(block, "law", None), "kind", None) if kind == "estimated" else kind
     if law_kind in NOT_EXPORTED_YET:
         raise ExportError(f"controller kind {law_kind!r}: its C export ({NOT_EXPORTED_YET[law_kind]}) is not built "
-                          "yet; export an mpc, pi or pid controller")
+                          "yet; export an nmpc, mpc, pi or pid controller")
     if kind not in SUPPORTED:
         raise ExportError(f"controller kind {kind!r}: the C export handles {', '.join(SUPPORTED)}")
     try:
@@ -1179,7 +1209,8 @@ def generate_c(block: Any) -> CExport:
               + "#endif\n"
               + preamble + "#include <math.h>\n#include \"pwmctl_ctrl.h\"\n\n"
               + "\n".join(q.code + "\n" + q.valid for q in parts) + "\n" + init + "\n" + step)
-    solver = "casadi qrqp, generated by casadi's CodeGenerator" if preamble else ""
+    solver = ("" if not preamble else "the dense dual active-set QP; the model's functions generated by casadi's "
+              "CodeGenerator" if kind == "nmpc" else "casadi qrqp, generated by casadi's CodeGenerator")
     limits = _limits(block)
     bound = stack_bound(source, _header(kind, block.sample_time, inputs, outputs, structs, limits))
     stack = ("/* Stack: not measured (no gcc to measure it where this was exported). */\n" if bound is None else

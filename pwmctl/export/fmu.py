@@ -123,7 +123,7 @@ def operating_outputs(block: Any) -> tuple[float, ...]:
     """Return the output a block holds at its current state: a controller's last command, an estimator's flow."""
     if block.kind == "kalman":
         return (float(block.flow_estimate()),)
-    name = "u_prev" if block.kind == "mpc" else "command"
+    name = {"mpc": "u_prev", "nmpc": "last_command"}.get(block.kind, "command")
     if name not in block.state_names:
         raise FmuError(f"a {block.kind!r} block has no {name!r} state to start the outputs from")
     return (float(block.state[block.state_names.index(name)]),)

@@ -4,7 +4,7 @@
 controller and, when it runs on the estimator, for the estimator alone and the law alone, the inputs each part
 saw, and its outputs and statuses as the Python blocks produce them. Fed to the compiled step (through
 :mod:`pwmctl.export.harness`), the same inputs must give the same outputs: to 1e-9 relative for PI/PID and the
-estimator, 1e-6 for the MPC (:data:`TOLERANCE`).
+estimator, 1e-6 for the MPC and the NMPC (:data:`TOLERANCE`).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 from controllers.base import Block, block_from_dict
 
 #: The largest relative difference allowed between the C and the Python output, by the kind that sets it.
-TOLERANCE = {"pi": 1e-9, "pid": 1e-9, "kalman": 1e-9, "mpc": 1e-6}
+TOLERANCE = {"pi": 1e-9, "pid": 1e-9, "kalman": 1e-9, "mpc": 1e-6, "nmpc": 1e-6}
 
 
 def tolerance_kind(block: Block) -> str:
