@@ -24,6 +24,7 @@ import tempfile
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
 #: Set to "0" to never compile (the virtual machine only).
 ENVIRONMENT_SWITCH = "PWMCTL_COMPILE"
@@ -72,4 +73,51 @@ def compiled(function: ca.Function) -> ca.Function:
                     if attempt == 1:
                         raise  # a library it has just compiled does not load: use the function as it is
     except (OSError, subprocess.SubprocessError, RuntimeError):
+        return function
+
+
+class Buffered:
+    """A casadi function called through its :meth:`casadi.Function.buffer`: dense inputs and outputs in numpy arrays.
+
+    A plain call converts every argument and result (about 70 us for the NMPC's functions, more than some of them
+    take to run); the buffer binds fixed arrays once, and a call is a copy in, a trigger and a copy out (about
+    1 us). The outputs are returned as fresh arrays of the function's shapes; the numbers are the plain call's.
+    """
+
+    def __init__(self, function: ca.Function) -> None:
+        self.function = function
+        self._inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
+        self._outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
+        for i in range(function.n_in()):
+            if function.sparsity_in(i).nnz() != function.numel_in(i):
+                raise ValueError(f"{function.name()}: input {i} is sparse; Buffered needs dense inputs")
+        for i in range(function.n_out()):
+            if function.sparsity_out(i).nnz() != function.numel_out(i):
+                raise ValueError(f"{function.name()}: output {i} is sparse; Buffered needs dense outputs")
+        self._shapes = [(function.size1_out(i), function.size2_out(i)) for i in range(function.n_out())]
+        self._buffer, self._trigger = function.buffer()
+        for i, array in enumerate(self._inputs):
+            self._buffer.set_arg(i, memoryview(array))
+        for i, array in enumerate(self._outputs):
+            self._buffer.set_res(i, memoryview(array))
+
+    def __call__(self, *args: object) -> np.ndarray | tuple[np.ndarray, ...]:
+        """Evaluate at ``args`` (numbers or arrays of the inputs' shapes); return the outputs as 2-D arrays.
+
+        One output is returned alone, as casadi does.
+        """
+        for array, value in zip(self._inputs, args):
+            array[:] = np.ravel(np.asarray(value, dtype=float), order="F")
+        self._trigger()
+        out = tuple(o.reshape(cols, rows).T.copy() for o, (rows, cols) in zip(self._outputs, self._shapes))
+        return out[0] if len(out) == 1 else out
+
+
+def buffered(function: ca.Function) -> Buffered | ca.Function:
+    """Return ``function`` behind a :class:`Buffered` call; the function itself where casadi has no buffer."""
+    if not hasattr(function, "buffer"):
+        return function
+    try:
+        return Buffered(function)
+    except (ValueError, RuntimeError, TypeError):
         return function

@@ -56,7 +56,7 @@ from .base import (
     measurements,
     register,
 )
-from .compiled import compiled
+from .compiled import buffered, compiled
 from .kalman import PHYSICAL_FLOW_LIMIT
 from .mpc import MIN_MOVE_WEIGHT
 from .nonlinear_model import N_REDUCED, NonlinearModel
@@ -233,10 +233,13 @@ class NMPCController(Block):
             "simulation": ca.Function("nmpc_sim", [z, u, w], [z_next, y]).mapaccum("nmpc_simulation", n),
             "ekf": ca.Function("nmpc_ekf", [z, u, w], [z_next, y, ca.densify(ca.jacobian(out, ca.vertcat(z, w)))]),
         }
-        # The two functions a step spends its time in, as machine code (controllers.compiled; the same numbers).
-        self._trajectory = compiled(self.functions["trajectory"])
-        self._simulation = compiled(self.functions["simulation"])
-        self._ekf_step = self.functions["ekf"]
+        # The functions a step calls, as machine code (controllers.compiled; the same numbers): in casadi's virtual
+        # machine the trajectory took 0.35 ms, the EKF's model 0.17 ms and the static inverse 0.10 ms a call.
+        # Each is called through its buffer (controllers.compiled.Buffered): a plain casadi call's conversions cost
+        # about 70 us, as much as the static inverse's own work.
+        self._trajectory = buffered(compiled(self.functions["trajectory"]))
+        self._simulation = buffered(compiled(self.functions["simulation"]))
+        self._ekf_step = buffered(compiled(self.functions["ekf"]))
         # The static inverse: x with q(x, P) = r, safeguarded Newton in a fixed number of steps (one call).
         pa = ca.SX.sym("pa")
         r = ca.SX.sym("r")
@@ -257,7 +260,8 @@ class NMPCController(Block):
         q_lo, _ = q_of(lo, pa)
         q_hi, _ = q_of(hi, pa)
         x_s = ca.if_else(r >= q_lo, lo, ca.if_else(r <= q_hi, hi, xk))
-        self._inverse = self.functions["inverse"] = ca.Function("nmpc_inverse", [r, pa, lo, hi], [x_s])
+        self.functions["inverse"] = ca.Function("nmpc_inverse", [r, pa, lo, hi], [x_s])
+        self._inverse = buffered(compiled(self.functions["inverse"]))
 
     # -- pieces ---------------------------------------------------------------------------------------------
 
@@ -292,7 +296,7 @@ class NMPCController(Block):
         Fm[4, 4] = self._offset_pole
         Fm[5, :5] = (1 - a) * J[3, :5]
         Fm[5, 5] = a
-        return np.asarray(z_next, dtype=float).ravel(), float(y), Fm
+        return np.asarray(z_next, dtype=float).ravel(), float(np.ravel(y)[0]), Fm
 
     def target_command(self, reference: float, theta: float, offset: float = 0.0) -> tuple[float, float]:
         """Return the command [m] whose rest flow is ``reference`` [m^3/s] at conductance ``theta``, and its pressure.
@@ -302,7 +306,8 @@ class NMPCController(Block):
         """
         m = self.model
         pb = (reference / (theta * m.needle_gain)) ** 2 / BAR
-        x = float(self._inverse(reference / LPM - offset, pb, self.stroke_min / MM, self.stroke_max / MM))
+        x = float(np.ravel(self._inverse(reference / LPM - offset, pb, self.stroke_min / MM,
+                                         self.stroke_max / MM))[0])
         return x * MM, pb * BAR
 
     # -- the Block interface --------------------------------------------------------------------------------

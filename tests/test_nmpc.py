@@ -120,7 +120,8 @@ def test_the_compiled_functions_give_the_virtual_machines_numbers(tmp_path):
             " flow_variance=(1.6667e-6)**2)\n"
             "c.reset(m.command0, [m.flow0, math.nan])\n"
             "rng = np.random.default_rng(1)\n"
-            "print(type(c._trajectory).__name__, c._trajectory.is_a('External'))\n"
+            "f = [getattr(c, n).function for n in ('_trajectory', '_simulation', '_ekf_step', '_inverse')]\n"
+            "print('compiled', all(g.is_a('External') for g in f), 'virtual', all(not g.is_a('External') for g in f))\n"
             "print(repr([c.step(9.2e-5 if k > 3 else m.flow0, [m.flow0 + 1.6e-6 * rng.standard_normal(), math.nan])"
             " for k in range(25)]))\n")
     outs = {}
@@ -130,7 +131,7 @@ def test_the_compiled_functions_give_the_virtual_machines_numbers(tmp_path):
                              timeout=600)
         kind, values = run.stdout.splitlines()
         outs[compile_] = (kind, np.array(eval(values)))  # noqa: S307 - our own repr of a list of floats
-    assert outs["0"][0].endswith("False") and outs["1"][0].endswith("True")
+    assert outs["0"][0] == "compiled False virtual True" and outs["1"][0] == "compiled True virtual False"
     assert outs["1"][1] == pytest.approx(outs["0"][1], rel=1e-9, abs=1e-12)
     assert np.ptp(outs["0"][1]) > 1 * MM  # the sequence moves the sleeve: the comparison is not of constants
 
@@ -195,3 +196,26 @@ def test_the_static_inverse_stays_at_an_exact_root(model):
         x, p = c.target_command(r_lpm * LPM, 0.99)
         flow = model.delivered_flow(x, p) / LPM
         assert flow == pytest.approx(r_lpm, abs=1e-9), r_lpm
+
+
+def test_a_buffered_call_gives_the_plain_calls_numbers(model):
+    """controllers.compiled.Buffered: the same outputs as casadi's own call, in the same shapes."""
+    import casadi as ca
+
+    from controllers.compiled import Buffered
+
+    c = nmpc(model)
+    n = c.horizon
+    rng = np.random.default_rng(3)
+    z = np.array([model.command0 / MM, 0.1, 85.0])
+    u = model.command0 / MM + rng.normal(size=(1, n))
+    w = np.tile([[0.97], [0.05]], (1, n))
+    for name, args in [("trajectory", (z, u, w)), ("simulation", (z, u, w)), ("ekf", (z, 7.0, [1.0, 0.0])),
+                       ("inverse", (5.0, 88.0, 0.0, model.stroke / MM))]:
+        plain = c.functions[name](*args)
+        plain = plain if isinstance(plain, tuple) else (plain,)
+        fast = Buffered(c.functions[name])(*args)
+        fast = fast if isinstance(fast, tuple) else (fast,)
+        assert len(plain) == len(fast)
+        for a, b in zip(plain, fast):
+            np.testing.assert_array_equal(np.asarray(ca.DM(a)), b)
