@@ -102,7 +102,8 @@ SQP_TOLERANCE = 0.1
 LINE_SEARCH_HALVINGS = 2
 TRUSTED_STEP = 0.5
 #: Squarings of the terminal cost's Lyapunov sum (2^10 samples), and the largest entry of A^(2^10) for which
-#: the sum counts as converged (a mode of 0.998 a sample leaves 0.13 of itself: about 2 % of the squared sum).
+#: the sum counts as converged (a mode of 0.9977 a sample leaves 0.095 of itself, 1 % of the squared sum; one of
+#: 0.998 leaves 0.13 and gets no terminal weight, as does an unstable linearization).
 LYAPUNOV_DOUBLINGS = 10
 LYAPUNOV_REMAINDER = 0.1
 #: The lowest load pressure the EKF keeps, over the table's lowest pressure. Half of it lies where the model is
@@ -124,9 +125,10 @@ PROXIMAL_WEIGHT = 1e-3
 QP_ITERATIONS = 8
 #: Tolerance [m] for reporting a limit as active.
 ACTIVE_TOLERANCE = 1e-9
-#: A command this close to a stroke end [m] is set to the end (the QP's rounding is 1e-14 m; a rate-limited
-#: move may then exceed the rate by this much, a thousandth of the fuzz tests' bound).
+#: A command this close to a stroke end [m] is set to the end (the QP's rounding is 1e-14 m), where the move then
+#: stays within the rate limit to RATE_SLACK of a step.
 SNAP_TOLERANCE = 1e-12
+RATE_SLACK = 1e-10
 
 _COV = slice(NX, NX + NX * NX)
 _LAST = NX + NX * NX
@@ -308,7 +310,8 @@ class NMPCController(Block):
         pb = (reference / (theta * m.needle_gain)) ** 2 / BAR
         x = float(np.ravel(self._inverse(reference / LPM - offset, pb, self.stroke_min / MM,
                                          self.stroke_max / MM))[0])
-        return x * MM, pb * BAR
+        # In metres within the stroke: mm and back can round a stroke end outwards (0.009 m -> 0.009000000000000001).
+        return min(max(x * MM, self.stroke_min), self.stroke_max), pb * BAR
 
     # -- the Block interface --------------------------------------------------------------------------------
 
@@ -317,7 +320,9 @@ class NMPCController(Block):
         y = measurements(y)
         m = self.model
         x = min(max(float(command), self.stroke_min), self.stroke_max)
-        flow = float(y[0]) if math.isfinite(y[0]) else m.delivered_flow(x, m.load_pressure0)
+        # A sample no meter could give is missing here as in the step.
+        usable = math.isfinite(y[0]) and abs(y[0]) <= PHYSICAL_FLOW_LIMIT
+        flow = float(y[0]) if usable else m.delivered_flow(x, m.load_pressure0)
         # The pressure at which the valve delivers the measured flow at this command; the needle's conductance
         # that passes it there.
         lo, hi = m.pressures[0], m.pressures[-1]
@@ -386,6 +391,7 @@ class NMPCController(Block):
         """Return the command issued last [m]."""
         return float(self.state[_LAST])
 
+    @np.errstate(over="ignore", invalid="ignore")  # an overflow is caught: the filter keeps its last estimate
     def step(self, u: float, y: Any) -> float:
         """Take the reference [m^3/s] and the measurements; return the sleeve command [m].
 
@@ -444,6 +450,9 @@ class NMPCController(Block):
         xh[3] = min(max(xh[3], THETA_RANGE[0]), THETA_RANGE[1])
         xh[2] = max(xh[2], self.pressure_floor)
         P = 0.5 * (P + P.T)
+        if not (np.all(np.isfinite(xh)) and np.all(np.isfinite(P))):  # never a poisoned filter: keep the last
+            xh, P = s[:NX].copy(), s[_COV].reshape(NX, NX).copy()
+            status |= HELD
         new = s.copy()
         new[:NX] = xh
         new[_COV] = P.ravel()
@@ -483,19 +492,23 @@ class NMPCController(Block):
             status |= FALLBACK
             plan_free = np.r_[s[_PLAN][1:], u_s][:n - 1]
         else:
-            plan_free = solved * MM
+            plan_free = np.clip(solved * MM, self.stroke_min, self.stroke_max)  # mm to m may round a stroke end out
         cmd = float(plan_free[0])
         step_max = self.rate_limit * self.sample_time
         guarded = min(max(cmd, u_last - step_max, self.stroke_min), u_last + step_max, self.stroke_max)
-        if abs(guarded - u_last) >= step_max * (1 - 1e-9) - ACTIVE_TOLERANCE:
+        if abs(guarded - u_last) >= step_max * (1 - 1e-9) - min(ACTIVE_TOLERANCE, 0.5 * step_max):
             status |= RATE_LIMITED
         # A command within SNAP_TOLERANCE of a stroke end is that end: the QP leaves rounding there (parts in 1e14
         # of a metre) that would otherwise reach the valve, and make a command of "0" depend on the arithmetic.
+        # The snap keeps the rate limit to 1e-10 of a step (the rounding's excess when the move was rate-limited).
+        rate_room = step_max * (1 + RATE_SLACK)
         if guarded <= self.stroke_min + ACTIVE_TOLERANCE:
-            guarded = self.stroke_min if guarded <= self.stroke_min + SNAP_TOLERANCE else guarded
+            if guarded <= self.stroke_min + SNAP_TOLERANCE and abs(self.stroke_min - u_last) <= rate_room:
+                guarded = self.stroke_min
             status |= SATURATED
         elif guarded >= self.stroke_max - ACTIVE_TOLERANCE:
-            guarded = self.stroke_max if guarded >= self.stroke_max - SNAP_TOLERANCE else guarded
+            if guarded >= self.stroke_max - SNAP_TOLERANCE and abs(self.stroke_max - u_last) <= rate_room:
+                guarded = self.stroke_max
             status |= SATURATED
         new[_LAST] = guarded
         new[_TARGET] = u_s

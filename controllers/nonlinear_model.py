@@ -171,7 +171,10 @@ class NonlinearModel:
     @cached_property
     def _table_axes(self) -> tuple[np.ndarray, np.ndarray]:
         """The table's position [mm] and pressure [bar] axes, each one point longer at each end."""
-        return self._extended(self.positions / MM), self._extended(self.pressures / BAR)
+        pressures = self._extended(self.pressures / BAR)
+        # Kept positive: a table starting near 0 bar would extend below it (half its first pressure instead).
+        pressures[0] = max(pressures[0], 0.5 * pressures[1])
+        return self._extended(self.positions / MM), pressures
 
     @property
     def table_pressure_min(self) -> float:
@@ -189,9 +192,12 @@ class NonlinearModel:
         table's lowest.
         """
         values = self.flow / LPM
-        for axis in (0, 1):
-            first = np.take(values, [0], axis) * 2 - np.take(values, [1], axis)
-            last = np.take(values, [-1], axis) * 2 - np.take(values, [-2], axis)
+        for axis, grid in enumerate(self._table_axes):
+            # Linear in the axis from the first (last) two points, out to the added point.
+            lo = (grid[1] - grid[0]) / (grid[2] - grid[1])
+            hi = (grid[-1] - grid[-2]) / (grid[-2] - grid[-3])
+            first = np.take(values, [0], axis) * (1 + lo) - np.take(values, [1], axis) * lo
+            last = np.take(values, [-1], axis) * (1 + hi) - np.take(values, [-2], axis) * hi
             values = np.concatenate([first, values, last], axis=axis)
         axes = list(self._table_axes)
         if self.speeds.size > 1:

@@ -547,3 +547,26 @@ def test_a_noise_free_estimator_starts_valid_and_hostile_noise_is_refused(tmp_pa
     for key, value in (("flow_variance", 1e300), ("disturbance_rate", 1e100), ("model_noise", 1e200)):
         with pytest.raises(ControllerError, match="noise level|steady-state covariance|must be"):
             KalmanFlowEstimator(model, **{"flow_time_constant": 0.02, "flow_variance": 1e-12, key: value})
+
+
+def test_the_nmpc_state_check_is_the_same_in_c_and_python(nmpc_file, tmp_path):
+    """pwmctl_ctrl_valid and NMPCController.state_problem accept and refuse the same states: the shipped one, and
+    each of its entries set in turn to NaN, to a huge value, below and above its bounds."""
+    block = block_from_dict(nmpc_file)
+    folder = write_sources(generate_c(block), tmp_path)
+    lib = folder / "ctrl.so"
+    subprocess.run(["gcc", *compile_flags(), "-shared", "-fPIC", str(folder / "pwmctl_ctrl.c"), "-o", str(lib),
+                    "-lm"], check=True, capture_output=True, text=True)
+    so = ctypes.CDLL(str(lib))
+    n = len(block.state_names)
+    checked, refused = 0, 0
+    for i, name in enumerate(block.state_names):
+        for value in (math.nan, 1e300, -1e300, -1e-3, block.stroke_max * 1.5, 0.5, 11.0):
+            state = block.state.copy()
+            state[i] = value
+            python_ok = block.state_problem(state) == ""
+            c_ok = bool(so.pwmctl_ctrl_valid((ctypes.c_double * n)(*state)))
+            assert c_ok == python_ok, (name, value)
+            checked, refused = checked + 1, refused + (not python_ok)
+    assert so.pwmctl_ctrl_valid((ctypes.c_double * n)(*block.state)) == 1
+    assert refused > n  # every entry is refused as NaN at least, and the bounded ones beyond their bounds

@@ -219,3 +219,44 @@ def test_a_buffered_call_gives_the_plain_calls_numbers(model):
         assert len(plain) == len(fast)
         for a, b in zip(plain, fast):
             np.testing.assert_array_equal(np.asarray(ca.DM(a)), b)
+
+
+def test_a_stroke_end_not_representable_in_mm_is_never_left(model):
+    """0.009 m is 9.000000000000001 mm and back: the target and the plan are clipped in metres."""
+    c = nmpc(model, stroke_max=0.009)
+    for r_lpm in (0.0, 0.5, 4.0, 20.0):
+        for _ in range(5):
+            c.step(r_lpm * LPM, [model.flow0, math.nan])
+            assert c.state_problem(c.state) == ""
+            assert c.stroke_min <= c.last_command <= c.stroke_max
+
+
+def test_a_reset_takes_an_impossible_flow_as_missing(model):
+    c = nmpc(model)
+    c.reset(model.command0, [1e308, math.nan])
+    assert c.state_problem(c.state) == ""
+    for _ in range(20):
+        assert math.isfinite(c.step(model.flow0, [model.flow0, math.nan]))
+    assert c.state_problem(c.state) == ""
+
+
+def test_a_table_starting_near_zero_keeps_a_positive_pressure_floor(model):
+    import dataclasses
+
+    low = dataclasses.replace(model, pressures=model.pressures * 0.1)  # the table from 1.05 bar
+    assert low.table_pressure_min > 0
+    assert nmpc(low).pressure_floor > 1e-3  # above the model's own square-root cut
+
+
+def test_a_huge_but_finite_state_never_poisons_the_filter(model):
+    """Every state the check accepts steps to one it accepts: a covariance of 1e308 overflows in the prediction,
+    and the filter keeps its last estimate (HELD) instead of turning NaN for good."""
+    from controllers.nmpc import _COV
+
+    c = nmpc(model)
+    c.state[_COV] = 1e308
+    assert c.state_problem(c.state) == ""
+    for k in range(3):
+        assert math.isfinite(c.step(model.flow0, [model.flow0, math.nan]))
+        assert c.status & HELD, k
+        assert c.state_problem(c.state) == ""

@@ -175,7 +175,9 @@ static double {p}_target(double r, double theta, double offset, double *pressure
     res[0] = &x;
     {names[3]}(arg, res, iw, work, 0);
     *pressure = pb * {_hex(BAR)};
-    return x * {_hex(MM)};
+    x = x * {_hex(MM)}; /* in metres within the stroke: mm and back may round an end outwards */
+    x = {_hex(block.stroke_min)} > x ? {_hex(block.stroke_min)} : x;
+    return {_hex(block.stroke_max)} < x ? {_hex(block.stroke_max)} : x;
 }}
 
 /* NMPCController._feasible: plan [mm] inside the stroke and the rate limit from u_last, entry by entry. */
@@ -486,9 +488,26 @@ static int {p}_step({p}_state *s, double reference, double flow, double pressure
     xh[3] = {_hex(theta_lo)} > xh[3] ? {_hex(theta_lo)} : xh[3]; /* Python's max and min */
     xh[3] = {_hex(theta_hi)} < xh[3] ? {_hex(theta_hi)} : xh[3];
     xh[2] = {_hex(block.pressure_floor)} > xh[2] ? {_hex(block.pressure_floor)} : xh[2];
-    for (i = 0; i < NX; i++) {{
-        for (j = 0; j < NX; j++) {{
-            T[i * NX + j] = 0.5 * (P[i * NX + j] + P[j * NX + i]);
+    {{
+        int finite = 1;
+        for (i = 0; i < NX; i++) {{
+            for (j = 0; j < NX; j++) {{
+                T[i * NX + j] = 0.5 * (P[i * NX + j] + P[j * NX + i]);
+                finite = finite && isfinite(T[i * NX + j]);
+            }}
+            finite = finite && isfinite(xh[i]);
+        }}
+        if (!finite) {{ /* never a poisoned filter: keep the last */
+            for (i = 0; i < 3; i++) {{
+                xh[i] = s->z[i];
+            }}
+            xh[3] = s->theta;
+            xh[4] = s->offset;
+            xh[5] = s->meter;
+            for (i = 0; i < NX * NX; i++) {{
+                T[i] = s->cov[i];
+            }}
+            status |= {HELD};
         }}
     }}
     for (i = 0; i < 3; i++) {{
@@ -528,8 +547,10 @@ static int {p}_step({p}_state *s, double reference, double flow, double pressure
     }}
     /* 3. the real-time iteration */
     if ({p}_solve(xh, w_all, u_nom, u_last / {_hex(MM)}, path, z_s, plan_free)) {{
-        for (i = 0; i < NF; i++) {{
-            plan_free[i] = plan_free[i] * {_hex(MM)};
+        for (i = 0; i < NF; i++) {{ /* numpy.clip(solved * MM, stroke_min, stroke_max) */
+            const double v = plan_free[i] * {_hex(MM)};
+            const double w_ = {_hex(block.stroke_min)} > v ? {_hex(block.stroke_min)} : v;
+            plan_free[i] = {_hex(block.stroke_max)} < w_ ? {_hex(block.stroke_max)} : w_;
         }}
     }} else {{
         status |= {FALLBACK};
@@ -540,14 +561,20 @@ static int {p}_step({p}_state *s, double reference, double flow, double pressure
     cmd = plan_free[0];
     guarded = {p}_min3({p}_max3(cmd, u_last - {_hex(step_max)}, {_hex(block.stroke_min)}), u_last + {_hex(step_max)},
                        {_hex(block.stroke_max)});
-    if (fabs(guarded - u_last) >= {_hex(step_max * (1 - 1e-9) - N.ACTIVE_TOLERANCE)}) {{
+    if (fabs(guarded - u_last) >= {_hex(step_max * (1 - 1e-9) - min(N.ACTIVE_TOLERANCE, 0.5 * step_max))}) {{
         status |= {RATE_LIMITED};
     }}
-    if (guarded <= {_hex(block.stroke_min + N.ACTIVE_TOLERANCE)}) {{ /* at an end; within SNAP_TOLERANCE: the end */
-        guarded = guarded <= {_hex(block.stroke_min + N.SNAP_TOLERANCE)} ? {_hex(block.stroke_min)} : guarded;
+    if (guarded <= {_hex(block.stroke_min + N.ACTIVE_TOLERANCE)}) {{ /* at an end; near it, the end (rate allowing) */
+        if (guarded <= {_hex(block.stroke_min + N.SNAP_TOLERANCE)}
+            && fabs({_hex(block.stroke_min)} - u_last) <= {_hex(step_max * (1 + N.RATE_SLACK))}) {{
+            guarded = {_hex(block.stroke_min)};
+        }}
         status |= {SATURATED};
     }} else if (guarded >= {_hex(block.stroke_max - N.ACTIVE_TOLERANCE)}) {{
-        guarded = guarded >= {_hex(block.stroke_max - N.SNAP_TOLERANCE)} ? {_hex(block.stroke_max)} : guarded;
+        if (guarded >= {_hex(block.stroke_max - N.SNAP_TOLERANCE)}
+            && fabs({_hex(block.stroke_max)} - u_last) <= {_hex(step_max * (1 + N.RATE_SLACK))}) {{
+            guarded = {_hex(block.stroke_max)};
+        }}
         status |= {SATURATED};
     }}
     s->last_command = guarded;
