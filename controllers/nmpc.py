@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -358,7 +359,9 @@ class NMPCController(Block):
             IKH[:, 5] -= gain
             closed = Fm @ IKH
             try:
-                new = sla.solve_discrete_lyapunov(closed, Fm @ np.outer(gain, gain) @ Fm.T * R[0, 0] + Q)
+                with warnings.catch_warnings():  # an ill-conditioned step is judged below (finite, converging)
+                    warnings.simplefilter("ignore", sla.LinAlgWarning)
+                    new = sla.solve_discrete_lyapunov(closed, Fm @ np.outer(gain, gain) @ Fm.T * R[0, 0] + Q)
             except (ValueError, np.linalg.LinAlgError):
                 break
             if not np.all(np.isfinite(new)):
