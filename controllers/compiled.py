@@ -88,12 +88,10 @@ class Buffered:
         self.function = function
         self._inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
         self._outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
-        for i in range(function.n_in()):
-            if function.sparsity_in(i).nnz() != function.numel_in(i):
-                raise ValueError(f"{function.name()}: input {i} is sparse; Buffered needs dense inputs")
-        for i in range(function.n_out()):
-            if function.sparsity_out(i).nnz() != function.numel_out(i):
-                raise ValueError(f"{function.name()}: output {i} is sparse; Buffered needs dense outputs")
+        sparse = [f"input {i}" for i in range(function.n_in()) if function.nnz_in(i) != function.numel_in(i)]
+        sparse += [f"output {i}" for i in range(function.n_out()) if function.nnz_out(i) != function.numel_out(i)]
+        if sparse:
+            raise ValueError(f"{function.name()}: {', '.join(sparse)} sparse; Buffered needs dense arguments")
         self._shapes = [(function.size1_out(i), function.size2_out(i)) for i in range(function.n_out())]
         self._buffer, self._trigger = function.buffer()
         for i, array in enumerate(self._inputs):

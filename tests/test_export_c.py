@@ -177,14 +177,13 @@ def nmpc_file():
     return run.controller_file
 
 
-def well_conditioned_steps(data, rows, tolerance):
-    """How many leading steps of ``rows`` the Python NMPC itself reproduces, its start perturbed by 1e-13.
+def well_conditioned_steps(data, rows, out, tolerance):
+    """How many leading steps of ``rows`` the Python NMPC itself reproduces (``out``), its start perturbed by 1e-13.
 
     Past that step no two implementations can agree: the controller's own rounding decides. (On open-loop stress
     sequences the EKF, fed flows that do not follow the commands, can be driven below the accumulator's
     precharge, where the model's compliance switches 7000-fold and the plan follows the rounding.)
     """
-    out, _ = replay(block_from_dict(data), rows)
     twin = block_from_dict(data)
     twin.state[:3] *= 1 + 1e-13
     perturbed, _ = replay(twin, rows)
@@ -210,12 +209,16 @@ def test_nmpc_limits_outliers_and_line_search_agree(nmpc_file, tuning, tmp_path)
     block.reset(command, [block.model.flow0, math.nan])
     data = block.to_dict()
     harness = build_harness(generate_c(block), tmp_path)
-    bits, compared, total = 0, 0, 0
+    bits, compared, total, searches = 0, 0, 0, []
     for seed in range(10):
         rows = stress_inputs(block.model.flow0, 8e6, seed=seed)
-        out, statuses = replay(block_from_dict(data), rows)
+        python = block_from_dict(data)
+        if seed == 0:  # count the line searches on the way
+            cost = python._cost
+            python._cost = lambda *args, cost=cost: searches.append(1) or cost(*args)
+        out, statuses = replay(python, rows)
         c_out, c_status = harness.replay(rows)
-        k = well_conditioned_steps(data, rows, TOLERANCE["nmpc"])
+        k = well_conditioned_steps(data, rows, out, TOLERANCE["nmpc"])
         worst = largest_relative_difference(c_out[:k, 0], out[:k], output_scale(block))
         assert worst <= TOLERANCE["nmpc"], (seed, k, worst)
         np.testing.assert_array_equal(c_status[:k], statuses[:k], err_msg=f"seed {seed}")
@@ -224,10 +227,6 @@ def test_nmpc_limits_outliers_and_line_search_agree(nmpc_file, tuning, tmp_path)
         compared, total = compared + k, total + len(rows)
     assert compared >= 0.9 * total, f"only {compared} of {total} steps are well conditioned"
     assert bits & SATURATED and bits & RATE_LIMITED and bits & HELD and bits & OUTLIER, bits
-    probe, searches = block_from_dict(data), []
-    cost = probe._cost
-    probe._cost = lambda *args: searches.append(1) or cost(*args)
-    replay(probe, stress_inputs(block.model.flow0, 8e6, seed=0))
     assert searches, "the line search was not taken"
 
 
