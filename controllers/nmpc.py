@@ -4,14 +4,20 @@ The prediction model is :attr:`controllers.nonlinear_model.NonlinearModel.reduce
 servo (force-limited) and the load pressure behind the valve's tabulated mean delivered flow, state
 z = [x (mm), v (0.1 m/s), P (bar)], parameter theta (the needle's conductance over its nominal).
 
-Estimator (extended Kalman filter, the state [z, theta, meter]). The flow passed to step k is the turbine
+Estimator (extended Kalman filter, the state [z, theta, d, meter, l]). The flow passed to step k is the turbine
 meter's sample at t_k: its first-order lag (time constant tau) driven by the mean load flow over the last
 interval, when u[k-1] was held, so ``meter[k] = a meter[k-1] + (1 - a) y_mean[k-1]`` with a = exp(-Ts/tau) is a
 state and the measurement is linear in it. theta is a random walk: a load change (the needle opening, a pump
 speed change, the table's own error) is absorbed there, so the loop is offset-free: at rest the EKF's
 innovation is zero, so the model's flow is the meter's, and the controller brings the model's flow to the
-reference. A missing sample only predicts (HELD); a sample more than ``outlier_sigma`` standard deviations
-from the prediction is refused (OUTLIER). The filter starts at its steady-state covariance (the DARE at the
+reference. The pump-pressure transducer, where it is fused (``pressure_variance`` > 0), reads the load pressure
+P of the model less a drifting offset l (``z_press = P - l``): sampled at the cycle's start, with the bleed port
+shut, the pump pressure is the load pressure plus the check valve's drop; the piezo transducer is AC-coupled, so
+its level leaks away over seconds and l is a random walk (as in the linear estimator, controllers/kalman.py).
+The channel tells the EKF at once how the pressure moves, which the meter alone shows only through the valve's
+weak dependence on it: a needle opening is the pressure falling while the flow rises. A missing flow sample
+only predicts (HELD); a sample more than ``outlier_sigma`` standard deviations from the prediction is refused
+(OUTLIER), on each channel alone. The filter starts at its steady-state covariance (the DARE at the
 operating point), so the first sample moves the command no more than a later one would.
 
 Controller (real-time iteration: one Gauss-Newton SQP step, warm-started from the last plan, shifted). With
@@ -36,6 +42,7 @@ import math
 import time
 import warnings
 from collections.abc import Mapping
+from functools import cached_property
 from typing import Any, ClassVar
 
 import casadi as ca
@@ -58,17 +65,18 @@ from .base import (
     register,
 )
 from .compiled import buffered, compiled
-from .kalman import PHYSICAL_FLOW_LIMIT
+from .kalman import PHYSICAL_FLOW_LIMIT, PHYSICAL_PRESSURE_LIMIT
 from .mpc import MIN_MOVE_WEIGHT
 from .nonlinear_model import N_REDUCED, NonlinearModel
 from .qp import solve_dense_qp
 
-#: The EKF's state: [x, v, P] of the model, theta, the delivered-flow offset d [L/min], the meter [L/min]. With
+#: The EKF's state: [x, v, P] of the model, theta, the delivered-flow offset d [L/min], the meter [L/min], the
+#: pressure channel's offset l [bar] (inert, with no variance, when the channel is not fused). With
 #: the meter alone theta and d are not both observable at rest (a steady shift of theta, P and d together leaves
 #: the flow as it was): d is therefore not a random walk but decays (OFFSET_TIME_CONSTANT), and theta is what
 #: makes the loop offset-free. d is what a pump-speed change looks like (the delivered flow falls at once, the
 #: load flow follows through the accumulator); theta what a needle change looks like (the load flow jumps).
-NX = 6
+NX = 7
 #: Correlation time of the offset d [s]: it hands a lasting change over to theta on this time scale. Measured on
 #: the shipped scenarios (meter noise 0.1 L/min): 2 s left the pump-speed change 1.4 % off at the end, 20 s let
 #: the offset's noise into the setpoint step (overshoot 6.4 %); 5 s, with d's rate at 0.2 (L/min)/s, keeps all
@@ -113,6 +121,22 @@ LYAPUNOV_REMAINDER = 0.1
 #: made the EKF's covariance jump by a third with the rounding (found by the C export's comparison, on stress
 #: inputs that drove the estimate down).
 PRESSURE_FLOOR_RATIO = 0.5
+#: The least fraction of the cycle the bleed port is shut (the delivered flow over the pump's) at which the
+#: pump pressure sampled at the cycle's start is the load pressure: below it the sample may fall where the bleed
+#: is open (about 0 bar), which the channel's model does not carry, and it is not used.
+SAMPLED_SHUT_FRACTION = 0.15
+#: The pressure channel's offset walk per sample [bar]: what the leak's model (_ekf_matrices) leaves out, the
+#: check valve's drop moving with the flow and the mean pump pressure's error (3 % of ~40 bar, through the leak's
+#: Ts/tau_h = 0.3 % a sample). The linear estimator, which has no leak model, walks 0.3 bar: here that let the
+#: offset take 96 % of a pressure innovation (the load pressure and l nearly one variance, correlated 0.9).
+PRESSURE_OFFSET_WALK_BAR = 0.02
+#: The pressure channel's model error [bar], added to the transducer's own variance (pwmctl run does). At a
+#: constant command the rig's sample at the cycle's start moved 15 bar in 0.1 s while the load pressure moved 2
+#: (the line's ringing, and the bleed's edge near the sample at 5 L/min), which the reduced model does not carry.
+#: On load-disturbance.toml (flow and pressure fused) 5 bar gave the load pressure's estimate an error of 2.7 bar
+#: rms after the needle change, against 4.1 bar with the meter alone; 2 bar let that ringing into the
+#: conductance (the recovery 2.6x the limit, against 2.3x with the meter alone).
+PRESSURE_MODEL_STD_BAR = 5.0
 #: Hewer iterations that refine the reset's Riccati solution to the filter's fixed point.
 RICCATI_REFINEMENT = 6
 #: Newton steps of the static inverse (the target command); 1e-9 mm after 8 on the rig's table.
@@ -131,14 +155,18 @@ ACTIVE_TOLERANCE = 1e-9
 SNAP_TOLERANCE = 1e-12
 RATE_SLACK = 1e-10
 
+#: The state vector: [x, v, P, theta, d, meter, l], the covariance, the last and the target command, the plan,
+#: then the tail below.
 _COV = slice(NX, NX + NX * NX)
 _LAST = NX + NX * NX
 _TARGET = _LAST + 1
-_PLAN = slice(_TARGET + 1, -3)  # plan0 .. plan{N-2}; then reference_path_lpm, innovation_average, rejected_run
-_REFERENCE_PATH = -3
+TAIL = ("reference_path_lpm", "innovation_average", "rejected_run", "pressure_run", "pressure_known")
+_PLAN = slice(_TARGET + 1, -len(TAIL))  # plan0 .. plan{N-2}
+_REFERENCE_PATH, _DRIFT, _RUN, _PRESSURE_RUN, _PRESSURE_KNOWN = range(-len(TAIL), 0)
 
 _KEYS = ("horizon", "output_weight", "move_weight", "stroke_min", "stroke_max", "rate_limit", "flow_time_constant",
-         "flow_variance", "conductance_rate", "disturbance_rate", "outlier_sigma", "reference_time_constant")
+         "flow_variance", "conductance_rate", "disturbance_rate", "outlier_sigma", "reference_time_constant",
+         "pressure_variance", "highpass_time_constant")
 _REQUIRED = ("model", "stroke_min", "stroke_max", "rate_limit", "flow_time_constant", "flow_variance")
 
 
@@ -166,6 +194,11 @@ class NMPCController(Block):
         Innovation gate in standard deviations.
     reference_time_constant
         The reference path's time constant [s] (0: the reference itself over the whole horizon).
+    pressure_variance
+        The pump-pressure channel's variance [Pa^2]: the transducer's noise plus the channel's model error; 0 (the
+        default) leaves the channel out.
+    highpass_time_constant
+        The transducer's charge-leakage time constant [s] (0: DC-coupled); sets how fast l may walk.
 
     """
 
@@ -176,14 +209,15 @@ class NMPCController(Block):
     #: to rest: it settles to 1e-7.
     settle_tolerance: ClassVar[float] = 1e-7
     #: The linear view (controllers/linear.py) perturbs these; not the covariance or the outlier counters.
-    signal_states = ("x_mm", "v", "pressure_bar", "theta", "offset_lpm", "meter_lpm", "last_command",
-                     "target_command", "plan*")
+    signal_states = ("x_mm", "v", "pressure_bar", "theta", "offset_lpm", "meter_lpm", "pressure_offset_bar",
+                     "last_command", "target_command", "plan*")
 
     def __init__(self, model: NonlinearModel, *, horizon: int = 20, output_weight: float = 1.0,
                  move_weight: float = 0.002, stroke_min: float, stroke_max: float, rate_limit: float,
                  flow_time_constant: float, flow_variance: float, conductance_rate: float = 0.05,
                  disturbance_rate: float = 0.2 * LPM, outlier_sigma: float = 5.0,
-                 reference_time_constant: float = 0.0) -> None:
+                 reference_time_constant: float = 0.0, pressure_variance: float = 0.0,
+                 highpass_time_constant: float = 0.0) -> None:
         k = self.kind
         if not isinstance(model, NonlinearModel):
             raise ControllerError(f"{k}.model: expected a NonlinearModel, got {type(model).__name__}")
@@ -205,12 +239,21 @@ class NMPCController(Block):
         self.reference_time_constant = check_number(k, "reference_time_constant", reference_time_constant, low=0.0,
                                                     high=100.0)
         self.outlier_sigma = check_number(k, "outlier_sigma", outlier_sigma, low=1.0, low_open=True)
+        # The pressure channel's variance: 0 or at least (1 mbar)^2 (a smaller one trusts the model's P to parts in
+        # 1e5 of its level, which no averaged model is).
+        self.pressure_variance = check_number(k, "pressure_variance", pressure_variance, low=0.0, high=(1e3 * BAR)**2)
+        if 0.0 < self.pressure_variance < (1e-3 * BAR) ** 2:
+            raise ControllerError(f"{k}.pressure_variance = {pressure_variance!r}: must be 0 (the channel not "
+                                  f"fused) or at least {(1e-3 * BAR) ** 2:g} Pa^2 (1 mbar)")
+        self.highpass_time_constant = check_number(k, "highpass_time_constant", highpass_time_constant, low=0.0,
+                                                   high=1e6)
         super().__init__(model.sample_time)
         n = self.horizon
-        self.state_names = tuple(["x_mm", "v", "pressure_bar", "theta", "offset_lpm", "meter_lpm"]
+        self.state_names = tuple(["x_mm", "v", "pressure_bar", "theta", "offset_lpm", "meter_lpm",
+                                  "pressure_offset_bar"]
                                  + [f"P{i}_{j}" for i in range(NX) for j in range(NX)]
                                  + ["last_command", "target_command"] + [f"plan{i}" for i in range(n - 1)]
-                                 + ["reference_path_lpm", "innovation_average", "rejected_run"])
+                                 + list(TAIL))
         self.state = np.zeros(len(self.state_names))
         self._functions()
         # A block is always in a state it can step from (the export and a saved file check it): at rest at the
@@ -281,25 +324,64 @@ class NMPCController(Block):
     def _meter_pole(self) -> float:
         return math.exp(-self.sample_time / self.flow_time_constant) if self.flow_time_constant > 0 else 0.0
 
+    @property
+    def fuses_pressure(self) -> bool:
+        """Whether the EKF reads the pump-pressure transducer."""
+        return self.pressure_variance > 0.0
+
     def _noise(self) -> np.ndarray:
         theta_std = self.conductance_rate * self.sample_time
         offset_std = self.disturbance_rate / LPM * self.sample_time
-        return np.diag(np.r_[np.square(STATE_NOISE), theta_std**2, offset_std**2, (1e-3) ** 2])
+        return np.diag(np.r_[np.square(STATE_NOISE), theta_std**2, offset_std**2, (1e-3) ** 2,
+                             self._pressure_offset_walk() ** 2])
+
+    def _pressure_offset_walk(self) -> float:
+        """Return the pressure channel's offset walk per sample [bar] (PRESSURE_OFFSET_WALK_BAR; 0 unfused)."""
+        return PRESSURE_OFFSET_WALK_BAR if self.fuses_pressure else 0.0
 
     def _measurement_variance(self) -> float:
         return self.flow_variance / LPM**2
 
-    def _ekf_matrices(self, zr: np.ndarray, u_mm: float, theta: float, offset: float
-                      ) -> tuple[np.ndarray, float, np.ndarray]:
+    def _pressure_variance(self) -> float:
+        return self.pressure_variance / BAR**2
+
+    @cached_property
+    def pump_flow(self) -> float:
+        """The pump's flow [L/min]: the table's largest delivered flow at the model's pressure (bleed always shut)."""
+        m = self.model
+        return max(m.delivered_flow(float(x), m.load_pressure0) for x in m.positions) / LPM
+
+    @property
+    def _highpass_pole(self) -> float:
+        tau = self.highpass_time_constant
+        return math.exp(-self.sample_time / tau) if self.fuses_pressure and tau > 0 else 1.0
+
+    def _ekf_matrices(self, zr: np.ndarray, u_mm: float, theta: float, offset: float, level: float = 0.0
+                      ) -> tuple[np.ndarray, float, float, np.ndarray]:
+        """Return the model's prediction: z_next, the mean flow [L/min], the pressure offset l next, and F.
+
+        The AC-coupled transducer's baseline follows the cycle-mean pump pressure with its leakage time constant.
+        With the bleed open the pump pressure is about 0, shut it is the load pressure (plus the check valve's drop,
+        left to l's walk), so the mean is P times the fraction of the cycle shut, which is the delivered flow over
+        the pump's: l' = l + (1 - h)(P q / Q_p - l), h = exp(-Ts/tau_h). (Measured on the rig at rest, 3-7 L/min:
+        the mean pump pressure is P q/Q_p to 3 %.)
+        """
         z_next, y, jac = self._ekf_step(zr, u_mm, [theta, offset])
         a = self._meter_pole
         J = np.asarray(jac, dtype=float)  # d[z_next; y]/d[z; theta; d]
+        y_mean = float(np.ravel(y)[0])
         Fm = np.eye(NX)
         Fm[:3, :5] = J[:3, :5]
         Fm[4, 4] = self._offset_pole
         Fm[5, :5] = (1 - a) * J[3, :5]
         Fm[5, 5] = a
-        return np.asarray(z_next, dtype=float).ravel(), float(np.ravel(y)[0]), Fm
+        b = 1.0 - self._highpass_pole
+        qp = self.pump_flow
+        level_next = level + b * (zr[2] * y_mean / qp - level)
+        Fm[6, :5] = b * zr[2] / qp * J[3, :5]
+        Fm[6, 2] += b * y_mean / qp
+        Fm[6, 6] = 1.0 - b
+        return np.asarray(z_next, dtype=float).ravel(), y_mean, level_next, Fm
 
     def target_command(self, reference: float, theta: float, offset: float = 0.0) -> tuple[float, float]:
         """Return the command [m] whose rest flow is ``reference`` [m^3/s] at conductance ``theta``, and its pressure.
@@ -338,48 +420,17 @@ class NMPCController(Block):
             pressure = float(brentq(excess, lo, hi, xtol=1e-6 * hi))
         theta = min(max(flow / (m.needle_gain * math.sqrt(pressure)), THETA_RANGE[0]), THETA_RANGE[1])
         s = np.zeros(len(self.state_names))
-        s[:NX] = [x / MM, 0.0, pressure / BAR, theta, 0.0, flow / LPM]
-        # Steady-state covariance: the DARE of the filter at this point (a priori), then one update.
-        _, _, Fm = self._ekf_matrices(s[:3], x / MM, theta, 0.0)
-        H = np.zeros((1, NX))
-        H[0, 5] = 1.0
-        R = np.array([[self._measurement_variance()]])
-        try:
-            prior = sla.solve_discrete_are(Fm.T, H.T, self._noise(), R)
-        except (ValueError, np.linalg.LinAlgError):
-            prior = np.eye(NX) * 1e-2
-        # Refine to the step's own fixed point (Hewer's iteration: the gain from the covariance, then the covariance
-        # of that gain from a Lyapunov equation; quadratic): the Riccati solver's answer for this nearly
-        # unobservable pair (the conductance against the pressure) is a few parts in 1e9 off it, and the filter
-        # would creep there over thousands of samples.
-        Q = self._noise()
-        for _ in range(RICCATI_REFINEMENT):
-            gain = prior[:, 5] / (prior[5, 5] + R[0, 0])
-            IKH = np.eye(NX)
-            IKH[:, 5] -= gain
-            closed = Fm @ IKH
-            try:
-                with warnings.catch_warnings():  # an ill-conditioned step is judged below (finite, converging)
-                    warnings.simplefilter("ignore", sla.LinAlgWarning)
-                    new = sla.solve_discrete_lyapunov(closed, Fm @ np.outer(gain, gain) @ Fm.T * R[0, 0] + Q)
-            except (ValueError, np.linalg.LinAlgError):
-                break
-            if not np.all(np.isfinite(new)):
-                break
-            done = np.max(np.abs(new - prior)) <= 1e-15 * np.max(np.abs(new))
-            prior = 0.5 * (new + new.T)
-            if done:
-                break
-        gain = prior @ H.T / (H @ prior @ H.T + R)
-        IKH = np.eye(NX) - gain @ H
-        post = IKH @ prior @ IKH.T + gain @ R @ gain.T
-        post = 0.5 * (post + post.T)
-        s[_COV] = post.ravel()
+        # The pressure channel's offset from its first sample (here, or in the first step that has one), so that an
+        # AC-coupled transducer (reading about 0) and a DC-coupled one (the absolute pressure) are both right.
+        zp = float(y[1]) / BAR
+        known = self.fuses_pressure and math.isfinite(zp) and abs(y[1]) <= PHYSICAL_PRESSURE_LIMIT
+        s[:NX] = [x / MM, 0.0, pressure / BAR, theta, 0.0, flow / LPM, pressure / BAR - zp if known else 0.0]
+        s[_COV] = self._steady_covariance(s[:3], x / MM, theta).ravel()
+        s[_PRESSURE_KNOWN] = 1.0 if known else 0.0
         s[_LAST] = x
         s[_TARGET] = x
         s[_PLAN] = x
         s[_REFERENCE_PATH] = flow / LPM
-        s[-2:] = 0.0
         self.state = s
         # One evaluation of each function now: their first call allocates, and would count in the first step.
         u_flat = np.full((1, self.horizon), x / MM)
@@ -388,6 +439,52 @@ class NMPCController(Block):
         self._simulation(s[:3], u_flat, w_flat)
         self.status = 0
         self.info = {}
+
+    def _steady_covariance(self, zr: np.ndarray, u_mm: float, theta: float) -> np.ndarray:
+        """Return the a posteriori covariance of the steady-state filter at rest at (zr, u_mm, theta).
+
+        The DARE of the filter at this point (a priori) over the channels it reads, refined to the step's own fixed
+        point, then one update. Without the pressure channel its offset l is left out (it acts on nothing, and
+        keeps a variance of 0).
+        """
+        _, _, _, Fm = self._ekf_matrices(zr, u_mm, theta, 0.0)
+        keep = NX if self.fuses_pressure else NX - 1
+        H = np.zeros((2, NX))
+        H[0, 5] = 1.0
+        H[1, 2], H[1, 6] = 1.0, -1.0
+        R = np.diag([self._measurement_variance(), self._pressure_variance()])
+        F, Q = Fm[:keep, :keep], self._noise()[:keep, :keep]
+        H, R = (H[:, :keep], R) if self.fuses_pressure else (H[:1, :keep], R[:1, :1])
+        try:
+            prior = sla.solve_discrete_are(F.T, H.T, Q, R)
+        except (ValueError, np.linalg.LinAlgError):
+            prior = np.eye(keep) * 1e-2
+        # Refine to the step's own fixed point (Hewer's iteration: the gain from the covariance, then the covariance
+        # of that gain from a Lyapunov equation; quadratic): the Riccati solver's answer for this nearly
+        # unobservable pair (the conductance against the pressure) is a few parts in 1e9 off it, and the filter
+        # would creep there over thousands of samples.
+        eye = np.eye(keep)
+        for _ in range(RICCATI_REFINEMENT):
+            gain = prior @ H.T @ np.linalg.inv(H @ prior @ H.T + R)
+            closed = F @ (eye - gain @ H)
+            try:
+                with warnings.catch_warnings():  # an ill-conditioned step is judged below (finite, converging)
+                    warnings.simplefilter("ignore", sla.LinAlgWarning)
+                    new = sla.solve_discrete_lyapunov(closed, F @ gain @ R @ gain.T @ F.T + Q)
+            except (ValueError, np.linalg.LinAlgError):
+                break
+            if not np.all(np.isfinite(new)):
+                break
+            done = np.max(np.abs(new - prior)) <= 1e-15 * np.max(np.abs(new))
+            prior = 0.5 * (new + new.T)
+            if done:
+                break
+        gain = prior @ H.T @ np.linalg.inv(H @ prior @ H.T + R)
+        IKH = eye - gain @ H
+        post = IKH @ prior @ IKH.T + gain @ R @ gain.T
+        out = np.zeros((NX, NX))
+        out[:keep, :keep] = 0.5 * (post + post.T)
+        return out
 
     @property
     def last_command(self) -> float:
@@ -409,14 +506,14 @@ class NMPCController(Block):
         u_last = s[_LAST]
         zr, theta, offset, meter = s[:3].copy(), float(s[3]), float(s[4]), float(s[5])
         P = s[_COV].reshape(NX, NX)
-        # 1. EKF: predict over the last interval, then correct with the meter's sample.
-        z_pred, y_mean, Fm = self._ekf_matrices(zr, u_last / MM, theta, offset)
+        # 1. EKF: predict over the last interval, then correct with the meter's sample, then the pressure's.
+        z_pred, y_mean, level, Fm = self._ekf_matrices(zr, u_last / MM, theta, offset, float(s[6]))
         a = self._meter_pole
-        xh = np.r_[z_pred, theta, self._offset_pole * offset, a * meter + (1 - a) * y_mean]
+        xh = np.r_[z_pred, theta, self._offset_pole * offset, a * meter + (1 - a) * y_mean, level]
         P = Fm @ P @ Fm.T + self._noise()
         flow = y[0]
-        run = float(s[-1])
-        drift = float(s[-2])
+        run = float(s[_RUN])
+        drift = float(s[_DRIFT])
         if math.isfinite(flow) and abs(flow) <= PHYSICAL_FLOW_LIMIT and P[5, 5] >= 0.0:
             S = P[5, 5] + self._measurement_variance()
             innovation = flow / LPM - xh[5]
@@ -450,6 +547,17 @@ class NMPCController(Block):
                 P = IKH @ P @ IKH.T + np.outer(K, K) * self._measurement_variance()
         else:
             status |= HELD
+        pressure_run, known = float(s[_PRESSURE_RUN]), float(s[_PRESSURE_KNOWN])
+        zp = y[1] / BAR
+        shut = y_mean / self.pump_flow >= SAMPLED_SHUT_FRACTION
+        if self.fuses_pressure and shut and math.isfinite(zp) and abs(y[1]) <= PHYSICAL_PRESSURE_LIMIT:
+            if not known:  # the first sample sets the offset; it carries no news of the pressure yet
+                xh[6] = xh[2] - zp
+                known = 1.0
+            else:
+                xh, P, pressure_run, rejected = self._pressure_update(xh, P, Fm, zp, pressure_run)
+                if rejected:
+                    status |= OUTLIER
         xh[3] = min(max(xh[3], THETA_RANGE[0]), THETA_RANGE[1])
         xh[2] = max(xh[2], self.pressure_floor)
         P = 0.5 * (P + P.T)
@@ -459,13 +567,16 @@ class NMPCController(Block):
         new = s.copy()
         new[:NX] = xh
         new[_COV] = P.ravel()
-        new[-2] = drift
-        new[-1] = run
+        new[_DRIFT] = drift
+        new[_RUN] = run
+        new[_PRESSURE_RUN] = pressure_run
+        new[_PRESSURE_KNOWN] = known
         if not math.isfinite(reference):  # no reference: the estimate goes on, the command and the plan hold
             self.state = new
             self.status = status | HELD
             self.info = {"estimate": float(xh[5]) * LPM, "theta": float(xh[3]), "offset": float(xh[4]) * LPM,
-                         "target_command": float(s[_TARGET]), "solve_time_s": time.perf_counter() - started}
+                         "load_pressure": float(xh[2]) * BAR, "target_command": float(s[_TARGET]),
+                         "solve_time_s": time.perf_counter() - started}
             return float(u_last)
         reference = min(max(reference, 0.0), PHYSICAL_FLOW_LIMIT)
         # 2. The target and the plan to linearize about.
@@ -520,8 +631,40 @@ class NMPCController(Block):
         self.state = new
         self.status = status
         self.info = {"estimate": float(xh[5]) * LPM, "theta": float(xh[3]), "offset": float(xh[4]) * LPM,
-                     "target_command": u_s, "solve_time_s": time.perf_counter() - started}
+                     "load_pressure": float(xh[2]) * BAR, "target_command": u_s,
+                     "solve_time_s": time.perf_counter() - started}
         return guarded
+
+    def _pressure_update(self, xh: np.ndarray, P: np.ndarray, Fm: np.ndarray, zp: float, run: float
+                         ) -> tuple[np.ndarray, np.ndarray, float, bool]:
+        """Correct with the pressure sample ``zp`` [bar] (z = P - l): the gate, the load-change rule, Joseph form.
+
+        Returns the estimate, its covariance, the signed run of samples beyond the gate, and whether this sample
+        was refused. One sample beyond the gate is an outlier; OUTLIER_RUN of them on one side are taken. Unlike
+        the meter's, they do not open the conductance's variance: on the rig such runs were the line ringing
+        against the sample more often than a load change (the meter sees a needle change within two samples).
+        """
+        rp = self._pressure_variance()
+        S = P[2, 2] - 2.0 * P[2, 6] + P[6, 6] + rp
+        innovation = zp - (xh[2] - xh[6])
+        if not S > 0.0:  # a covariance no step leaves (not positive there): the sample is not used
+            return xh, P, run, True
+        if abs(innovation) > self.outlier_sigma * math.sqrt(S):
+            side = 1.0 if innovation > 0 else -1.0
+            run = run + side if run * side > 0 else side
+            if abs(run) < OUTLIER_RUN:
+                return xh, P, run, True
+            run = 0.0
+        else:
+            run = 0.0
+        ph = P[:, 2] - P[:, 6]
+        K = ph / S
+        xh = xh + K * innovation
+        IKH = np.eye(NX)
+        IKH[:, 2] -= K
+        IKH[:, 6] += K
+        P = IKH @ P @ IKH.T + np.outer(K, K) * rp
+        return xh, P, run, False
 
     def _cost(self, z0: np.ndarray, w: np.ndarray, u_all: np.ndarray, u_last: float, r: float, z_s: np.ndarray,
               Pf: np.ndarray) -> float:
@@ -626,7 +769,8 @@ class NMPCController(Block):
                 "rate_limit": self.rate_limit, "flow_time_constant": self.flow_time_constant,
                 "flow_variance": self.flow_variance, "conductance_rate": self.conductance_rate,
                 "disturbance_rate": self.disturbance_rate, "reference_time_constant": self.reference_time_constant,
-                "outlier_sigma": self.outlier_sigma}
+                "outlier_sigma": self.outlier_sigma, "pressure_variance": self.pressure_variance,
+                "highpass_time_constant": self.highpass_time_constant}
 
     @classmethod
     def from_params(cls, params: Mapping[str, Any]) -> NMPCController:
@@ -647,7 +791,8 @@ class NMPCController(Block):
 
         What the step keeps: finite values; the commands, the target and the plan within the stroke; the
         conductance in THETA_RANGE; the pressure at least :attr:`pressure_floor`; the covariance's diagonal at least 0;
-        the outlier run a whole number below OUTLIER_RUN in size; the innovations' average at most DRIFT_LEVEL.
+        the outlier runs whole numbers below OUTLIER_RUN in size; the innovations' average at most DRIFT_LEVEL;
+        pressure_known 0 or 1.
         """
         names = self.state_names
         lo, hi = self.stroke_min, self.stroke_max
@@ -657,14 +802,16 @@ class NMPCController(Block):
         checks = [("theta", *THETA_RANGE), ("pressure_bar", self.pressure_floor, math.inf),
                   ("last_command", lo, hi), ("target_command", lo, hi),
                   ("innovation_average", -DRIFT_LEVEL, DRIFT_LEVEL),
-                  ("rejected_run", -(OUTLIER_RUN - 1), OUTLIER_RUN - 1)]
+                  ("rejected_run", -(OUTLIER_RUN - 1), OUTLIER_RUN - 1),
+                  ("pressure_run", -(OUTLIER_RUN - 1), OUTLIER_RUN - 1), ("pressure_known", 0.0, 1.0)]
         checks += [(f"plan{i}", lo, hi) for i in range(self.horizon - 1)]
         checks += [(f"P{i}_{i}", 0.0, math.inf) for i in range(NX)]
         for name, low, high in checks:
             value = float(state[names.index(name)])
             if not low <= value <= high:
                 return f"{name} = {value!r}: must be within [{low!r}, {high!r}]"
-        run = float(state[names.index("rejected_run")])
-        if run != math.floor(run):
-            return f"rejected_run = {run!r}: must be a whole number"
+        for name in ("rejected_run", "pressure_run", "pressure_known"):
+            run = float(state[names.index(name)])
+            if run != math.floor(run):
+                return f"{name} = {run!r}: must be a whole number"
         return ""

@@ -192,9 +192,13 @@ def well_conditioned_steps(data, rows, out, tolerance):
     return int(np.argmax(apart)) if apart.any() else len(rows)
 
 
+#: The pump-pressure channel fused as pwmctl run fuses it (the rig's AC-coupled transducer).
+FUSED = {"pressure_variance": (5.0e5) ** 2, "highpass_time_constant": 5.0}
+
+
 @pytest.mark.parametrize("tuning", [{}, {"reference_time_constant": 0.1}, {"rate_limit": 0.05, "horizon": 12},
-                                    {"move_weight": 1e-3}, {"outlier_sigma": 2.0}],
-                         ids=["shipped", "reference-path", "slow-rate", "light-moves", "tight-gate"])
+                                    {"move_weight": 1e-3}, {"outlier_sigma": 2.0}, FUSED],
+                         ids=["shipped", "reference-path", "slow-rate", "light-moves", "tight-gate", "pressure"])
 def test_nmpc_limits_outliers_and_line_search_agree(nmpc_file, tuning, tmp_path):
     """The NMPC on ten open-loop stress sequences (reference steps across the range, missing references and
     samples, outliers), in tunings that bind the rate and take the line search and the outlier rules: C and Python
@@ -240,6 +244,8 @@ def test_nmpc_in_closed_loop_on_the_other_scenarios_agrees(name, tmp_path):
     rows, out, statuses = replayed_parts(result)["controller"]
     block = blocks_of(result.controller_file)["controller"]
     assert block.kind == "nmpc"
+    # sensor-dropout's estimator reads both sensors: there the NMPC's EKF fuses the pump pressure too
+    assert block.fuses_pressure == (name == "sensor-dropout.toml")
     check_equal(block, rows, out, statuses, tmp_path)
 
 
@@ -360,6 +366,9 @@ def fuzz_targets(tmp_path_factory, dropout_run, mpc_file, nmpc_file):
     result, _ = dropout_run
     blocks = dict(blocks_of(result.controller_file))
     blocks["nmpc"] = block_from_dict(nmpc_file)
+    fused = json.loads(json.dumps(nmpc_file))
+    fused["params"].update(FUSED)
+    blocks["nmpc-pressure"] = block_from_dict(fused)
     blocks["mpc-estimated"] = block_from_dict(mpc_file)
     blocks["mpc"] = block_from_dict(mpc_file["params"]["law"])
     blocks["pid"] = block_from_dict(pid_of(result.controller_file["params"]["law"], 0.01))
@@ -373,7 +382,8 @@ def limits(block):
     return law.stroke_min, law.stroke_max, law.rate_limit * law.sample_time
 
 
-@pytest.mark.parametrize("name", ["controller", "estimator", "law", "pid", "mpc", "mpc-estimated", "nmpc"])
+@pytest.mark.parametrize("name", ["controller", "estimator", "law", "pid", "mpc", "mpc-estimated", "nmpc",
+                                  "nmpc-pressure"])
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_fuzzed_inputs_never_crash_never_leave_the_limits(fuzz_targets, name, data):
@@ -405,7 +415,8 @@ def plausible(typical):
     return st.one_of(st.floats(-3 * typical, 3 * typical), st.sampled_from([math.nan, math.inf, -math.inf]))
 
 
-@pytest.mark.parametrize("name", ["controller", "estimator", "law", "pid", "mpc", "mpc-estimated", "nmpc"])
+@pytest.mark.parametrize("name", ["controller", "estimator", "law", "pid", "mpc", "mpc-estimated", "nmpc",
+                                  "nmpc-pressure"])
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_fuzzed_plausible_inputs_give_the_python_outputs(fuzz_targets, name, data):
@@ -548,10 +559,14 @@ def test_a_noise_free_estimator_starts_valid_and_hostile_noise_is_refused(tmp_pa
             KalmanFlowEstimator(model, **{"flow_time_constant": 0.02, "flow_variance": 1e-12, key: value})
 
 
-def test_the_nmpc_state_check_is_the_same_in_c_and_python(nmpc_file, tmp_path):
+@pytest.mark.parametrize("fused", [False, True], ids=["meter", "meter-and-pressure"])
+def test_the_nmpc_state_check_is_the_same_in_c_and_python(nmpc_file, fused, tmp_path):
     """pwmctl_ctrl_valid and NMPCController.state_problem accept and refuse the same states: the shipped one, and
     each of its entries set in turn to NaN, to a huge value, below and above its bounds."""
-    block = block_from_dict(nmpc_file)
+    data = json.loads(json.dumps(nmpc_file))
+    if fused:
+        data["params"].update(FUSED)
+    block = block_from_dict(data)
     folder = write_sources(generate_c(block), tmp_path)
     lib = folder / "ctrl.so"
     subprocess.run(["gcc", *compile_flags(), "-shared", "-fPIC", str(folder / "pwmctl_ctrl.c"), "-o", str(lib),

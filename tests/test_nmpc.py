@@ -15,7 +15,7 @@ from controllers.nonlinear_model import load_nonlinear_model
 from pwmctl.closedloop.builtin import builtin_scenario
 from pwmctl.closedloop.runner import run_scenario
 from pwmctl.closedloop.scenario_file import load_scenario
-from pwmctl.params import LPM, MM
+from pwmctl.params import BAR, LPM, MM
 
 SHIPPED = Path(__file__).parents[1] / "scenarios" / "models" / "omara-rig.json"
 
@@ -104,7 +104,9 @@ def test_the_file_round_trips_and_issues_the_same_commands(model):
 
 @pytest.mark.parametrize("key, value", [("horizon", 3), ("horizon", 2.5), ("move_weight", -1.0),
                                         ("move_weight", 1e-4),  # below 1e-3 of the output weight (1)
-                                        ("conductance_rate", math.nan), ("outlier_sigma", 0.5)])
+                                        ("conductance_rate", math.nan), ("outlier_sigma", 0.5),
+                                        ("pressure_variance", -1.0), ("pressure_variance", 1e-6),
+                                        ("highpass_time_constant", math.inf)])
 def test_bad_settings_are_named(model, key, value):
     with pytest.raises(ControllerError, match=f"nmpc.{key} = "):
         nmpc(model, **{key: value})
@@ -260,3 +262,67 @@ def test_a_huge_but_finite_state_never_poisons_the_filter(model):
         assert math.isfinite(c.step(model.flow0, [model.flow0, math.nan]))
         assert c.status & HELD, k
         assert c.state_problem(c.state) == ""
+
+
+PRESSURE_STD = 5.0 * BAR
+
+
+def fused(model, **changes):
+    """The NMPC fusing the pump-pressure transducer, AC-coupled as on the rig (tau_h 5 s), reset with its sample."""
+    kw = dict(pressure_variance=PRESSURE_STD**2, highpass_time_constant=5.0)
+    kw.update(changes)
+    return nmpc(model, **kw)
+
+
+def test_the_pressure_channel_needs_no_level(model):
+    """The first pressure sample sets the channel's offset: a transducer reading about 0 and one reading the
+    absolute pressure give the same commands, sample for sample, when their readings differ by a constant (no
+    leak: with one, the baseline's model moves the offset); unfused, the pressure makes no difference at all."""
+    rng = np.random.default_rng(5)
+    rows = [((5.5 if k > 3 else 4.77) * LPM, model.flow0 + METER_STD * rng.standard_normal(),
+             (2.0 * rng.standard_normal() - 0.3 * k) * BAR) for k in range(30)]
+    ac, dc = fused(model, highpass_time_constant=0.0), fused(model, highpass_time_constant=0.0)
+    ac.reset(model.command0, [model.flow0, 0.0])
+    dc.reset(model.command0, [model.flow0, model.load_pressure0])
+    for r, f, z in rows:
+        u_ac, u_dc = ac.step(r, [f, z]), dc.step(r, [f, z + model.load_pressure0])
+        assert u_ac == pytest.approx(u_dc, abs=1e-12)
+    a, b = nmpc(model), nmpc(model)
+    for r, f, z in rows:
+        assert a.step(r, [f, z]) == b.step(r, [f, math.nan])
+
+
+def test_a_lone_pressure_outlier_is_refused(model):
+    """A pressure sample 100 bar off is refused (OUTLIER) and leaves the estimate where the meter alone puts it;
+    two on the same side are taken (the channel changed, not one sample)."""
+    c, meter_only = fused(model), fused(model)
+    c.reset(model.command0, [model.flow0, 0.0])
+    meter_only.reset(model.command0, [model.flow0, 0.0])
+    c.step(model.flow0, [model.flow0, 100.0 * BAR])
+    assert c.status & OUTLIER
+    meter_only.step(model.flow0, [model.flow0, math.nan])
+    np.testing.assert_array_equal(c.state[:7], meter_only.state[:7])
+    c.step(model.flow0, [model.flow0, 100.0 * BAR])
+    assert not c.status & OUTLIER
+
+
+def test_the_fused_start_is_bumpless(model):
+    """With the pressure fused too, the filter starts at its own steady state: a 3-sigma pressure sample at the
+    start moves the command no more than the same sample long after it."""
+    def reading(c):  # what the transducer reads where the estimate is: z = P - l
+        return (c.state[2] - c.state[6]) * BAR
+
+    def kick(c):
+        before = c.last_command
+        return abs(c.step(model.flow0, [model.flow0, reading(c) + 3 * PRESSURE_STD]) - before)
+
+    c = fused(model)
+    c.reset(model.command0, [model.flow0, 0.0])
+    first = kick(c)
+    c = fused(model)
+    c.reset(model.command0, [model.flow0, 0.0])
+    for _ in range(300):  # the reading follows the AC coupling's drift, as the estimate predicts it
+        c.step(model.flow0, [model.flow0, reading(c)])
+    later = kick(c)
+    assert later > 0
+    assert first <= 1.05 * later

@@ -128,12 +128,17 @@ def design_controller(scenario: Any) -> Design:
                                    reference_time_constant=m.reference_time_constant,
                                    fallback_kp=tuning.controller.kp, fallback_ki=tuning.controller.ki, **limits)
     elif spec.kind == "nmpc":
-        from controllers.nmpc import NMPCController
+        from controllers.nmpc import PRESSURE_MODEL_STD_BAR, NMPCController
         from controllers.nonlinear_model import load_nonlinear_model
 
-        fs = scenario.flow_sensor
+        fs, ps = scenario.flow_sensor, scenario.pressure_sensor
         variance = fs.noise_std**2 + fs.quantization**2 / 12.0
         nm = spec.nmpc
+        # On the measurement the EKF fuses the pump-pressure transducer where the scenario's estimator reads it
+        # (estimator.sensors); on the estimate the linear estimator has already fused it into the flow it passes.
+        fused = not on_estimate and "pressure" in scenario.estimator.sensors
+        pressure_variance = (ps.noise_std**2 + ps.quantization**2 / 12.0 + (PRESSURE_MODEL_STD_BAR * BAR) ** 2
+                             if fused else 0.0)
         # On the estimate, the EKF reads the linear estimator's flow (no meter lag left in it); on the measurement,
         # the meter itself, whose lag it models.
         law = NMPCController(load_nonlinear_model(scenario.model_path), horizon=nm.horizon,
@@ -143,7 +148,8 @@ def design_controller(scenario: Any) -> Design:
                              flow_time_constant=0.0 if on_estimate else fs.time_constant,
                              flow_variance=max(variance, (1e-4 * LPM) ** 2),
                              outlier_sigma=scenario.estimator.outlier_sigma, stroke_min=lo, stroke_max=hi,
-                             rate_limit=spec.rate_limit)
+                             rate_limit=spec.rate_limit, pressure_variance=pressure_variance,
+                             highpass_time_constant=ps.highpass_time_constant)
     elif spec.kind in ("scheduled-pi", "scheduled-pid"):
         law, tuning = _scheduled_law(scenario, model, tuned, tuning, limits)
     else:

@@ -21,7 +21,7 @@ import numpy as np
 
 from controllers import nmpc as N  # noqa: N812  (the module's constants, as N.NAME)
 from controllers.base import FALLBACK, HELD, OUTLIER, RATE_LIMITED, SATURATED
-from controllers.kalman import PHYSICAL_FLOW_LIMIT
+from controllers.kalman import PHYSICAL_FLOW_LIMIT, PHYSICAL_PRESSURE_LIMIT
 from controllers.nonlinear_model import N_REDUCED
 from pwmctl.params import BAR, LPM, MM
 
@@ -33,8 +33,8 @@ FUNCTIONS = ("trajectory", "simulation", "ekf", "inverse")
 
 def nmpc_part(block: N.NMPCController, p: str) -> _Part:
     """Return the NMPC's C (state struct, constants, init, step, valid) under the prefix ``p``."""
-    if N.SQP_ITERATIONS != 1 or N.NX != 6 or N_REDUCED != 3:
-        raise ExportError(f"nmpc: the C export writes one real-time iteration over 6 EKF states; this controller "
+    if N.SQP_ITERATIONS != 1 or N.NX != 7 or N_REDUCED != 3:
+        raise ExportError(f"nmpc: the C export writes one real-time iteration over 7 EKF states; this controller "
                           f"takes {N.SQP_ITERATIONS} iteration(s) over {N.NX}")
     functions = [block.functions[name] for name in FUNCTIONS]
     names = [f.name() for f in functions]
@@ -58,19 +58,25 @@ def nmpc_part(block: N.NMPCController, p: str) -> _Part:
     df = dm[:, :nf]  # the moves of the free commands: the QP's general rows
     dense = _dense_qp_source(p, nf, n, f"{p}_moves", N.QP_ITERATIONS * nf)
     theta_lo, theta_hi = N.THETA_RANGE
+    b = 1.0 - block._highpass_pole
+    qp = block.pump_flow
+    pressure_update = _pressure_update(block, p) if block.fuses_pressure else "    (void)pressure;\n"
     st = block.state
     i_cov = N._COV.start
     struct = f'''    double z[3];            /* the model's state: sleeve [mm], speed [0.1 m/s], load pressure [bar] */
     double theta;           /* needle conductance over its nominal */
     double offset;          /* delivered-flow offset [L/min] */
     double meter;           /* the turbine meter's state [L/min] */
-    double cov[{N.NX * N.NX}];         /* the EKF's covariance of [z, theta, offset, meter], row-major */
+    double pressure_offset; /* the pressure channel's offset l [bar]: z_press = P - l */
+    double cov[{N.NX * N.NX}];         /* the EKF's covariance of [z, theta, offset, meter, l], row-major */
     double last_command;    /* [m] */
     double target_command;  /* [m], the static inverse at the last reference */
     double plan[{nf}];        /* the plan's commands after the next [m] */
     double reference_path;  /* [L/min] */
     double innovation_average; /* normalized, for slow changes */
     double rejected_run;    /* signed count of outliers on one side */
+    double pressure_run;    /* the same, of the pressure channel */
+    double pressure_known;  /* 1 once a pressure sample has set l */
 '''
     code = f'''/* NMPC: horizon {n}, w_y = {block.output_weight!r}, w_u = {block.move_weight!r},
    stroke [{block.stroke_min!r}, {block.stroke_max!r}] m, rate {block.rate_limit!r} m/s,
@@ -86,11 +92,14 @@ static void {p}_init({p}_state *s)
 {_fill("s->z", st[:3])}    s->theta = {_hex(st[3])};
     s->offset = {_hex(st[4])};
     s->meter = {_hex(st[5])};
+    s->pressure_offset = {_hex(st[6])};
 {_fill("s->cov", st[i_cov:i_cov + N.NX * N.NX])}    s->last_command = {_hex(st[N._LAST])};
     s->target_command = {_hex(st[N._TARGET])};
 {_fill("s->plan", st[N._PLAN])}    s->reference_path = {_hex(st[N._REFERENCE_PATH])};
-    s->innovation_average = {_hex(st[-2])};
-    s->rejected_run = {_hex(st[-1])};
+    s->innovation_average = {_hex(st[N._DRIFT])};
+    s->rejected_run = {_hex(st[N._RUN])};
+    s->pressure_run = {_hex(st[N._PRESSURE_RUN])};
+    s->pressure_known = {_hex(st[N._PRESSURE_KNOWN])};
 }}
 
 /* Python's max(x, a, b) and min(x, c, d): the first of equals, NaN kept where it comes first. */
@@ -396,12 +405,12 @@ static int {p}_solve(const double *z0, const double *w, const double *u_nom, dou
 
 static int {p}_step({p}_state *s, double reference, double flow, double pressure, double *out)
 {{
-    enum {{ NX = 6, NH = {n}, NF = {nf} }};
+    enum {{ NX = 7, NH = {n}, NF = {nf} }};
     double F[NX * NX], T[NX * NX], P[NX * NX], xh[NX], z_pred[3], y_mean, jac[20], w[2], f3[NX], K[NX];
     double u_last = s->last_command, run = s->rejected_run, drift = s->innovation_average, u_s, p_s;
+    double pressure_run = s->pressure_run, known = s->pressure_known, level;
     double plan[NF], u_nom[NH], z_s[3], path[NH], w_all[2 * NH], plan_free[NF], cmd, guarded, r_lpm;
     int i, j, status = 0;
-    (void)pressure;
     /* 1. EKF: predict over the last interval, then correct with the meter's sample */
     w[0] = s->theta;
     w[1] = s->offset;
@@ -419,20 +428,28 @@ static int {p}_step({p}_state *s, double reference, double flow, double pressure
         F[5 * NX + j] = {_hex(1 - a)} * jac[j * 4 + 3];
     }}
     F[5 * NX + 5] = {_hex(a)};
+    /* the AC-coupled transducer's baseline: the cycle-mean pump pressure, P q / Q_p, through its leakage */
+    level = s->pressure_offset + {_hex(b)} * (s->z[2] * y_mean / {_hex(qp)} - s->pressure_offset);
+    for (j = 0; j < 5; j++) {{
+        F[6 * NX + j] = {_hex(b)} * s->z[2] / {_hex(qp)} * jac[j * 4 + 3];
+    }}
+    F[6 * NX + 2] += {_hex(b)} * y_mean / {_hex(qp)};
+    F[6 * NX + 6] = {_hex(1.0 - b)};
     for (i = 0; i < 3; i++) {{
         xh[i] = z_pred[i];
     }}
     xh[3] = s->theta;
     xh[4] = {_hex(block._offset_pole)} * s->offset;
     xh[5] = {_hex(a)} * s->meter + {_hex(1 - a)} * y_mean;
+    xh[6] = level;
     {p}_mul(F, s->cov, 0, NX, NX, NX, T);
     {p}_mul(T, F, 1, NX, NX, NX, P);
     for (i = 0; i < NX; i++) {{
         P[i * NX + i] += {p}_q[i];
         f3[i] = F[i * NX + 3];
     }}
-    if (isfinite(flow) && fabs(flow) <= {_hex(PHYSICAL_FLOW_LIMIT)} && P[35] >= 0.0) {{
-        double S = P[35] + {_hex(r_var)};
+    if (isfinite(flow) && fabs(flow) <= {_hex(PHYSICAL_FLOW_LIMIT)} && P[5 * NX + 5] >= 0.0) {{
+        double S = P[5 * NX + 5] + {_hex(r_var)};
         const double innovation = flow / {_hex(LPM)} - xh[5];
         if (fabs(innovation) > {_hex(block.outlier_sigma)} * sqrt(S)) {{
             /* one sample off is an outlier; the same side {N.OUTLIER_RUN} times running is the load changing */
@@ -444,7 +461,7 @@ static int {p}_step({p}_state *s, double reference, double flow, double pressure
                         P[i * NX + j] += f3[i] * f3[j] * {_hex(N.THETA_JUMP ** 2)};
                     }}
                 }}
-                S = P[35] + {_hex(r_var)};
+                S = P[5 * NX + 5] + {_hex(r_var)};
                 run = 0.0;
             }} else {{
                 status |= {OUTLIER};
@@ -458,7 +475,7 @@ static int {p}_step({p}_state *s, double reference, double flow, double pressure
                         P[i * NX + j] += f3[i] * f3[j] * {_hex(N.THETA_DRIFT ** 2)};
                     }}
                 }}
-                S = P[35] + {_hex(r_var)};
+                S = P[5 * NX + 5] + {_hex(r_var)};
                 drift = 0.0;
             }}
         }}
@@ -485,7 +502,7 @@ static int {p}_step({p}_state *s, double reference, double flow, double pressure
     }} else {{
         status |= {HELD};
     }}
-    xh[3] = {_hex(theta_lo)} > xh[3] ? {_hex(theta_lo)} : xh[3]; /* Python's max and min */
+{pressure_update}    xh[3] = {_hex(theta_lo)} > xh[3] ? {_hex(theta_lo)} : xh[3]; /* Python's max and min */
     xh[3] = {_hex(theta_hi)} < xh[3] ? {_hex(theta_hi)} : xh[3];
     xh[2] = {_hex(block.pressure_floor)} > xh[2] ? {_hex(block.pressure_floor)} : xh[2];
     {{
@@ -504,6 +521,7 @@ static int {p}_step({p}_state *s, double reference, double flow, double pressure
             xh[3] = s->theta;
             xh[4] = s->offset;
             xh[5] = s->meter;
+            xh[6] = s->pressure_offset;
             for (i = 0; i < NX * NX; i++) {{
                 T[i] = s->cov[i];
             }}
@@ -516,11 +534,14 @@ static int {p}_step({p}_state *s, double reference, double flow, double pressure
     s->theta = xh[3];
     s->offset = xh[4];
     s->meter = xh[5];
+    s->pressure_offset = xh[6];
     for (i = 0; i < NX * NX; i++) {{
         s->cov[i] = T[i];
     }}
     s->innovation_average = drift;
     s->rejected_run = run;
+    s->pressure_run = pressure_run;
+    s->pressure_known = known;
     if (!isfinite(reference)) {{ /* no reference: the estimate goes on, the command and the plan hold */
         *out = u_last;
         return status | {HELD};
@@ -589,8 +610,8 @@ static int {p}_step({p}_state *s, double reference, double flow, double pressure
 '''
     valid = f'''/* What {p}_step keeps (NMPCController.state_problem): finite values; the commands, the target and
    the plan within the stroke; theta in [{theta_lo!r}, {theta_hi!r}]; the pressure at least
-   {block.pressure_floor!r} bar; the covariance's diagonal at least 0; the outlier run a whole number below
-   {N.OUTLIER_RUN} in size; the innovations' average within +-{N.DRIFT_LEVEL!r}. */
+   {block.pressure_floor!r} bar; the covariance's diagonal at least 0; the outlier runs whole numbers below
+   {N.OUTLIER_RUN} in size; the innovations' average within +-{N.DRIFT_LEVEL!r}; pressure_known 0 or 1. */
 static int {p}_valid(const {p}_state *s)
 {{
     const double lo = {_hex(block.stroke_min)}, hi = {_hex(block.stroke_max)};
@@ -607,6 +628,8 @@ static int {p}_valid(const {p}_state *s)
     for (i = 0; i < {nf}; i++) {{
         ok = ok && s->plan[i] >= lo && s->plan[i] <= hi;
     }}
+    ok = ok && fabs(s->pressure_run) <= {_hex(N.OUTLIER_RUN - 1)} && s->pressure_run == floor(s->pressure_run)
+         && (s->pressure_known == 0.0 || s->pressure_known == 1.0) && isfinite(s->pressure_offset);
     return ok && isfinite(s->offset) && isfinite(s->meter) && isfinite(s->reference_path)
            && s->theta >= {_hex(theta_lo)} && s->theta <= {_hex(theta_hi)} && s->z[2] >= {_hex(block.pressure_floor)}
            && isfinite(s->z[2]) && s->last_command >= lo && s->last_command <= hi && s->target_command >= lo
@@ -615,3 +638,56 @@ static int {p}_valid(const {p}_state *s)
 }}
 '''
     return _Part(p, struct, code, casadi_preamble(text, "model functions (" + ", ".join(names) + ")"), valid)
+
+
+def _pressure_update(block: N.NMPCController, p: str) -> str:
+    """Return the C of NMPCController._pressure_update and the first sample's offset (z = P - l; Joseph form)."""
+    rp = block._pressure_variance()
+    qp = block.pump_flow
+    return f'''    if (y_mean / {_hex(qp)} >= {_hex(N.SAMPLED_SHUT_FRACTION)} && isfinite(pressure / {_hex(BAR)})
+        && fabs(pressure) <= {_hex(PHYSICAL_PRESSURE_LIMIT)}) {{ /* the bleed shut at the sample: the pump pressure */
+        const double zp = pressure / {_hex(BAR)};
+        if (known == 0.0) {{ /* the first sample sets the offset */
+            xh[6] = xh[2] - zp;
+            known = 1.0;
+        }} else {{
+            const double S = P[2 * NX + 2] - 2.0 * P[2 * NX + 6] + P[6 * NX + 6] + {_hex(rp)};
+            const double innovation = zp - (xh[2] - xh[6]);
+            int take = S > 0.0;
+            if (take && fabs(innovation) > {_hex(block.outlier_sigma)} * sqrt(S)) {{
+                const double side = innovation > 0 ? 1.0 : -1.0;
+                pressure_run = pressure_run * side > 0 ? pressure_run + side : side;
+                if (fabs(pressure_run) < {_hex(N.OUTLIER_RUN)}) {{
+                    take = 0;
+                }} else {{
+                    pressure_run = 0.0;
+                }}
+            }} else if (take) {{
+                pressure_run = 0.0;
+            }}
+            if (take) {{ /* Joseph form, H = e_P - e_l */
+                double I_KH[NX * NX];
+                for (i = 0; i < NX; i++) {{
+                    K[i] = (P[i * NX + 2] - P[i * NX + 6]) / S;
+                    xh[i] = xh[i] + K[i] * innovation;
+                }}
+                for (i = 0; i < NX * NX; i++) {{
+                    I_KH[i] = i % (NX + 1) == 0 ? 1.0 : 0.0;
+                }}
+                for (i = 0; i < NX; i++) {{
+                    I_KH[i * NX + 2] -= K[i];
+                    I_KH[i * NX + 6] += K[i];
+                }}
+                {p}_mul(I_KH, P, 0, NX, NX, NX, T);
+                {p}_mul(T, I_KH, 1, NX, NX, NX, P);
+                for (i = 0; i < NX; i++) {{
+                    for (j = 0; j < NX; j++) {{
+                        P[i * NX + j] += K[i] * K[j] * {_hex(rp)};
+                    }}
+                }}
+            }} else {{
+                status |= {OUTLIER};
+            }}
+        }}
+    }}
+'''
