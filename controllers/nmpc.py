@@ -40,14 +40,12 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 from collections.abc import Mapping
 from functools import cached_property
 from typing import Any, ClassVar
 
 import casadi as ca
 import numpy as np
-import scipy.linalg as sla
 
 from pwmctl.params import BAR, LPM, MM
 
@@ -69,6 +67,7 @@ from .kalman import PHYSICAL_FLOW_LIMIT, PHYSICAL_PRESSURE_LIMIT
 from .mpc import MIN_MOVE_WEIGHT
 from .nonlinear_model import N_REDUCED, NonlinearModel
 from .qp import solve_dense_qp
+from .riccati import refined_steady_covariance
 
 #: The EKF's state: [x, v, P] of the model, theta, the delivered-flow offset d [L/min], the meter [L/min], the
 #: pressure channel's offset l [bar] (inert, with no variance, when the channel is not fused). With
@@ -455,33 +454,7 @@ class NMPCController(Block):
         R = np.diag([self._measurement_variance(), self._pressure_variance()])
         F, Q = Fm[:keep, :keep], self._noise()[:keep, :keep]
         H, R = (H[:, :keep], R) if self.fuses_pressure else (H[:1, :keep], R[:1, :1])
-        try:
-            prior = sla.solve_discrete_are(F.T, H.T, Q, R)
-        except (ValueError, np.linalg.LinAlgError):
-            prior = np.eye(keep) * 1e-2
-        # Refine to the step's own fixed point (Hewer's iteration: the gain from the covariance, then the covariance
-        # of that gain from a Lyapunov equation; quadratic): the Riccati solver's answer for this nearly
-        # unobservable pair (the conductance against the pressure) is a few parts in 1e9 off it, and the filter
-        # would creep there over thousands of samples.
-        eye = np.eye(keep)
-        for _ in range(RICCATI_REFINEMENT):
-            gain = prior @ H.T @ np.linalg.inv(H @ prior @ H.T + R)
-            closed = F @ (eye - gain @ H)
-            try:
-                with warnings.catch_warnings():  # an ill-conditioned step is judged below (finite, converging)
-                    warnings.simplefilter("ignore", sla.LinAlgWarning)
-                    new = sla.solve_discrete_lyapunov(closed, F @ gain @ R @ gain.T @ F.T + Q)
-            except (ValueError, np.linalg.LinAlgError):
-                break
-            if not np.all(np.isfinite(new)):
-                break
-            done = np.max(np.abs(new - prior)) <= 1e-15 * np.max(np.abs(new))
-            prior = 0.5 * (new + new.T)
-            if done:
-                break
-        gain = prior @ H.T @ np.linalg.inv(H @ prior @ H.T + R)
-        IKH = eye - gain @ H
-        post = IKH @ prior @ IKH.T + gain @ R @ gain.T
+        post = refined_steady_covariance(F, H, Q, R, RICCATI_REFINEMENT)
         out = np.zeros((NX, NX))
         out[:keep, :keep] = 0.5 * (post + post.T)
         return out
