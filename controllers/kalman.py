@@ -316,16 +316,18 @@ class KalmanFlowEstimator(Block):
         return cls(model, **p)
 
 
+def sensor_variance(sensor: Any) -> float:
+    """Return a sensor model's measurement variance (SI): its white noise plus its quantization's, q^2/12."""
+    return sensor.noise_std ** 2 + sensor.quantization ** 2 / 12.0
+
+
 def kalman_from_sensors(model: LinearModel, flow_sensor: Any, pressure_sensor: Any, *,
                         sensors: tuple[str, ...] = ("flow",), disturbance_rate: float = 1.0 * OUTPUT_SCALE,
                         outlier_sigma: float = 5.0) -> KalmanFlowEstimator:
     """Build the estimator with its measurement covariances from the sensor models (:mod:`pwmctl.rig.sensors`)."""
-    def variance(sensor: Any) -> float:
-        return sensor.noise_std ** 2 + sensor.quantization ** 2 / 12.0
-
     return KalmanFlowEstimator(model, sensors=sensors, flow_time_constant=flow_sensor.time_constant,
-                               flow_variance=max(variance(flow_sensor), (1e-4 * OUTPUT_SCALE) ** 2),
-                               pressure_variance=variance(pressure_sensor) + (PRESSURE_MODEL_STD_BAR * BAR) ** 2,
+                               flow_variance=max(sensor_variance(flow_sensor), (1e-4 * OUTPUT_SCALE) ** 2),
+                               pressure_variance=sensor_variance(pressure_sensor) + (PRESSURE_MODEL_STD_BAR * BAR) ** 2,
                                highpass_time_constant=pressure_sensor.highpass_time_constant,
                                disturbance_rate=disturbance_rate, outlier_sigma=outlier_sigma)
 

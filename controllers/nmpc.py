@@ -13,7 +13,7 @@ innovation is zero, so the model's flow is the meter's, and the controller bring
 reference. The pump-pressure transducer, where it is fused (``pressure_variance`` > 0), reads the load pressure
 P of the model less a drifting offset l (``z_press = P - l``): sampled at the cycle's start, with the bleed port
 shut, the pump pressure is the load pressure plus the check valve's drop; the piezo transducer is AC-coupled, so
-its level leaks away over seconds and l is a random walk (as in the linear estimator, controllers/kalman.py).
+l follows its baseline's leak toward the cycle-mean pump pressure (see ``_ekf_matrices``), with a small walk.
 The channel tells the EKF at once how the pressure moves, which the meter alone shows only through the valve's
 weak dependence on it: a needle opening is the pressure falling while the flow rises. A missing flow sample
 only predicts (HELD); a sample more than ``outlier_sigma`` standard deviations from the prediction is refused
@@ -197,7 +197,7 @@ class NMPCController(Block):
         The pump-pressure channel's variance [Pa^2]: the transducer's noise plus the channel's model error; 0 (the
         default) leaves the channel out.
     highpass_time_constant
-        The transducer's charge-leakage time constant [s] (0: DC-coupled); sets how fast l may walk.
+        The transducer's charge-leakage time constant [s] (0: DC-coupled): the time constant of l's leak.
 
     """
 
@@ -513,11 +513,7 @@ class NMPCController(Block):
                     S = P[5, 5] + self._measurement_variance()
                     drift = 0.0
             if not status & OUTLIER:
-                K = P[:, 5] / S
-                xh = xh + K * innovation
-                IKH = np.eye(NX)
-                IKH[:, 5] -= K
-                P = IKH @ P @ IKH.T + np.outer(K, K) * self._measurement_variance()
+                xh, P = _joseph(xh, P, P[:, 5] / S, innovation, self._measurement_variance(), 5)
         else:
             status |= HELD
         pressure_run, known = float(s[_PRESSURE_RUN]), float(s[_PRESSURE_KNOWN])
@@ -528,7 +524,7 @@ class NMPCController(Block):
                 xh[6] = xh[2] - zp
                 known = 1.0
             else:
-                xh, P, pressure_run, rejected = self._pressure_update(xh, P, Fm, zp, pressure_run)
+                xh, P, pressure_run, rejected = self._pressure_update(xh, P, zp, pressure_run)
                 if rejected:
                     status |= OUTLIER
         xh[3] = min(max(xh[3], THETA_RANGE[0]), THETA_RANGE[1])
@@ -608,9 +604,9 @@ class NMPCController(Block):
                      "solve_time_s": time.perf_counter() - started}
         return guarded
 
-    def _pressure_update(self, xh: np.ndarray, P: np.ndarray, Fm: np.ndarray, zp: float, run: float
+    def _pressure_update(self, xh: np.ndarray, P: np.ndarray, zp: float, run: float
                          ) -> tuple[np.ndarray, np.ndarray, float, bool]:
-        """Correct with the pressure sample ``zp`` [bar] (z = P - l): the gate, the load-change rule, Joseph form.
+        """Correct with the pressure sample ``zp`` [bar] (z = P - l): the gate and its run, then Joseph form.
 
         Returns the estimate, its covariance, the signed run of samples beyond the gate, and whether this sample
         was refused. One sample beyond the gate is an outlier; OUTLIER_RUN of them on one side are taken. Unlike
@@ -627,17 +623,8 @@ class NMPCController(Block):
             run = run + side if run * side > 0 else side
             if abs(run) < OUTLIER_RUN:
                 return xh, P, run, True
-            run = 0.0
-        else:
-            run = 0.0
-        ph = P[:, 2] - P[:, 6]
-        K = ph / S
-        xh = xh + K * innovation
-        IKH = np.eye(NX)
-        IKH[:, 2] -= K
-        IKH[:, 6] += K
-        P = IKH @ P @ IKH.T + np.outer(K, K) * rp
-        return xh, P, run, False
+        xh, P = _joseph(xh, P, (P[:, 2] - P[:, 6]) / S, innovation, rp, 2, 6)
+        return xh, P, 0.0, False
 
     def _cost(self, z0: np.ndarray, w: np.ndarray, u_all: np.ndarray, u_last: float, r: float, z_s: np.ndarray,
               Pf: np.ndarray) -> float:
@@ -788,3 +775,16 @@ class NMPCController(Block):
             if run != math.floor(run):
                 return f"{name} = {run!r}: must be a whole number"
         return ""
+
+
+def _joseph(xh: np.ndarray, P: np.ndarray, K: np.ndarray, innovation: float, r: float, a: int, b: int = -1
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Return the update with gain K of a scalar measurement h'x, h = e_a (- e_b where b >= 0): Joseph form.
+
+    The C export writes the same (``c_nmpc``'s ``joseph``), column for column.
+    """
+    IKH = np.eye(NX)
+    IKH[:, a] -= K
+    if b >= 0:
+        IKH[:, b] += K
+    return xh + K * innovation, IKH @ P @ IKH.T + np.outer(K, K) * r

@@ -15,16 +15,16 @@ def refined_steady_covariance(F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np
     The DARE's a priori solution (scipy), refined by ``refinements`` Hewer iterations, then one update (Joseph).
     Where the Riccati solver fails, the iterations start from 1e-2 I.
     """
-    keep = F.shape[0]
+    n = F.shape[0]
     try:
         prior = sla.solve_discrete_are(F.T, H.T, Q, R)
     except (ValueError, np.linalg.LinAlgError):
-        prior = np.eye(keep) * 1e-2
+        prior = np.eye(n) * 1e-2
     # Refine to the step's own fixed point (Hewer's iteration: the gain from the covariance, then the covariance
     # of that gain from a Lyapunov equation; quadratic): the Riccati solver's answer for this nearly
     # unobservable pair (the conductance against the pressure) is a few parts in 1e9 off it, and the filter
     # would creep there over thousands of samples.
-    eye = np.eye(keep)
+    eye = np.eye(n)
     for _ in range(refinements):
         gain = prior @ H.T @ np.linalg.inv(H @ prior @ H.T + R)
         closed = F @ (eye - gain @ H)

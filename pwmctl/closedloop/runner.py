@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from controllers.base import Block
-from controllers.kalman import EstimatedController, KalmanFlowEstimator, kalman_from_sensors
+from controllers.kalman import EstimatedController, KalmanFlowEstimator, kalman_from_sensors, sensor_variance
 from controllers.model import LinearModel, load_linear_model
 from controllers.mpc import MPCController
 from controllers.tuning import TuningResult, tune_pid
@@ -132,13 +132,12 @@ def design_controller(scenario: Any) -> Design:
         from controllers.nonlinear_model import load_nonlinear_model
 
         fs, ps = scenario.flow_sensor, scenario.pressure_sensor
-        variance = fs.noise_std**2 + fs.quantization**2 / 12.0
+        variance = sensor_variance(fs)
         nm = spec.nmpc
         # On the measurement the EKF fuses the pump-pressure transducer where the scenario's estimator reads it
         # (estimator.sensors); on the estimate the linear estimator has already fused it into the flow it passes.
         fused = not on_estimate and "pressure" in scenario.estimator.sensors
-        pressure_variance = (ps.noise_std**2 + ps.quantization**2 / 12.0 + (PRESSURE_MODEL_STD_BAR * BAR) ** 2
-                             if fused else 0.0)
+        pressure_variance = sensor_variance(ps) + (PRESSURE_MODEL_STD_BAR * BAR) ** 2 if fused else 0.0
         # On the estimate, the EKF reads the linear estimator's flow (no meter lag left in it); on the measurement,
         # the meter itself, whose lag it models.
         law = NMPCController(load_nonlinear_model(scenario.model_path), horizon=nm.horizon,

@@ -132,6 +132,34 @@ static void {p}_mul(const double *a, const double *b, int b_t, int ra, int k, in
     }}
 }}
 
+/* The update with gain K of a scalar measurement h'x, h = e_a (- e_b where b >= 0), Joseph form: x + K innovation,
+   (I - K h') P (I - K h')' + K K' r (NMPCController's _joseph). */
+static void {p}_joseph(double *xh, double *P, const double *K, double innovation, double r, int a, int b)
+{{
+    enum {{ NX = {N.NX} }};
+    double I_KH[NX * NX], T[NX * NX];
+    int i, j;
+    for (i = 0; i < NX; i++) {{
+        xh[i] = xh[i] + K[i] * innovation;
+    }}
+    for (i = 0; i < NX * NX; i++) {{
+        I_KH[i] = i % (NX + 1) == 0 ? 1.0 : 0.0;
+    }}
+    for (i = 0; i < NX; i++) {{
+        I_KH[i * NX + a] -= K[i];
+        if (b >= 0) {{
+            I_KH[i * NX + b] += K[i];
+        }}
+    }}
+    {p}_mul(I_KH, P, 0, NX, NX, NX, T);
+    {p}_mul(T, I_KH, 1, NX, NX, NX, P);
+    for (i = 0; i < NX; i++) {{
+        for (j = 0; j < NX; j++) {{
+            P[i * NX + j] += K[i] * K[j] * r;
+        }}
+    }}
+}}
+
 /* The EKF's model over one sample (nmpc_ekf): z_next, the mean flow y [L/min], and d[z_next; y]/d[z; theta, d]
    (4 x 5, column-major). */
 static void {p}_ekf_model(const double *z, double u_mm, const double *w, double *z_next, double *y, double *jac)
@@ -479,25 +507,11 @@ static int {p}_step({p}_state *s, double reference, double flow, double pressure
                 drift = 0.0;
             }}
         }}
-        if (!(status & {OUTLIER})) {{ /* Joseph form */
-            double I_KH[NX * NX];
+        if (!(status & {OUTLIER})) {{
             for (i = 0; i < NX; i++) {{
                 K[i] = P[i * NX + 5] / S;
-                xh[i] = xh[i] + K[i] * innovation;
             }}
-            for (i = 0; i < NX * NX; i++) {{
-                I_KH[i] = i % (NX + 1) == 0 ? 1.0 : 0.0;
-            }}
-            for (i = 0; i < NX; i++) {{
-                I_KH[i * NX + 5] -= K[i];
-            }}
-            {p}_mul(I_KH, P, 0, NX, NX, NX, T);
-            {p}_mul(T, I_KH, 1, NX, NX, NX, P);
-            for (i = 0; i < NX; i++) {{
-                for (j = 0; j < NX; j++) {{
-                    P[i * NX + j] += K[i] * K[j] * {_hex(r_var)};
-                }}
-            }}
+            {p}_joseph(xh, P, K, innovation, {_hex(r_var)}, 5, -1);
         }}
     }} else {{
         status |= {HELD};
@@ -665,26 +679,11 @@ def _pressure_update(block: N.NMPCController, p: str) -> str:
             }} else if (take) {{
                 pressure_run = 0.0;
             }}
-            if (take) {{ /* Joseph form, H = e_P - e_l */
-                double I_KH[NX * NX];
+            if (take) {{ /* h = e_P - e_l */
                 for (i = 0; i < NX; i++) {{
                     K[i] = (P[i * NX + 2] - P[i * NX + 6]) / S;
-                    xh[i] = xh[i] + K[i] * innovation;
                 }}
-                for (i = 0; i < NX * NX; i++) {{
-                    I_KH[i] = i % (NX + 1) == 0 ? 1.0 : 0.0;
-                }}
-                for (i = 0; i < NX; i++) {{
-                    I_KH[i * NX + 2] -= K[i];
-                    I_KH[i * NX + 6] += K[i];
-                }}
-                {p}_mul(I_KH, P, 0, NX, NX, NX, T);
-                {p}_mul(T, I_KH, 1, NX, NX, NX, P);
-                for (i = 0; i < NX; i++) {{
-                    for (j = 0; j < NX; j++) {{
-                        P[i * NX + j] += K[i] * K[j] * {_hex(rp)};
-                    }}
-                }}
+                {p}_joseph(xh, P, K, innovation, {_hex(rp)}, 2, 6);
             }} else {{
                 status |= {OUTLIER};
             }}
