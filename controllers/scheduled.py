@@ -430,6 +430,19 @@ class ScheduledPIDController(PIDController):
         bias = self.feedforward_command(r, flow, s[I_P])
         return self._update(r, flow, kp, ki, kd, filter_time, bias, s[I_RM])
 
+    def _unmeasured(self, r: float) -> float:
+        """Answer a missing flow sample: the steady output at r, the gains and the feedforward at the held pressure.
+
+        The observer has no flow to correct with, so its pressure is held; the reference path moves on.
+        """
+        s = self.state
+        kp, _, kd = self.gains_at(s[I_P])
+        s[I_KD] = kd
+        if not self.feedforward:
+            return self._steady_output(r, kp, 0.0)
+        s[I_RM] = self._reference_pole * s[I_RM] + (1.0 - self._reference_pole) * r
+        return self._steady_output(r, kp, self.feedforward_command(r, 0.0, s[I_P]))
+
     def check_state(self, state: np.ndarray) -> None:
         """Refuse a command outside the stroke or a pressure estimate outside the observer's range."""
         super().check_state(state)

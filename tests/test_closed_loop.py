@@ -82,6 +82,18 @@ def test_dropout_and_outlier_are_seen_and_ridden_through():
     assert np.all(np.isfinite(est)) and np.max(np.abs(est - true)) < 0.5 * LPM
 
 
+@pytest.mark.parametrize("kind", ["pi", "scheduled-pi"])
+def test_a_law_on_the_raw_meter_rides_through_the_dropout(kind):
+    """The meter drops out 0.3 s into the step: the law commands its integral's steady output, not the rise's
+    last command held (44 % overshoot before); the outlier after it is one sample."""
+    r = run("sensor-dropout", kind=kind, feedback="measurement")
+    m = r.metrics
+    assert m["overshoot_pct"] < 10.0
+    assert m["settling_time_s"] is not None
+    assert m["steady_state_error_pct"] < 1.0
+    assert m["status_counts"]["held"] >= 25  # the dropout's 30 samples, less the meter's own lag
+
+
 def test_estimator_beats_the_raw_meter_in_the_loop():
     s = run("setpoint-step").loop.samples
     sel = s["t"] > 0.1

@@ -124,13 +124,33 @@ def test_back_calculation_anti_windup_recovers_faster_than_windup(model):
     assert rec_aw + 20 < rec_windup  # sooner back within 0.05 L/min
 
 
-def test_missing_measurement_holds_the_command(model):
-    c = pi(model)
+def test_a_missing_flow_sample_commands_the_integral_and_a_missing_reference_holds(model):
+    """A meter dropout: not the transient's last command, but the law's steady output, the integral frozen."""
+    c = PIDController(model.sample_time, -6.8 * MM / LPM, -36 * MM / LPM, -0.05 * MM / LPM, setpoint_weight=0.7,
+                      **LIMITS)
     c.reset(model.command0, [model.flow0, math.nan])
-    u = c.step(model.flow0 + LPM, [model.flow0, math.nan])
+    r = model.flow0 + LPM
+    u = c.step(r, [model.flow0, math.nan])  # a 1 L/min error: the P part moves the command well off the integral
+    integral = c.state[0]
+    steady = integral + c.kp * (c.setpoint_weight - 1.0) * r
+    assert abs(u - steady) > 3 * MM
+    held = c.step(r, NAN2)
+    assert held == pytest.approx(steady, rel=1e-12) and c.status & HELD
+    assert c.state[0] == integral and c.state[1] == 0.0  # the integral frozen, the derivative cleared
+    assert c.step(r, NAN2) == held  # and it stays there for the dropout's length
     state = c.state.copy()
-    assert c.step(model.flow0 + LPM, NAN2) == u and c.status == HELD
+    assert c.step(math.nan, [model.flow0, math.nan]) == held and c.status == HELD  # no reference: hold
     np.testing.assert_array_equal(c.state, state)
+    slow = PIDController(model.sample_time, -6.8 * MM / LPM, -36 * MM / LPM, tracking_time=100.0,
+                         **{**LIMITS, "rate_limit": 0.01})
+    slow.reset(model.command0, [model.flow0, math.nan])
+    for _ in range(5):  # the integral runs ahead of the rate-limited command
+        slow.step(r, [model.flow0 - LPM, math.nan])
+    before = slow.last_command
+    assert abs(slow.state[0] - before) > 3 * MM
+    slow.step(r, NAN2)  # still within the rate limit
+    assert abs(slow.last_command - before) <= 0.01 * model.sample_time * (1 + 1e-12)
+    assert slow.status & RATE_LIMITED and slow.status & HELD
 
 
 def test_filtered_derivative_kick_is_bounded_by_kd_over_tf_plus_ts(model):

@@ -151,27 +151,104 @@ class _Part:
 # --- PI / PID ----------------------------------------------------------------------------------------------------
 
 
-def _pid_part(block: PIDController, p: str) -> _Part:
-    kp, ki, kd = block.kp, block.ki, block.kd
+def pid_limits_c(block: PIDController, indent: str = "    ") -> str:
+    """C statements: ``v`` within the rate and stroke limits into ``clipped``, the bits into ``status``."""
+    step_max = _hex(block.rate_limit * block.sample_time)
+    lo, hi = _hex(block.stroke_min), _hex(block.stroke_max)
+    return (f"{indent}cmd = v < s->command - {step_max} ? s->command - {step_max} : v;\n"
+            f"{indent}cmd = cmd > s->command + {step_max} ? s->command + {step_max} : cmd;\n"
+            f"{indent}if (cmd != v) {{\n{indent}    status |= {RATE_LIMITED};\n{indent}}}\n"
+            f"{indent}clipped = cmd < {lo} ? {lo} : (cmd > {hi} ? {hi} : cmd);\n"
+            f"{indent}if (clipped != cmd) {{\n{indent}    status |= {SATURATED};\n{indent}}}\n")
+
+
+def pid_steady_c(block: PIDController, kp_b1: str, bias: str) -> str:
+    """C statements for a missing flow sample: the law's steady output ``I + kp (b - 1) r + bias``, I frozen.
+
+    ``kp_b1`` is a C expression of kp (b - 1) (computed as the Python step computes it), ``bias`` one of the
+    bias [m]. Ends in a return. As :meth:`controllers.pid.PIDController._steady_output`.
+    """
+    head = f"""        s->derivative = 0.0;
+        v = s->integral + {kp_b1} * r + {bias};
+        if (!isfinite(v)) {{
+            *out = s->command;
+            return {HELD};
+        }}
+        status = {HELD};
+"""
+    return head + pid_limits_c(block, "        ") + "        s->command = clipped;\n        *out = clipped;\n" \
+        "        return status;\n"
+
+
+def pid_update_c(block: PIDController, *, kp: str, ki_ts: str, kd: str | None, tf: str, bias: str,
+                 integral_reference: str) -> str:
+    """C statements of :meth:`controllers.pid.PIDController._update` with these gains (C expressions).
+
+    ``kd`` None: no derivative; a literal: a derivative always; a variable's name: a derivative where it is
+    non-zero (a schedule). ``tf``: the filter time [s]. Ends in a return.
+    """
+    b, c = _hex(block.setpoint_weight), _hex(block.derivative_weight)
     lo, hi = block.stroke_min, block.stroke_max
-    Ts = block.sample_time
-    st = block.state
-    step_max = block.rate_limit * Ts
+    span = hi - lo
     derivative = ""
-    if kd != 0.0:
-        tf = block.filter_time
-        derivative = f'''    {{
-        const double span = {_hex(hi - lo)};
-        const double der = ({_hex(tf)} * s->derivative + {_hex(kd)} * (ed - s->derivative_input)) / {_hex(tf + Ts)};
+    if kd is not None:
+        test = "" if kd.startswith(("0x", "-0x")) else f"if ({kd} != 0.0) "
+        derivative = f"""    {test}{{
+        const double span = {_hex(span)};
+        const double der = ({tf} * s->derivative + {kd} * (ed - s->derivative_input))
+                           / ({tf} + {_hex(block.sample_time)});
         s->derivative = isfinite(der) ? (der < -span ? -span : (der > span ? span : der)) : 0.0;
     }}
-'''
-    struct = '''    double integral;          /* [m], carries the bias */
+"""
+    head = f"""    p = {kp} * ({b} * r - flow);
+    ed = {c} * r - flow;
+{derivative}    if (isfinite(ed)) {{ /* r - flow of two huge finite values overflows: keep the last */
+        s->derivative_input = ed;
+    }}
+    v = s->integral + p + s->derivative + {bias};
+    if (!isfinite(v)) {{
+        *out = s->command;
+        return {HELD};
+    }}
+"""
+    back = _hex(block.sample_time / block.tracking_time)
+    tail = f"""    integral = s->integral + {ki_ts} * ({integral_reference} - flow) + {back} * (clipped - v);
+    if (isfinite(integral)) {{
+        s->integral = integral < {_hex(lo - span)} ? {_hex(lo - span)}
+                      : (integral > {_hex(hi + span)} ? {_hex(hi + span)} : integral);
+    }}
+    s->command = clipped;
+    *out = clipped;
+    return status;
+"""
+    return head + pid_limits_c(block) + tail
+
+
+PID_STRUCT_C = """    double integral;          /* [m], carries the bias */
     double derivative;        /* [m] */
     double derivative_input;  /* [m^3/s] */
     double command;           /* [m], the last command */
-'''
-    code = f'''/* {block.kind.upper()}: kp = {kp!r} m/(m^3/s), ki = {ki!r} m/(m^3/s)/s, kd = {kd!r} m s/(m^3/s),
+"""
+
+
+def pid_valid_c(block: PIDController) -> str:
+    """Return the PID's ``valid`` conditions: finite values, the command within the stroke, the clamps."""
+    lo, hi = block.stroke_min, block.stroke_max
+    st = block.state
+    span = hi - lo
+    integral_bound = (f" && s->integral >= {_hex(lo - span)} && s->integral <= {_hex(hi + span)}"
+                      if lo - span <= st[0] <= hi + span else "")
+    any_kd = bool(np.any(np.asarray(getattr(block, "schedule_kd", [block.kd])) != 0.0))
+    derivative_bound = f" && fabs(s->derivative) <= {_hex(span)}" if any_kd and abs(st[1]) <= span else ""
+    return ("isfinite(s->integral) && isfinite(s->derivative) && isfinite(s->derivative_input)\n"
+            f"           && s->command >= {_hex(lo)} && s->command <= {_hex(hi)}{integral_bound}{derivative_bound}")
+
+
+def _pid_part(block: PIDController, p: str) -> _Part:
+    kp, ki, kd = block.kp, block.ki, block.kd
+    lo, hi = block.stroke_min, block.stroke_max
+    st = block.state
+    head = f"""/* {block.kind.upper()}: kp = {kp!r} m/(m^3/s), ki = {ki!r} m/(m^3/s)/s, kd = {kd!r} m s/(m^3/s),
    b = {block.setpoint_weight!r}, c = {block.derivative_weight!r}, stroke [{lo!r}, {hi!r}] m,
    rate {block.rate_limit!r} m/s, tracking time {block.tracking_time!r} s. */
 static void {p}_init({p}_state *s)
@@ -187,52 +264,24 @@ static int {p}_step({p}_state *s, double r, double flow, double pressure, double
     double p, ed, v, cmd, clipped, integral;
     int status = PWMCTL_STATUS_OK;
     (void)pressure;
-    if (!isfinite(r) || !isfinite(flow)) {{
+    if (!isfinite(r)) {{
         *out = s->command;
         return {HELD};
     }}
-    p = {_hex(kp)} * ({_hex(block.setpoint_weight)} * r - flow);
-    ed = {_hex(block.derivative_weight)} * r - flow;
-{derivative}    if (isfinite(ed)) {{ /* r - flow of two huge finite values overflows: keep the last */
-        s->derivative_input = ed;
-    }}
-    v = s->integral + p + s->derivative;
-    if (!isfinite(v)) {{
-        *out = s->command;
-        return {HELD};
-    }}
-    cmd = v < s->command - {_hex(step_max)} ? s->command - {_hex(step_max)} : v;
-    cmd = cmd > s->command + {_hex(step_max)} ? s->command + {_hex(step_max)} : cmd;
-    if (cmd != v) {{
-        status |= {RATE_LIMITED};
-    }}
-    clipped = cmd < {_hex(lo)} ? {_hex(lo)} : (cmd > {_hex(hi)} ? {_hex(hi)} : cmd);
-    if (clipped != cmd) {{
-        status |= {SATURATED};
-    }}
-    integral = s->integral + {_hex(ki * Ts)} * (r - flow) + {_hex(Ts / block.tracking_time)} * (clipped - v);
-    if (isfinite(integral)) {{
-        s->integral = integral < {_hex(lo - (hi - lo))} ? {_hex(lo - (hi - lo))}
-                      : (integral > {_hex(hi + (hi - lo))} ? {_hex(hi + (hi - lo))} : integral);
-    }}
-    s->command = clipped;
-    *out = clipped;
-    return status;
-}}
-'''
-    span = hi - lo
-    integral_bound = (f" && s->integral >= {_hex(lo - span)} && s->integral <= {_hex(hi + span)}"
-                      if lo - span <= st[0] <= hi + span else "")
-    derivative_bound = f" && fabs(s->derivative) <= {_hex(span)}" if kd != 0.0 and abs(st[1]) <= span else ""
-    valid = f'''/* What {p}_step keeps: finite values, the command within the stroke, the integral (and the
+    if (!isfinite(flow)) {{ /* a missing flow sample: the law's steady output at r, the integral frozen */
+"""
+    body = pid_update_c(block, kp=_hex(kp), ki_ts=_hex(ki * block.sample_time),
+                        kd=_hex(kd) if kd != 0.0 else None, tf=_hex(block.filter_time), bias="0.0",
+                        integral_reference="r")
+    code = head + pid_steady_c(block, _hex(kp * (block.setpoint_weight - 1.0)), "0.0") + "    }\n" + body + "}\n"
+    valid = f"""/* What {p}_step keeps: finite values, the command within the stroke, the integral (and the
    derivative) within their clamps. */
 static int {p}_valid(const {p}_state *s)
 {{
-    return isfinite(s->integral) && isfinite(s->derivative) && isfinite(s->derivative_input)
-           && s->command >= {_hex(lo)} && s->command <= {_hex(hi)}{integral_bound}{derivative_bound};
+    return {pid_valid_c(block)};
 }}
-'''
-    return _Part(p, struct, code, valid=valid)
+"""
+    return _Part(p, PID_STRUCT_C, code, valid=valid)
 
 
 # --- Kalman estimator --------------------------------------------------------------------------------------------
