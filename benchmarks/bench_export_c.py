@@ -2,23 +2,25 @@
 
     python benchmarks/bench_export_c.py [--passes 200]
 
-Each kind is compiled as the tests prove it (gcc -std=c99 -Wall -Wextra -Werror -O2) into the replay harness,
-which times every call of ``pwmctl_ctrl_step`` with clock_gettime on the inputs that the Python controller saw
-in a closed-loop run against the switched plant (sensor-dropout.toml: a PI on an estimator with both channels,
-with a dropout and outliers; setpoint-step-mpc.toml: the MPC on a flow-only estimator). The MPC is also timed on
-open-loop inputs that keep its constraints active (ten stress sequences of pwmctl.export.verify, one after
-the other), and so is a slow-rate tuning (0.05 m/s, N = 80) on which qrqp often fails and the dense solver of
-controllers/qp.py takes the step. The NMPC (setpoint-step-nmpc.toml, on the flow meter with its own EKF) is timed
-on its closed-loop inputs and on the ten stress sequences, and beside it the Python step on the same inputs
-(in-process, one pass): the ratio is what the export buys. Each sequence is replayed ``--passes`` times from the initial
-state. The median is over all calls; the slowest step is the step of the sequence whose median over the passes
-is largest (the code's own worst case, repeatable from run to run); p99.9 and the worst single call include the
-machine's interruptions, which land on random passes and steps. About 20 ns of each figure is the clock's own.
+Each kind is compiled as the tests prove it (gcc -std=c99 -Wall -Wextra -Werror -O2) into the replay harness, which
+times every call of ``pwmctl_ctrl_step`` with clock_gettime on the inputs that the Python controller saw in a
+closed-loop run against the switched plant (sensor-dropout.toml: a PI on an estimator with both channels, with a
+dropout and outliers, and the gain-scheduled PI on the raw meter through the same run; setpoint-step-mpc.toml: the
+MPC on a flow-only estimator). The MPC is also timed on open-loop inputs that keep its constraints active (ten
+stress sequences of pwmctl.export.verify, one after the other), and so is a slow-rate tuning (0.05 m/s, N = 80) on
+which qrqp often fails and the dense solver of controllers/qp.py takes the step. The NMPC (setpoint-step-nmpc.toml,
+on the flow meter with its own EKF) is timed on its closed-loop inputs and on the ten stress sequences, and beside
+it the Python step on the same inputs (in-process, one pass): the ratio is what the export buys. Each sequence is
+replayed ``--passes`` times from the initial state. The median is over all calls; the slowest step is the step of
+the sequence whose median over the passes is largest (the code's own worst case, repeatable from run to run); p99.9
+and the worst single call include the machine's interruptions, which land on random passes and steps. About 20 ns
+of each figure is the clock's own.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -34,7 +36,7 @@ from pwmctl.export.verify import pid_of, replayed_parts, stress_inputs
 
 SCENARIOS = Path(__file__).parents[1] / "scenarios"
 #: Per-step goals [s]; the NMPC's is issue 15's Python budget (median 2 ms of the 16.7 ms sample).
-GOALS = {"pi": 1e-6, "pid": 1e-6, "kalman": 5e-6, "mpc": 100e-6, "nmpc": 2e-3}
+GOALS = {"pi": 1e-6, "pid": 1e-6, "scheduled": 2e-6, "kalman": 5e-6, "mpc": 100e-6, "nmpc": 2e-3}
 
 
 def cases() -> list[tuple[str, str, object, np.ndarray]]:
@@ -46,6 +48,11 @@ def cases() -> list[tuple[str, str, object, np.ndarray]]:
     law = block_from_dict(f["params"]["law"])
     out.append(("PI (law alone)", "pi", law, py["law"][0]))
     out.append(("PID (law alone)", "pid", block_from_dict(pid_of(f["params"]["law"])), py["law"][0]))
+    scheduled = dataclasses.replace(dropout.scenario, controller=dataclasses.replace(
+        dropout.scenario.controller, kind="scheduled-pi", feedback="measurement"))
+    run = run_scenario(scheduled)
+    out.append(("scheduled PI, raw meter", "scheduled", block_from_dict(run.controller_file),
+                replayed_parts(run)["controller"][0]))
     out.append(("Kalman, flow + pressure", "kalman", block_from_dict(f["params"]["estimator"]), py["estimator"][0]))
     out.append(("PI on the estimator", "kalman", block_from_dict(f), py["controller"][0]))
     mpc_run = run_scenario(load_scenario(SCENARIOS / "setpoint-step-mpc.toml"))

@@ -191,7 +191,7 @@ def register(cls: type[Block]) -> type[Block]:
 
 
 def _known_kinds() -> dict[str, type[Block]]:
-    from . import kalman, mpc, nmpc, pid  # noqa: F401  (importing registers the kinds)
+    from . import kalman, mpc, nmpc, pid, scheduled  # noqa: F401  (importing registers the kinds)
 
     return _REGISTRY
 

@@ -71,13 +71,69 @@ def test_every_shipped_scenario_runs_a_block_the_export_handles(shipped_run):
     assert result.controller_file["kind"] in SUPPORTED, name
 
 
-@pytest.mark.parametrize("kind", ["scheduled-pi", "scheduled-pid"])
-def test_a_scheduled_controller_is_refused_plainly(kind):
-    """Its export is not built: it says so, instead of exporting the PI of its middle knot."""
-    s = load_scenario(SCENARIOS / "setpoint-step.toml")
-    result = run_scenario(dataclasses.replace(s, duration=0.6, controller=dataclasses.replace(s.controller, kind=kind)))
-    with pytest.raises(ExportError, match=f"kind '{kind}': its C export .* is not built yet"):
-        generate_c(block_from_dict(result.controller_file))
+def scheduled_variants(file):
+    """A scheduled PI's file and three variants: a derivative at every knot, no feedforward, one knot."""
+    law = file["params"]["law"] if file["kind"] == "estimated" else file
+    variants = {"scheduled-pi": law}
+    pid = json.loads(json.dumps(law))
+    pid["kind"] = "scheduled-pid"
+    pid["params"]["schedule_kd"] = [0.02 * kp for kp in pid["params"]["schedule_kp"]]
+    pid["params"].pop("tracking_time", None)
+    variants["scheduled-pid"] = pid
+    plain = json.loads(json.dumps(law))
+    plain["params"]["feedforward"] = False
+    variants["no-feedforward"] = plain
+    one = json.loads(json.dumps(law))
+    for key in ("schedule_pressure", "schedule_kp", "schedule_ki", "schedule_kd"):
+        one["params"][key] = one["params"][key][len(one["params"][key]) // 2:][:1]
+    variants["one-knot"] = one
+    return variants
+
+
+@pytest.fixture(scope="module")
+def scheduled_runs():
+    """The scheduled PI on the raw meter through sensor-dropout's dropout and outlier; on the estimate through
+    load-disturbance's needle change."""
+    out = {}
+    for name, feedback in (("sensor-dropout.toml", "measurement"), ("load-disturbance.toml", "estimate")):
+        out[name] = run_variant(name, kind="scheduled-pi", feedback=feedback)
+    return out
+
+
+@pytest.mark.parametrize("name", ["sensor-dropout.toml", "load-disturbance.toml"])
+def test_c_equals_python_for_the_scheduled_pi_in_the_loop(scheduled_runs, name, tmp_path):
+    result = scheduled_runs[name]
+    expected = replayed_parts(result)
+    assert set(expected) == ({"controller"} if name.startswith("sensor") else {"controller", "estimator", "law"})
+    for part, (rows, out, statuses) in expected.items():
+        block = blocks_of(result.controller_file)[part]
+        check_equal(block, rows, out, statuses, tmp_path / part)
+    if name.startswith("sensor"):
+        assert np.bitwise_or.reduce(expected["controller"][2]) & HELD  # the dropout's branch was run
+
+
+@pytest.mark.parametrize("variant", ["scheduled-pi", "scheduled-pid", "no-feedforward", "one-knot"])
+def test_scheduled_limits_missing_samples_and_the_observers_range_agree(scheduled_runs, variant, tmp_path):
+    """Ten stress sequences (big reference steps, missing samples, outliers five times the flow): the rate and
+    stroke limits, the missing-sample branch and the observer's clip at both ends of its range are all run."""
+    data = scheduled_variants(scheduled_runs["sensor-dropout.toml"].controller_file)[variant]
+    block = block_from_dict(data)
+    low, high = block.static_map.pressure_low, block.static_map.pressure_high
+    bits, pressures = 0, []
+    # Ten stress sequences, then a meter stuck at five times the flow and one stuck at zero (the observer's
+    # pressure driven to each end of its range).
+    stuck = [np.column_stack([np.full(300, 8e-5), np.full(300, q), np.full(300, 8e6)]) for q in (4e-4, 0.0)]
+    for seed, rows in enumerate([stress_inputs(8e-5, 8e6, seed=seed) for seed in range(10)] + stuck):
+        twin = block_from_dict(data)
+        out, statuses = [], []
+        for r, flow, pressure in rows:
+            out.append(twin.step(r, [flow, pressure]))
+            statuses.append(twin.status)
+            pressures.append(twin.state[4])
+        check_equal(block, rows, np.array(out), np.array(statuses), tmp_path / str(seed))
+        bits |= np.bitwise_or.reduce(statuses)
+    assert bits & SATURATED and bits & RATE_LIMITED and bits & HELD, bits
+    assert min(pressures) == low and max(pressures) == high
 
 
 @pytest.mark.parametrize("part", ["controller", "estimator", "law"])
@@ -361,8 +417,9 @@ def channel(typical):
 
 
 @pytest.fixture(scope="module")
-def fuzz_targets(tmp_path_factory, dropout_run, mpc_file, nmpc_file):
-    """ASan + UBSan harnesses for every kind: PI, PID, MPC, NMPC, the estimator (both channels), laws on it."""
+def fuzz_targets(tmp_path_factory, dropout_run, mpc_file, nmpc_file, scheduled_runs):
+    """ASan + UBSan harnesses for every kind: PI, PID, the scheduled PI/PID, MPC, NMPC, the estimator (both
+    channels), laws on it."""
     result, _ = dropout_run
     blocks = dict(blocks_of(result.controller_file))
     blocks["nmpc"] = block_from_dict(nmpc_file)
@@ -372,6 +429,8 @@ def fuzz_targets(tmp_path_factory, dropout_run, mpc_file, nmpc_file):
     blocks["mpc-estimated"] = block_from_dict(mpc_file)
     blocks["mpc"] = block_from_dict(mpc_file["params"]["law"])
     blocks["pid"] = block_from_dict(pid_of(result.controller_file["params"]["law"], 0.01))
+    for name, data in scheduled_variants(scheduled_runs["sensor-dropout.toml"].controller_file).items():
+        blocks[name] = block_from_dict(data)
     root = tmp_path_factory.mktemp("fuzz")
     return {name: (block, build_harness(generate_c(block), root / name, sanitize=True))
             for name, block in blocks.items()}
@@ -383,7 +442,7 @@ def limits(block):
 
 
 @pytest.mark.parametrize("name", ["controller", "estimator", "law", "pid", "mpc", "mpc-estimated", "nmpc",
-                                  "nmpc-pressure"])
+                                  "nmpc-pressure", "scheduled-pi", "scheduled-pid", "no-feedforward", "one-knot"])
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_fuzzed_inputs_never_crash_never_leave_the_limits(fuzz_targets, name, data):
@@ -398,7 +457,8 @@ def test_fuzzed_inputs_never_crash_never_leave_the_limits(fuzz_targets, name, da
     lo, hi, step = limits(block)
     command = out[:, 0]
     assert np.all((command >= lo) & (command <= hi))
-    last = {"mpc": "u_prev", "nmpc": "last_command"}.get(block.kind)
+    last = {"mpc": "u_prev", "nmpc": "last_command", "scheduled-pi": "command", "scheduled-pid": "command"
+            }.get(block.kind)
     first = block.state[block.state_names.index(last)] if last else block.state[-1]
     previous = np.concatenate([[first], command[:-1]])
     assert np.all(np.abs(command - previous) <= step * (1 + 1e-9))
@@ -416,7 +476,7 @@ def plausible(typical):
 
 
 @pytest.mark.parametrize("name", ["controller", "estimator", "law", "pid", "mpc", "mpc-estimated", "nmpc",
-                                  "nmpc-pressure"])
+                                  "nmpc-pressure", "scheduled-pi", "scheduled-pid", "no-feedforward", "one-knot"])
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_fuzzed_plausible_inputs_give_the_python_outputs(fuzz_targets, name, data):
@@ -445,6 +505,22 @@ def test_cli_export_writes_the_two_files(dropout_run, tmp_path, capsys):
                                                                    "pwmctl_ctrl.h"]
     assert (tmp_path / "c" / "pwmctl_ctrl.c").read_text() == generate_c(block_from_dict(result.controller_file)
                                                                         ).files["pwmctl_ctrl.c"]
+
+
+@pytest.mark.parametrize("feedback", ["measurement", "estimate"])
+def test_a_scheduled_controller_file_exports_from_a_fresh_process(feedback, tmp_path):
+    """The scheduled kinds register themselves when a file is read: a new process knows them (it did not)."""
+    import sys
+
+    s = load_scenario(SCENARIOS / "setpoint-step.toml")
+    spec = dataclasses.replace(s.controller, kind="scheduled-pi", feedback=feedback)
+    file = run_scenario(dataclasses.replace(s, duration=0.6, controller=spec)).controller_file
+    ctrl = tmp_path / "controller.json"
+    ctrl.write_text(json.dumps(file))
+    done = subprocess.run([sys.executable, "-m", "pwmctl", "export", str(ctrl), "--target", "c", "--out",
+                           str(tmp_path / "c")], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "c" / "pwmctl_ctrl.c").read_text() == generate_c(block_from_dict(file)).files["pwmctl_ctrl.c"]
 
 
 def test_cli_export_refuses_a_bad_file_and_writes_nothing(tmp_path, capsys):
@@ -512,7 +588,7 @@ def test_cli_export_to_an_impossible_folder_says_which(dropout_run, tmp_path, ca
 
 
 def test_generate_c_refuses_what_is_not_a_block():
-    with pytest.raises(ExportError, match="handles pi, pid, kalman, mpc, nmpc, estimated"):
+    with pytest.raises(ExportError, match="handles pi, pid, scheduled-pi, scheduled-pid, kalman, mpc, nmpc, estimated"):
         generate_c(object())
 
 

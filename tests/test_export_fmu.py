@@ -48,9 +48,13 @@ def closed_loop(name):
 
 @pytest.fixture(scope="module")
 def runs():
-    """One closed-loop run of each scenario: the PI and the MPC, both on the Kalman estimate; the NMPC."""
+    """One closed-loop run of each scenario: the PI and the MPC, both on the Kalman estimate; the NMPC; the
+    gain-scheduled PI on the raw meter."""
+    s = load_scenario(SCENARIOS / "setpoint-step.toml")
+    scheduled = dataclasses.replace(s, duration=2.0, controller=dataclasses.replace(
+        s.controller, kind="scheduled-pi", feedback="measurement"))
     return {"pi": closed_loop("setpoint-step.toml"), "mpc": closed_loop("setpoint-step-mpc.toml"),
-            "nmpc": closed_loop("setpoint-step-nmpc.toml")}
+            "nmpc": closed_loop("setpoint-step-nmpc.toml"), "scheduled": run_scenario(scheduled)}
 
 
 def block_data(runs, name):
@@ -62,7 +66,7 @@ def block_data(runs, name):
 
 def recorded_rows(runs, name):
     """The inputs of steps 1..K of the run: [reference or last command, flow, pressure] per row."""
-    parts = replayed_parts(runs[name if name in ("mpc", "nmpc") else "pi"])
+    parts = replayed_parts(runs[name if name in ("mpc", "nmpc", "scheduled") else "pi"])
     return parts["estimator" if name == "estimator" else "controller"][0]
 
 
@@ -80,10 +84,10 @@ def within_tolerance(c_out, py_out, data):
 
 @pytest.fixture(scope="module")
 def fmus(runs, tmp_path_factory):
-    """The four FMUs, built once: {name: (path, block data)}."""
+    """The five FMUs, built once: {name: (path, block data)}."""
     folder = tmp_path_factory.mktemp("fmu")
     built = {}
-    for name in ("pi", "mpc", "nmpc", "estimator"):
+    for name in ("pi", "mpc", "nmpc", "scheduled", "estimator"):
         block = block_from_dict(block_data(runs, name))
         path = build_fmu(generate_c(block), folder / f"{name}.fmu", initial_outputs=operating_outputs(block))
         built[name] = (path, block_data(runs, name))
@@ -104,7 +108,7 @@ def piecewise_input(names, rows, t0, Ts):
 # --- the package -------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["pi", "mpc", "nmpc", "estimator"])
+@pytest.mark.parametrize("name", ["pi", "mpc", "nmpc", "scheduled", "estimator"])
 def test_fmu_is_valid_and_holds_its_sources_and_binary(fmus, name):
     path, data = fmus[name]
     assert validate_fmu(str(path)) == []
@@ -157,7 +161,7 @@ def test_same_controller_gives_the_same_fmu_sources_and_guid(fmus, tmp_path):
 
 @pytest.mark.filterwarnings("ignore:invalid value encountered in subtract:RuntimeWarning")  # FMPy's slope of a NaN
 @pytest.mark.parametrize("inputs", ["recorded", "dropouts"])
-@pytest.mark.parametrize("name", ["pi", "mpc", "nmpc", "estimator"])
+@pytest.mark.parametrize("name", ["pi", "mpc", "nmpc", "scheduled", "estimator"])
 def test_fmu_replays_the_python_block_step_for_step(fmus, runs, name, inputs):
     """fmpy.simulate_fmu at h = Ts: the output at t_k is step k's, on the inputs set at t_{k-1}."""
     path, data = fmus[name]
@@ -186,7 +190,8 @@ def test_fmu_replays_the_python_block_step_for_step(fmus, runs, name, inputs):
     assert np.array_equal(result["status"][1:], statuses)
     if inputs == "dropouts":
         missing = ~np.isfinite(rows[:, 1])
-        bit = HELD if name in ("estimator", "nmpc") else ESTIMATOR_ONLY  # the NMPC's EKF is its own
+        # the NMPC's EKF is its own; the scheduled PI reads the raw meter
+        bit = HELD if name in ("estimator", "nmpc", "scheduled") else ESTIMATOR_ONLY
         assert np.all(statuses[missing] & bit) and not np.any(statuses[~missing] & bit)
 
 

@@ -1,5 +1,6 @@
 """The gain-scheduled PI/PID and its feedforward (issue 15, item 5): the local models, the static map, the
-load-pressure observer against the switched plant, the schedule, the start, the file and the refusals."""
+load-pressure observer against the switched plant, the schedule, the start, the file and the refusals (the C
+export: tests/test_export_c.py)."""
 
 import dataclasses
 import math
@@ -22,7 +23,6 @@ from controllers.tuning import tune_pid
 from pwmctl.closedloop.builtin import builtin_scenario
 from pwmctl.closedloop.runner import design_controller, initial_point, run_scenario
 from pwmctl.closedloop.scenario_file import ScenarioError, load_scenario
-from pwmctl.export.c import ExportError, generate_c
 from pwmctl.params import BAR, LPM, MM
 
 SHIPPED = Path(__file__).parents[1] / "scenarios" / "models" / "omara-rig.json"
@@ -246,12 +246,3 @@ def test_knots_keep_to_the_observers_range(models, smap):
     linear, _ = models
     knots = schedule_knots(linear, smap, 5, 1 * BAR, 5000 * BAR)
     assert knots[0] == smap.pressure_low and knots[-1] == smap.pressure_high
-
-
-def test_the_c_export_refuses_a_scheduled_controller_plainly(models, smap):
-    """A scheduled PI is a PIDController: exported as one it would be the plain PI of its middle knot."""
-    linear, _ = models
-    law = ScheduledPIController(linear.sample_time, [80 * BAR], [-400.0], [-380.0], static_map=smap,
-                                pressure0=80 * BAR, **LIMITS)
-    with pytest.raises(ExportError, match="kind 'scheduled-pi': its C export .* is not built yet"):
-        generate_c(law)

@@ -15,6 +15,8 @@ How each kind is written:
 
 * **PI/PID**: the Python step's arithmetic in the same order; with every constant a C99 hexadecimal literal,
   the two agree to the last bit on IEEE-754 hardware.
+* **Gain-scheduled PI/PID**: :mod:`pwmctl.export.c_scheduled`: the observer, the schedule, the static map's
+  table and the feedforward, around the PID's own sample.
 * **Kalman estimator**: filterpy's ``predict``/``update`` (Joseph form) written out over fixed-size arrays,
   with the outlier gate and its persistence rule. Matrix products sum in a plain loop where numpy's BLAS may
   block and fuse, so the two agree to rounding (the tests hold them to 1e-9).
@@ -69,11 +71,7 @@ from controllers.qp import DEPENDENCE_TOLERANCE as DENSE_DEPENDENCE
 from controllers.qp import FEASIBILITY_TOLERANCE as DENSE_FEASIBILITY
 from pwmctl.params import BAR
 
-SUPPORTED = ("pi", "pid", "kalman", "mpc", "nmpc", "estimated")
-#: Kinds refused, with what their export needs. A scheduled PI/PID is a PIDController: without this it would
-#: be written out as the plain PID of its middle knot.
-NOT_EXPORTED_YET = {"scheduled-pi": "the load-pressure observer, the static map's table and the schedule",
-                    "scheduled-pid": "the load-pressure observer, the static map's table and the schedule"}
+SUPPORTED = ("pi", "pid", "scheduled-pi", "scheduled-pid", "kalman", "mpc", "nmpc", "estimated")
 
 
 class ExportError(ValueError):
@@ -1097,6 +1095,10 @@ static int {p}_valid(const {p}_state *s)
 
 
 def _part(block: Any, p: str) -> _Part:
+    if isinstance(block, PIDController) and block.kind in ("scheduled-pi", "scheduled-pid"):
+        from .c_scheduled import scheduled_part
+
+        return scheduled_part(block, p)
     if isinstance(block, PIDController) and block.kind in ("pi", "pid"):
         return _pid_part(block, p)
     if isinstance(block, KalmanFlowEstimator):
@@ -1227,10 +1229,6 @@ int pwmctl_ctrl_valid(const pwmctl_ctrl_state *s);
 def generate_c(block: Any) -> CExport:
     """Return the C99 export of ``block`` at its current state (its ``files`` are the .c and the .h)."""
     kind = getattr(block, "kind", None)
-    law_kind = getattr(getattr(block, "law", None), "kind", None) if kind == "estimated" else kind
-    if law_kind in NOT_EXPORTED_YET:
-        raise ExportError(f"controller kind {law_kind!r}: its C export ({NOT_EXPORTED_YET[law_kind]}) is not built "
-                          "yet; export an nmpc, mpc, pi or pid controller")
     if kind not in SUPPORTED:
         raise ExportError(f"controller kind {kind!r}: the C export handles {', '.join(SUPPORTED)}")
     try:

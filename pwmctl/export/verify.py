@@ -18,7 +18,8 @@ import numpy as np
 from controllers.base import Block, block_from_dict
 
 #: The largest relative difference allowed between the C and the Python output, by the kind that sets it.
-TOLERANCE = {"pi": 1e-9, "pid": 1e-9, "kalman": 1e-9, "mpc": 1e-6, "nmpc": 1e-6}
+TOLERANCE = {"pi": 1e-9, "pid": 1e-9, "scheduled-pi": 1e-9, "scheduled-pid": 1e-9, "kalman": 1e-9, "mpc": 1e-6,
+             "nmpc": 1e-6}
 
 
 def tolerance_kind(block: Block) -> str:
