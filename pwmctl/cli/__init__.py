@@ -34,6 +34,7 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
     "simulate": (
         "pwmctl simulate --duration 0.05 --out out/fig3-3",
         "pwmctl simulate --preset omara-rig --duration 2 --json",
+        "pwmctl simulate --preset omara-rig --command CMD.csv --set sensors.flow.sample_rate_hz=100 --out out/rec",
     ),
     "map": (
         "pwmctl map --out out/maps",
@@ -117,12 +118,20 @@ def build_parser() -> argparse.ArgumentParser:
                        help="transient run from t = 0: time series CSV and a Fig. 3.3 plot")
     _plant_options(p, rtol=True)
     p.add_argument("--duration", type=_number(0.0, 3600.0, "s", low_open=True),
-                   default=0.05, help="simulated time [s] (default 0.05)")
+                   default=None, help="simulated time [s] (default 0.05)")
+    p.add_argument("--command", dest="command_file", metavar="CSV",
+                   help="replay a command history on the full plant, open loop: a CSV with time_s, "
+                   "sleeve_command_mm and optionally valve_speed_rpm, pump_speed_rpm, needle_valve_area_mm2, "
+                   "each held from its row's time; writes measured.csv (what the sensors "
+                   "logged; --set sensors.flow.sample_rate_hz=100 and the like choose them) and timeseries.csv "
+                   "(the true signals at the same instants)")
+    p.add_argument("--seed", type=int, default=None, help="with --command: seed of the sensors' noise (default 0)")
     p.add_argument("--initial-pressure-bar", type=_number(0.0, 1.0e4, "bar"),
                    default=0.0, help="pump pressure at t = 0 [bar], with "
                    "--start rest (default 0)")
-    p.add_argument("--start", choices=["rest", "periodic"], default="rest", help="full plant: start from rest "
-                   "(default) or from its periodic steady state at the preset's command")
+    p.add_argument("--start", choices=["rest", "periodic"], default=None, help="full plant: start from rest "
+                   "(default) or from its periodic steady state at the preset's command (with --command: at the "
+                   "first row's, the default there)")
     p.add_argument("--out", help="output folder for timeseries.csv, timeseries.png, summary.json")
     p.add_argument("--json", action="store_true", help="write no files; print a JSON summary")
     p.set_defaults(func=_cmd_simulate)

@@ -22,6 +22,7 @@ from pwmctl.params import BAR, MM, RPM, iter_parameters
 #: Seconds `pwmctl cycle`, `simulate --start periodic` and `study` give one periodic search of the full plant (a
 #: 10 rpm shaft's would take ten minutes and fail).
 CYCLE_TIME_LIMIT = 120.0
+DEFAULT_DURATION_S = 0.05  # pwmctl simulate's run without --command: Fig. 3.3's 50 ms
 
 
 class _NewtonProgress:
@@ -86,6 +87,16 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
 
     if (args.out is None) == (not args.json):
         raise CliError("give exactly one of --out DIR or --json")
+    if args.command_file is not None:
+        _replay(args)
+        return
+    for name in ("seed",):
+        if getattr(args, name) is not None:
+            raise CliError(f"--{name}: only with --command (the sensors' noise of a replay)")
+    if args.duration is None:
+        args.duration = DEFAULT_DURATION_S
+    if args.start is None:
+        args.start = "rest"
     params = _params_from(args)
     _announce_compilation(full_plant=params.extended)
     if params.extended:
@@ -128,6 +139,46 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
              if "averaged_from_s" in summary else "")
     print(f"QL/QP = {100 * summary['load_flow_ratio']:.2f} %, efficiency = {100 * summary['efficiency']:.2f} %{where}; "
           f"wrote {', '.join(str(f) for f in files)}")
+
+
+def _replay(args: argparse.Namespace) -> None:
+    """``pwmctl simulate --command CMD.csv``: the full plant open loop on a command history, through the sensors."""
+    from pwmctl.output import readable, write_outputs
+    from pwmctl.rig.replay import read_command_history, replay_commands, sensor_overrides
+
+    if args.duration is not None:
+        raise CliError("--duration: a replay runs from the command file's first row's time to its last's")
+    if args.initial_pressure_bar:
+        raise CliError("--initial-pressure-bar: a replay starts from the periodic state at the first row's "
+                       "command, or from rest (--start rest)")
+    plant_overrides, flow_sensor, pressure_sensor = sensor_overrides(args.overrides)
+    params = _params_from(argparse.Namespace(**{**vars(args), "overrides": plant_overrides}))
+    if not params.extended or params.load is None or params.sleeve is None:
+        raise CliError(f"--command: needs the full plant (a sleeve and a load line); preset {args.preset!r} has "
+                       "neither (use --preset omara-rig)")
+    history = read_command_history(args.command_file, params)
+    _announce_compilation(full_plant=True)
+    result = replay_commands(params, history, flow_sensor=flow_sensor, pressure_sensor=pressure_sensor,
+                             seed=0 if args.seed is None else args.seed, start=args.start or "periodic",
+                             rtol=_options_from(args).rtol)
+    summary = result.summary()
+    if args.json:
+        _print_json(summary)
+        return
+    from pwmctl.reports.figures import replay_figure, save_figure
+
+    def write_summary(path: str) -> None:
+        with open(path, "w") as fh:
+            json.dump(readable(summary), fh, indent=2, allow_nan=False)
+
+    files = write_outputs(args.out, {
+        "measured.csv": result.write_measured,
+        "timeseries.csv": result.write_true,
+        "timeseries.png": lambda path: save_figure(replay_figure(result), path),
+        "summary.json": write_summary,
+    })
+    print(f"replayed {summary['rows']} rows over {summary['duration_s']:.6g} s: {summary['flow_samples']} flow and "
+          f"{summary['pressure_samples']} pressure samples; wrote {', '.join(str(f) for f in files)}")
 
 
 def _cmd_map(args: argparse.Namespace) -> None:

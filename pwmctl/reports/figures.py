@@ -236,3 +236,30 @@ def nonlinear_validation_figure(records: list[dict[str, Any]]) -> Any:
         ax.set_xlabel("time [s]", fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def replay_figure(result: Any) -> Any:
+    """Plot a replayed command history: the command, and each sensor's samples over the true signal it measured."""
+    fig = plt.figure(figsize=(8, 8))
+    axes = fig.subplots(3, 1, sharex=True)
+    m, true = result.measured, result.true
+    t = m["time_s"]
+    axes[0].step(t, m["sleeve_command_mm"], where="post", lw=1.0, label="command")
+    axes[0].plot(t, true["sleeve_position_mm"], lw=0.8, label="sleeve (true)")
+    axes[0].set_ylabel("sleeve [mm]")
+    axes[1].plot(t, true["load_flow_lpm"], lw=0.8, color="0.5", label="true")
+    axes[1].plot(t, m["load_flow_measured_lpm"], ".", ms=2, label="turbine meter")
+    axes[1].set_ylabel("load flow [L/min]")
+    axes[2].plot(t, true["pump_pressure_bar"], lw=0.6, color="0.5", label="true (at the samples)")
+    axes[2].plot(t, true["load_pressure_bar"], lw=0.8, color="C2", label="load (true)")
+    axes[2].plot(t, m["pump_pressure_measured_bar"], ".", ms=2, label="pump-pressure transducer")
+    axes[2].set_ylabel("pressure [bar]")
+    axes[-1].set_xlabel("time [s]")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    s = result.summary()
+    fig.suptitle(f"{s['source']}: {s['rows']} rows over {s['duration_s']:.3g} s; {s['flow_samples']} flow and "
+                 f"{s['pressure_samples']} pressure samples", fontsize=9)
+    fig.tight_layout()
+    return fig
