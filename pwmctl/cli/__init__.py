@@ -20,6 +20,7 @@ from pwmctl.cli.plant_commands import (
     _cmd_identify,
     _cmd_map,
     _cmd_params,
+    _cmd_record,
     _cmd_simulate,
     _cmd_study,
 )
@@ -50,6 +51,10 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
     "identify": (
         "pwmctl identify --out out/model",
         "pwmctl identify --set load.needle_valve_area_mm2=1.0 --out out/m2",
+    ),
+    "record": (
+        "pwmctl record out/rec/measured.csv",
+        "pwmctl record rig.mat --columns time_s=t,load_flow_measured_lpm=Q1,sleeve_command_mm=x_cmd --json",
     ),
     "run": (
         "pwmctl run scenarios/setpoint-step.toml --out out/step",
@@ -180,6 +185,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder: model.json, frequency_response.csv, PNGs")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_identify)
+
+    p = sub.add_parser("record", epilog=_examples("record"),
+                       help="read and check a rig's logged record (CSV or MATLAB .mat): its span, rates, missing "
+                       "samples and ranges, and whether identification can use it")
+    p.add_argument("file", help="the record: time_s, sleeve_command_mm, load_flow_measured_lpm, optionally "
+                   "pump_pressure_measured_bar, valve_speed_rpm")
+    p.add_argument("--columns", default="", metavar="NAME=SOURCE,...", help="the file's names for the record's "
+                   "columns, e.g. time_s=t,load_flow_measured_lpm=Q1")
+    p.add_argument("--preset", default="omara-rig", metavar="NAME", help="the plant whose stroke the command must "
+                   "keep to (default omara-rig)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=_cmd_record)
 
     p = sub.add_parser("run", epilog=_examples("run"),
                        help="run a scenario (TOML): tune, close the loop on the switched plant, measure")

@@ -17,7 +17,7 @@ from pwmctl.cli.common import (
     _Stages,
     _thesis_params,
 )
-from pwmctl.params import BAR, MM, RPM, iter_parameters
+from pwmctl.params import BAR, MM, PRESETS, RPM, iter_parameters
 
 #: Seconds `pwmctl cycle`, `simulate --start periodic` and `study` give one periodic search of the full plant (a
 #: 10 rpm shaft's would take ten minutes and fail).
@@ -261,6 +261,35 @@ def _cmd_study(args: argparse.Namespace) -> None:
     files = write_outputs(args.out, {"accumulator.csv": write_csv,
                                      "accumulator.png": lambda path: save_figure(accumulator_figure(rows), path)})
     print(f"wrote {', '.join(str(f) for f in files)}")
+
+
+def _cmd_record(args: argparse.Namespace) -> None:
+    from pwmctl.identify.record import RecordError, check_excitation, parse_columns, read_record
+    from pwmctl.params import preset
+
+    if args.preset not in PRESETS:
+        raise CliError(f"--preset {args.preset!r}: must be one of {', '.join(sorted(PRESETS))}")
+    record = read_record(args.file, parse_columns(args.columns))
+    summary = record.summary()
+    try:
+        check_excitation(record, stroke=preset(args.preset).full_stroke)
+        summary["identifiable"], summary["why_not"] = True, None
+    except RecordError as e:
+        summary["identifiable"], summary["why_not"] = False, str(e)
+    if args.json:
+        _print_json(summary)
+        return
+    lines = [f"{summary['source']}: {summary['samples']} samples over {summary['duration_s']:.6g} s from "
+             f"{summary['start_s']:g} s, every {summary['median_interval_ms']:.4g} ms (median; "
+             f"{'uniform' if summary['uniform'] else 'not uniform'})"]
+    for name in ("sleeve_command_mm", "load_flow_measured_lpm", "pump_pressure_measured_bar", "valve_speed_rpm"):
+        if name in summary:
+            c = summary[name]
+            lines.append(f"  {name}: {c['samples']} samples ({100 * c['missing_fraction']:.1f} % missing), "
+                         f"{c['min']:.6g} to {c['max']:.6g}" if c["samples"] else f"  {name}: no samples")
+    lines.append("  identification can use it" if summary["identifiable"] else
+                 f"  identification cannot use it: {summary['why_not']}")
+    print("\n".join(lines))
 
 
 def _cmd_identify(args: argparse.Namespace) -> None:
