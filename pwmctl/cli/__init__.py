@@ -17,6 +17,7 @@ from pwmctl.cli.loop_commands import _cmd_export, _cmd_limit, _cmd_report, _cmd_
 from pwmctl.cli.plant_commands import (
     _cmd_calibrate,
     _cmd_cycle,
+    _cmd_experiment,
     _cmd_identify,
     _cmd_map,
     _cmd_params,
@@ -51,6 +52,10 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
     "identify": (
         "pwmctl identify --out out/model",
         "pwmctl identify --set load.needle_valve_area_mm2=1.0 --out out/m2",
+    ),
+    "experiment": (
+        "pwmctl experiment --preset omara-rig --out out/plan",
+        "pwmctl experiment --flows-lpm 4,6 --amplitude-mm 0.5 --out out/plan2",
     ),
     "record": (
         "pwmctl record out/rec/measured.csv",
@@ -185,6 +190,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder: model.json, frequency_response.csv, PNGs")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_identify)
+
+    p = sub.add_parser("experiment", epilog=_examples("experiment"),
+                       help="plan the identification experiments a rig operator runs: command files (steps, PRBS, "
+                       "multisine) around chosen operating points, with the responses the simulator predicts")
+    _plant_options(p, operating=False, default_preset="omara-rig")
+    p.add_argument("--flows-lpm", type=_number_list(0.0, 1e3, "L/min"), default=[5.0],
+                   help="operating points, as mean load flows [L/min] (default 5)")
+    p.add_argument("--amplitude-mm", type=_number(0.0, 5.0, "mm", low_open=True), default=0.25,
+                   help="largest amplitude [mm] (default 0.25); halved where the plant is not linear over it")
+    p.add_argument("--step-seconds", type=_number(1.0, 60.0, "s"), default=5.0, help="each step's hold [s]")
+    p.add_argument("--prbs-seconds", type=_number(5.0, 600.0, "s"), default=40.0, help="PRBS length [s]")
+    p.add_argument("--multisine-band-hz", type=_number(0.0, 1e4, "Hz", low_open=True), default=10.0,
+                   help="the multisine's highest frequency [Hz] (default 10)")
+    p.add_argument("--seed", type=int, default=3, help="the PRBS's seed (default 3)")
+    p.add_argument("--out", required=True, help="output folder: the command files, their predicted responses, "
+                   "plan.json, plan.png")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_experiment)
 
     p = sub.add_parser("record", epilog=_examples("record"),
                        help="read and check a rig's logged record (CSV or MATLAB .mat): its span, rates, missing "

@@ -263,6 +263,34 @@ def _cmd_study(args: argparse.Namespace) -> None:
     print(f"wrote {', '.join(str(f) for f in files)}")
 
 
+def _cmd_experiment(args: argparse.Namespace) -> None:
+    from pwmctl.identify.plan import plan_experiments, plan_writers
+    from pwmctl.output import write_outputs
+    from pwmctl.params import LPM
+    from pwmctl.reports.figures import plan_figure, save_figure
+
+    params = _params_from(args)
+    if params.load is None or params.sleeve is None:
+        raise CliError(f"--preset {args.preset}: experiment planning needs the full plant (a sleeve and a load "
+                       "line: omara-rig)")
+    _announce_compilation(args.quiet, full_plant=True)
+    plan = plan_experiments(params, [q * LPM for q in args.flows_lpm], amplitude=args.amplitude_mm * MM,
+                            step_seconds=args.step_seconds, prbs_seconds=args.prbs_seconds,
+                            multisine_band_hz=args.multisine_band_hz, seed=args.seed,
+                            progress=_Progress("experiment", enabled=not args.quiet))
+    writers = plan_writers(plan)
+    writers["plan.png"] = lambda path: save_figure(plan_figure(plan), path)
+    files = write_outputs(args.out, writers)
+    for pp in plan.points:
+        print(f"{pp.flow / LPM:g} L/min: command {pp.point.command / MM:.4g} mm, amplitude {pp.amplitude / MM:.3g} mm "
+              f"(step gains {pp.gains[0] * MM / LPM:.3f} / {pp.gains[1] * MM / LPM:.3f} L/min/mm, "
+              f"{100 * pp.asymmetry:.0f} % apart); " + ", ".join(f"{e.name}.csv ({e.duration:g} s)"
+                                                                for e in pp.experiments))
+        if plan.warning(pp):
+            print(f"  warning: {plan.warning(pp)}")
+    print(f"wrote {len(files)} files to {args.out}")
+
+
 def _cmd_record(args: argparse.Namespace) -> None:
     from pwmctl.identify.record import RecordError, check_excitation, parse_columns, read_record
     from pwmctl.params import preset

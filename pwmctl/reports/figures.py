@@ -263,3 +263,24 @@ def replay_figure(result: Any) -> Any:
                  f"{s['pressure_samples']} pressure samples", fontsize=9)
     fig.tight_layout()
     return fig
+
+
+def plan_figure(plan: Any) -> Any:
+    """Plot each planned experiment: its command and the load flow the switched plant is predicted to give."""
+    import numpy as np
+
+    experiments = [e for pp in plan.points for e in pp.experiments]
+    fig = plt.figure(figsize=(9, 2.2 * len(experiments) + 0.6))
+    axes = fig.subplots(len(experiments), 1, squeeze=False)[:, 0]
+    for ax, e in zip(axes, experiments, strict=True):
+        t = np.arange(e.commands.size) * e.period
+        ax.step(t, e.commands * 1e3, where="post", lw=0.8, color="C0")
+        ax.set_ylabel("command [mm]", color="C0", fontsize=8)
+        twin = ax.twinx()
+        twin.plot(t, e.predicted_flow / LPM, lw=0.8, color="C1")
+        twin.set_ylabel("flow [L/min]", color="C1", fontsize=8)
+        ax.set_title(f"{e.name}: {e.description}", fontsize=8)
+        ax.grid(True, alpha=0.3)
+    axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    return fig
