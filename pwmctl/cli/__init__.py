@@ -135,7 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "each held from its row's time; writes measured.csv (what the sensors "
                    "logged; --set sensors.flow.sample_rate_hz=100 and the like choose them) and timeseries.csv "
                    "(the true signals at the same instants)")
-    p.add_argument("--seed", type=int, default=None, help="with --command: seed of the sensors' noise (default 0)")
+    p.add_argument("--seed", type=_number(0, 2**32 - 1, integer=True), default=None,
+                   help="with --command: seed of the sensors' noise (default 0)")
     p.add_argument("--initial-pressure-bar", type=_number(0.0, 1.0e4, "bar"),
                    default=0.0, help="pump pressure at t = 0 [bar], with "
                    "--start rest (default 0)")
@@ -203,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prbs-seconds", type=_number(5.0, 600.0, "s"), default=40.0, help="PRBS length [s]")
     p.add_argument("--multisine-band-hz", type=_number(0.0, 1e4, "Hz", low_open=True), default=10.0,
                    help="the multisine's highest frequency [Hz] (default 10)")
-    p.add_argument("--seed", type=int, default=3, help="the PRBS's seed (default 3)")
+    p.add_argument("--seed", type=_number(0, 2**32 - 1, integer=True), default=3, help="the PRBS's seed (default 3)")
     p.add_argument("--out", required=True, help="output folder: the command files, their predicted responses, "
                    "plan.json, plan.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

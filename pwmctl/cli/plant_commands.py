@@ -159,7 +159,7 @@ def _replay(args: argparse.Namespace) -> None:
     history = read_command_history(args.command_file, params)
     _announce_compilation(full_plant=True)
     result = replay_commands(params, history, flow_sensor=flow_sensor, pressure_sensor=pressure_sensor,
-                             seed=0 if args.seed is None else args.seed, start=args.start or "periodic",
+                             seed=0 if args.seed is None else int(args.seed), start=args.start or "periodic",
                              rtol=_options_from(args).rtol)
     summary = result.summary()
     if args.json:
@@ -276,7 +276,7 @@ def _cmd_experiment(args: argparse.Namespace) -> None:
     _announce_compilation(args.quiet, full_plant=True)
     plan = plan_experiments(params, [q * LPM for q in args.flows_lpm], amplitude=args.amplitude_mm * MM,
                             step_seconds=args.step_seconds, prbs_seconds=args.prbs_seconds,
-                            multisine_band_hz=args.multisine_band_hz, seed=args.seed,
+                            multisine_band_hz=args.multisine_band_hz, seed=int(args.seed),
                             progress=_Progress("experiment", enabled=not args.quiet))
     writers = plan_writers(plan)
     writers["plan.png"] = lambda path: save_figure(plan_figure(plan), path)
