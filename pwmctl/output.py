@@ -292,13 +292,25 @@ def readable(obj: Any) -> Any:
     return obj
 
 
-def write_columns_csv(path: str | Path, columns: Mapping[str, Any]) -> None:
-    """Write equal-length columns as CSV, the column names as the header, values with 10 significant digits."""
+def write_columns_csv(path: str | Path, columns: Mapping[str, Any], *, exact: bool = False,
+                      empty_nan: bool = False) -> None:
+    """Write equal-length columns as CSV, the column names as the header, values with 10 significant digits.
+
+    ``exact``: each value as its shortest exact repr (a file read back gives the same doubles). ``empty_nan``: NaN
+    as an empty field (the record format's missing sample), not ``nan``.
+    """
+
+    def text(v: Any) -> str:
+        v = float(v)
+        if empty_nan and math.isnan(v):
+            return ""
+        return repr(v) if exact else f"{v:.10g}"
+
     with open(path, "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(list(columns))
         for row in zip(*columns.values()):
-            writer.writerow([f"{v:.10g}" for v in row])
+            writer.writerow([text(v) for v in row])
 
 
 def read_json(path: str | Path, what: str) -> Any:

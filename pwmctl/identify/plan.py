@@ -23,7 +23,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -281,27 +280,18 @@ def plan_experiments(params: ValveParams, flows: Sequence[float], *, amplitude: 
     return Plan(points=points, settings=settings)
 
 
-def write_columns(path: str | Path, columns: dict[str, np.ndarray]) -> None:
-    """Write ``columns`` as a CSV (exact reprs)."""
-    names = list(columns)
-    data = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
-    with open(path, "w", newline="") as fh:
-        fh.write(",".join(names) + "\n")
-        for row in data:
-            fh.write(",".join(repr(float(v)) for v in row) + "\n")
-
-
 def plan_writers(plan: Plan) -> dict[str, Callable[[str], None]]:
     """Return ``{file name: writer}`` for the plan's outputs (for :func:`pwmctl.output.write_outputs`)."""
     import json
 
-    from pwmctl.output import readable
+    from pwmctl.output import readable, write_columns_csv
 
     writers: dict[str, Callable[[str], None]] = {}
     for pp in plan.points:
         for e in pp.experiments:
-            writers[f"{e.name}.csv"] = (lambda ex: lambda p: write_columns(p, ex.command_columns()))(e)
-            writers[f"{e.name}-predicted.csv"] = (lambda ex: lambda p: write_columns(p, ex.predicted_columns()))(e)
+            writers[f"{e.name}.csv"] = (lambda ex: lambda p: write_columns_csv(p, ex.command_columns(), exact=True))(e)
+            writers[f"{e.name}-predicted.csv"] = (
+                lambda ex: lambda p: write_columns_csv(p, ex.predicted_columns(), exact=True))(e)
 
     def write_plan(path: str) -> None:
         with open(path, "w") as fh:

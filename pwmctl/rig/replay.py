@@ -182,11 +182,15 @@ class ReplayResult:
 
     def write_measured(self, path: str | Path) -> None:
         """Write the logger's record (``measured.csv``): NaN written as an empty field (a missing sample)."""
-        _write_csv(path, self.measured, empty_nan=True)
+        from pwmctl.output import write_columns_csv
+
+        write_columns_csv(path, self.measured, exact=True, empty_nan=True)
 
     def write_true(self, path: str | Path) -> None:
         """Write the true signals at the record's instants (``timeseries.csv``)."""
-        _write_csv(path, self.true, empty_nan=False)
+        from pwmctl.output import write_columns_csv
+
+        write_columns_csv(path, self.true, exact=True)
 
     def summary(self) -> dict[str, Any]:
         """Return counts and ranges, in display units."""
@@ -199,15 +203,6 @@ class ReplayResult:
                 "mean_load_flow_lpm": float(np.mean(self.true["load_flow_lpm"])),
                 "mean_load_pressure_bar": float(np.mean(self.true["load_pressure_bar"])),
                 "volume_balance_error": self.volume_balance_error}
-
-
-def _write_csv(path: str | Path, columns: dict[str, np.ndarray], *, empty_nan: bool) -> None:
-    names = list(columns)
-    data = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
-    with open(path, "w", newline="") as fh:
-        fh.write(",".join(names) + "\n")
-        for row in data:
-            fh.write(",".join("" if (empty_nan and math.isnan(v)) else repr(float(v)) for v in row) + "\n")
 
 
 def _regime(params: ValveParams, history: CommandHistory, i: int) -> tuple[ValveParams, np.ndarray]:
