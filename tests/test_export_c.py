@@ -55,7 +55,9 @@ def check_equal(block, rows, expected, statuses, directory, sanitize=False):
     worst = largest_relative_difference(c_out[:, 0], expected, output_scale(block))
     assert worst <= TOLERANCE[kind], f"{block.kind}/{kind}: largest relative difference {worst:.3g}"
     np.testing.assert_array_equal(c_status, statuses)
-    if block.kind in ("pi", "pid"):  # hexadecimal constants and the Python step's order: not one bit differs
+    if block.kind in ("pi", "pid", "scheduled-pi", "scheduled-pid"):
+        # hexadecimal constants and the Python step's order: not one bit differs (the scheduled law's pow is
+        # the same libm's on both sides)
         np.testing.assert_array_equal(c_out[:, 0], expected)
     return worst
 

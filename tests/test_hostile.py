@@ -103,9 +103,10 @@ def test_no_option_takes_a_bare_float_or_int():
 
 
 @pytest.mark.parametrize("text", ["nan", "inf", "-inf", "1e999", "1" + "0" * 400, "1e-400x", ""])
-def test_a_hostile_number_on_any_flag_is_one_line_naming_the_flag(text, capsys):
+def test_a_hostile_number_on_any_flag_is_one_line_naming_the_flag(text, capsys, tmp_path, monkeypatch):
     from pwmctl.cli import main
 
+    monkeypatch.chdir(tmp_path)  # a command that wrongly runs writes here, not into the checkout
     seen = set()
     for command, flag, _, writes in _numeric_flags():
         if flag == "--set":
@@ -127,6 +128,7 @@ def test_a_hostile_number_on_any_flag_is_one_line_naming_the_flag(text, capsys):
         # The sleeve factor's range is the plant's porting range: params names it with that range.
         named = "operating.sleeve_factor = " if flag == "--sleeve-factor" and "argument" not in err[0] else flag
         assert len(err) == 1 and named in err[0], (argv, err)
+    assert not (tmp_path / "never-written").exists()
 
 
 def test_paths_no_filesystem_can_hold_are_refused_before_any_work(tmp_path, capsys):

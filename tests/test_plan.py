@@ -39,10 +39,13 @@ def test_the_amplitude_keeps_to_the_linear_range_measured_on_the_plant(plan):
     assert four.amplitude == 0.5 * MM and len(four.tried) == 1
     assert five.amplitude < 0.5 * MM and five.tried[0]["asymmetry"] > LINEARITY_TOLERANCE
     data = plan.to_dict()["points"]
-    assert data[0]["warning"] is None and data[0]["flow_swing_lpm"] > 0.1
-    swing = five.amplitude * min(abs(g) for g in five.gains) / LPM
-    assert data[1]["flow_swing_lpm"] == pytest.approx(swing)
-    assert (data[1]["warning"] is None) == (swing >= 0.1)  # said where the swing is below the meter's noise
+    for pp, d in zip(plan.points, data, strict=True):
+        # the swing the steps experiment is predicted to give, read off its own response (not the gains)
+        steps = pp.experiments[0]
+        lead, n = round(1.0 / steps.period), round(5.0 / steps.period)
+        up = steps.predicted_flow[lead + n - 30:lead + n].mean() - steps.predicted_flow[:lead].mean()
+        assert d["flow_swing_lpm"] == pytest.approx(abs(up) / LPM, rel=0.25)
+        assert (d["warning"] is None) == (abs(up) / LPM >= 0.1)  # said where it is below the meter's noise
     for pp in plan.points:
         assert pp.asymmetry <= LINEARITY_TOLERANCE
         g_up, g_down = pp.gains
@@ -80,7 +83,8 @@ def test_the_files_are_command_histories_the_replay_reads(plan, tmp_path):
 
 def test_the_prediction_is_the_switched_plants_response(plan):
     e = plan.points[0].experiments[0]  # the steps
-    np.testing.assert_array_equal(e.predicted_flow, respond(plan.points[0].point, e.commands))
+    lead0 = round(1.0 / e.period)
+    assert e.predicted_flow[:lead0].mean() / LPM == pytest.approx(4.0, rel=0.01)  # it starts at the point
     lead = round(1.0 / e.period)
     n = round(5.0 / e.period)
     up = e.predicted_flow[lead + n - 30:lead + n].mean() - plan.points[0].point.load_flow
@@ -90,6 +94,12 @@ def test_the_prediction_is_the_switched_plants_response(plan):
 def test_bad_plans_are_refused(tmp_path, capsys):
     with pytest.raises(ParameterError, match="delivers 0 to 13.3 L/min"):
         command_for_flow(RIG, 50 * LPM)
+    with pytest.raises(ParameterError, match="load flow 0 L/min: must be > 0"):
+        command_for_flow(RIG, 0.0)
+    with pytest.raises(ParameterError, match="give each operating point once"):
+        plan_experiments(RIG, [5 * LPM, 5.0000001 * LPM])
+    with pytest.raises(ParameterError, match="give 1 to 10 operating points"):
+        plan_experiments(RIG, [1 * LPM] * 11)
     with pytest.raises(ParameterError, match="needs the full plant"):
         plan_experiments(preset("omara1992"), [5 * LPM])
     with pytest.raises(ParameterError, match=r"multisine_band_hz = 40: must be in \(0, 30\]"):

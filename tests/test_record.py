@@ -39,11 +39,10 @@ def test_a_replays_record_reads_back_exactly(replayed):
     record = read_record(folder / "measured.csv")
     m = result.measured
     np.testing.assert_array_equal(record.time, m["time_s"])
-    np.testing.assert_allclose(record.command, m["sleeve_command_mm"] * MM, rtol=1e-15)
-    np.testing.assert_array_equal(np.isnan(record.flow), np.isnan(m["load_flow_measured_lpm"]))
-    np.testing.assert_allclose(record.flow, m["load_flow_measured_lpm"] * LPM, rtol=1e-15)
-    np.testing.assert_allclose(record.pressure, m["pump_pressure_measured_bar"] * BAR, rtol=1e-15)
-    np.testing.assert_allclose(record.valve_speed, m["valve_speed_rpm"] * RPM, rtol=1e-15)
+    np.testing.assert_array_equal(record.command, m["sleeve_command_mm"] * MM)  # the same doubles
+    np.testing.assert_array_equal(record.flow, m["load_flow_measured_lpm"] * LPM)  # NaN where NaN
+    np.testing.assert_array_equal(record.pressure, m["pump_pressure_measured_bar"] * BAR)
+    np.testing.assert_array_equal(record.valve_speed, m["valve_speed_rpm"] * RPM)
     s = record.summary()
     assert s["load_flow_measured_lpm"]["samples"] == 301 and s["pump_pressure_measured_bar"]["samples"] == 181
     assert not s["uniform"]  # two clocks
@@ -62,6 +61,19 @@ def test_a_mat_file_with_a_loggers_own_names_reads_the_same(replayed, tmp_path):
     for name in ("time", "command", "flow", "pressure"):
         np.testing.assert_array_equal(getattr(mapped, name), getattr(csv_record, name))
     assert mapped.valve_speed is None
+
+
+def test_a_spreadsheets_csv_a_loggers_notes_and_a_mat_files_metadata_are_read_past(tmp_path):
+    path = tmp_path / "excel.csv"
+    path.write_bytes(b"\xef\xbb\xbftime_s,sleeve_command_mm,load_flow_measured_lpm,note\r\n0,13,5,ok\r\n"
+                     b"0.01,13,5.1,valve warm\r\n")
+    record = read_record(path)
+    np.testing.assert_array_equal(record.flow / LPM, [5.0, 5.1])
+    mat = tmp_path / "fs.mat"
+    t = np.arange(200) / 60
+    scipy.io.savemat(mat, {"time_s": t, "sleeve_command_mm": 13 + 0 * t, "load_flow_measured_lpm": 5 + 0 * t,
+                           "fs": 60, "gains": np.ones(3)})
+    assert read_record(mat).time.size == 200
 
 
 def test_a_missing_command_holds_the_one_before(tmp_path):
@@ -85,6 +97,7 @@ def test_a_missing_command_holds_the_one_before(tmp_path):
     (HEADER + "0,-1,5\n0.01,13,5\n", ["line 2", "sleeve_command_mm = -1", ">= 0 mm"]),
     ("time_s,sleeve_command_mm\n0,13\n0.01,13\n", ["no load_flow_measured_lpm column", "--columns"]),
     (HEADER + "0,13\n", ["line 2 has 2 fields"]),
+    (HEADER + "0,13,1e308\n0.01,13,5\n", ["holds 1e+308", "that large"]),
     ("", ["empty"]),
 ])
 def test_a_bad_record_says_where_and_what(tmp_path, capsys, text, names):
@@ -102,6 +115,8 @@ def test_bad_mat_files_and_mappings_are_refused(tmp_path):
     mat = tmp_path / "a.mat"
     scipy.io.savemat(mat, {"t": np.arange(5.0) / 60, "x": np.full(4, 13.0), "q": np.full(5, 5.0)})
     with pytest.raises(RecordError, match=r"differ in length \(t \(5\), x \(4\), q \(5\)\)"):
+        read_record(mat, parse_columns("time_s=t,sleeve_command_mm=x,load_flow_measured_lpm=q"))
+    with pytest.raises(RecordError, match=r"no time_s column \(it has t, x, q;"):
         read_record(mat)
     (tmp_path / "b.mat").write_bytes(b"not a mat file at all")
     with pytest.raises(RecordError, match="not a MATLAB v5 .mat file"):

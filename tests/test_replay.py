@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pwmctl.cli import main
-from pwmctl.params import BAR, LPM, MM, preset
+from pwmctl.params import BAR, LPM, MM, ParameterError, preset
 from pwmctl.rig import kernel
 from pwmctl.rig.plant import Hold, periodic_full, run_full
 from pwmctl.rig.replay import (
@@ -108,7 +108,9 @@ def test_the_record_keeps_the_files_own_time_base(tmp_path):
     ("time_s,sleeve_command_mm\n0,13\n", ["1 row(s)", "at least two"]),
     ("time_s,sleeve_command_mm\n0,13,4\n1,13\n", ["line 2 has 3 fields"]),
     ("time_s,sleeve_command_mm\n0,13\n1,\n", ["line 3", "sleeve_command_mm is empty"]),
-    ("time_s,sleeve_command_mm,valve_speed_rpm\n0,13,-5\n1,13,\n", ["line 2", "valve_speed_rpm = -5", "(0, "]),
+    ("time_s,sleeve_command_mm,valve_speed_rpm\n0,13,-5\n1,13,\n", ["line 2", "valve_speed_rpm = -5", "[1, 100000]"]),
+    ("time_s,sleeve_command_mm,valve_speed_rpm\n0,13,1800\n1,13,0.001\n2,13,\n", ["line 3", "= 0.001"]),
+    ("time_s,sleeve_command_mm,needle_valve_area_mm2\n0,13,0.8\n1,13,1e-9\n2,13,\n", ["line 3", "[1e-06, 1000]"]),
     ("time_s,sleeve_command_mm\n0,13\n700,13\n", ["span 700 s", "at most 600 s"]),
     ("sleeve_command_mm\n13\n13\n", ["no time_s column"]),
     ("time_s,sleeve_command_mm\n0,inf\n1,13\n", ["line 2", "finite"]),
@@ -147,3 +149,44 @@ def test_the_command_line_writes_the_record_and_the_true_signals(tmp_path, capsy
     assert main(["simulate", "--command", str(path), "--out", str(tmp_path / "no")]) == 2
     assert "omara-rig" in capsys.readouterr().err
     assert math.isfinite(float(true[-1]["load_pressure_bar"])) and float(true[-1]["load_pressure_bar"]) * BAR > 0
+
+
+def test_the_last_rows_instant_is_sampled(tmp_path):
+    """The kernel's last step can end an ulp short of the row's time: the sample there is still taken."""
+    result = replay(tmp_path, "time_s,sleeve_command_mm\n0,13.4\n0.2,11.0\n")
+    assert result.measured["time_s"].size == 13 and result.measured["time_s"][-1] == pytest.approx(0.2)
+
+
+def test_an_ac_coupled_transducer_on_a_running_rig_reads_steadily(tmp_path):
+    """From the periodic state the transducer has run for many of its 5 s high-pass constants: its reading is
+    the sample less the cycle's mean from the first sample on (it climbed from 0 over 15 s before)."""
+    quiet = PressureSensorParams(noise_std=0.0, quantization=0.0)
+    result = replay(tmp_path, "time_s,sleeve_command_mm\n0,13.4\n3,13.4\n", pressure_sensor=quiet, rtol=1e-6)
+    reading = result.measured["pump_pressure_measured_bar"]
+    assert np.ptp(reading) < 0.05
+    true = result.true["pump_pressure_bar"]
+    assert 0.3 * true[0] < reading[0] < true[0]  # the sample at the cycle's start lies above the cycle's mean
+    rest = replay(tmp_path, "time_s,sleeve_command_mm\n0,13.4\n3,13.4\n", pressure_sensor=quiet, start="rest")
+    assert rest.measured["pump_pressure_measured_bar"][0] == 0.0  # switched on with the rig: from 0
+
+
+def test_the_records_valve_speed_is_the_one_the_plant_ran(tmp_path):
+    """A valve on the pump shaft turns with the pump: a pump-speed change shows in valve_speed_rpm."""
+    import dataclasses
+
+    rig = dataclasses.replace(RIG, drive=dataclasses.replace(RIG.drive, valve_on_pump_shaft=1))
+    history = read_command_history(command_file(tmp_path, "time_s,sleeve_command_mm,pump_speed_rpm\n"
+                                                "0,13.4,1800\n0.5,13.4,1500\n1.0,13.4,\n"), rig)
+    result = replay_commands(rig, history, flow_sensor=FlowSensorParams(), pressure_sensor=PressureSensorParams())
+    t, speed = result.measured["time_s"], result.measured["valve_speed_rpm"]
+    assert np.all(speed[t < 0.5] == pytest.approx(1800.0)) and np.all(speed[t >= 0.5] == pytest.approx(1500.0))
+
+
+def test_a_spreadsheets_csv_and_too_many_samples(tmp_path):
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbftime_s,sleeve_command_mm\r\n0,13.4\r\n0.5,13.4\r\n")
+    assert read_command_history(bom, RIG).duration == 0.5
+    history = read_command_history(command_file(tmp_path, "time_s,sleeve_command_mm\n0,13.4\n100,13.4\n"), RIG)
+    fast = FlowSensorParams(sample_rate=1e5)
+    with pytest.raises(ParameterError, match=r"sensors.flow.sample_rate_hz = 100000 .* take 1e\+07 samples"):
+        replay_commands(RIG, history, flow_sensor=fast, pressure_sensor=PressureSensorParams())

@@ -196,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="plan the identification experiments a rig operator runs: command files (steps, PRBS, "
                        "multisine) around chosen operating points, with the responses the simulator predicts")
     _plant_options(p, operating=False, default_preset="omara-rig")
-    p.add_argument("--flows-lpm", type=_number_list(0.0, 1e3, "L/min"), default=[5.0],
+    p.add_argument("--flows-lpm", type=_number_list(0.0, 1e3, "L/min", low_open=True), default=[5.0],
                    help="operating points, as mean load flows [L/min] (default 5)")
     p.add_argument("--amplitude-mm", type=_number(0.0, 5.0, "mm", low_open=True), default=0.25,
                    help="largest amplitude [mm] (default 0.25); halved where the plant is not linear over it")

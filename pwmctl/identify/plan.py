@@ -34,6 +34,13 @@ from pwmctl.params import LPM, MM, ParameterError, ValveParams
 LINEARITY_TOLERANCE = 0.2
 #: Halvings of the amplitude tried before the plan gives up on a point.
 MAX_HALVINGS = 4
+#: The most operating points one plan takes.
+MAX_POINTS = 10
+
+
+def _tag(flow: float) -> str:
+    """Name an operating point in the files' names: its flow to 0.001 L/min (``5lpm``, ``4.25lpm``)."""
+    return f"{round(flow / LPM, 3):g}lpm"
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,6 +141,8 @@ def command_for_flow(params: ValveParams, flow: float, *, tol: float = 0.005) ->
     The valve's flow falls as the sleeve rises. Raises ParameterError where the flow is beyond what the
     stroke delivers.
     """
+    if not (math.isfinite(flow) and flow > 0):
+        raise ParameterError(f"load flow {flow / LPM:g} L/min: must be > 0")
     lo, hi = 0.0, params.full_stroke
 
     def at(x: float) -> IdentificationPoint | None:
@@ -155,7 +164,7 @@ def command_for_flow(params: ValveParams, flow: float, *, tol: float = 0.005) ->
         q = pt.load_flow if pt else 0.0
         if pt is not None and (best is None or abs(q - flow) < abs(best.load_flow - flow)):
             best = pt
-        if abs(q - flow) <= tol * flow:
+        if pt is not None and abs(q - flow) <= tol * flow:
             return pt
         lo, hi = (mid, hi) if q > flow else (lo, mid)
     if best is None or abs(best.load_flow - flow) > 0.05 * flow:
@@ -205,18 +214,25 @@ def plan_experiments(params: ValveParams, flows: Sequence[float], *, amplitude: 
     """
     if params.load is None or params.sleeve is None:
         raise ParameterError("experiment planning needs the full plant (a sleeve and a load line: omara-rig)")
-    if not flows:
-        raise ParameterError("flows: give at least one operating point")
+    if not 1 <= len(flows) <= MAX_POINTS:
+        raise ParameterError(f"flows: give 1 to {MAX_POINTS} operating points ({len(flows)} given)")
+    tags = [_tag(f) for f in flows]
+    if len(set(tags)) != len(tags):
+        raise ParameterError(f"flows = {[f / LPM for f in flows]!r} L/min: give each operating point once")
     T = params.cycle_period
     nyquist = 0.5 / T
-    checks = (("amplitude_mm", amplitude / MM, 0.0, 5.0), ("step_seconds", step_seconds, 1.0, 60.0),
-              ("prbs_seconds", prbs_seconds, 5.0, 600.0), ("prbs_clock_cycles", prbs_clock_cycles, 1, 600),
-              ("multisine_period_s", multisine_period_s, 2.0, 300.0),
-              ("multisine_band_hz", multisine_band_hz, 0.0, nyquist))
-    for name, value, lo, hi in checks:
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and lo < value <= hi):
+    # (name, value, low, high, low end open): the command line's flags take the same ranges.
+    checks = (("amplitude_mm", amplitude / MM, 0.0, 5.0, True), ("step_seconds", step_seconds, 1.0, 60.0, False),
+              ("prbs_seconds", prbs_seconds, 5.0, 600.0, False), ("prbs_clock_cycles", prbs_clock_cycles, 1, 600,
+                                                                   False),
+              ("multisine_period_s", multisine_period_s, 2.0, 300.0, False),
+              ("multisine_band_hz", multisine_band_hz, 0.0, nyquist, True))
+    for name, value, lo, hi, low_open in checks:
+        inside = isinstance(value, (int, float)) and math.isfinite(value) and value <= hi and (
+            value > lo if low_open else value >= lo)
+        if not inside:
             shown = f"{value:g}" if isinstance(value, (int, float)) else repr(value)
-            raise ParameterError(f"{name} = {shown}: must be in ({lo:g}, {hi:g}]")
+            raise ParameterError(f"{name} = {shown}: must be in {'(' if low_open else '['}{lo:g}, {hi:g}]")
     n_period = round(multisine_period_s / T)
     harmonics = [k for k in range(1, n_period // 2) if k / (n_period * T) <= multisine_band_hz]
     if len(harmonics) < 3:
@@ -255,7 +271,7 @@ def plan_experiments(params: ValveParams, flows: Sequence[float], *, amplitude: 
             raise ParameterError(f"load flow {flow / LPM:g} L/min: the command {x0 / MM:.3g} mm sits at the stroke's "
                                  "end, so no amplitude fits")
         pp = PointPlan(flow=flow, point=point, amplitude=a, gains=(g_up, g_down), asymmetry=asym, tried=tried)
-        tag = f"{flow / LPM:g}lpm"
+        tag = tags[i]
         n_step = round(step_seconds / T)
         lead = round(1.0 / T)
         u_steps = x0 + a * np.r_[np.zeros(lead), np.ones(n_step), np.zeros(n_step), -np.ones(n_step),
@@ -274,9 +290,6 @@ def plan_experiments(params: ValveParams, flows: Sequence[float], *, amplitude: 
         points.append(pp)
     if progress:
         progress(len(flows), len(flows))
-    names = [e.name for pp in points for e in pp.experiments]
-    if len(set(names)) != len(names):
-        raise ParameterError(f"flows = {[f / LPM for f in flows]!r} L/min: give each operating point once")
     return Plan(points=points, settings=settings)
 
 

@@ -117,9 +117,13 @@ def _float(text: str, file: str, where: str, column: str) -> float:
     return value
 
 
-def _read_csv(path: str | Path, file: str) -> tuple[list[str], list[np.ndarray], list[int]]:
+def _read_csv(path: str | Path, file: str, wanted: set[str]) -> tuple[list[str], list[np.ndarray], list[int]]:
+    """Return the header, the wanted columns as numbers, and each row's line number.
+
+    The other columns are left as NaN: a logger's notes are not read.
+    """
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        with open(path, newline="", encoding="utf-8-sig") as fh:  # -sig: a spreadsheet's CSV starts with a BOM
             lines = [(i + 1, line) for i, line in enumerate(fh.read().splitlines())
                      if line.strip() and not line.lstrip().startswith("#")]
     except UnicodeDecodeError as e:
@@ -135,11 +139,12 @@ def _read_csv(path: str | Path, file: str) -> tuple[list[str], list[np.ndarray],
         if len(fields) != len(header):
             raise RecordError(f"{file}: line {line_no} has {len(fields)} fields; the header has {len(header)}")
         for j, text in enumerate(fields):
-            columns[j].append(_float(text, file, f"line {line_no}", header[j]))
+            columns[j].append(_float(text, file, f"line {line_no}", header[j]) if header[j] in wanted else math.nan)
     return header, [np.array(c, dtype=float) for c in columns], [n for n, _ in lines[1:]]
 
 
-def _read_mat(path: str | Path, file: str) -> tuple[list[str], list[np.ndarray], list[int]]:
+def _read_mat(path: str | Path, file: str, wanted: set[str]) -> tuple[list[str], list[np.ndarray], list[int]]:
+    """Return the file's numeric vectors (names, values) and the sample numbers; only the wanted are checked."""
     import scipy.io
 
     try:
@@ -156,16 +161,18 @@ def _read_mat(path: str | Path, file: str) -> tuple[list[str], list[np.ndarray],
             continue  # not a column: a struct, a string, a matrix
         header.append(name)
         columns.append(np.atleast_1d(arr).astype(float))
-    sizes = {c.size for c in columns}
-    if len(sizes) > 1:
-        listing = ", ".join(f"{n} ({c.size})" for n, c in zip(header, columns, strict=True))
+    used = [(n, c) for n, c in zip(header, columns, strict=True) if n in wanted]  # metadata (fs = 100) is not
+    if len({c.size for _, c in used}) > 1:
+        listing = ", ".join(f"{n} ({c.size})" for n, c in used)
         raise RecordError(f"{file}: its vectors differ in length ({listing}); a record's columns are one "
                           "sample each")
-    if columns and np.any([np.isinf(c).any() for c in columns]):
-        bad = next(n for n, c in zip(header, columns, strict=True) if np.isinf(c).any())
-        raise RecordError(f"{file}: {bad} holds an infinite value; NaN marks a missing sample")
-    n = columns[0].size if columns else 0
-    return header, columns, list(range(1, n + 1))
+    for name, c in used:
+        if np.isinf(c).any():
+            raise RecordError(f"{file}: {name} holds an infinite value; NaN marks a missing sample")
+    n = used[0][1].size if used else 0
+    # The names it has, for the messages, then the used vectors: names that the record does not use read as NaN.
+    return header, [c if n_ in wanted else np.full(n, math.nan) for n_, c in zip(header, columns, strict=True)], \
+        list(range(1, n + 1))
 
 
 def read_record(path: str | Path, columns: Mapping[str, str] | None = None) -> Record:
@@ -187,7 +194,8 @@ def read_record(path: str | Path, columns: Mapping[str, str] | None = None) -> R
     file = str(path)
     mapping = dict(columns or {})
     is_mat = str(path).lower().endswith(".mat")
-    header, data, lines = _read_mat(path, file) if is_mat else _read_csv(path, file)
+    wanted = {mapping.get(name, name) for name in RECORD_COLUMNS}
+    header, data, lines = _read_mat(path, file, wanted) if is_mat else _read_csv(path, file, wanted)
     where = (lambda i: f"sample {lines[i]}") if is_mat else (lambda i: f"line {lines[i]}")
     source_of = {name: mapping.get(name, name) for name in RECORD_COLUMNS}
     for name, source in mapping.items():
@@ -231,6 +239,9 @@ def read_record(path: str | Path, columns: Mapping[str, str] | None = None) -> R
             if name in REQUIRED:
                 raise RecordError(f"{file}: {source_of[name]} has no sample at all")
             continue
+        if float(np.max(np.abs(values))) > 1e300:  # no such reading; and the median of two would overflow
+            raise RecordError(f"{file}: {source_of[name]} holds {float(np.max(np.abs(values))):g}: no "
+                              f"{RECORD_COLUMNS[name][1]} is that large")
         typical = float(np.median(np.abs(values)))
         if typical > high and big:
             raise RecordError(f"{file}: {source_of[name]} has a median of {typical:g}: that looks like {big}, "

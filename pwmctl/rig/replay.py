@@ -34,9 +34,9 @@ from pwmctl.valve import integrator
 COMMAND_COLUMNS = {
     "time_s": (1.0, "time [s], strictly increasing"),
     "sleeve_command_mm": (MM, "sleeve position command [mm], within the stroke"),
-    "valve_speed_rpm": (RPM, "valve shaft speed [rpm], > 0"),
-    "pump_speed_rpm": (RPM, "pump shaft speed [rpm], > 0"),
-    "needle_valve_area_mm2": (1e-6, "needle valve opening [mm^2], > 0"),
+    "valve_speed_rpm": (RPM, "valve shaft speed [rpm]"),
+    "pump_speed_rpm": (RPM, "pump shaft speed [rpm]"),
+    "needle_valve_area_mm2": (1e-6, "needle valve opening [mm^2]"),
 }
 REQUIRED_COLUMNS = ("time_s", "sleeve_command_mm")
 #: The columns of the record a logger writes (``measured.csv``); an empty field is a missing sample.
@@ -44,7 +44,8 @@ RECORD_COLUMNS = ("time_s", "sleeve_command_mm", "load_flow_measured_lpm", "pump
                   "valve_speed_rpm")
 #: The longest command history replayed [s of plant time]: about a minute and a half of computing on one core.
 MAX_REPLAY_S = 600.0
-_SPEED_HIGH = 100000.0 * RPM
+#: The most samples a replay's two sensors may take together (about 80 MB of record).
+MAX_RECORD_SAMPLES = 5_000_000
 
 
 class CommandFileError(ParameterError):
@@ -66,6 +67,17 @@ class CommandHistory:
     def duration(self) -> float:
         """From the first row's time to the last's [s]."""
         return float(self.time[-1] - self.time[0])
+
+
+def _field_range(group: Any, name: str) -> tuple[float, float]:
+    """Return the [low, high] range (SI) a parameter's field allows, its open ends nudged inward."""
+    meta = next(f.metadata for f in dataclasses.fields(group) if f.name == name)
+    low, high = float(meta["low"]), float(meta["high"])
+    if meta.get("low_open"):
+        low = math.nextafter(low, math.inf)
+    if meta.get("high_open"):
+        high = math.nextafter(high, -math.inf)
+    return low, high
 
 
 def _number(text: str, file: str, row: int, column: str) -> float:
@@ -91,7 +103,7 @@ def read_command_history(path: str | Path, params: ValveParams) -> CommandHistor
     """
     file = str(path)
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        with open(path, newline="", encoding="utf-8-sig") as fh:  # -sig: a spreadsheet's CSV starts with a BOM
             lines = [(i + 1, line) for i, line in enumerate(fh.read().splitlines())
                      if line.strip() and not line.lstrip().startswith("#")]
     except UnicodeDecodeError as e:
@@ -126,8 +138,11 @@ def read_command_history(path: str | Path, params: ValveParams) -> CommandHistor
     if "needle_valve_area_mm2" in header and params.load is None:
         raise CommandFileError(f"{file}: column 'needle_valve_area_mm2': this plant has no load line (load.*)")
     stroke = params.full_stroke
-    limits = {"sleeve_command_mm": (0.0, stroke), "valve_speed_rpm": (0.0, _SPEED_HIGH),
-              "pump_speed_rpm": (0.0, _SPEED_HIGH), "needle_valve_area_mm2": (0.0, 1e-3)}
+    # The ranges the plant's own parameters allow (a row's speed or needle becomes one of them).
+    limits = {"sleeve_command_mm": (0.0, stroke),
+              "valve_speed_rpm": _field_range(params.operating, "shaft_speed"),
+              "pump_speed_rpm": _field_range(params.drive, "pump_speed") if params.drive else (0.0, 0.0),
+              "needle_valve_area_mm2": _field_range(params.load, "needle_valve_area") if params.load else (0.0, 0.0)}
     values: dict[str, list[float]] = {name: [] for name in header}
     for (line_no, _), fields in zip(lines[1:], rows[1:], strict=True):
         if len(fields) != len(header):
@@ -146,10 +161,8 @@ def read_command_history(path: str | Path, params: ValveParams) -> CommandHistor
                                        f"{values[name][-1]:g} s (time must increase)")
             if name in limits:
                 lo, hi = limits[name]
-                ok = lo <= value <= hi if name == "sleeve_command_mm" else lo < value <= hi
-                if not ok:
-                    left = "[" if name == "sleeve_command_mm" else "("
-                    raise CommandFileError(f"{file}: line {line_no}, {name} = {text}: must be in {left}{lo / scale:g}, "
+                if not lo <= value <= hi:
+                    raise CommandFileError(f"{file}: line {line_no}, {name} = {text}: must be in [{lo / scale:g}, "
                                            f"{hi / scale:g}] ({COMMAND_COLUMNS[name][1]})")
             values[name].append(value)
     time = np.array(values["time_s"])
@@ -273,17 +286,25 @@ def replay_commands(params: ValveParams, history: CommandHistory, *, flow_sensor
                              "preset)")
     from pwmctl.valve.simulate import _STATUS_TEXT, SimulationError
 
+    samples = history.duration * (flow_sensor.sample_rate + pressure_sensor.sample_rate)
+    if samples > MAX_RECORD_SAMPLES:
+        raise ParameterError(f"sensors.flow.sample_rate_hz = {flow_sensor.sample_rate:g} and "
+                             f"sensors.pressure.sample_rate_hz = {pressure_sensor.sample_rate:g} over "
+                             f"{history.source}'s {history.duration:g} s take {samples:.3g} samples; a replay takes at "
+                             f"most {MAX_RECORD_SAMPLES:.0e} (lower a rate or split the file)")
     t0 = float(history.time[0])
     times = history.time - t0  # the plant runs from 0 (a PWM cycle starts there); the record keeps the file's
     st = _start_state(params, history, start)
     flow_stream = SensorStream(flow_sensor, seed, t_start=0.0)
-    pressure_stream = SensorStream(pressure_sensor, seed + 1, t_start=0.0)
+    pressure_stream: SensorStream | None = None  # made with the first chunk (its high-pass start needs it)
     flow_t, flow_v, press_t, press_v = [], [], [], []
     true_t, true_q, true_p, true_pl, true_x = [], [], [], [], []
     pumped = out = 0.0
     first_p = float(st[kernel.S_P])
     first_va, first_vb = float(st[kernel.S_VA]), float(st[kernel.S_VB])
     last = None
+    hold_start: list[float] = []
+    hold_speed: list[float] = []
     # A logger's file repeats a command at every sample: a row that changes nothing extends the hold before it.
     changes = [0] + [i for i in range(1, times.size - 1) if _row_changes(history, i)] + [times.size - 1]
     for i, j in zip(changes[:-1], changes[1:], strict=True):
@@ -300,11 +321,21 @@ def replay_commands(params: ValveParams, history: CommandHistory, *, flow_sensor
         if status != integrator.OK:
             raise SimulationError(f"{_STATUS_TEXT[status]} (command replay of {history.source}, "
                                   f"t = {a + t0:g} to {b + t0:g} s)")
-        rec = rec[:nrec]
+        rec = rec[:nrec].copy()
+        rec[-1, kernel.R_T] = b  # the kernel's last step may end an ulp short of b: a sample at b is taken
         if last is not None:  # a chunk starts with the previous chunk's last point
             rec = np.vstack([last, rec[1:]])
         last = rec[-1].copy()
         tt = rec[:, kernel.R_T]
+        if pressure_stream is None:
+            # From the periodic state the transducer has been running for many of its high-pass time constants:
+            # its output starts at the signal less its mean (the first cycle's), not at 0 (switched on just now).
+            highpass = 0.0
+            if start == "periodic" and pressure_sensor.highpass_time_constant > 0 and table.shape[0]:
+                highpass = float(rec[0, kernel.R_P] - table[0, kernel.F_INT_P] / table[0, kernel.F_DURATION])
+            pressure_stream = SensorStream(pressure_sensor, seed + 1, t_start=0.0, initial_highpass=highpass)
+        hold_start.append(a)
+        hold_speed.append(float(k[kernel.VALVE_SPEED]))
         mf = flow_stream.advance(tt, rec[:, kernel.R_Q])
         mp = pressure_stream.advance(tt, rec[:, kernel.R_P])
         flow_t.append(mf.t)
@@ -331,8 +362,9 @@ def replay_commands(params: ValveParams, history: CommandHistory, *, flow_sensor
     pressure[np.searchsorted(instants, pt)] = pv
     row = np.clip(np.searchsorted(times, instants, side="right") - 1, 0, times.size - 1)
     command = history.sleeve_command[row]
-    speed = (history.valve_speed[row] if history.valve_speed is not None else np.full(instants.size, math.nan))
-    speed = np.where(np.isnan(speed), plant_constants(params)[kernel.VALVE_SPEED], speed)
+    # The valve's speed in force at each instant, as the plant ran it (a pump-shaft valve turns with the pump).
+    hold = np.clip(np.searchsorted(np.array(hold_start), instants, side="right") - 1, 0, len(hold_start) - 1)
+    speed = np.array(hold_speed)[hold]
     tt = np.concatenate(true_t)
     keep = np.concatenate([[True], np.diff(tt) > 0])  # the chunks' shared points once
 

@@ -414,6 +414,9 @@ class SensorStream:
         Seed of ``numpy.random.default_rng`` for the measurement noise.
     initial_value
         Value at which the filter is at rest at the first chunk's start; default that chunk's first value.
+    initial_highpass
+        The high-pass output at the first chunk's start (0: the transducer just switched on; the signal less its
+        mean: one that has run for many of its time constants).
     t_start
         First time at which a sample may be taken; default the first chunk's start.
 
@@ -431,11 +434,13 @@ class SensorStream:
     """
 
     def __init__(
-        self, params: SensorParams, seed: int, initial_value: float | None = None, *, t_start: float | None = None
+        self, params: SensorParams, seed: int, initial_value: float | None = None, *, t_start: float | None = None,
+        initial_highpass: float = 0.0,
     ) -> None:
         self.params = _params(params)
         self.rng = _rng(seed)
         self.initial_value = None if initial_value is None else _scalar("initial_value", initial_value)
+        self.initial_highpass = _scalar("initial_highpass", initial_highpass)
         self.t_start = None if t_start is None else _scalar("t_start", t_start)
         self.lowpass_state: float | None = None
         self.highpass_state: float | None = None
@@ -470,7 +475,7 @@ class SensorStream:
             if start < t[0]:
                 raise ParameterError(f"t_start = {start:g} s is before the first chunk's start t[0] = {t[0]:g} s")
             y = u[0] if self.initial_value is None else self.initial_value
-            w = 0.0
+            w = self.initial_highpass
             first = _first_index(start, rate)
         else:
             if t[0] != self.t_last:
