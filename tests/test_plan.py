@@ -123,3 +123,36 @@ def test_the_command_line_writes_the_plan(tmp_path, capsys):
     assert [e["kind"] for e in point["experiments"]] == ["steps", "prbs", "multisine"]
     assert point["experiments"][1]["duration_s"] == pytest.approx(11.0)
     assert "6 L/min: command" in capsys.readouterr().out
+
+
+def test_the_predicted_identifiable_band_is_what_a_replayed_record_shows(tmp_path):
+    """The plan says up to which frequency a record of its PRBS identifies the plant within 1 dB through the
+    meter's noise. Replayed through the sensors and estimated from the record, the estimates inside that band
+    keep to 1 dB (two standard deviations) and most outside it do not."""
+    from pwmctl.identify.empirical import cycle_series, empirical_response
+    from pwmctl.identify.plan import IDENTIFICATION_SEGMENT_S
+    from pwmctl.identify.record import read_record
+    from pwmctl.output import write_columns_csv
+    from pwmctl.rig.replay import replay_commands
+    from pwmctl.rig.sensors import FlowSensorParams, PressureSensorParams
+
+    one = plan_experiments(RIG, [6.0 * LPM], prbs_seconds=90.0)
+    e = one.points[0].experiments[1]
+    assert e.kind == "prbs" and 0.2 < e.identifiable["band_hz"] < 3.0
+    assert e.identifiable["seconds_for_band"] > 1e4  # 10 Hz through the meter's 0.1 L/min: not with 0.25 mm
+    path = tmp_path / "prbs.csv"
+    write_columns_csv(path, e.command_columns(), exact=True)
+    replayed = replay_commands(RIG, read_command_history(path, RIG), flow_sensor=FlowSensorParams(),
+                               pressure_sensor=PressureSensorParams(), seed=5)
+    replayed.write_measured(tmp_path / "rec.csv")
+    _, u, y = cycle_series(read_record(tmp_path / "rec.csv"), e.period)
+    n = e.commands.size
+    kw = {"segment_s": IDENTIFICATION_SEGMENT_S, "band_hz": 10.0}
+    est = empirical_response(u[:n], y[:n], e.period, meter_bandwidth_hz=8.0, **kw)
+    truth = empirical_response(e.commands, e.predicted_flow, e.period, **kw)
+    f = np.array([r["frequency_hz"] for r in est])
+    error = np.array([abs(a["magnitude"] / b["magnitude"] - 1) for a, b in zip(est, truth, strict=True)])
+    inside = f <= e.identifiable["band_hz"]
+    two_sigma = 2 * (10 ** (1 / 20) - 1)
+    assert np.mean(error[inside] < two_sigma) >= 0.75
+    assert np.mean(error[~inside] < two_sigma) <= 0.5

@@ -286,6 +286,14 @@ def _cmd_experiment(args: argparse.Namespace) -> None:
               f"(step gains {pp.gains[0] * MM / LPM:.3f} / {pp.gains[1] * MM / LPM:.3f} L/min/mm, "
               f"{100 * pp.asymmetry:.0f} % apart); " + ", ".join(f"{e.name}.csv ({e.duration:g} s)"
                                                                 for e in pp.experiments))
+        for e in pp.experiments:
+            if e.identifiable is not None:
+                need = e.identifiable["seconds_for_band"]
+                band = e.identifiable["band_hz"]
+                print(f"  {e.name}: " + (f"a record identifies up to {band:.3g} Hz within 1 dB" if band > 0 else
+                                        "a record identifies no frequency within 1 dB")
+                      + f" through the meter's noise; up to {args.multisine_band_hz:g} Hz would take "
+                      + (f"{need:.3g} s" if need < 1e6 else "more than 10^6 s (a quieter meter or a larger amplitude)"))
         if plan.warning(pp):
             print(f"  warning: {plan.warning(pp)}")
     print(f"wrote {len(files)} files to {args.out}")

@@ -13,7 +13,8 @@ it):
   ``multisine_band_hz``, two periods (the first lets the transient die; the second is periodic), its peak the
   amplitude. Its spectrum is known exactly, so an empirical frequency response from it needs no window.
 
-With each comes the response the simulator predicts (the cycle-mean load flow of the switched plant). The files
+With each comes the response the simulator predicts (the cycle-mean load flow of the switched plant) and, for the
+PRBS and the multisine, the band a record of it will identify through the turbine meter's noise. The files
 are in the command format :mod:`pwmctl.rig.replay` reads (``pwmctl simulate --command`` replays them through the
 sensor models, as the rig's logger would record them).
 """
@@ -27,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from pwmctl.identify.empirical import predicted_error
 from pwmctl.identify.experiments import BelowPrechargeError, IdentificationPoint, prbs, respond, settle_point
 from pwmctl.params import LPM, MM, ParameterError, ValveParams
 
@@ -36,6 +38,8 @@ LINEARITY_TOLERANCE = 0.2
 MAX_HALVINGS = 4
 #: The most operating points one plan takes.
 MAX_POINTS = 10
+#: The Welch segment [s] the identifiable band is predicted for (0.1 Hz resolution).
+IDENTIFICATION_SEGMENT_S = 10.0
 
 
 def _tag(flow: float) -> str:
@@ -45,7 +49,13 @@ def _tag(flow: float) -> str:
 
 @dataclass(frozen=True, eq=False)
 class Experiment:
-    """One planned experiment: a command held cycle by cycle and the switched plant's predicted response (SI)."""
+    """One planned experiment: a command held cycle by cycle and the switched plant's predicted response (SI).
+
+    ``identifiable`` (PRBS and multisine): what a record of it will show through the turbine meter's noise
+    (:func:`pwmctl.identify.empirical.predicted_error`): ``band_hz``, up to which the empirical response is
+    within 1 dB at one standard deviation, and ``seconds_for_band``, the record that would reach the multisine's
+    band so.
+    """
 
     name: str
     kind: str
@@ -53,6 +63,7 @@ class Experiment:
     commands: np.ndarray
     predicted_flow: np.ndarray
     description: str
+    identifiable: dict[str, float] | None = None
 
     @property
     def duration(self) -> float:
@@ -126,7 +137,11 @@ class Plan:
                                  "description": e.description,
                                  "command_range_mm": [float(e.commands.min() / MM), float(e.commands.max() / MM)],
                                  "predicted_flow_range_lpm": [float(e.predicted_flow.min() / LPM),
-                                                              float(e.predicted_flow.max() / LPM)]}
+                                                              float(e.predicted_flow.max() / LPM)],
+                                 **({} if e.identifiable is None else {
+                                     "identifiable_band_hz": e.identifiable["band_hz"],
+                                     "seconds_for_band": e.identifiable["seconds_for_band"],
+                                     "band_asked_hz": self.settings["multisine_band_hz"]})}
                                 for e in pp.experiments]})
         return {"settings": self.settings, "points": out,
                 "linearity_tolerance": LINEARITY_TOLERANCE,
@@ -285,8 +300,15 @@ def plan_experiments(params: ValveParams, flows: Sequence[float], *, amplitude: 
                                  f"({prbs_clock_cycles * T:.3g} s), {prbs_seconds:g} s, seed {seed + i}"),
                 ("multisine", u_multi, f"Schroeder multisine, peak {a / MM:.3g} mm, {len(harmonics)} harmonics "
                                        f"of {n_period * T:.4g} s up to {multisine_band_hz:g} Hz, two periods")):
+            y = respond(point, u)
+            known = None
+            if kind != "steps":
+                # a multisine is estimated over whole periods (its harmonics each in one bin), a PRBS in segments
+                segment = n_period * T if kind == "multisine" else IDENTIFICATION_SEGMENT_S
+                e = predicted_error(u, y, T, meter_noise_std, segment_s=segment, band_hz=multisine_band_hz)
+                known = {"band_hz": e["band_hz"], "seconds_for_band": e["seconds_for_band"]}
             pp.experiments.append(Experiment(name=f"{kind}-{tag}", kind=kind, period=T, commands=u,
-                                             predicted_flow=respond(point, u), description=text))
+                                             predicted_flow=y, description=text, identifiable=known))
         points.append(pp)
     if progress:
         progress(len(flows), len(flows))
