@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from pwmctl.params import BAR, LPM, MM, RPM
+
 #: The file in every output folder that names its set: which command wrote which files. A folder holds one
 #: command's complete set; the next write replaces exactly the files it names, never anything else.
 MANIFEST = ".pwmctl-outputs.json"
@@ -290,6 +292,56 @@ def readable(obj: Any) -> Any:
     if isinstance(obj, float):
         return float(f"{obj:.15g}") + 0.0  # + 0.0 turns -0.0 into 0.0
     return obj
+
+
+#: The record format: what a rig's logger writes (``pwmctl simulate --command`` writes ``measured.csv`` in it,
+#: :mod:`pwmctl.rig.replay`) and identification reads (:mod:`pwmctl.identify.record`): each column's SI scale and
+#: meaning. An empty field is a missing sample.
+RECORD_COLUMNS: dict[str, tuple[float, str]] = {
+    "time_s": (1.0, "sample time [s]"),
+    "sleeve_command_mm": (MM, "sleeve position command [mm]"),
+    "load_flow_measured_lpm": (LPM, "turbine meter's load flow [L/min]"),
+    "pump_pressure_measured_bar": (BAR, "pump-pressure transducer's reading [bar]"),
+    "valve_speed_rpm": (RPM, "valve shaft speed [rpm]"),
+}
+
+
+def write_json(path: str | Path, data: Any) -> None:
+    """Write ``data`` as JSON, its floats as :func:`readable` gives them (a summary, a plan)."""
+    import json
+
+    with open(path, "w") as fh:
+        json.dump(readable(data), fh, indent=2, allow_nan=False)
+
+
+def read_csv_table(path: str | Path, error: type[Exception], *, not_text: str = ""
+                   ) -> tuple[list[str], list[tuple[int, list[str]]]]:
+    """Read a CSV a user gives: return its header (names stripped) and each row's fields with its line number.
+
+    Blank lines and ``#`` comments are skipped and a byte-order mark is read past (a spreadsheet's CSV starts
+    with one); line numbers are the file's own. An empty file gives no header and no rows. ``error`` is raised,
+    naming the file, for one that cannot be read, is not UTF-8 (``not_text`` is added to say what it should be)
+    or has a row whose fields are not the header's in number.
+    """
+    file = str(path)
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            lines = [(i + 1, line) for i, line in enumerate(fh.read().splitlines())
+                     if line.strip() and not line.lstrip().startswith("#")]
+    except UnicodeDecodeError as e:
+        raise error(f"{file}: not UTF-8 text ({e.reason}){not_text}") from None
+    except OSError as e:
+        raise error(f"{file}: cannot read it ({e.strerror or e})") from None
+    if not lines:
+        return [], []
+    rows = list(csv.reader([text for _, text in lines]))
+    header = [h.strip() for h in rows[0]]
+    body = []
+    for (line_no, _), fields in zip(lines[1:], rows[1:], strict=True):
+        if len(fields) != len(header):
+            raise error(f"{file}: line {line_no} has {len(fields)} fields; the header has {len(header)}")
+        body.append((line_no, fields))
+    return header, body
 
 
 def write_columns_csv(path: str | Path, columns: Mapping[str, Any], *, exact: bool = False,

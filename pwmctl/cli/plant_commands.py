@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from pwmctl.cli.common import (
@@ -82,7 +81,7 @@ def _cmd_cycle(args: argparse.Namespace) -> None:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> None:
-    from pwmctl.output import write_outputs
+    from pwmctl.output import write_json, write_outputs
     from pwmctl.valve.simulate import simulate
 
     if (args.out is None) == (not args.json):
@@ -124,16 +123,10 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
         return
     from pwmctl.reports.figures import save_figure  # only when writing: matplotlib is slow to import
 
-    def write_summary(path: str) -> None:
-        from pwmctl.output import readable
-
-        with open(path, "w") as fh:
-            json.dump(readable(summary), fh, indent=2, allow_nan=False)
-
     files = write_outputs(args.out, {
         "timeseries.csv": traj.write_csv,
         "timeseries.png": plot,
-        "summary.json": write_summary,
+        "summary.json": lambda path: write_json(path, summary),
     })
     where = (f" over t = {summary['averaged_from_s']:.3g}-{summary['averaged_to_s']:.3g} s"
              if "averaged_from_s" in summary else "")
@@ -143,7 +136,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
 
 def _replay(args: argparse.Namespace) -> None:
     """``pwmctl simulate --command CMD.csv``: the full plant open loop on a command history, through the sensors."""
-    from pwmctl.output import readable, write_outputs
+    from pwmctl.output import write_json, write_outputs
     from pwmctl.rig.replay import read_command_history, replay_commands, sensor_overrides
 
     if args.duration is not None:
@@ -167,15 +160,11 @@ def _replay(args: argparse.Namespace) -> None:
         return
     from pwmctl.reports.figures import replay_figure, save_figure
 
-    def write_summary(path: str) -> None:
-        with open(path, "w") as fh:
-            json.dump(readable(summary), fh, indent=2, allow_nan=False)
-
     files = write_outputs(args.out, {
         "measured.csv": result.write_measured,
         "timeseries.csv": result.write_true,
         "timeseries.png": lambda path: save_figure(replay_figure(result), path),
-        "summary.json": write_summary,
+        "summary.json": lambda path: write_json(path, summary),
     })
     print(f"replayed {summary['rows']} rows over {summary['duration_s']:.6g} s: {summary['flow_samples']} flow and "
           f"{summary['pressure_samples']} pressure samples; wrote {', '.join(str(f) for f in files)}")

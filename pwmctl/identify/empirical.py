@@ -54,6 +54,16 @@ def cycle_series(record: Record, period: float, *, max_gap: int = 2) -> tuple[np
     return grid, command, flow
 
 
+def _welch_setup(n: int, period: float, segment_s: float) -> tuple[dict[str, Any], int]:
+    """Return Welch's settings (Hann segments of ``segment_s``, halves overlapping) and the segments in ``n``."""
+    nper = int(round(segment_s / period))
+    if nper < 8 or n < nper:
+        raise ParameterError(f"segment_s = {segment_s:g} s: must span at least 8 cycles and at most the series "
+                             f"({n * period:g} s)")
+    kw = {"fs": 1.0 / period, "nperseg": nper, "noverlap": nper // 2, "window": "hann", "detrend": "constant"}
+    return kw, max(1, 1 + (n - nper) // (nper - nper // 2))
+
+
 def empirical_response(command: np.ndarray, flow: np.ndarray, period: float, *, segment_s: float = 20.0,
                        meter_bandwidth_hz: float | None = None, band_hz: float | None = None) -> list[dict[str, Any]]:
     """Return the response rows (frequency, H, coherence, error bounds) of the flow to the command, cycle series.
@@ -86,18 +96,13 @@ def empirical_response(command: np.ndarray, flow: np.ndarray, period: float, *, 
         raise ParameterError("command and flow: must be one-dimensional and of one length")
     if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
         raise ParameterError("command and flow: must be finite (give a part of the record without gaps)")
-    nper = int(round(segment_s / period))
-    if nper < 8 or u.size < nper:
-        raise ParameterError(f"segment_s = {segment_s:g} s: must span at least 8 cycles and at most the series "
-                             f"({u.size * period:g} s)")
+    kw, segments = _welch_setup(u.size, period, segment_s)
     fs = 1.0 / period
     u = signal.detrend(u)
     y = signal.detrend(y)
-    kw = {"fs": fs, "nperseg": nper, "noverlap": nper // 2, "window": "hann", "detrend": "constant"}
     f, s_uu = signal.welch(u, **kw)
     _, s_yy = signal.welch(y, **kw)
     _, s_uy = signal.csd(u, y, **kw)  # scipy's csd(x, y) = E[conj(X) Y]: the response is S_uy / S_uu
-    segments = max(1, 1 + (u.size - nper) // (nper - nper // 2))
     top = 0.5 * fs if band_hz is None else band_hz
     rows = []
     for k in range(1, f.size):
@@ -139,14 +144,11 @@ def predicted_error(command: np.ndarray, flow: np.ndarray, period: float, noise_
     from scipy import signal
 
     u, y = np.asarray(command, dtype=float), np.asarray(flow, dtype=float)
-    nper = int(round(segment_s / period))
-    if nper < 8 or u.size < nper:
-        raise ParameterError(f"segment_s = {segment_s:g} s: must span at least 8 cycles and at most the series")
+    kw, segments = _welch_setup(u.size, period, segment_s)
+    nper = kw["nperseg"]
     fs = 1.0 / period
-    kw = {"fs": fs, "nperseg": nper, "noverlap": nper // 2, "window": "hann", "detrend": "constant"}
     f, s_yy = signal.welch(signal.detrend(y), **kw)
     s_nn = 2.0 * noise_std ** 2 / fs
-    segments = max(1, 1 + (u.size - nper) // (nper - nper // 2))
     top = 0.5 * fs if band_hz is None else band_hz
     keep = (f > 0) & (f <= top * (1 + 1e-12))
     f, s_yy = f[keep], s_yy[keep]

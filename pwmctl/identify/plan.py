@@ -317,9 +317,7 @@ def plan_experiments(params: ValveParams, flows: Sequence[float], *, amplitude: 
 
 def plan_writers(plan: Plan) -> dict[str, Callable[[str], None]]:
     """Return ``{file name: writer}`` for the plan's outputs (for :func:`pwmctl.output.write_outputs`)."""
-    import json
-
-    from pwmctl.output import readable, write_columns_csv
+    from pwmctl.output import write_columns_csv, write_json
 
     writers: dict[str, Callable[[str], None]] = {}
     for pp in plan.points:
@@ -328,10 +326,6 @@ def plan_writers(plan: Plan) -> dict[str, Callable[[str], None]]:
             writers[f"{e.name}-predicted.csv"] = (
                 lambda ex: lambda p: write_columns_csv(p, ex.predicted_columns(), exact=True))(e)
 
-    def write_plan(path: str) -> None:
-        with open(path, "w") as fh:
-            json.dump(readable(plan.to_dict()), fh, indent=2, allow_nan=False)
-
-    writers["plan.json"] = write_plan
+    writers["plan.json"] = lambda path: write_json(path, plan.to_dict())
     return writers
 

@@ -14,7 +14,6 @@ checks what any use of a record needs (numbers, increasing time, values of the n
 
 from __future__ import annotations
 
-import csv
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -23,16 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from pwmctl.params import BAR, LPM, MM, RPM, ParameterError
+from pwmctl.output import RECORD_COLUMNS
+from pwmctl.params import MM, ParameterError
 
-#: Column: (SI scale, what it is, the typical magnitude's range in the named unit, what other units look like).
-RECORD_COLUMNS: dict[str, tuple[float, str]] = {
-    "time_s": (1.0, "sample time [s]"),
-    "sleeve_command_mm": (MM, "sleeve position command [mm]"),
-    "load_flow_measured_lpm": (LPM, "turbine meter's load flow [L/min]"),
-    "pump_pressure_measured_bar": (BAR, "pump-pressure transducer's reading [bar]"),
-    "valve_speed_rpm": (RPM, "valve shaft speed [rpm]"),
-}
 REQUIRED = ("time_s", "sleeve_command_mm", "load_flow_measured_lpm")
 #: (the largest plausible |median| in the column's unit, the unit a larger one suggests); and the smallest,
 #: with the unit a smaller one suggests. A value outside says the column was logged in another unit.
@@ -74,11 +66,11 @@ class Record:
         dt = np.diff(self.time)
         out["median_interval_ms"] = float(np.median(dt) * 1e3)
         out["uniform"] = bool(np.ptp(dt) <= 1e-6 * np.median(dt))
-        for name, values, scale in (("sleeve_command_mm", self.command, MM), ("load_flow_measured_lpm", self.flow,
-                                    LPM), ("pump_pressure_measured_bar", self.pressure, BAR),
-                                    ("valve_speed_rpm", self.valve_speed, RPM)):
+        for name, values in (("sleeve_command_mm", self.command), ("load_flow_measured_lpm", self.flow),
+                             ("pump_pressure_measured_bar", self.pressure), ("valve_speed_rpm", self.valve_speed)):
             if values is None:
                 continue
+            scale = RECORD_COLUMNS[name][0]
             ok = np.isfinite(values)
             out[name] = {"samples": int(ok.sum()), "missing_fraction": float(1.0 - ok.mean()),
                          "min": float(np.min(values[ok]) / scale) if ok.any() else None,
@@ -122,25 +114,16 @@ def _read_csv(path: str | Path, file: str, wanted: set[str]) -> tuple[list[str],
 
     The other columns are left as NaN: a logger's notes are not read.
     """
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:  # -sig: a spreadsheet's CSV starts with a BOM
-            lines = [(i + 1, line) for i, line in enumerate(fh.read().splitlines())
-                     if line.strip() and not line.lstrip().startswith("#")]
-    except UnicodeDecodeError as e:
-        raise RecordError(f"{file}: not UTF-8 text ({e.reason}); a record is a CSV or a MATLAB v5 .mat file") from None
-    except OSError as e:
-        raise RecordError(f"{file}: cannot read it ({e.strerror or e})") from None
-    if not lines:
+    from pwmctl.output import read_csv_table
+
+    header, rows = read_csv_table(path, RecordError, not_text="; a record is a CSV or a MATLAB v5 .mat file")
+    if not header:
         raise RecordError(f"{file}: empty; a record has a header ({', '.join(REQUIRED)} at least) and its rows")
-    rows = list(csv.reader([text for _, text in lines]))
-    header = [h.strip() for h in rows[0]]
     columns = [[] for _ in header]
-    for (line_no, _), fields in zip(lines[1:], rows[1:], strict=True):
-        if len(fields) != len(header):
-            raise RecordError(f"{file}: line {line_no} has {len(fields)} fields; the header has {len(header)}")
+    for line_no, fields in rows:
         for j, text in enumerate(fields):
             columns[j].append(_float(text, file, f"line {line_no}", header[j]) if header[j] in wanted else math.nan)
-    return header, [np.array(c, dtype=float) for c in columns], [n for n, _ in lines[1:]]
+    return header, [np.array(c, dtype=float) for c in columns], [n for n, _ in rows]
 
 
 def _read_mat(path: str | Path, file: str, wanted: set[str]) -> tuple[list[str], list[np.ndarray], list[int]]:

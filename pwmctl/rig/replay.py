@@ -14,7 +14,6 @@ where a channel took no sample) and the true signals at the same instants.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
 from collections.abc import Sequence
@@ -24,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from pwmctl.output import RECORD_COLUMNS
 from pwmctl.params import BAR, LPM, MM, RPM, ParameterError, ValveParams
 from pwmctl.rig import kernel
 from pwmctl.rig.plant import initial_state, periodic_full, plant_constants
@@ -39,9 +39,6 @@ COMMAND_COLUMNS = {
     "needle_valve_area_mm2": (1e-6, "needle valve opening [mm^2]"),
 }
 REQUIRED_COLUMNS = ("time_s", "sleeve_command_mm")
-#: The columns of the record a logger writes (``measured.csv``); an empty field is a missing sample.
-RECORD_COLUMNS = ("time_s", "sleeve_command_mm", "load_flow_measured_lpm", "pump_pressure_measured_bar",
-                  "valve_speed_rpm")
 #: The longest command history replayed [s of plant time]: about a minute and a half of computing on one core.
 MAX_REPLAY_S = 600.0
 #: The most samples a replay's two sensors may take together (about 80 MB of record).
@@ -101,21 +98,14 @@ def read_command_history(path: str | Path, params: ValveParams) -> CommandHistor
         what is allowed.
 
     """
+    from pwmctl.output import read_csv_table
+
     file = str(path)
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:  # -sig: a spreadsheet's CSV starts with a BOM
-            lines = [(i + 1, line) for i, line in enumerate(fh.read().splitlines())
-                     if line.strip() and not line.lstrip().startswith("#")]
-    except UnicodeDecodeError as e:
-        raise CommandFileError(f"{file}: not UTF-8 text ({e.reason})") from None
-    except OSError as e:
-        raise CommandFileError(f"{file}: cannot read it ({e.strerror or e})") from None
-    if not lines:
+    header, rows = read_csv_table(path, CommandFileError)
+    if not header:
         raise CommandFileError(f"{file}: empty; a command file has a header ({', '.join(REQUIRED_COLUMNS)}, "
                                "and optionally " + ", ".join(c for c in COMMAND_COLUMNS if c not in
                                                             REQUIRED_COLUMNS) + ") and at least two rows")
-    rows = list(csv.reader([text for _, text in lines]))
-    header = [h.strip() for h in rows[0]]
     for name in header:
         if name not in COMMAND_COLUMNS:
             raise CommandFileError(f"{file}: column {name!r} is not one a command file has (allowed: "
@@ -126,8 +116,8 @@ def read_command_history(path: str | Path, params: ValveParams) -> CommandHistor
         if name not in header:
             raise CommandFileError(f"{file}: no {name} column (the header has {', '.join(header) or 'nothing'}; "
                                    f"required: {', '.join(REQUIRED_COLUMNS)})")
-    if len(rows) < 3:
-        raise CommandFileError(f"{file}: {len(rows) - 1} row(s) after the header; a command file needs at least "
+    if len(rows) < 2:
+        raise CommandFileError(f"{file}: {len(rows)} row(s) after the header; a command file needs at least "
                                "two (the last row's time ends the run)")
     if params.drive is not None and params.drive.valve_on_pump_shaft and "valve_speed_rpm" in header:
         raise CommandFileError(f"{file}: column 'valve_speed_rpm': this plant's valve is on the pump shaft "
@@ -144,9 +134,7 @@ def read_command_history(path: str | Path, params: ValveParams) -> CommandHistor
               "pump_speed_rpm": _field_range(params.drive, "pump_speed") if params.drive else (0.0, 0.0),
               "needle_valve_area_mm2": _field_range(params.load, "needle_valve_area") if params.load else (0.0, 0.0)}
     values: dict[str, list[float]] = {name: [] for name in header}
-    for (line_no, _), fields in zip(lines[1:], rows[1:], strict=True):
-        if len(fields) != len(header):
-            raise CommandFileError(f"{file}: line {line_no} has {len(fields)} fields; the header has {len(header)}")
+    for line_no, fields in rows:
         for name, text in zip(header, fields, strict=True):
             text = text.strip()
             scale = COMMAND_COLUMNS[name][0]
@@ -298,7 +286,7 @@ def replay_commands(params: ValveParams, history: CommandHistory, *, flow_sensor
     flow_stream = SensorStream(flow_sensor, seed, t_start=0.0)
     pressure_stream: SensorStream | None = None  # made with the first chunk (its high-pass start needs it)
     flow_t, flow_v, press_t, press_v = [], [], [], []
-    true_t, true_q, true_p, true_pl, true_x = [], [], [], [], []
+    chunks = []  # each interval's step-end records, for the true signals at the sample instants
     pumped = out = 0.0
     first_p = float(st[kernel.S_P])
     first_va, first_vb = float(st[kernel.S_VA]), float(st[kernel.S_VB])
@@ -342,10 +330,7 @@ def replay_commands(params: ValveParams, history: CommandHistory, *, flow_sensor
         flow_v.append(mf.value)
         press_t.append(mp.t)
         press_v.append(mp.value)
-        for arr, col in ((true_q, kernel.R_Q), (true_p, kernel.R_P), (true_pl, kernel.R_PLOAD),
-                         (true_x, kernel.R_X)):
-            arr.append((rec[:, col], tt))
-        true_t.append(tt)
+        chunks.append(rec)
         pumped += table[:, kernel.F_PUMP_VOLUME].sum()
         out += table[:, kernel.F_LEAK_VOLUME].sum() + table[:, kernel.F_VALVE_VOLUME].sum() + \
             table[:, kernel.F_LOAD_VOLUME].sum()
@@ -365,17 +350,19 @@ def replay_commands(params: ValveParams, history: CommandHistory, *, flow_sensor
     # The valve's speed in force at each instant, as the plant ran it (a pump-shaft valve turns with the pump).
     hold = np.clip(np.searchsorted(np.array(hold_start), instants, side="right") - 1, 0, len(hold_start) - 1)
     speed = np.array(hold_speed)[hold]
-    tt = np.concatenate(true_t)
-    keep = np.concatenate([[True], np.diff(tt) > 0])  # the chunks' shared points once
+    records = np.vstack(chunks)
+    keep = np.concatenate([[True], np.diff(records[:, kernel.R_T]) > 0])  # the chunks' shared points once
+    records = records[keep]
 
-    def at(parts: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
-        return np.interp(instants, tt[keep], np.concatenate([v for v, _ in parts])[keep])
+    def at(column: int) -> np.ndarray:
+        return np.interp(instants, records[:, kernel.R_T], records[:, column])
 
-    measured = {"time_s": instants + t0, "sleeve_command_mm": command / MM, "load_flow_measured_lpm": flow / LPM,
-                "pump_pressure_measured_bar": pressure / BAR, "valve_speed_rpm": speed / RPM}
-    true = {"time_s": instants + t0, "sleeve_command_mm": command / MM, "sleeve_position_mm": at(true_x) / MM,
-            "load_flow_lpm": at(true_q) / LPM, "pump_pressure_bar": at(true_p) / BAR,
-            "load_pressure_bar": at(true_pl) / BAR}
+    si = {"time_s": instants + t0, "sleeve_command_mm": command, "load_flow_measured_lpm": flow,
+          "pump_pressure_measured_bar": pressure, "valve_speed_rpm": speed}
+    measured = {name: si[name] / scale for name, (scale, _) in RECORD_COLUMNS.items()}  # the record format's units
+    true = {"time_s": instants + t0, "sleeve_command_mm": command / MM, "sleeve_position_mm": at(kernel.R_X) / MM,
+            "load_flow_lpm": at(kernel.R_Q) / LPM, "pump_pressure_bar": at(kernel.R_P) / BAR,
+            "load_pressure_bar": at(kernel.R_PLOAD) / BAR}
     return ReplayResult(history=history, measured=measured, true=true, volume_balance_error=balance, params=params)
 
 
