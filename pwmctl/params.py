@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -447,19 +447,100 @@ PRESETS: dict[str, ValveParams] = {
 }
 
 
+def is_preset_file(name: str) -> bool:
+    """Whether ``name`` names a preset file (a path ending in .toml) rather than one of ``PRESETS``."""
+    return name not in PRESETS and str(name).lower().endswith(".toml")
+
+
+def read_preset_file(path: str) -> tuple[str, dict[str, float]]:
+    """Read a preset file: its base preset's name and its overrides (``pwmctl params`` names, display units).
+
+    A preset file (``pwmctl calibrate`` writes them) is TOML::
+
+        preset = "omara-rig"
+        [set]
+        "load.needle_valve_area_mm2" = 0.92
+
+    Raises
+    ------
+    ParameterError
+        Naming the file and the key, the value and what is allowed.
+
+    """
+    import tomllib
+
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as e:
+        raise ParameterError(f"preset file {path}: cannot read it ({e.strerror or e})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ParameterError(f"preset file {path}: not TOML ({e})") from None
+    unknown = sorted(set(data) - {"preset", "set"})
+    if unknown:
+        raise ParameterError(f"preset file {path}: key {unknown[0]!r} is not one a preset file has (allowed: "
+                             "preset, set)")
+    base = data.get("preset")
+    if base not in PRESETS:
+        raise ParameterError(f"preset file {path}: preset = {base!r}: must be one of {', '.join(sorted(PRESETS))}")
+    table = data.get("set", {})
+    if not isinstance(table, dict):
+        raise ParameterError(f"preset file {path}: set must be a table of NAME = VALUE")
+    overrides: dict[str, float] = {}
+
+    def flatten(prefix: str, node: Mapping[str, Any]) -> None:  # "load.x" = 1 or [set.load] x = 1 alike
+        for key, value in node.items():
+            name = f"{prefix}{key}"
+            if isinstance(value, dict):
+                flatten(f"{name}.", value)
+            elif isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ParameterError(f"preset file {path}: set.{name} = {value!r}: must be a number")
+            else:
+                overrides[name] = value
+
+    flatten("", table)
+    return base, overrides
+
+
 def preset(name: str) -> ValveParams:
-    """Return the named parameter preset.
+    """Return the named parameter preset, or the plant of a preset file.
 
     Parameters
     ----------
     name
-        One of ``PRESETS``.
+        One of ``PRESETS``, or the path of a preset file (``*.toml``, :func:`read_preset_file`).
 
     """
+    if is_preset_file(name):
+        base, overrides = read_preset_file(name)
+        try:
+            return with_overrides(PRESETS[base], overrides)
+        except ParameterError as e:
+            raise ParameterError(f"preset file {name}: {e}") from None
     try:
         return PRESETS[name]
     except KeyError:
-        raise ParameterError(f"preset = {name!r} is unknown; allowed: {', '.join(sorted(PRESETS))}") from None
+        raise ParameterError(f"preset = {name!r} is unknown; allowed: {', '.join(sorted(PRESETS))} or a preset "
+                             "file (*.toml, as pwmctl calibrate writes)") from None
+
+
+def write_preset_file(path: str, base: str, overrides: Mapping[str, float], *, comments: Sequence[str] = (),
+                      notes: Mapping[str, str] | None = None) -> None:
+    """Write a preset file: ``comments`` as its header lines, then ``base`` and the overrides.
+
+    ``notes`` are comments written after a value, by name.
+    """
+    import json
+
+    if base not in PRESETS:
+        raise ParameterError(f"preset = {base!r}: a preset file's base must be one of {', '.join(sorted(PRESETS))}")
+    lines = [f"# {c}" for c in comments]
+    lines += [f"preset = {json.dumps(base)}", "", "[set]"]
+    for key, value in overrides.items():
+        note = (notes or {}).get(key)
+        lines.append(f"{json.dumps(key)} = {float(value)!r}" + (f"  # {note}" if note else ""))
+    with open(path, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
 
 
 def iter_parameters(params: Any, prefix: str = "") -> Iterator[tuple[str, float, str, str]]:

@@ -44,6 +44,8 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
     ),
     "calibrate": (
         "pwmctl calibrate --sleeve-factor 3.5 --load-pressure-bar 65 --shaft-rpm 1800 --load-flow-ratio 0.3623",
+        "pwmctl calibrate --preset omara-rig --data out/rec/measured.csv --fit load.needle_valve_area_mm2,"
+        "load.precharge_pressure_bar --set sensors.flow.sample_rate_hz=100 --out out/cal",
     ),
     "study": (
         "pwmctl study accumulator --json",
@@ -52,6 +54,7 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
     "identify": (
         "pwmctl identify --out out/model",
         "pwmctl identify --set load.needle_valve_area_mm2=1.0 --out out/m2",
+        "pwmctl identify --data out/rec/measured.csv --meter-bandwidth-hz 8 --out out/m-rig",
     ),
     "experiment": (
         "pwmctl experiment --preset omara-rig --out out/plan",
@@ -166,10 +169,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_map)
 
     p = sub.add_parser("calibrate", epilog=_examples("calibrate"),
-                       help="fit the porting travel per cycle to a reported QL/QP")
+                       help="fit the porting travel per cycle to a reported QL/QP (--load-flow-ratio), or fit "
+                       "physical parameters of the full plant to a rig's record (--data with --fit)")
     _plant_options(p)
     p.add_argument("--load-flow-ratio", type=_number(0.0, 1.0, low_open=True, high_open=True),
-                   required=True, help="reported QL/QP as a fraction")
+                   help="reported QL/QP as a fraction (the thesis's porting-travel calibration)")
+    p.add_argument("--data", metavar="RECORD", help="a rig's record (CSV or .mat, as pwmctl record reads): fit "
+                   "--fit's parameters to its flow by simulating the full plant on its commands")
+    p.add_argument("--fit", metavar="NAME,NAME", help="with --data: the parameters to fit, by the names `pwmctl "
+                   "params --preset omara-rig` lists, e.g. load.needle_valve_area_mm2,load.precharge_pressure_bar")
+    p.add_argument("--columns", default="", metavar="NAME=SOURCE,...", help="with --data: the file's names for the "
+                   "record's columns, e.g. time_s=t,load_flow_measured_lpm=Q1")
+    p.add_argument("--workers", type=_number(1, 64, integer=True), default=2, metavar="N",
+                   help="with --data: processes for the Jacobian's columns (default 2; 1 runs in this process)")
+    p.add_argument("--out", help="with --data: output folder for preset.toml, calibration.json, calibration.png, "
+                   "flow.csv")
+    p.add_argument("--quiet", action="store_true", help="with --data: no progress lines")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_calibrate)
 
@@ -186,8 +201,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_study)
 
     p = sub.add_parser("identify", epilog=_examples("identify"),
-                       help="identify the cycle-averaged plant from experiments on the switched plant")
+                       help="identify the cycle-averaged plant from experiments on the switched plant, or from a "
+                       "rig's logged record (--data)")
     _plant_options(p, default_preset="omara-rig")
+    p.add_argument("--data", metavar="RECORD",
+                   help="identify from this record (CSV or .mat: time_s, sleeve_command_mm, "
+                   "load_flow_measured_lpm, ...; `pwmctl record` checks one) instead of the simulator; the preset "
+                   "gives the stroke, the valve speed (unless the record logs it) and the averaged model beside it")
+    p.add_argument("--columns", metavar="NAME=SOURCE,...",
+                   help="with --data: map the record's columns onto the logger's names, e.g. time_s=t")
+    p.add_argument("--meter-bandwidth-hz", type=_number(0.1, 1e4, "Hz"),
+                   help="with --data: the flow meter's first-order bandwidth, divided out (default: estimated "
+                   "with the model)")
+    p.add_argument("--validation-fraction", type=_number(0.1, 0.5),
+                   help="with --data: the last part of each operating point held out for validation, in "
+                   "[0.1, 0.5] (default 0.3)")
     p.add_argument("--out", required=True, help="output folder: model.json, frequency_response.csv, PNGs")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_identify)
@@ -301,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: The arguments that name files or folders (by their dest), and how a message names each.
 _PATH_ARGUMENTS = {"scenario": "scenario", "model": "--model", "controller": "controller", "run": "--run",
-                   "to": "--to", "name": "name"}
+                   "to": "--to", "name": "name", "data": "--data"}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -141,7 +141,8 @@ def _plant_options(p: argparse.ArgumentParser, *, operating: bool = True, defaul
     base = preset(default_preset)
     o = base.operating
     p.add_argument("--preset", default=default_preset, metavar="NAME",
-                   help=f"parameter preset: {', '.join(sorted(PRESETS))} (default: {default_preset})")
+                   help=f"parameter preset: {', '.join(sorted(PRESETS))} (default: {default_preset}); or a preset "
+                   "file, FILE.toml, as pwmctl calibrate writes")
     if operating:
         p.add_argument("--sleeve-factor", type=_sleeve_factor, help="sleeve (modulation) factor X = 2x/d (default: the "
                        f"preset's, {o.sleeve_factor:g} in {default_preset})")

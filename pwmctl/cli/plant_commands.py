@@ -16,7 +16,7 @@ from pwmctl.cli.common import (
     _Stages,
     _thesis_params,
 )
-from pwmctl.params import BAR, MM, PRESETS, RPM, iter_parameters
+from pwmctl.params import BAR, MM, RPM, iter_parameters
 
 #: Seconds `pwmctl cycle`, `simulate --start periodic` and `study` give one periodic search of the full plant (a
 #: 10 rpm shaft's would take ten minutes and fail).
@@ -198,9 +198,22 @@ def _cmd_map(args: argparse.Namespace) -> None:
 def _cmd_calibrate(args: argparse.Namespace) -> None:
     from pwmctl.valve.calibrate import calibrate_porting_travel
 
+    data_mode = args.data is not None or args.fit is not None
+    if data_mode and args.load_flow_ratio is not None:
+        raise CliError("give --load-flow-ratio (the porting travel to a reported QL/QP) or --data with --fit (the "
+                       "full plant to a record), not both")
+    if not data_mode and args.load_flow_ratio is None:
+        raise CliError("give --load-flow-ratio FRACTION (the porting travel to a reported QL/QP) or --data RECORD "
+                       "with --fit NAME,... (the full plant's parameters to a record)")
+    if data_mode:
+        _calibrate_to_record(args)
+        return
     # The factor is what is fitted: start from one long enough to admit the requested sleeve factor.
     overrides = [*args.overrides, ("geometry.porting_travel_factor", 20.0)]
     base = _thesis_params(argparse.Namespace(**{**vars(args), "overrides": overrides}))
+    if args.out is not None or args.columns:  # after the plant's checks: those name the value given
+        raise CliError(f"{'--out' if args.out is not None else '--columns'}: only with --data (the porting-travel "
+                       "calibration prints its factor)")
     result = calibrate_porting_travel(base, args.load_flow_ratio)
     out = {
         "porting_travel_factor": result.porting_travel_factor,
@@ -221,6 +234,80 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
     print(f"QL/QP = {100 * out['achieved_load_flow_ratio']:.4f} % (target {100 * args.load_flow_ratio:.4f} %), "
           f"efficiency {100 * out['efficiency']:.2f} %; use it with "
           f"--set geometry.porting_travel_factor={out['porting_travel_factor']:.7g}")
+
+
+def _calibrate_to_record(args: argparse.Namespace) -> None:
+    """``pwmctl calibrate --data RECORD --fit NAME,...``: the full plant's parameters fitted to a record."""
+    from pwmctl.identify.calibration import calibrate_to_record
+    from pwmctl.identify.record import parse_columns, read_record
+    from pwmctl.params import LPM, is_preset_file, read_preset_file, write_preset_file
+    from pwmctl.rig.replay import sensor_overrides
+
+    if args.data is None or args.fit is None:
+        raise CliError("--data RECORD and --fit NAME,NAME go together (the record, and the parameters to fit "
+                       "to it)")
+    plant_overrides, flow_sensor, _ = sensor_overrides(args.overrides)
+    plant_args = argparse.Namespace(**{**vars(args), "overrides": plant_overrides})
+    params = _params_from(plant_args)
+    if params.load is None or params.sleeve is None:
+        raise CliError(f"--data: calibration to a record needs the full plant (a sleeve and a load line); preset "
+                       f"{args.preset!r} has neither (use --preset omara-rig)")
+    names = [n.strip() for n in args.fit.split(",") if n.strip()]
+    record = read_record(args.data, parse_columns(args.columns))
+    _announce_compilation(args.quiet, full_plant=True)
+    progress = None if args.quiet or args.json else (lambda line: print(f"calibrate: {line}", file=sys.stderr,
+                                                                         flush=True))
+    result = calibrate_to_record(params, record, names, flow_sensor=flow_sensor, workers=int(args.workers),
+                                 progress=progress)
+    summary = {**result.to_dict(), "preset": args.preset}
+    if args.out is not None:
+        from pwmctl.output import write_json, write_outputs
+        from pwmctl.reports.calibration_figure import calibration_figure
+        from pwmctl.reports.figures import save_figure
+
+        base, overrides = (read_preset_file(args.preset) if is_preset_file(args.preset) else (args.preset, {}))
+        named = {k: v for k, v in _params_overrides(plant_args).items() if v is not None}
+        overrides = {**overrides, **named, **result.overrides()}
+        notes = {}
+        for n, e in zip(result.names, result.standard_errors, strict=True):
+            why = result.unidentifiable.get(n)
+            notes[n] = f"+- {e:.3g} (1 standard error)" + (f"; unidentifiable: {why}" if why else "")
+        comments = [f"pwmctl preset file, written by pwmctl calibrate --data {args.data} --fit {args.fit}",
+                    f"from the record {args.data} ({result.flow_samples} flow samples): residual "
+                    f"{result.residual_rms / LPM:.4g} L/min RMS (meter noise {result.meter_noise / LPM:.4g}), from "
+                    f"{result.residual_rms_start / LPM:.4g} at the start",
+                    "use it with --preset FILE on any command; the fitted values carry their standard errors"]
+        write_outputs(args.out, {
+            "preset.toml": lambda path: write_preset_file(path, base, overrides, comments=comments, notes=notes),
+            "calibration.json": lambda path: write_json(path, summary),
+            "calibration.png": lambda path: save_figure(calibration_figure(result), path),
+            "flow.csv": result.write_flow_csv,
+        })
+    if args.json:
+        _print_json(summary)
+        return
+    for i, name in enumerate(result.names):
+        flag = f"  UNIDENTIFIABLE: {result.unidentifiable[name]}" if name in result.unidentifiable else ""
+        print(f"{name} = {result.fitted[i]:.6g} +- {result.standard_errors[i]:.3g} {result.units[i]} (start "
+              f"{result.start[i]:.6g}, {100 * (result.fitted[i] / result.start[i] - 1):+.1f} %){flag}")
+    print(f"residual {result.residual_rms / LPM:.4f} L/min RMS (meter noise {result.meter_noise / LPM:.4f}; start "
+          f"{result.residual_rms_start / LPM:.4f}), fit {result.fit_percent:.1f} %, {result.simulations} simulations "
+          f"in {result.wall_time:.0f} s" + (f"; wrote {args.out}/preset.toml, calibration.json, calibration.png, "
+                                            "flow.csv" if args.out is not None else ""))
+    if result.restarts:
+        print(f"note: the fit restarted {result.restarts} time(s) from a lower point 3 standard errors along its "
+              "weakest direction (the first stop was not a minimum)")
+    if result.at_bound:
+        print(f"warning: {', '.join(result.at_bound)} ended at the search's bound (a factor of 2 from the start, "
+              "or the field's range)")
+
+
+def _params_overrides(args: argparse.Namespace) -> dict[str, float | None]:
+    """Return the overrides the plant options give: --set's and the named flags'."""
+    return {**dict(args.overrides), "operating.sleeve_factor": getattr(args, "sleeve_factor", None),
+            "operating.load_pressure_bar": getattr(args, "load_pressure_bar", None),
+            "operating.shaft_speed_rpm": getattr(args, "shaft_rpm", None),
+            "circuit.compliance_scale": args.compliance_scale, "geometry.shaft_diameter_mm": args.shaft_diameter_mm}
 
 
 def _cmd_study(args: argparse.Namespace) -> None:
@@ -290,14 +377,16 @@ def _cmd_experiment(args: argparse.Namespace) -> None:
 
 def _cmd_record(args: argparse.Namespace) -> None:
     from pwmctl.identify.record import RecordError, check_excitation, parse_columns, read_record
-    from pwmctl.params import preset
+    from pwmctl.params import ParameterError, preset
 
-    if args.preset not in PRESETS:
-        raise CliError(f"--preset {args.preset!r}: must be one of {', '.join(sorted(PRESETS))}")
+    try:
+        plant = preset(args.preset)  # a name or a preset file
+    except ParameterError as e:
+        raise CliError(f"--preset {args.preset!r}: {e}") from None
     record = read_record(args.file, parse_columns(args.columns))
     summary = record.summary()
     try:
-        check_excitation(record, stroke=preset(args.preset).full_stroke)
+        check_excitation(record, stroke=plant.full_stroke)
         summary["identifiable"], summary["why_not"] = True, None
     except RecordError as e:
         summary["identifiable"], summary["why_not"] = False, str(e)
@@ -320,6 +409,13 @@ def _cmd_record(args: argparse.Namespace) -> None:
 def _cmd_identify(args: argparse.Namespace) -> None:
     from pwmctl.identify.pipeline import identify
 
+    if args.data is not None:
+        _identify_data(args)
+        return
+    for flag, value in (("--columns", args.columns), ("--meter-bandwidth-hz", args.meter_bandwidth_hz),
+                        ("--validation-fraction", args.validation_fraction)):
+        if value is not None:
+            raise CliError(f"{flag} {value}: only with --data (identification from a record)")
     _announce_compilation(args.quiet)
     params = _params_from(args)
     progress = _Stages("identify", enabled=not args.quiet, bars=("static sweep", "step tests", "AC sweep"))
@@ -329,6 +425,36 @@ def _cmd_identify(args: argparse.Namespace) -> None:
     print(f"{result.model.name}: validation fit {result.validation['fit_percent']:.1f} %, "
           f"sweep error up to {q['max_magnitude_error_db']:.1f} dB / {q['max_phase_error_deg']:.0f} deg in "
           f"{q['band_hz'][0]:g}-{q['band_hz'][1]:g} Hz; wrote {len(files)} files to {args.out}")
+
+
+def _identify_data(args: argparse.Namespace) -> None:
+    from pwmctl.identify.from_record import DataSettings, identify_record
+    from pwmctl.identify.record import parse_columns, read_record
+
+    for flag, value in (("--sleeve-factor", args.sleeve_factor), ("--load-pressure-bar", args.load_pressure_bar)):
+        if value is not None:
+            raise CliError(f"{flag} {value}: not with --data (the record's command sets the operating point)")
+    params = _params_from(args)
+    if params.load is None or params.sleeve is None:
+        raise CliError(f"--preset {args.preset}: identification from a record needs the full plant (a sleeve and a "
+                       "load line; use --preset omara-rig)")
+    record = read_record(args.data, parse_columns(args.columns) if args.columns else None)
+    settings = DataSettings(meter_bandwidth=args.meter_bandwidth_hz,
+                            validation_fraction=0.3 if args.validation_fraction is None else args.validation_fraction)
+    _announce_compilation(args.quiet)
+    progress = _Stages("identify", enabled=not args.quiet, bars=("operating points",))
+    result = identify_record(params, record, settings, progress=progress)
+    files = result.write(args.out)
+    m = result.main
+    band = m.quality["trusted_band_hz"]
+    meter = f"meter {m.meter_bandwidth:.3g} Hz ({'estimated' if m.meter_estimated else 'given'})"
+    trusted = f"from {band[0]:g} to {band[1]:g} Hz" if band else "nowhere"
+    v = m.validation
+    print(f"{m.model.name} from {record.source} ({len(result.parts)} operating point(s), {meter}): held-out fit "
+          f"{v['fit_percent']:.1f} % (the meter's noise allows {v['noise_limited_fit_percent']:.1f} %); the "
+          f"record's estimate is within 1 dB {trusted}; wrote {len(files)} files to {args.out}")
+    for note in result.to_json()["notes"]:
+        print(f"note: {note}")
 
 
 def _cmd_params(args: argparse.Namespace) -> None:

@@ -20,8 +20,9 @@ from pwmctl.identify.record import Record
 from pwmctl.params import ParameterError
 
 
-def cycle_series(record: Record, period: float, *, max_gap: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return the cycle starts [s], the command in force at each [m] and the flow there [m^3/s] (NaN in a gap).
+def cycle_series(record: Record, period: float, *, max_gap: int = 2,
+                 flow_phase: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return the cycle starts [s], the command in force at each [m] and the flow [m^3/s] (NaN in a gap).
 
     Parameters
     ----------
@@ -31,10 +32,15 @@ def cycle_series(record: Record, period: float, *, max_gap: int = 2) -> tuple[np
         The PWM cycle [s].
     max_gap
         The longest run of cycles without a flow sample that is interpolated across.
+    flow_phase
+        Where in each cycle the flow is read, as a fraction of it: 0 at its start, 0.5 at its midpoint (where a
+        slow signal's value is the cycle's mean).
 
     """
     if not (math.isfinite(period) and period > 0):
         raise ParameterError(f"period = {period!r} s: must be a finite number > 0")
+    if not 0.0 <= flow_phase < 1.0:
+        raise ParameterError(f"flow_phase = {flow_phase!r}: must be in [0, 1)")
     t0 = float(record.time[0])
     n = int(math.floor(record.duration / period + 1e-9)) + 1
     grid = t0 + np.arange(n) * period
@@ -44,9 +50,10 @@ def cycle_series(record: Record, period: float, *, max_gap: int = 2) -> tuple[np
     ts, qs = record.time[ok], record.flow[ok]
     if ts.size < 2:
         raise ParameterError(f"{record.source}: fewer than two flow samples")
-    flow = np.interp(grid, ts, qs, left=math.nan, right=math.nan)
+    read = grid + flow_phase * period
+    flow = np.interp(read, ts, qs, left=math.nan, right=math.nan)
     # A grid point further than max_gap cycles from its nearest samples on both sides lies in a gap.
-    after = np.searchsorted(ts, grid, side="left")
+    after = np.searchsorted(ts, read, side="left")
     before = np.clip(after - 1, 0, ts.size - 1)
     after = np.clip(after, 0, ts.size - 1)
     span = ts[after] - ts[before]
@@ -89,6 +96,19 @@ def empirical_response(command: np.ndarray, flow: np.ndarray, period: float, *, 
         ``segments``.
 
     """
+    f, s_uu, s_yy, s_uy, segments = welch_spectra(command, flow, period, segment_s)
+    return response_rows(f, s_uu, s_yy, s_uy, segments, meter_bandwidth_hz=meter_bandwidth_hz,
+                         band_hz=0.5 / period if band_hz is None else band_hz)
+
+
+def welch_spectra(command: np.ndarray, flow: np.ndarray, period: float, segment_s: float, *,
+                  detrend: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """Return Welch's f, S_uu, S_yy, S_uy and the number of segments of a gapless cycle series (SI).
+
+    Hann segments of ``segment_s``, halves overlapping; the series' linear trend is removed first (unless
+    ``detrend`` is False: the caller has removed it) and each segment's mean. Spectra of several stretches pool
+    by summing each weighted by its segments.
+    """
     from scipy import signal
 
     u, y = np.asarray(command, dtype=float), np.asarray(flow, dtype=float)
@@ -97,13 +117,19 @@ def empirical_response(command: np.ndarray, flow: np.ndarray, period: float, *, 
     if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
         raise ParameterError("command and flow: must be finite (give a part of the record without gaps)")
     kw, segments = _welch_setup(u.size, period, segment_s)
-    fs = 1.0 / period
-    u = signal.detrend(u)
-    y = signal.detrend(y)
+    if detrend:
+        u = signal.detrend(u)
+        y = signal.detrend(y)
     f, s_uu = signal.welch(u, **kw)
     _, s_yy = signal.welch(y, **kw)
     _, s_uy = signal.csd(u, y, **kw)  # scipy's csd(x, y) = E[conj(X) Y]: the response is S_uy / S_uu
-    top = 0.5 * fs if band_hz is None else band_hz
+    return f, s_uu, s_yy, s_uy, segments
+
+
+def response_rows(f: np.ndarray, s_uu: np.ndarray, s_yy: np.ndarray, s_uy: np.ndarray, segments: int, *,
+                  band_hz: float, meter_bandwidth_hz: float | None = None) -> list[dict[str, Any]]:
+    """Return :func:`empirical_response`'s rows from (pooled) spectra over ``segments`` segments."""
+    top = band_hz
     rows = []
     for k in range(1, f.size):
         if f[k] > top * (1 + 1e-12) or s_uu[k] <= 0:

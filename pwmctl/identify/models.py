@@ -190,7 +190,9 @@ class DelayedModel:
         sys_d = self.discrete
         A, B, C, D = (np.asarray(m, dtype=complex) for m in (sys_d.A, sys_d.B, sys_d.C, sys_d.D))
         eye = np.eye(A.shape[0])
-        return np.array([(C @ np.linalg.solve(zi * eye - A, B) + D)[0, 0] for zi in z])
+        # One batched solve (the same LAPACK solve per frequency as a loop, at a fraction of the overhead).
+        x = np.linalg.solve(z[:, None, None] * eye - A, np.broadcast_to(B, (z.size, *B.shape)))
+        return (C @ x)[:, 0, 0] + D[0, 0]
 
     @property
     def dc_gain(self) -> float:

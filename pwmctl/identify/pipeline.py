@@ -29,7 +29,7 @@ from pwmctl.identify.experiments import (
     static_sweep,
     step_test,
 )
-from pwmctl.identify.fitting import fit_model, nrmse_fit, simulate_model
+from pwmctl.identify.fitting import STRUCTURES, fit_candidates, nrmse_fit, simulate_model
 from pwmctl.identify.models import DelayedModel
 from pwmctl.identify.nonlinear import NonlinearModel, nonlinear_model, table_check, validation_records
 from pwmctl.output import json_ready, read_json
@@ -252,29 +252,16 @@ def identify(
              "time_constant": float(np.mean(taus)) if taus else 1.0, "delay": 0.005}
     f_line = _natural_frequency(point)
     candidates, models = [], {}
-    for order, with_actuator in ((1, False), (2, False), (3, False), (3, True), (4, True)):
-        # Order 3 carries the load line's resonance, which may lie above the PWM Nyquist frequency and alias
-        # into the band as a sharp peak: start it where the measured peak says it is (see _resonance_seeds).
-        if with_actuator and order == 3:  # start from the best order-3 fit, plus an actuator
-            x3 = models[(3, False)][1]
-            fits = [fit_model(sweep, T, order, guess, actuator=True, start=np.r_[x3, 40.0, 0.7])]
-        elif with_actuator:  # order 4: the order-3 + actuator fit with a zero at infinity to start
-            x3a = models[(3, True)][1]
-            fits = [fit_model(sweep, T, order, guess, actuator=True, start=np.r_[x3a[:4], 0.0, x3a[4:]])]
-        elif order == 3:
-            fits = [fit_model(sweep, T, order, {**guess, "resonance_hz": f, "damping": 0.02})
-                    for f in _resonance_seeds(sweep, T, f_line)]
-        else:
-            fits = [fit_model(sweep, T, order, guess)]
-        model, crit = min(fits, key=lambda mc: mc[1]["rss"])
-        x_fit = crit.pop("x")
+    # Order 3 carries the load line's resonance, which may lie above the PWM Nyquist frequency and alias into the
+    # band as a sharp peak: it starts where the measured peak says it is (see _resonance_seeds).
+    for model, crit, _ in fit_candidates(sweep, T, guess, STRUCTURES, _resonance_seeds(sweep, T, f_line),
+                                         damping=0.02):
         crit["estimation_fit_percent"] = _time_fit(model, u_est, y_est)[0]
         crit["validation_fit_percent"] = _time_fit(model, u_val, y_val)[0]
-        crit["delay_ms"] = model.delay * 1e3
         candidates.append(crit)
-        models[(order, with_actuator)] = (model, x_fit)
+        models[(crit["order"], crit["actuator"])] = model
     best = min(candidates, key=lambda c: c["bic"])
-    model = models[(best["order"], best["actuator"])][0]
+    model = models[(best["order"], best["actuator"])]
     averaged = averaged_model(point)
     fit_val, ym_val = _time_fit(model, u_val, y_val)
     fit_est, ym_est = _time_fit(model, u_est, y_est)
@@ -306,7 +293,7 @@ def identify(
     return IdentificationResult(point=point, model=model, averaged=averaged, candidates=candidates, sweep=sweep,
                                 static=static, steps=steps, validation=validation, estimation=estimation,
                                 schedule=schedule, quality=quality, nonlinearity=notes,
-                                candidate_models={key: m for key, (m, _) in models.items()},
+                                candidate_models=models,
                                 nonlinear=nonlinear, nonlinear_validation=records, nonlinear_table_check=table)
 
 

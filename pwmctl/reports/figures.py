@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import matplotlib
@@ -9,7 +10,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from pwmctl.params import BAR, LPM, RPM  # noqa: E402
+from pwmctl.params import BAR, LPM, MM, RPM  # noqa: E402
 
 if TYPE_CHECKING:
     from pwmctl.valve.simulate import Trajectory
@@ -282,5 +283,63 @@ def plan_figure(plan: Any) -> Any:
         ax.set_title(f"{e.name}: {e.description}", fontsize=8)
         ax.grid(True, alpha=0.3)
     axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    return fig
+
+
+def data_bode_figure(result: Any) -> Any:
+    """Bode plot of a record's identification: its estimate with two-sigma bounds, the model, the averaged model."""
+    import numpy as np
+
+    rows = result.frequency_rows()
+    f = np.array([r["frequency_hz"] for r in rows])
+    fine = np.logspace(np.log10(f.min()) - 0.3, np.log10(0.5 / result.period * 0.999), 300)
+    hm = result.main.model.discrete_response(fine)
+    ha = result.averaged.discrete_response(fine)
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(7, 7), sharex=True)
+    scale = MM / LPM  # (m^3/s)/m -> (L/min)/mm
+    mag = np.array([r["magnitude"] for r in rows])
+    ax_m.fill_between(f, [r["magnitude_low"] for r in rows], [r["magnitude_high"] for r in rows], color="0.85",
+                      step="mid", label="record, two-sigma bounds")
+    ax_m.loglog(f, mag, "k.", ms=3, label="record (Welch estimate)")
+    ax_m.loglog(fine, np.abs(hm) * scale, "C0-", label=result.main.model.name)
+    ax_m.loglog(fine, np.abs(ha) * scale, "C1--", label="physics-based averaged (the preset)")
+    phase = np.degrees(np.unwrap(np.radians([r["phase_deg"] for r in rows])))
+    bound = np.array([r["phase_bound_deg"] for r in rows])
+    ax_p.fill_between(f, phase - bound, phase + bound, color="0.85", step="mid")
+    ax_p.semilogx(f, phase, "k.", ms=3)
+    ax_p.semilogx(fine, np.degrees(np.unwrap(np.angle(hm))), "C0-")
+    ax_p.semilogx(fine, np.degrees(np.unwrap(np.angle(ha))), "C1--")
+    for ax in (ax_m, ax_p):
+        ax.grid(True, which="both", alpha=0.3)
+    ax_m.set_ylabel("|load flow / sleeve| [(L/min)/mm]")
+    ax_p.set_ylabel("phase [deg]")
+    ax_p.set_xlabel("frequency [Hz]")
+    ax_m.legend(fontsize=8)
+    ax_m.set_title(f"Identified from {Path(result.record.source).name}: sleeve command to cycle-mean load flow",
+                   fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def data_validation_figure(result: Any) -> Any:
+    """Plot a record's operating points: the measured flow against the model, the held-out part marked."""
+    import numpy as np
+
+    parts = result.parts
+    fig, axes = plt.subplots(len(parts), 1, figsize=(8, 3 * len(parts)), squeeze=False)
+    for ax, p in zip(axes[:, 0], parts):
+        v = p.validation
+        t = np.asarray(v["t"])
+        ax.plot(t, np.asarray(v["y"]) / LPM, "0.5", lw=0.6, label="measured (on the cycle grid)")
+        ax.plot(t, np.asarray(v["y_model"]) / LPM, "C0", lw=1.0,
+                label=f"model; held-out fit {v['fit_percent']:.1f} % (noise allows "
+                      f"{v['noise_limited_fit_percent']:.1f} %)")
+        ax.axvspan(t[v["split"]], t[-1], color="C2", alpha=0.08, label="held out")
+        ax.set_ylabel("load flow [L/min]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right")
+        ax.set_title(f"operating point at {p.command_mean / MM:.2f} mm", fontsize=9)
+    axes[-1, 0].set_xlabel("time [s]")
     fig.tight_layout()
     return fig

@@ -311,6 +311,8 @@ def replay_commands(params: ValveParams, history: CommandHistory, *, flow_sensor
                                   f"t = {a + t0:g} to {b + t0:g} s)")
         rec = rec[:nrec].copy()
         rec[-1, kernel.R_T] = b  # the kernel's last step may end an ulp short of b: a sample at b is taken
+        if rec.shape[0] > 2 and rec[-2, kernel.R_T] >= b:  # a step before it ended at b already (or an ulp past)
+            rec = np.delete(rec, -2, axis=0)
         if last is not None:  # a chunk starts with the previous chunk's last point
             rec = np.vstack([last, rec[1:]])
         last = rec[-1].copy()
