@@ -97,3 +97,31 @@ def test_a_model_without_the_nonlinear_model_is_named(tmp_path, capsys):
     assert "old.json" in err and "no nonlinear_model" in err and "Traceback" not in err
     assert main(["run", str(tmp_path / "s.toml"), "--quiet"]) == 0
     assert "no physical limit: old.json has no nonlinear model" in capsys.readouterr().out
+
+
+def test_ctrl_c_inside_ipopt_is_noted_though_casadi_swallows_it():
+    """casadi ends IPOPT's solve as failed on Ctrl-C; the limit sees that one came (and pwmctl exits 130)."""
+    import os
+    import signal
+
+    import casadi as ca
+
+    from pwmctl.closedloop.limit import _interrupts_kept
+
+    opti = ca.Opti()
+    x = opti.variable(4000)
+    opti.minimize(ca.sumsqr(ca.sin(x) - ca.cos(ca.cumsum(x)) / 4000))
+    opti.solver("ipopt", {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": 3000,
+                          "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-14})
+    before = signal.getsignal(signal.SIGINT)
+
+    def at_iteration(k: int) -> None:  # Ctrl-C while IPOPT iterates (sent at its third iteration, so always there)
+        if k == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    opti.callback(at_iteration)
+    with _interrupts_kept() as seen:
+        with pytest.raises(RuntimeError, match="Solver failed"):  # swallowed: a failed solve, not the interrupt
+            opti.solve()
+    assert seen == [signal.SIGINT]
+    assert signal.getsignal(signal.SIGINT) is before

@@ -119,3 +119,29 @@ def test_a_disturbance_beyond_any_rig_is_refused_naming_its_key(tmp_path, capsys
     assert main(["scenario", "check", str(bad)]) == 2
     assert "disturbances[0].needle_valve_area_mm2 = 1e+308: must be a number in (0, 1000] mm^2" in \
         capsys.readouterr().err
+
+
+def test_a_scenario_takes_a_preset_file_under_its_own_set(tmp_path, capsys):
+    """plant.preset may be a preset file (pwmctl calibrate --data writes them), relative to the scenario's folder."""
+    from pwmctl.params import preset, with_overrides
+
+    (tmp_path / "cal").mkdir()
+    (tmp_path / "cal" / "preset.toml").write_text(
+        'preset = "omara-rig"\n[set]\n"load.needle_valve_area_mm2" = 0.85\n"load.precharge_pressure_bar" = 9.5\n')
+    text = (ROOT / "scenarios" / "setpoint-step.toml").read_text()
+    path = tmp_path / "s.toml"
+    path.write_text(text.replace('preset = "omara-rig"', 'preset = "cal/preset.toml"\nset = { '
+                                 '"load.precharge_pressure_bar" = 9.0 }'))
+    scenario = load_scenario(path)
+    # The file's values, the scenario's own set over them; and the scenario holds them, written out whole.
+    assert scenario.params == with_overrides(preset("omara-rig"), {"load.needle_valve_area_mm2": 0.85,
+                                                                    "load.precharge_pressure_bar": 9.0})
+    assert scenario_to_dict(scenario)["plant"] == {"preset": "omara-rig", "set": {
+        "load.needle_valve_area_mm2": 0.85, "load.precharge_pressure_bar": 9.0}}
+    (tmp_path / "cal" / "preset.toml").write_text('preset = "omara-rig"\n[set]\n"load.needle_valve_area_mm2" = -1\n')
+    with pytest.raises(ParameterError, match=r"plant.preset = \"cal/preset.toml\": preset file .*needle_valve_area"):
+        load_scenario(path)
+    path.write_text(text.replace('preset = "omara-rig"', 'preset = "none.toml"'))
+    assert main(["run", str(path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "none.toml" in err and "cannot read it" in err and len(err.strip().splitlines()) == 1

@@ -23,9 +23,13 @@ plant permits.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import signal
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -102,6 +106,37 @@ def plant_after(params: ValveParams, kind: str, value: float) -> ValveParams:
     raise ParameterError(f"kind = {kind!r}: the averaged model carries only {', '.join(MODELLED)} changes")
 
 
+@contextlib.contextmanager
+def _interrupts_kept() -> Iterator[list[int]]:
+    """Note each SIGINT and SIGTERM while the block runs, then pass it to the handler that was there.
+
+    casadi polls for Ctrl-C inside IPOPT, takes the KeyboardInterrupt that the handler raises and ends the solve
+    as failed ("NonIpopt_Exception_Thrown"), so the interrupt never reaches the caller: the list it yields says
+    that one came. Outside the main thread (no handlers can be set there) it yields an empty list.
+    """
+    seen: list[int] = []
+    previous: dict[int, Any] = {}
+
+    def noted(signum: int, frame: Any) -> None:
+        seen.append(signum)
+        handler = previous[signum]
+        if callable(handler):
+            handler(signum, frame)
+        elif handler != signal.SIG_IGN:
+            raise KeyboardInterrupt
+
+    if threading.current_thread() is not threading.main_thread():
+        yield seen
+        return
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        previous[signum] = signal.signal(signum, noted)
+    try:
+        yield seen
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
 def optimal_commands(model: NonlinearModel, z0: np.ndarray, u_prev: float, x_target: float, p: np.ndarray,
                      samples: int, stroke: tuple[float, float], rate_limit: float) -> dict[str, Any]:
     """Solve the minimum-IAE problem of the module docstring over ``samples`` samples from state ``z0``.
@@ -137,12 +172,15 @@ def optimal_commands(model: NonlinearModel, z0: np.ndarray, u_prev: float, x_tar
                           "ipopt.max_iter": 500, "ipopt.tol": 1e-8, "ipopt.bound_relax_factor": 0.0,
                           "ipopt.hessian_approximation": "limited-memory"})
     started = time.perf_counter()
-    try:
-        sol = opti.solve()
-        status = "solved"
-    except RuntimeError:
-        sol = opti.debug
-        status = "not solved: " + str(opti.stats().get("return_status", "unknown"))
+    with _interrupts_kept() as interrupted:
+        try:
+            sol = opti.solve()
+            status = "solved"
+        except RuntimeError:
+            if interrupted:  # casadi turned Ctrl-C (or TERM) in IPOPT into a failed solve: it was the user's
+                raise KeyboardInterrupt from None
+            sol = opti.debug
+            status = "not solved: " + str(opti.stats().get("return_status", "unknown"))
     seconds = time.perf_counter() - started
     u = np.asarray(sol.value(U), dtype=float).reshape(-1) * MM
     # IPOPT meets its constraints to its tolerance (and relaxes bounds by 1e-8 by default): put the commands

@@ -8,7 +8,9 @@ unit (``duration_s``, ``initial_lpm``, ``needle_valve_area_mm2``); the dataclass
 Keys (defaults in brackets; ``*`` marks a required key)::
 
     name [file stem], description [""], duration_s* (0, 600], seed [0] integer >= 0
-    [plant]       preset*, set [{}] (dotted display names of `pwmctl params`, values in their unit)
+    [plant]       preset* (a name, or a preset file *.toml relative to the scenario's folder, as pwmctl calibrate
+                  --data writes), set [{}] (dotted display names of `pwmctl params`, values in their unit; over
+                  the preset file's)
     [model]       file (relative to the scenario's folder) | builtin (a shipped model: "omara-rig"), one of them*
     [controller]  kind* pi|pid|scheduled-pi|scheduled-pid|mpc|nmpc, feedback [estimate]|measurement,
                   sample_time_s [model's], stroke_min_mm [0], stroke_max_mm [full stroke], rate_limit_mm_per_s [400]
@@ -103,6 +105,8 @@ from pwmctl.params import (
     UNITS,
     ParameterError,
     ValveParams,
+    is_preset_file,
+    read_preset_file,
     with_overrides,
 )
 
@@ -196,10 +200,25 @@ def _flatten(table: _Table, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _read_plant(root: _Table) -> tuple[str, dict[str, float], ValveParams]:
+def _read_plant(root: _Table, folder: Path) -> tuple[str, dict[str, float], ValveParams]:
     plant = root.table("plant", required=True, allowed="a table with preset and, optionally, set")
     plant.only(["preset", "set"])
-    name = plant.read(_PRESET)
+    given = plant.data.get("preset")
+    from_file: dict[str, float] = {}
+    if isinstance(given, str) and is_preset_file(given):
+        # A preset file (pwmctl calibrate --data writes them), relative to the scenario's folder: its base preset
+        # and its values, under the scenario's own plant.set. The scenario then holds them, and writes them out.
+        try:
+            name, from_file = read_preset_file(str(folder / given))
+        except ParameterError as e:
+            raise ScenarioError(f"{root.file}: plant.preset = {_value(given)}: {e}") from None
+        try:
+            with_overrides(PRESETS[name], from_file)
+        except ParameterError as e:
+            raise ScenarioError(f"{root.file}: plant.preset = {_value(given)}: preset file {folder / given}: "
+                                f"{e}") from None
+    else:
+        name = plant.read(_PRESET)
     base = PRESETS[name]
     settings = plant.table("set")
     groups = [f.name for f in dataclasses.fields(ValveParams)]
@@ -219,6 +238,7 @@ def _read_plant(root: _Table) -> tuple[str, dict[str, float], ValveParams]:
         if problem:
             raise ScenarioError(f"{root.file}: {where} = {_value(value)}: {problem}")
         overrides[key] = _as_float(value)
+    overrides = {**from_file, **overrides}
     try:
         params = with_overrides(base, overrides)
     except ParameterError as e:
@@ -379,7 +399,7 @@ def scenario_from_dict(data: Mapping[str, Any], path: str | Path) -> Scenario:
     root.only(_TOP_KEYS)
     top = {name: root.read(rule if name != "name" else rule.within(default=path.stem)) for name, rule in
            _rules(Scenario)}
-    preset_name, overrides, params = _read_plant(root)
+    preset_name, overrides, params = _read_plant(root, path.parent)
     model = root.table("model", required=True, allowed="a table with file or builtin")
     model.only(["file", "builtin"])
     builtin = None

@@ -142,7 +142,10 @@ def scenario_schema() -> dict[str, Any]:
     properties = {
         **top,
         "plant": {"type": "object", "additionalProperties": False, "required": ["preset"],
-                  "properties": {"preset": rule_schema(_PRESET), "set": _plant_set()}},
+                  "properties": {"preset": {"anyOf": [rule_schema(_PRESET), {
+                      "type": "string", "pattern": r"\.[Tt][Oo][Mm][Ll]$",
+                      "description": "a preset file (pwmctl calibrate --data writes them), relative to the "
+                                     "scenario's folder"}]}, "set": _plant_set()}},
         "model": model,
         "controller": controller,
         "estimator": _table(EstimatorSpec),
