@@ -109,7 +109,7 @@ def test_the_model_from_a_record_matches_the_switched_plants_ac_sweep(identified
 
     Through the logger's missing samples, offset and drift. Above about 1.5 Hz the record's own estimate is
     noise: the match there rests on the model's form, and on the preset's sleeve loop and PWM edge being the
-    rig's (the README says so, with the spread over other noise seeds: 8 of 10 identifications hold 10 Hz).
+    rig's (the README says so, with the spread over other noise seeds: 7 of 10 identifications hold 10 Hz).
     """
     result = identified[which]
     err_db, err_deg = _sweep_error(result.main.model, identified["sweep"], SWEEP_HZ)
