@@ -27,10 +27,17 @@ def _marked(mark: str) -> list[int]:
     return found
 
 
+def _user_signals() -> None:
+    """In the child: Ctrl-C and TERM as a user's shell leaves them (the test runner's own may ignore SIGINT, and an
+    ignored signal stays ignored across exec, so Python would not install its KeyboardInterrupt handler)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _start(argv, mark, **kwargs):
     env = {**os.environ, "PWMCTL_TEST_MARK": mark}
     return subprocess.Popen(PWMCTL + argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            **kwargs)
+                            preexec_fn=_user_signals, **kwargs)
 
 
 def _wait_gone(mark: str, seconds: float = 15.0) -> list[int]:

@@ -113,15 +113,19 @@ def test_ctrl_c_inside_ipopt_is_noted_though_casadi_swallows_it():
     opti.minimize(ca.sumsqr(ca.sin(x) - ca.cos(ca.cumsum(x)) / 4000))
     opti.solver("ipopt", {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": 3000,
                           "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-14})
-    before = signal.getsignal(signal.SIGINT)
+    # Ctrl-C as Python sets it up for a command (the test runner's process may have it ignored).
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
 
     def at_iteration(k: int) -> None:  # Ctrl-C while IPOPT iterates (sent at its third iteration, so always there)
         if k == 3:
             os.kill(os.getpid(), signal.SIGINT)
 
     opti.callback(at_iteration)
-    with _interrupts_kept() as seen:
-        with pytest.raises(RuntimeError, match="Solver failed"):  # swallowed: a failed solve, not the interrupt
-            opti.solve()
-    assert seen == [signal.SIGINT]
-    assert signal.getsignal(signal.SIGINT) is before
+    try:
+        with _interrupts_kept() as seen:
+            with pytest.raises(RuntimeError, match="Solver failed"):  # swallowed: a failed solve, not the interrupt
+                opti.solve()
+        assert seen == [signal.SIGINT]
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler there is back
+    finally:
+        signal.signal(signal.SIGINT, before)
