@@ -27,7 +27,6 @@ record shows instead of to an AC sweep of the switched plant:
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -178,10 +177,7 @@ def interpolation_response(sample_times: np.ndarray, grid: np.ndarray, frequency
     from the interpolated series carries. It is 1 where the samples fall on the read instants, and sinc^2(f D)
     for an asynchronous logger whose samples fall anywhere in between.
     """
-    after = np.clip(np.searchsorted(sample_times, grid, side="right"), 1, sample_times.size - 1)
-    t_a, t_b = sample_times[after - 1], sample_times[after]
-    span = t_b - t_a
-    a = np.clip((grid - t_a) / span, 0.0, 1.0)
+    a, span = _interpolation_fractions(sample_times, grid)
     w = 2 * math.pi * np.asarray(frequency, dtype=float)[:, None]
     total = np.zeros(w.shape[0], dtype=complex)
     for k in range(0, a.size, 20_000):  # in chunks: frequencies x reads of an hour's record would not fit
@@ -195,10 +191,16 @@ def interpolation_noise_factor(sample_times: np.ndarray, reads: np.ndarray) -> f
 
     A value read a fraction a of the way between two samples carries (1 - a)^2 + a^2 of their noise's variance.
     """
+    a, _ = _interpolation_fractions(sample_times, reads)
+    return float(np.sqrt(np.mean((1 - a) ** 2 + a**2)))
+
+
+def _interpolation_fractions(sample_times: np.ndarray, reads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return where each read falls between its two samples (0 to 1) and their spacing [s]."""
     after = np.clip(np.searchsorted(sample_times, reads, side="right"), 1, sample_times.size - 1)
     t_a, t_b = sample_times[after - 1], sample_times[after]
-    a = np.clip((reads - t_a) / (t_b - t_a), 0.0, 1.0)
-    return float(np.sqrt(np.mean((1 - a) ** 2 + a**2)))
+    span = t_b - t_a
+    return np.clip((reads - t_a) / span, 0.0, 1.0), span
 
 
 def _gapless_runs(ok: np.ndarray) -> list[tuple[int, int]]:
@@ -327,6 +329,7 @@ class PointIdentification:
     quality: dict[str, Any]
     meter_std: float | None = None
     notes: list[str] = field(default_factory=list)
+    averaged: DelayedModel | None = None  # the preset's physics-based averaged model at this point
 
 
 @dataclass(frozen=True)
@@ -402,7 +405,6 @@ def _identify_part(part: _Part, point: IdentificationPoint, settings: DataSettin
     ok = np.isfinite(flow)
     est = ok.copy()
     est[split:] = False
-
     meter = crit.get("meter_bandwidth_hz", settings.meter_bandwidth)
     meter_std = crit.get("meter_bandwidth_std_hz")
     # The time domain: the model on the whole part's command, through the meter, against the held-out flow; the
@@ -459,12 +461,10 @@ class DataIdentificationResult:
         """The operating point the model file describes: the longest."""
         return max(self.parts, key=lambda p: p.stop_s - p.start_s)
 
-    @functools.cached_property
+    @property
     def averaged(self) -> DelayedModel:
         """The preset's physics-based averaged model at the main operating point."""
-        from pwmctl.identify.averaged import averaged_model
-
-        return averaged_model(self.main.point)
+        return self.main.averaged
 
     def operating_point(self) -> dict[str, float]:
         """Return model.json's operating point (display units): the record's command and flow."""
@@ -622,8 +622,9 @@ def identify_record(params: ValveParams, record: Record, settings: DataSettings 
         line_hz = hydraulic_natural_frequency(point.params, point.load_pressure)
         # The PWM edge's phase in the cycle is the geometry's at this command (the averaged model's, 2x/S): a record
         # sees a millisecond of delay no better than the sleeve loop.
-        edge = averaged_model(point).edge_phase
-        identified = _identify_part(part, point, settings, line_hz, servo, edge)
+        averaged = averaged_model(point)
+        identified = _identify_part(part, point, settings, line_hz, servo, averaged.edge_phase)
+        identified.averaged = averaged
         if abs(point.load_flow - identified.flow_mean) > 0.05 * abs(identified.flow_mean):
             notes.append(f"{where}: the preset's plant at the record's mean command {identified.command_mean / MM:.3f}"
                          f" mm delivers {point.load_flow / LPM:.3f} L/min, the record {identified.flow_mean / LPM:.3f}"
