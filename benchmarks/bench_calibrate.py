@@ -1,8 +1,9 @@
 """Speed of one calibration to a record (issue 16, item 6: four parameters within 5 minutes on this machine).
 
-    python benchmarks/bench_calibrate.py [--record-s 40] [--params a,b,c,d] [--workers 2] [--progress]
+    python benchmarks/bench_calibrate.py [--record-s 40] [--params a,b,c,d] [--prbs-mm 0.5] [--workers 2] [--progress]
 
-The record: omara-rig with each parameter 12 % off, a PRBS of 1 mm about 8 L/min, a 100 Hz meter with its noise
+The record: omara-rig with each parameter 12 % off, a PRBS of 0.5 mm about 8 L/min (at 1 mm the load line rings:
+see :func:`pwmctl.identify.calibration.load_line_ringing`), a 100 Hz meter with its noise
 doubled and 5 % of its samples missing. Prints the wall time, the simulations, the time per simulation and what
 the fit found. The four: the precharge, the needle, the bulk modulus and the end accumulator's precharge (at
 8 L/min their standard errors at omara-rig are 3.2, 0.23, 0.44 and 1.5 %, |correlation| at most 0.92; the sleeve
@@ -31,13 +32,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--record-s", type=float, default=40.0)
     parser.add_argument("--params", default=FOUR)
+    parser.add_argument("--prbs-mm", type=float, default=0.5)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--progress", action="store_true")
     args = parser.parse_args()
     names = args.params.split(",")
     nominal = {n: v for n, v, *_ in iter_parameters(preset("omara-rig"))}
     truth = {n: nominal[n] * (1.12 if i % 2 else 0.88) for i, n in enumerate(names)}
-    record, meter = perturbed_record(truth, prbs_history(8.0, args.record_s), seed=1)
+    record, meter = perturbed_record(truth, prbs_history(8.0, args.record_s, args.prbs_mm), seed=1)
     start = time.perf_counter()
     result = calibrate_to_record(preset("omara-rig"), record, names, flow_sensor=meter, workers=args.workers,
                                  progress=print if args.progress else None)
@@ -50,7 +52,8 @@ def main() -> None:
           f"samples): {wall:.0f} s of wall time ({300 / wall:.1f}x inside the 5 minutes), {result.evaluations} "
           f"evaluations, {result.simulations} simulations ({wall / result.simulations:.2f} s each, {args.workers} "
           f"workers); residual {result.residual_rms / LPM:.4f} L/min against the meter's "
-          f"{result.meter_noise / LPM:.4f}")
+          f"{result.meter_noise / LPM:.4f}; the load line rings over {result.ringing_seconds:.1f} s (ripple up to "
+          f"{result.ringing_ratio:.1f}x the periodic state's)")
 
 
 if __name__ == "__main__":

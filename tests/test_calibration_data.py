@@ -87,6 +87,8 @@ def test_calibration_recovers_the_perturbed_parameters_within_two_standard_error
     assert data["residual_rms_start_lpm"] > 1.1 * data["residual_rms_lpm"]
     assert {f.name for f in calibrated.iterdir()} >= {"preset.toml", "calibration.json", "calibration.png",
                                                        "flow.csv"}
+    ringing = data["load_line_ringing"]  # 0.5 s holds: the line's mode is not swept through the PWM
+    assert ringing["seconds"] == 0 and ringing["largest_ripple_ratio"] < ringing["factor"], ringing
 
 
 def test_the_preset_file_round_trips_through_preset_on_other_commands(calibrated, record, capsys):
@@ -216,3 +218,52 @@ def test_the_method_is_unbiased_and_its_standard_errors_match_the_scatter_over_n
     z = np.array(errors) / se
     assert np.all(np.abs(z.std(axis=0) - 1) < 0.1), z.std(axis=0)
     assert np.all(np.mean(np.abs(z) <= 2, axis=0) >= 0.93), np.mean(np.abs(z) <= 2, axis=0)
+
+
+@pytest.mark.parametrize("needle_mm2, rings", [(0.8 * 1.18, True), (0.8, False)])
+def test_the_load_line_ringing_is_found_where_a_step_drives_the_line_mode_through_the_pwm(needle_mm2, rings):
+    """A step of 2 mm from 6.5 L/min's command: at a needle 18 % open, the load pressure falls through the band
+    where the frictionless line's mode meets the PWM and its ripple grows about 20-fold and decays; at omara-rig's
+    needle (higher pressure) the step's own transient raises it less than 4-fold."""
+    from pwmctl.identify.calibration import load_line_ringing
+
+    plant = with_overrides(preset("omara-rig"), {"load.needle_valve_area_mm2": needle_mm2,
+                                                 "load.precharge_pressure_bar": 11.5})
+    history = CommandHistory(source="step", time=np.array([0.0, 2.0, 8.0]),
+                             sleeve_command=np.array([10.73, 12.73, 12.73]) * MM)
+    result = replay_commands(plant, history, flow_sensor=FlowSensorParams(sample_rate=1000.0, noise_std=0.0,
+                                                                         quantization=0.0),
+                             pressure_sensor=PressureSensorParams(sample_rate=1.0), rtol=1e-3)
+    t = result.true["time_s"] - 2.0  # the first 2 s, the periodic state at 10.73 mm, are the quiet reference
+    windows, ratio = load_line_ringing(t, result.true["load_pressure_bar"])
+    if rings:
+        assert ratio > 10, ratio
+        assert windows and 0.5 <= windows[0][0] <= 2.0 and windows[-1][1] <= 5.0, windows  # grows, then decays
+    else:
+        assert ratio < 4, ratio
+        assert windows == []
+
+
+def test_calibration_warns_where_the_fitted_plant_rings(tmp_path, capsys):
+    """A record whose step drives the line through its resonance with the PWM: the command names the windows."""
+    plant = with_overrides(preset("omara-rig"), {"load.needle_valve_area_mm2": 0.8 * 1.18,
+                                                 "load.precharge_pressure_bar": 11.5})
+    history = CommandHistory(source="step", time=np.array([0.0, 3.0, 9.0]),
+                             sleeve_command=np.array([10.73, 12.73, 12.73]) * MM)
+    meter = FlowSensorParams(sample_rate=100.0, noise_std=NOISE_LPM * LPM)
+    result = replay_commands(plant, history, flow_sensor=meter, pressure_sensor=PressureSensorParams(
+        sample_rate=100.0), seed=3)
+    path = tmp_path / "ringing.csv"
+    write_columns_csv(path, result.measured, exact=True, empty_nan=True)
+    out = tmp_path / "cal"
+    code = main(["calibrate", "--preset", "omara-rig", "--data", str(path), "--fit", "load.needle_valve_area_mm2",
+                 "--set", "load.precharge_pressure_bar=11.5", "--set", "sensors.flow.sample_rate_hz=100",
+                 "--set", f"sensors.flow.noise_std_lpm={NOISE_LPM}", "--quiet", "--workers", "1", "--out",
+                 str(out)])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "warning: the fitted plant's load line rings over" in printed, printed
+    ringing = json.loads((out / "calibration.json").read_text())["load_line_ringing"]
+    assert ringing["largest_ripple_ratio"] > ringing["factor"] and ringing["seconds"] > 0
+    first = ringing["windows_s"][0]
+    assert 3.0 <= first[0] <= 5.0, ringing  # after the step at 3 s, in the record's own time

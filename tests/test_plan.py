@@ -156,3 +156,22 @@ def test_the_predicted_identifiable_band_is_what_a_replayed_record_shows(tmp_pat
     two_sigma = 2 * (10 ** (1 / 20) - 1)
     assert np.mean(error[inside] < two_sigma) >= 0.75
     assert np.mean(error[~inside] < two_sigma) <= 0.5
+
+
+def test_the_plan_says_where_its_steps_ring_the_load_line(tmp_path, capsys):
+    """At 8 L/min a 1 mm step sweeps the frictionless line's mode through the PWM frequency: the steps and the PRBS
+    ring (ripple above 6x the periodic state's) and the plan says so; the default 0.25 mm does not ring."""
+    out = tmp_path / "plan"
+    assert main(["experiment", "--flows-lpm", "8", "--amplitude-mm", "1", "--prbs-seconds", "20", "--quiet",
+                 "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    experiments = {e["kind"]: e for e in json.loads((out / "plan.json").read_text())["points"][0]["experiments"]}
+    for kind in ("steps", "prbs"):
+        ringing = experiments[kind]["load_line_ringing"]
+        assert ringing["seconds"] > 0 and ringing["largest_ripple_ratio"] > ringing["factor"], ringing
+        assert f"warning: {kind}-8lpm rings the load line" in printed
+    assert experiments["multisine"]["load_line_ringing"]["seconds"] == 0  # its steps are small
+    quiet = plan_experiments(RIG, [8.0 * LPM], amplitude=0.25 * MM, prbs_seconds=20.0)
+    for e in quiet.points[0].experiments:
+        assert e.ringing["seconds"] == 0 and e.ringing["largest_ripple_ratio"] < 3, (e.name, e.ringing)
+        assert quiet.ringing_warning(e) is None

@@ -300,6 +300,14 @@ def _calibrate_to_record(args: argparse.Namespace) -> None:
     if result.at_bound:
         print(f"warning: {', '.join(result.at_bound)} ended at the search's bound (a factor of 2 from the start, "
               "or the field's range)")
+    if result.ringing:
+        shown = ", ".join(f"{a:.1f}-{b:.1f} s" for a, b in result.ringing[:4]) + (", ..." if len(result.ringing) > 4
+                                                                                 else "")
+        print(f"warning: the fitted plant's load line rings over {result.ringing_seconds:.1f} s of the record "
+              f"({shown}: its load-pressure ripple up to {result.ringing_ratio:.0f}x the periodic state's); there "
+              "the cycle-mean flow is not a smooth function of the parameters, so the fit may stop short of the "
+              "best one and its standard errors may not cover the error: record with a smaller command "
+              "amplitude (pwmctl experiment's default)")
 
 
 def _params_overrides(args: argparse.Namespace) -> dict[str, float | None]:
@@ -372,6 +380,9 @@ def _cmd_experiment(args: argparse.Namespace) -> None:
                       + (f"{need:.3g} s" if need < 1e6 else "more than 10^6 s (a quieter meter or a larger amplitude)"))
         if plan.warning(pp):
             print(f"  warning: {plan.warning(pp)}")
+        for e in pp.experiments:
+            if plan.ringing_warning(e):
+                print(f"  warning: {plan.ringing_warning(e)}")
     print(f"wrote {len(files)} files to {args.out}")
 
 

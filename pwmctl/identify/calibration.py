@@ -30,6 +30,12 @@ direction; where the cost falls there, the fit restarts from the lower point (:d
 then flags that direction's parameters, rather than report a value and a small standard error from a point that
 is not a minimum.
 
+Where the load line rings (:func:`load_line_ringing`: the frictionless line's mode, swept through the PWM
+frequency by a command step that moves the load pressure, grows 10-20-fold and decays over seconds), the
+cycle-mean flow is not a smooth function of the parameters: least squares can stop away from the truth, with
+standard errors that do not cover it. The fitted model's ringing is reported (``ringing``), and a record whose
+steps are small enough not to ring (``pwmctl experiment``'s default 0.25 mm) avoids it.
+
 Standard errors come from the Jacobian at the solution. The meter's noise is white per sample, but model error
 (a plant that is not quite the model, the PWM ripple's phase, the integrator's tolerance) is not: the residuals
 of a real record are correlated, and the white-noise formula ``cov = s^2 (J^T J)^-1`` then understates the
@@ -87,6 +93,12 @@ SEARCH_FACTOR = 2.0
 PROBE_SE = 3.0
 PROBE_DROP = 1.0
 MAX_ESCAPES = 2
+#: The load line is said to ring over a window of this length [s] where the fitted model's load-pressure ripple
+#: (its standard deviation over the window) exceeds RINGING_FACTOR times the periodic state's, over the lead-in.
+#: (A 2 mm step at omara-rig's 6.5 L/min raises it 3.7-fold for half a second; with the needle 18 % more open the
+#: same step drives the line through its resonance with the PWM, 20-fold.)
+RINGING_WINDOW_S = 0.5
+RINGING_FACTOR = 6.0
 #: |correlation| beyond which two fitted parameters are flagged as not separately identifiable.
 CORRELATION_LIMIT = 0.95
 #: A standard error beyond this fraction of the value flags the parameter as unidentifiable.
@@ -175,11 +187,15 @@ class _Problem:
         return with_overrides(self.params, {p.name: p.start * math.exp(float(v)) for p, v in
                                             zip(self.fit, x, strict=True)})
 
+    def replay(self, x: np.ndarray) -> Any:
+        """Return the model's replay of the record's commands at log-space point ``x``, its meter noise-free."""
+        model_meter = dataclasses.replace(self.meter, noise_std=0.0, quantization=0.0, sample_rate=MODEL_RATE_HZ)
+        return replay_commands(self.plant(x), self.history, flow_sensor=model_meter,
+                               pressure_sensor=PressureSensorParams(sample_rate=1.0), rtol=self.rtol)
+
     def model_flow(self, x: np.ndarray) -> np.ndarray:
         """Return the noise-free meter's flow at the record's flow samples [m^3/s] at log-space point ``x``."""
-        model_meter = dataclasses.replace(self.meter, noise_std=0.0, quantization=0.0, sample_rate=MODEL_RATE_HZ)
-        result = replay_commands(self.plant(x), self.history, flow_sensor=model_meter,
-                                 pressure_sensor=PressureSensorParams(sample_rate=1.0), rtol=self.rtol)
+        result = self.replay(x)
         t = result.measured["time_s"] - self.start
         q = result.measured["load_flow_measured_lpm"] * LPM
         ok = np.isfinite(q)
@@ -243,6 +259,15 @@ class CalibrationResult:
     fitted_flow: np.ndarray
     message: str
     restarts: int = 0
+    #: Where the fitted model's load line rings, in record time [s] (see :func:`load_line_ringing`), and its ripple
+    #: at the most against the periodic state's.
+    ringing: tuple[tuple[float, float], ...] = ()
+    ringing_ratio: float = math.nan
+
+    @property
+    def ringing_seconds(self) -> float:
+        """How long the fitted model's load line rings over the record [s]."""
+        return float(sum(b - a for a, b in self.ringing))
 
     def overrides(self) -> dict[str, float]:
         """Return the fitted values by display name."""
@@ -267,6 +292,8 @@ class CalibrationResult:
             "fit_percent": self.fit_percent, "evaluations": self.evaluations, "simulations": self.simulations,
             "wall_time_s": self.wall_time, "newey_west_lags": self.bandwidth_lags, "at_bound": list(self.at_bound),
             "optimizer": self.message, "restarts": self.restarts,
+            "load_line_ringing": {"windows_s": [list(w) for w in self.ringing], "seconds": self.ringing_seconds,
+                                  "largest_ripple_ratio": self.ringing_ratio, "factor": RINGING_FACTOR},
         }
 
     def write_flow_csv(self, path: str | Path) -> None:
@@ -276,6 +303,44 @@ class CalibrationResult:
         write_columns_csv(path, {"time_s": self.time, "load_flow_measured_lpm": self.measured_flow / LPM,
                                  "load_flow_start_lpm": self.start_flow / LPM,
                                  "load_flow_fitted_lpm": self.fitted_flow / LPM})
+
+
+def load_line_ringing(time: np.ndarray, load_pressure: np.ndarray, *, window: float = RINGING_WINDOW_S,
+                      factor: float = RINGING_FACTOR) -> tuple[list[tuple[float, float]], float]:
+    """Return the windows where the load line rings, and the largest ripple against the quiet one.
+
+    ``time`` [s] is record time, negative over the lead-in (the periodic state at the first command), where the
+    quiet ripple (the load pressure's standard deviation) is taken; from 0 on, each ``window`` whose ripple exceeds
+    ``factor`` times it rings. Adjacent ringing windows are merged; the ratio is the largest window's.
+
+    The rig's load line (no friction, no accumulator port loss in this model) has a mode near the PWM frequency
+    that the command's steps excite: on a PRBS of 1 mm about 6 L/min its ripple grows from 2 to about 50 bar
+    over 1.5 s and decays over 4 s. There the cycle-mean flow is not a smooth function of the parameters (a
+    step of 0.2 % in the needle and 0.6 % in the precharge moved the model's 50 ms means by up to 0.16 L/min over
+    windows of 1-2 s, against a median of 0.004), so least squares can stop away from the truth (a chi-square 87
+    above the truth's), and its standard errors do not cover it.
+    """
+    lead = time < 0
+    quiet = float(np.std(load_pressure[lead])) if lead.sum() > 10 else math.nan
+    edges = np.arange(0.0, float(time[-1]) + window, window)
+    index = np.searchsorted(edges, time[~lead], side="right") - 1
+    p = load_pressure[~lead]
+    count = np.bincount(index, minlength=edges.size)
+    mean = np.bincount(index, weights=p, minlength=edges.size) / np.maximum(count, 1)
+    var = np.bincount(index, weights=p * p, minlength=edges.size) / np.maximum(count, 1) - mean**2
+    ripple = np.sqrt(np.maximum(var, 0.0))
+    ripple[count < 10] = 0.0
+    if not quiet > 0:
+        return [], math.nan
+    ratio = ripple / quiet
+    windows: list[tuple[float, float]] = []
+    for i in np.nonzero(ratio > factor)[0]:
+        lo, hi = float(edges[i]), float(min(edges[i] + window, time[-1]))
+        if windows and abs(windows[-1][1] - lo) < 1e-9:
+            windows[-1] = (windows[-1][0], hi)
+        else:
+            windows.append((lo, hi))
+    return windows, float(ratio.max())
 
 
 def record_history(record: Record) -> CommandHistory:
@@ -499,9 +564,14 @@ def calibrate_to_record(params: ValveParams, record: Record, fit_names: Sequence
             escapes += 1
             solution = solve(points[int(np.argmin(costs))], max(5, max_evaluations // 2))
             x = solution.x
+        fitted_run = problem.replay(x)
+        counts["simulations"] += 1
     finally:
         if pool is not None:
             pool.shutdown(wait=True)
+    ringing, ringing_ratio = load_line_ringing(fitted_run.true["time_s"] - problem.start,
+                                               fitted_run.true["load_pressure_bar"])
+    ringing = [(a + problem.start, b + problem.start) for a, b in ringing]
     n = r.size
     s2 = float(r @ r) / max(n - p, 1)
     jtj = jac.T @ jac
@@ -543,4 +613,4 @@ def calibrate_to_record(params: ValveParams, record: Record, fit_names: Sequence
         bandwidth_lags=lags, at_bound=at_bound, record_source=record.source, flow_samples=int(n),
         params=problem.plant(x), time=problem.flow_time + problem.start, measured_flow=problem.flow,
         start_flow=model_flows[x0.tobytes()], fitted_flow=model_flows[x.tobytes()], message=str(solution.message),
-        restarts=escapes)
+        restarts=escapes, ringing=tuple(ringing), ringing_ratio=ringing_ratio)

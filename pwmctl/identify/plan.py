@@ -38,6 +38,9 @@ LINEARITY_TOLERANCE = 0.2
 MAX_HALVINGS = 4
 #: The most operating points one plan takes.
 MAX_POINTS = 10
+#: Each experiment is replayed on the switched plant after this long at the point's command [s] (the periodic
+#: state, the reference against which its load line's ringing is judged).
+RINGING_LEAD_S = 1.0
 #: The Welch segment [s] the identifiable band is predicted for (0.1 Hz resolution).
 IDENTIFICATION_SEGMENT_S = 10.0
 
@@ -54,7 +57,8 @@ class Experiment:
     ``identifiable`` (PRBS and multisine): what a record of it will show through the turbine meter's noise
     (:func:`pwmctl.identify.empirical.predicted_error`): ``band_hz``, up to which the empirical response is
     within 1 dB at one standard deviation, and ``seconds_for_band``, the record that would reach the multisine's
-    band so.
+    band so. ``ringing``: where the switched plant's load line rings on the experiment (see
+    :func:`pwmctl.identify.calibration.load_line_ringing`): ``seconds``, ``largest_ripple_ratio``, ``windows_s``.
     """
 
     name: str
@@ -64,6 +68,7 @@ class Experiment:
     predicted_flow: np.ndarray
     description: str
     identifiable: dict[str, float] | None = None
+    ringing: dict[str, Any] | None = None
 
     @property
     def duration(self) -> float:
@@ -119,6 +124,16 @@ class Plan:
                 f"meter's noise ({noise / LPM:g} L/min std): the plant is not linear over more here, so the "
                 "record needs long averaging, or choose another operating point")
 
+    @staticmethod
+    def ringing_warning(e: Experiment) -> str | None:
+        """Return what the load line's ringing on ``e`` means for a record of it, or None where it does not ring."""
+        if not e.ringing or not e.ringing["seconds"]:
+            return None
+        return (f"{e.name} rings the load line over {e.ringing['seconds']:.1f} s (its load-pressure ripple up to "
+                f"{e.ringing['largest_ripple_ratio']:.0f}x the periodic state's, as a step sweeps the line's mode "
+                "through the PWM frequency): calibration to a record of it (pwmctl calibrate --data) can stop short "
+                "of the truth there; a smaller --amplitude-mm avoids it")
+
     def to_dict(self) -> dict[str, Any]:
         """Return the plan as plain data, display units."""
         out = []
@@ -141,7 +156,8 @@ class Plan:
                                  **({} if e.identifiable is None else {
                                      "identifiable_band_hz": e.identifiable["band_hz"],
                                      "seconds_for_band": e.identifiable["seconds_for_band"],
-                                     "band_asked_hz": self.settings["multisine_band_hz"]})}
+                                     "band_asked_hz": self.settings["multisine_band_hz"]}),
+                                 "load_line_ringing": e.ringing, "ringing_warning": self.ringing_warning(e)}
                                 for e in pp.experiments]})
         return {"settings": self.settings, "points": out,
                 "linearity_tolerance": LINEARITY_TOLERANCE,
@@ -199,6 +215,28 @@ def _step_gains(point: IdentificationPoint, amplitude: float, seconds: float) ->
         y = respond(point, np.full(n, point.command + sign * amplitude))
         gains.append(float((y[-tail:].mean() - baseline) / (sign * amplitude)))
     return gains[0], gains[1]
+
+
+def _ringing(point: IdentificationPoint, commands: np.ndarray, period: float) -> dict[str, Any]:
+    """Return where the switched plant's load line rings on ``commands`` (held cycle by cycle).
+
+    They are replayed after :data:`RINGING_LEAD_S` at the point's command (see
+    :func:`pwmctl.identify.calibration.load_line_ringing`).
+    """
+    from pwmctl.identify.calibration import RINGING_FACTOR, load_line_ringing
+    from pwmctl.rig.replay import CommandHistory, replay_commands
+    from pwmctl.rig.sensors import FlowSensorParams, PressureSensorParams
+
+    change = np.r_[0, np.nonzero(np.diff(commands))[0] + 1]
+    time = np.r_[0.0, RINGING_LEAD_S + change * period, RINGING_LEAD_S + commands.size * period]
+    history = CommandHistory(source="plan", time=time, sleeve_command=np.r_[point.command, commands[change],
+                                                                             commands[-1]])
+    run = replay_commands(point.params, history, flow_sensor=FlowSensorParams(sample_rate=1000.0, noise_std=0.0,
+                                                                             quantization=0.0),
+                          pressure_sensor=PressureSensorParams(sample_rate=1.0))
+    windows, ratio = load_line_ringing(run.true["time_s"] - RINGING_LEAD_S, run.true["load_pressure_bar"])
+    return {"seconds": float(sum(b - a for a, b in windows)), "largest_ripple_ratio": ratio,
+            "windows_s": [list(w) for w in windows], "factor": RINGING_FACTOR}
 
 
 def schroeder_multisine(n: int, harmonics: Sequence[int]) -> np.ndarray:
@@ -308,7 +346,8 @@ def plan_experiments(params: ValveParams, flows: Sequence[float], *, amplitude: 
                 e = predicted_error(u, y, T, meter_noise_std, segment_s=segment, band_hz=multisine_band_hz)
                 known = {"band_hz": e["band_hz"], "seconds_for_band": e["seconds_for_band"]}
             pp.experiments.append(Experiment(name=f"{kind}-{tag}", kind=kind, period=T, commands=u,
-                                             predicted_flow=y, description=text, identifiable=known))
+                                             predicted_flow=y, description=text, identifiable=known,
+                                             ringing=_ringing(point, u, T)))
         points.append(pp)
     if progress:
         progress(len(flows), len(flows))
