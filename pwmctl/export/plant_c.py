@@ -1,0 +1,397 @@
+"""Portable C99 of the full switched plant (:mod:`pwmctl.rig.kernel`), for a hardware-in-the-loop rig.
+
+:func:`plant_c_sources` writes ``pwmctl_plant.h`` and ``pwmctl_plant.c``: the constants of
+:func:`pwmctl.rig.plant.plant_constants` as exact literals, a state struct holding the kernel's state vector
+field by field, and::
+
+    int pwmctl_plant_init(pwmctl_plant_state *s, const double *initial_state);
+    int pwmctl_plant_get_state(const pwmctl_plant_state *s, double *state_vector);
+    int pwmctl_plant_advance(pwmctl_plant_state *s, const pwmctl_plant_inputs *in, double t_end,
+                             pwmctl_plant_outputs *out);
+
+``advance`` is :func:`pwmctl.rig.kernel.integrate_full` from the state's time to ``t_end`` with the sleeve command
+held, written out function for function (:mod:`pwmctl.export.plant_c_kernel`): the same breakpoint-aware
+two-stage SDIRK, step control and event location, in the same order of operations. It is driven as
+:func:`pwmctl.rig.replay.replay_commands` drives the kernel: one call per held command, a fresh step-size history
+per call, its tolerances by default. The Python side computes a start (the periodic state of
+:func:`pwmctl.rig.plant.periodic_full`, or :func:`pwmctl.rig.plant.initial_state`) and passes it to ``init``.
+
+Unlike the kernel, a call that fails leaves the state as it was (the kernel returns the state it reached), and a
+bad argument (a NULL pointer, a non-finite or past ``t_end``, a command that is not finite or off the stroke, which
+the replay refuses too, a state struct that is not one ``init`` and ``advance`` make) is refused with
+``PWMCTL_PLANT_BAD_INPUT``. The shaft speeds, the pump flow and the needle valve are the constants' (the preset's).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from pwmctl.params import ValveParams, iter_parameters
+from pwmctl.rig import kernel
+from pwmctl.rig.plant import plant_constants
+from pwmctl.valve import integrator
+from pwmctl.valve.porting import SQRT2
+
+from .plant_c_integrate import INTEGRATE_C
+from .plant_c_kernel import KERNEL_C
+
+#: The replay's tolerances and step budget (:func:`pwmctl.rig.replay.replay_commands`; its atol is fixed at 1 Pa).
+DEFAULT_RTOL = 1e-2
+DEFAULT_ATOL = 1.0
+DEFAULT_MAX_STEPS = 10**8
+#: Flags beyond the controller export's strict set: ISO C only, and no FMA contraction (numba's njit here does
+#: not use fastmath, so it rounds every product and sum).
+PLANT_FLAGS = ("-pedantic", "-ffp-contract=off")
+#: The kernel's status codes, and the export's own.
+STATUS = {"OK": integrator.OK, "STEP_TOO_SMALL": integrator.STEP_TOO_SMALL,
+          "TOO_MANY_STEPS": integrator.TOO_MANY_STEPS, "NOT_CONVERGED": integrator.NOT_CONVERGED,
+          "BAD_INPUT": 5, "NOT_FINITE": 6}
+BAD_INPUT = STATUS["BAD_INPUT"]
+
+#: The state vector's fields: (name, kernel index, unit, meaning).
+STATE_FIELDS = (
+    ("p", kernel.S_P, "Pa", "pump pressure P (Eq. 3.22)"),
+    ("va", kernel.S_VA, "m^3", "oil stored at the check valve's node: line compliance and accumulator"),
+    ("q", kernel.S_Q, "m^3/s", "flow in the load line (through its inertance)"),
+    ("x", kernel.S_X, "m", "sleeve position"),
+    ("v", kernel.S_V, "m/s", "sleeve velocity"),
+    ("angle", kernel.S_ANGLE, "rad", "valve shaft angle (sets the phase of the porting cycle)"),
+    ("mode", kernel.S_MODE, "-", "check valve: 1 open, 0 closed, -1 chosen from the pressures"),
+    ("pa", kernel.S_PA, "Pa", "pressure of the check valve's node, belonging to va"),
+    ("vb", kernel.S_VB, "m^3", "oil stored at the needle valve's end node (0 without one)"),
+    ("pb", kernel.S_PB, "Pa", "pressure of the end node, belonging to vb"),
+)
+#: The outputs of a call, all doubles: (name, unit, meaning).
+OUTPUT_FIELDS = (
+    ("load_flow", "m^3/s", "flow through the needle valve at t_end (the check valve's, without a load line)"),
+    ("load_pressure", "Pa", "load pressure at t_end (the needle valve's inlet)"),
+    ("pump_pressure", "Pa", "pump pressure at t_end"),
+    ("check_outlet_pressure", "Pa", "pressure just downstream of the check valve at t_end"),
+    ("sleeve_position", "m", "sleeve position at t_end"),
+    ("duration", "s", "integrated time of this call"),
+    ("load_volume", "m^3", "int load flow dt over this call"),
+    ("int_load_pressure", "Pa s", "int load pressure dt over this call"),
+    ("int_pump_pressure", "Pa s", "int pump pressure dt over this call"),
+    ("int_sleeve_position", "m s", "int sleeve position dt over this call"),
+    ("pumped_volume", "m^3", "pumped since init"),
+    ("leaked_volume", "m^3", "leaked by the pump since init"),
+    ("valve_volume", "m^3", "bled through the valve's ports since init"),
+    ("delivered_volume", "m^3", "delivered to the load since init"),
+    ("stored_volume", "m^3", "C*dP + dV_A + dV_B since init: pumped = leaked + valve + delivered + stored"),
+    ("cycles_completed", "-", "PWM cycles completed since init"),
+    ("last_cycle_index", "-", "index of the last completed cycle (-1: none yet)"),
+    ("last_cycle_mean_load_flow", "m^3/s", "mean load flow over the last completed cycle"),
+    ("steps", "-", "steps accepted in this call"),
+    ("rejected", "-", "steps rejected in this call"),
+    ("events", "-", "steps ended on an event (a porting kink, the check valve) in this call"),
+)
+CYCLE_FIELDS = (
+    ("index", "-", "cycle index: shaft angle over the cycle angle, floored"),
+    ("duration", "s", "integrated time (a whole cycle but for the first one after init)"),
+    ("mean_load_flow", "m^3/s", "mean load flow"),
+    ("mean_load_pressure", "Pa", "mean load pressure"),
+    ("mean_pump_pressure", "Pa", "mean pump pressure"),
+    ("mean_sleeve_position", "m", "mean sleeve position"),
+)
+# Indices of the constants vector and of the state vector, as the kernel defines them.
+_CONST_NAMES = ("TRAVEL", "DIAMOND", "CYCLES_PER_REV", "ORIFICE_GAIN", "INV_C", "CHECK_G", "LOAD_P", "PUMP_FLOW",
+                "LEAK", "VALVE_SPEED", "HAS_SLEEVE", "MASS", "DAMPING", "KP", "KD", "FORCE_MAX", "K_STOP", "C_STOP",
+                "X_MAX", "HAS_LOAD", "ACC_V0", "ACC_P0", "ACC_N", "C_LINE", "INERTANCE", "NEEDLE_GAIN", "HAS_END",
+                "END_V0", "END_P0", "C_END")
+_STATE_NAMES = ("S_P", "S_VA", "S_Q", "S_X", "S_V", "S_ANGLE", "S_MODE", "S_PA", "S_VB", "S_PB")
+
+
+class PlantExportError(ValueError):
+    """The plant cannot be written as C; the message says why."""
+
+
+def _lit(x: float) -> str:
+    """Return ``x`` as a C double literal that reads back exactly (%.17g)."""
+    x = float(x)
+    if not math.isfinite(x):
+        raise PlantExportError(f"constant {x!r} is not finite")
+    text = f"{x:.17g}"
+    return text if any(c in text for c in ".en") else text + ".0"
+
+
+def _array(name: str, values: Sequence[float]) -> str:
+    body = ",\n    ".join(", ".join(_lit(v) for v in values[i:i + 4]) for i in range(0, len(values), 4))
+    return f"static const double {name}[{len(values)}] = {{\n    {body}\n}};\n"
+
+
+def _members(fields: Sequence[tuple[str, str, str]], indent: str = "    ") -> str:
+    return "".join(f"{indent}double {name}; /* [{unit}] {doc} */\n" for name, unit, doc in fields)
+
+
+def _header(params_comment: str, has_periodic: bool) -> str:
+    state = "".join(f"    double {name}; /* [{unit}] {doc} */\n" for name, _, unit, doc in STATE_FIELDS)
+    codes = "".join(f"#define PWMCTL_PLANT_{name} {code}\n" for name, code in STATUS.items())
+    periodic = ("/* The start the generator was given (the Python side's periodic state), as init takes it. */\n"
+                "int pwmctl_plant_init_periodic(pwmctl_plant_state *s);\n") if has_periodic else ""
+    return f"""/* pwmctl_plant.h: the full switched plant of pwmctl (pwmctl.rig.kernel), generated by
+   pwmctl.export.plant_c. SI units throughout.
+{params_comment}*/
+#ifndef PWMCTL_PLANT_H
+#define PWMCTL_PLANT_H
+
+#define PWMCTL_PLANT_N_STATE {kernel.N_STATE}
+#define PWMCTL_PLANT_N_OUT {len(OUTPUT_FIELDS)}
+#define PWMCTL_PLANT_N_CYCLE {len(CYCLE_FIELDS)}
+/* Status codes: the kernel's (pwmctl.valve.integrator), and BAD_INPUT (an argument refused) and NOT_FINITE (the
+   integration left the finite numbers). On any status but OK the state is left as it was. */
+{codes}
+/* What a call holds: the sleeve position command [m], within [0, the stroke] (refused outside it). */
+typedef struct {{
+    double sleeve_command;
+}} pwmctl_plant_inputs;
+
+typedef struct {{
+{_members(OUTPUT_FIELDS)}}} pwmctl_plant_outputs;
+
+/* A completed PWM cycle (cycle-synchronous means: the switching ripple drops out). */
+typedef struct {{
+{_members(CYCLE_FIELDS)}}} pwmctl_plant_cycle;
+
+typedef struct {{
+    double t; /* [s] time of the state */
+    /* The kernel's state vector, in its order (pwmctl.rig.kernel.S_*). */
+{state}    /* Solver settings (init sets the replay's; change them between calls). */
+    double rtol; /* relative tolerance */
+    double atol; /* absolute pressure tolerance [Pa] */
+    long long max_steps; /* most accepted steps in one call (more: TOO_MANY_STEPS) */
+    /* Volumes since init [m^3], and the start of the stored ones. */
+    double pumped_volume, leaked_volume, valve_volume, check_volume, delivered_volume;
+    double p0, va0, vb0;
+    /* The last outputs at the state's time. */
+    double load_flow, load_pressure, check_outlet_pressure;
+    /* The cycle in progress (its sums), and the last one completed. A cycle is completed, and logged, when the
+       first step of the next one is taken. */
+    int cycle_open;
+    double cycle_index, cycle_duration, cycle_load_volume, cycle_int_load_pressure, cycle_int_pump_pressure;
+    double cycle_int_sleeve_position;
+    double cycles_completed;
+    pwmctl_plant_cycle last_cycle;
+    /* Optional log of completed cycles (init: none): the caller's buffer of cycle_log_capacity entries; the
+       count stops growing when it is full. */
+    pwmctl_plant_cycle *cycle_log;
+    long cycle_log_capacity;
+    long cycle_log_count;
+}} pwmctl_plant_state;
+
+/* Set s from the kernel's state vector (PWMCTL_PLANT_N_STATE doubles, as pwmctl.rig.plant.initial_state or
+   periodic_full(..., with_state=True)["state"] give it) at t = 0, with the replay's tolerances. */
+int pwmctl_plant_init(pwmctl_plant_state *s, const double *initial_state);
+{periodic}/* Copy the kernel's state vector out of s. */
+int pwmctl_plant_get_state(const pwmctl_plant_state *s, double *state_vector);
+/* Integrate from s->t to t_end with in held (pwmctl.rig.kernel.integrate_full); out is written on OK. */
+int pwmctl_plant_advance(pwmctl_plant_state *s, const pwmctl_plant_inputs *in, double t_end,
+                         pwmctl_plant_outputs *out);
+
+#endif
+"""
+
+
+_API_C = r"""
+static void to_vector(const pwmctl_plant_state *s, double *st)
+{
+@TO@}
+
+static void from_vector(pwmctl_plant_state *s, const double *st)
+{
+@FROM@}
+
+static int vector_ok(const double *st)
+{
+    int i;
+    for (i = 0; i < N_STATE; i++) {
+        if (!isfinite(st[i])) {
+            return 0;
+        }
+    }
+    return st[S_MODE] == -1.0 || st[S_MODE] == 0.0 || st[S_MODE] == 1.0;
+}
+
+/* Whether s is a state init and advance make (its numbers finite, its settings usable). */
+static int state_ok(const pwmctl_plant_state *s)
+{
+    double st[N_STATE];
+    to_vector(s, st);
+    return vector_ok(st) && isfinite(s->t) && isfinite(s->rtol) && s->rtol > 0.0 && isfinite(s->atol)
+           && s->atol > 0.0 && s->max_steps >= 0 && s->cycle_log_capacity >= 0 && s->cycle_log_count >= 0
+           && s->cycle_log_count <= s->cycle_log_capacity;
+}
+
+/* The kernel's start of a call: the node pressures from the stored volumes, the check valve's mode. */
+static void normalize(double *st)
+{
+    st[S_PA] = K[HAS_LOAD] == 0.0 ? K[LOAD_P]
+               : gas_node_pressure(st[S_VA], K[ACC_V0], K[ACC_P0], K[ACC_N], K[C_LINE], max2(st[S_PA], K[ACC_P0]));
+    if (K[HAS_END] != 0.0) {
+        st[S_PB] = gas_node_pressure(st[S_VB], K[END_V0], K[END_P0], K[ACC_N], K[C_END], max2(st[S_PB], K[END_P0]));
+    }
+    if (st[S_MODE] < 0.0) {
+        st[S_MODE] = st[S_P] > st[S_PA] ? 1.0 : 0.0;
+    }
+}
+
+int pwmctl_plant_init(pwmctl_plant_state *s, const double *initial_state)
+{
+    pwmctl_plant_state w;
+    double st[N_STATE];
+    if (s == NULL || initial_state == NULL || !vector_ok(initial_state)) {
+        return PWMCTL_PLANT_BAD_INPUT;
+    }
+    memset(&w, 0, sizeof w);
+    from_vector(&w, initial_state);
+    w.t = 0.0;
+    w.rtol = @RTOL@;
+    w.atol = @ATOL@;
+    w.max_steps = @MAX_STEPS@;
+    w.p0 = w.p;
+    w.va0 = w.va;
+    w.vb0 = w.vb;
+    w.last_cycle.index = -1.0;
+    w.cycle_log = NULL;
+    w.cycle_log_capacity = 0;
+    w.cycle_log_count = 0;
+    to_vector(&w, st);
+    normalize(st);
+    state_outputs(&w, st);
+    if (!isfinite(w.load_flow) || !isfinite(w.load_pressure) || !isfinite(w.check_outlet_pressure)) {
+        return PWMCTL_PLANT_BAD_INPUT;
+    }
+    *s = w;
+    return PWMCTL_PLANT_OK;
+}
+
+int pwmctl_plant_get_state(const pwmctl_plant_state *s, double *state_vector)
+{
+    if (s == NULL || state_vector == NULL) {
+        return PWMCTL_PLANT_BAD_INPUT;
+    }
+    to_vector(s, state_vector);
+    return PWMCTL_PLANT_OK;
+}
+
+int pwmctl_plant_advance(pwmctl_plant_state *s, const pwmctl_plant_inputs *in, double t_end,
+                         pwmctl_plant_outputs *out)
+{
+    pwmctl_plant_state w;
+    double st[N_STATE], xc;
+    fragment call = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
+    int status;
+    if (s == NULL || in == NULL || out == NULL || !state_ok(s)) {
+        return PWMCTL_PLANT_BAD_INPUT;
+    }
+    xc = in->sleeve_command;
+    if (!isfinite(xc) || xc < 0.0 || xc > K[X_MAX] || !isfinite(t_end) || !(t_end >= s->t)) {
+        return PWMCTL_PLANT_BAD_INPUT;
+    }
+    w = *s;
+    to_vector(&w, st);
+    if (K[HAS_SLEEVE] == 0.0) {
+        st[S_X] = xc; /* an ideal sleeve follows its command at once (pwmctl.rig.plant.run_full) */
+    }
+    status = integrate(&w, st, w.t, t_end, xc, &call);
+    if (status != PWMCTL_PLANT_OK) {
+        return status;
+    }
+    if (!vector_ok(st) || !isfinite(w.load_flow) || !isfinite(w.load_pressure)) {
+        return PWMCTL_PLANT_NOT_FINITE;
+    }
+    from_vector(&w, st);
+    w.t = t_end;
+    out->load_flow = w.load_flow;
+    out->load_pressure = w.load_pressure;
+    out->pump_pressure = w.p;
+    out->check_outlet_pressure = w.check_outlet_pressure;
+    out->sleeve_position = w.x;
+    out->duration = call.duration;
+    out->load_volume = call.load;
+    out->int_load_pressure = call.int_pload;
+    out->int_pump_pressure = call.int_p;
+    out->int_sleeve_position = call.int_x;
+    out->pumped_volume = w.pumped_volume;
+    out->leaked_volume = w.leaked_volume;
+    out->valve_volume = w.valve_volume;
+    out->delivered_volume = w.delivered_volume;
+    out->stored_volume = COMPLIANCE * (w.p - w.p0) + (w.va - w.va0) + (w.vb - w.vb0);
+    out->cycles_completed = w.cycles_completed;
+    out->last_cycle_index = w.last_cycle.index;
+    out->last_cycle_mean_load_flow = w.last_cycle.mean_load_flow;
+    out->steps = call.steps;
+    out->rejected = call.rejected;
+    out->events = call.events;
+    *s = w;
+    return PWMCTL_PLANT_OK;
+}
+"""
+
+
+def _params_comment(params: ValveParams) -> str:
+    lines = [f"   {name} = {value:.10g} {unit}" for name, value, unit, _ in iter_parameters(params)]
+    return "   Plant parameters (display units):\n" + "\n".join(lines) + "\n"
+
+
+def plant_c_sources(params: ValveParams, *, periodic_state: Sequence[float] | None = None) -> dict[str, str]:
+    """Return ``pwmctl_plant.h`` and ``pwmctl_plant.c`` of the full plant ``params`` (see the module docstring).
+
+    Parameters
+    ----------
+    params
+        The plant: the thesis's (no sleeve, constant load pressure: Eq. 3.22 alone) or an extended one (sleeve,
+        load line with or without an end accumulator, pump drive), as :func:`pwmctl.rig.plant.plant_constants`
+        takes it at the preset's speeds.
+    periodic_state
+        A state vector to compile in as ``pwmctl_plant_init_periodic`` (e.g. the periodic state of
+        :func:`pwmctl.rig.plant.periodic_full`); None: none.
+
+    """
+    for name, index in zip(_CONST_NAMES, range(kernel.N_CONST), strict=True):
+        if getattr(kernel, name) != index:  # the generated indices are the kernel's
+            raise PlantExportError(f"kernel constant {name} moved to {getattr(kernel, name)}")
+    k = plant_constants(params)
+    if not np.all(np.isfinite(k)):
+        raise PlantExportError("the plant's constants are not all finite")
+    if k[kernel.HAS_LOAD] and not (k[kernel.INERTANCE] > 0 and k[kernel.NEEDLE_GAIN] > 0 and k[kernel.C_LINE] > 0):
+        raise PlantExportError("a load line needs a positive inertance, needle valve and line compliance")
+    if k[kernel.HAS_END] and not k[kernel.C_END] > 0:
+        raise PlantExportError("an end accumulator needs a positive end volume (its fixed compliance)")
+    if k[kernel.HAS_SLEEVE] and not (k[kernel.MASS] > 0 and k[kernel.KP] > 0):
+        raise PlantExportError("a sleeve needs a positive mass and servo stiffness")
+    defines = "".join(f"#define {n} {getattr(kernel, n)}\n" for n in (*_CONST_NAMES, *_STATE_NAMES))
+    to = "".join(f"    st[{kernel.__dict__[n]}] = s->{f};\n" for n, (f, *_) in zip(_STATE_NAMES, STATE_FIELDS,
+                                                                                    strict=True))
+    frm = "".join(f"    s->{f} = st[{kernel.__dict__[n]}];\n" for n, (f, *_) in zip(_STATE_NAMES, STATE_FIELDS,
+                                                                                     strict=True))
+    api = (_API_C.replace("@TO@", to).replace("@FROM@", frm).replace("@RTOL@", _lit(DEFAULT_RTOL))
+           .replace("@ATOL@", _lit(DEFAULT_ATOL)).replace("@MAX_STEPS@", f"{DEFAULT_MAX_STEPS}LL"))
+    periodic = ""
+    if periodic_state is not None:
+        vec = np.asarray(periodic_state, dtype=float).reshape(-1)
+        if vec.size != kernel.N_STATE or not np.all(np.isfinite(vec)):
+            raise PlantExportError(f"periodic_state must be {kernel.N_STATE} finite numbers")
+        periodic = (_array("PERIODIC_STATE", list(vec)) + "\nint pwmctl_plant_init_periodic(pwmctl_plant_state *s)\n"
+                    "{\n    return pwmctl_plant_init(s, PERIODIC_STATE);\n}\n")
+    comment = _params_comment(params)
+    source = f"""/* pwmctl_plant.c: the full switched plant (pwmctl.rig.kernel.integrate_full) in C99, generated by
+   pwmctl.export.plant_c. Build with -ffp-contract=off to keep the kernel's rounding.
+{comment}*/
+#include <math.h>
+#include <stddef.h>
+#include <string.h>
+#include "pwmctl_plant.h"
+
+/* Indices of the constants and state vectors (pwmctl.rig.kernel). */
+{defines}#define N_STATE {kernel.N_STATE}
+
+/* pwmctl.rig.plant.plant_constants of the plant above. */
+{_array("K", list(k))}static const double COMPLIANCE = {_lit(params.circuit.compliance)}; /* C [m^3/Pa] */
+static const double GAMMA = {_lit(integrator.GAMMA)}; /* SDIRK: 1 - 1/sqrt(2) */
+static const double SQRT2 = {_lit(SQRT2)};
+static const double TWO_PI = {_lit(2.0 * math.pi)};
+{KERNEL_C}{INTEGRATE_C}{api}{periodic}"""
+    return {"pwmctl_plant.h": _header(comment, periodic_state is not None), "pwmctl_plant.c": source}
