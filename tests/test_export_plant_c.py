@@ -1,0 +1,200 @@
+"""C99 export of the full switched plant (issue: the plant for the HIL rig as C): the same command history through
+the compiled C and through the numba kernel, driven as the replay drives it, and hostile calls under ASan+UBSan.
+
+The C keeps the kernel's order of operations and is built with -ffp-contract=off; numba's njit does not use
+fastmath, so the two take the same steps. The tests hold states, outputs and cycle means to 1e-9 relative (on
+this machine they agree to the last bit: the same glibc pow on both sides) and the C's volume balance to 1e-12 of
+the pumped volume (the kernel's own reaches about 1e-14 over the 3 s history).
+"""
+
+import dataclasses
+import inspect
+import math
+import re
+import shutil
+
+import numpy as np
+import pytest
+
+from pwmctl.export.plant_c import (
+    DEFAULT_MAX_STEPS,
+    DEFAULT_RTOL,
+    OUTPUT_FIELDS,
+    STATUS,
+    PlantExportError,
+    plant_c_sources,
+)
+from pwmctl.export.plant_harness import build_plant_harness, kernel_replay
+from pwmctl.params import MM, preset
+from pwmctl.rig import kernel
+from pwmctl.rig.plant import initial_state, periodic_full, plant_constants
+from pwmctl.rig.replay import replay_commands
+
+RIG = preset("omara-rig")
+THESIS = preset("omara1992")
+TOLERANCE = 1e-9
+BALANCE = 1e-12
+BAD = STATUS["BAD_INPUT"]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def need_gcc():
+    if shutil.which("gcc") is None:
+        pytest.fail("gcc is needed for the plant export tests")
+
+
+def prbs_rows(params, duration=3.0, seed=7, levels_mm=(9.0, 11.0, 13.4, 15.0)):
+    """A PRBS-like history: holds of 50-300 ms at random levels, none ending on a PWM cycle boundary."""
+    rng = np.random.default_rng(seed)
+    period = params.cycle_period
+    times = np.cumsum(rng.uniform(0.05, 0.3, int(2 * duration / 0.05)))
+    times = np.append(times[times < duration - 0.05], duration)
+    times = (np.floor(times / period) + rng.uniform(0.05, 0.95, times.size)) * period  # inside a cycle
+    phase = times / period % 1.0
+    assert np.all((phase > 0.02) & (phase < 0.98)), "a hold ends on a cycle boundary"
+    commands = rng.choice(levels_mm, times.size) * MM
+    return np.column_stack([times, commands, np.full(times.size, float(DEFAULT_MAX_STEPS))])
+
+
+def relative(a, b):
+    """Largest |a - b| / max(|b|, tiny) over the arrays (0 where both are 0)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    scale = np.maximum(np.abs(b), 1e-300)
+    return float(np.max(np.abs(a - b) / scale)) if a.size else 0.0
+
+
+def balance(run):
+    o = run.outputs
+    return (o["pumped_volume"] - o["leaked_volume"] - o["valve_volume"] - o["delivered_volume"]
+            - o["stored_volume"]) / o["pumped_volume"]
+
+
+def check_agree(c, py):
+    """States, outputs and completed cycles of the C run ``c`` equal the kernel's ``py``."""
+    assert np.all(c.status == 0) and np.all(py.status == 0)
+    assert relative(c.state, py.state) <= TOLERANCE
+    for name, _, _ in OUTPUT_FIELDS:
+        if name in ("cycles_completed", "last_cycle_index", "last_cycle_mean_load_flow"):
+            continue  # the C's own bookkeeping: checked through the cycle log below
+        assert relative(c.outputs[name], py.outputs[name]) <= TOLERANCE, name
+    assert c.cycles.shape == py.cycles.shape
+    assert relative(c.cycles, py.cycles) <= TOLERANCE
+    assert np.array_equal(c.outputs["cycles_completed"][-1], len(c.cycles))
+    assert c.outputs["last_cycle_mean_load_flow"][-1] == c.cycles[-1, 2]
+    assert np.max(np.abs(balance(c))) <= BALANCE
+
+
+@pytest.fixture(scope="module")
+def rig_start():
+    return periodic_full(RIG, with_state=True)["state"]
+
+
+@pytest.fixture(scope="module")
+def rig_harness(tmp_path_factory):
+    return build_plant_harness(plant_c_sources(RIG), tmp_path_factory.mktemp("rig"))
+
+
+def test_the_rig_from_its_periodic_state_agrees_with_the_kernel(rig_start, rig_harness):
+    """omara-rig (sleeve, load line with the end accumulator, pump drive): a 3 s PRBS history."""
+    rows = prbs_rows(RIG)
+    c = rig_harness.run(rig_start, rows)
+    py = kernel_replay(RIG, rig_start, rows)
+    check_agree(c, py)
+    assert len(c.cycles) >= 170  # 60 Hz over 3 s: every cycle but the open last one
+    assert np.ptp(c.cycles[:, 2]) > 0.1 * np.mean(c.cycles[:, 2])  # the history moves the load flow
+    assert np.max(np.abs(balance(py))) <= BALANCE
+
+
+def test_the_thesis_plant_agrees_with_the_kernel(tmp_path):
+    """omara1992: ideal sleeve, constant load pressure (no line), constant pump flow: Eq. 3.22 alone."""
+    start = periodic_full(THESIS, with_state=True)["state"]
+    rows = prbs_rows(THESIS, duration=2.0, seed=3)
+    c = build_plant_harness(plant_c_sources(THESIS), tmp_path).run(start, rows)
+    check_agree(c, kernel_replay(THESIS, start, rows))
+    np.testing.assert_array_equal(c.state[:, kernel.S_X], rows[:, 1])  # the ideal sleeve is at its command
+
+
+def test_a_line_without_the_end_accumulator_agrees_from_rest(tmp_path):
+    """The 2x2 stage Newton (needle valve at the line's end): omara-rig without its end accumulator, from rest."""
+    plant = dataclasses.replace(RIG, load=dataclasses.replace(RIG.load, end_accumulator_volume=0.0))
+    assert plant_constants(plant)[kernel.HAS_END] == 0.0
+    start = initial_state(plant, pump_pressure=plant.operating.load_pressure)
+    rows = prbs_rows(plant, duration=1.0, seed=5)
+    c = build_plant_harness(plant_c_sources(plant), tmp_path).run(start, rows)
+    check_agree(c, kernel_replay(plant, start, rows))
+
+
+def hostile_rows(t, stroke):
+    """Calls that must be refused (BAD_INPUT) at time t, and one that must run out of steps."""
+    n = float(DEFAULT_MAX_STEPS)
+    return [
+        ([t + 0.01, math.nan, n], BAD), ([t + 0.01, math.inf, n], BAD), ([t + 0.01, -math.inf, n], BAD),
+        ([math.nan, 11 * MM, n], BAD), ([math.inf, 11 * MM, n], BAD), ([t - 0.01, 11 * MM, n], BAD),
+        ([t + 0.01, 1.0, n], BAD), ([t + 0.01, -1e-3, n], BAD), ([t + 0.01, stroke * (1 + 1e-12), n], BAD),
+        ([t + 1e6, 11 * MM, 1000.0], STATUS["TOO_MANY_STEPS"]),
+    ]
+
+
+def test_hostile_calls_under_the_sanitizers_leave_the_state_as_it_was(rig_start, tmp_path):
+    """ASan+UBSan: the rig's history with refused calls between holds, the stroke's ends and a zero-length call.
+
+    Every refused call returns its status, leaves the state struct byte for byte as it was, and the run goes on
+    to the kernel's numbers as if they had not been made.
+    """
+    harness = build_plant_harness(plant_c_sources(RIG), tmp_path, sanitize=True)
+    stroke = RIG.full_stroke
+    good = prbs_rows(RIG, duration=1.5, seed=11)
+    good[3, 1], good[5, 1] = 0.0, stroke  # the stroke's ends are commands the replay allows
+    good = np.insert(good, 4, good[3], axis=0)  # t_end equal to the state's time: an empty call
+    rows, expected, is_good = [], [], []
+    for i, row in enumerate(good):
+        rows.append(row)
+        expected.append(0)
+        is_good.append(True)
+        if i in (2, 6):
+            for bad, status in hostile_rows(row[0], stroke):
+                rows.append(bad)
+                expected.append(status)
+                is_good.append(False)
+    rows = np.array(rows)
+    is_good = np.array(is_good)
+    c = harness.run(rig_start, rows)
+    np.testing.assert_array_equal(c.status, expected)
+    assert not c.changed.any()
+    assert np.all(np.isfinite(c.state))
+    # a refused call's state is the one before it
+    for i in np.nonzero(~is_good)[0]:
+        np.testing.assert_array_equal(c.state[i], c.state[i - 1])
+        assert c.t[i] == c.t[i - 1]
+    # NULL pointers (init, advance, get_state) and a spoiled state struct: refused, the state untouched
+    np.testing.assert_array_equal(c.null_checks, [BAD] * 9 + [1.0])
+    py = kernel_replay(RIG, rig_start, good)
+    assert relative(c.state[is_good], py.state) <= TOLERANCE
+    assert relative(c.outputs["load_flow"][is_good], py.outputs["load_flow"]) <= TOLERANCE
+    assert relative(c.cycles, py.cycles) <= TOLERANCE
+
+
+def test_the_constants_read_back_exactly_and_a_periodic_start_is_compiled_in(rig_start):
+    files = plant_c_sources(RIG, periodic_state=rig_start)
+    source = files["pwmctl_plant.c"]
+
+    def array(name):
+        body = re.search(rf"static const double {name}\[\d+\] = \{{(.*?)\}};", source, re.S).group(1)
+        return np.array([float(v) for v in body.replace("\n", " ").split(",")])
+
+    np.testing.assert_array_equal(array("K"), plant_constants(RIG))
+    np.testing.assert_array_equal(array("PERIODIC_STATE"), rig_start)
+    assert "pwmctl_plant_init_periodic" in files["pwmctl_plant.h"]
+    assert "load.accumulator_volume_cc = 250" in source  # the preset's parameters, in the comment
+    assert "pwmctl_plant_init_periodic" not in plant_c_sources(RIG)["pwmctl_plant.h"]
+    with pytest.raises(PlantExportError, match="finite"):
+        plant_c_sources(RIG, periodic_state=np.full(kernel.N_STATE, math.nan))
+    with pytest.raises(PlantExportError, match="numbers"):
+        plant_c_sources(RIG, periodic_state=rig_start[:3])
+
+
+def test_the_defaults_are_the_replays():
+    parameters = inspect.signature(replay_commands).parameters
+    assert parameters["rtol"].default == DEFAULT_RTOL
+    assert parameters["max_steps"].default == DEFAULT_MAX_STEPS
+    assert "integrate_full(st, a, b, xc, k, rtol, 1.0," in inspect.getsource(replay_commands)  # its atol [Pa]
