@@ -12,6 +12,7 @@ import inspect
 import math
 import re
 import shutil
+import subprocess
 
 import numpy as np
 import pytest
@@ -22,12 +23,13 @@ from pwmctl.export.plant_c import (
     OUTPUT_FIELDS,
     STATUS,
     PlantExportError,
+    periodic_start,
     plant_c_sources,
 )
 from pwmctl.export.plant_harness import build_plant_harness, kernel_replay
 from pwmctl.params import MM, preset
 from pwmctl.rig import kernel
-from pwmctl.rig.plant import initial_state, periodic_full, plant_constants
+from pwmctl.rig.plant import initial_state, plant_constants
 from pwmctl.rig.replay import replay_commands
 
 RIG = preset("omara-rig")
@@ -43,8 +45,8 @@ def need_gcc():
         pytest.fail("gcc is needed for the plant export tests")
 
 
-def prbs_rows(params, duration=3.0, seed=7, levels_mm=(9.0, 11.0, 13.4, 15.0)):
-    """A PRBS-like history: holds of 50-300 ms at random levels, none ending on a PWM cycle boundary."""
+def prbs_rows(params, duration=3.0, seed=7, levels=(9.0 * MM, 11.0 * MM, 13.4 * MM, 15.0 * MM)):
+    """A PRBS-like history: holds of 50-300 ms at random levels [m], none ending on a PWM cycle boundary."""
     rng = np.random.default_rng(seed)
     period = params.cycle_period
     times = np.cumsum(rng.uniform(0.05, 0.3, int(2 * duration / 0.05)))
@@ -52,7 +54,7 @@ def prbs_rows(params, duration=3.0, seed=7, levels_mm=(9.0, 11.0, 13.4, 15.0)):
     times = (np.floor(times / period) + rng.uniform(0.05, 0.95, times.size)) * period  # inside a cycle
     phase = times / period % 1.0
     assert np.all((phase > 0.02) & (phase < 0.98)), "a hold ends on a cycle boundary"
-    commands = rng.choice(levels_mm, times.size) * MM
+    commands = rng.choice(levels, times.size)
     return np.column_stack([times, commands, np.full(times.size, float(DEFAULT_MAX_STEPS))])
 
 
@@ -86,7 +88,7 @@ def check_agree(c, py):
 
 @pytest.fixture(scope="module")
 def rig_start():
-    return periodic_full(RIG, with_state=True)["state"]
+    return periodic_start(RIG)
 
 
 @pytest.fixture(scope="module")
@@ -95,8 +97,12 @@ def rig_harness(tmp_path_factory):
 
 
 def test_the_rig_from_its_periodic_state_agrees_with_the_kernel(rig_start, rig_harness):
-    """omara-rig (sleeve, load line with the end accumulator, pump drive): a 3 s PRBS history."""
-    rows = prbs_rows(RIG)
+    """omara-rig (sleeve, load line with the end accumulator, pump drive): a 3 s PRBS history.
+
+    Its levels include the stroke's ends, where the servo force saturates and the sleeve overshoots onto its
+    stops.
+    """
+    rows = prbs_rows(RIG, levels=(0.0, 9.0 * MM, 11.0 * MM, 13.4 * MM, 15.0 * MM, RIG.full_stroke))
     c = rig_harness.run(rig_start, rows)
     py = kernel_replay(RIG, rig_start, rows)
     check_agree(c, py)
@@ -107,8 +113,8 @@ def test_the_rig_from_its_periodic_state_agrees_with_the_kernel(rig_start, rig_h
 
 def test_the_thesis_plant_agrees_with_the_kernel(tmp_path):
     """omara1992: ideal sleeve, constant load pressure (no line), constant pump flow: Eq. 3.22 alone."""
-    start = periodic_full(THESIS, with_state=True)["state"]
     rows = prbs_rows(THESIS, duration=2.0, seed=3)
+    start = periodic_start(THESIS, rows[0, 1])  # as the replay starts: periodic at the first command
     c = build_plant_harness(plant_c_sources(THESIS), tmp_path).run(start, rows)
     check_agree(c, kernel_replay(THESIS, start, rows))
     np.testing.assert_array_equal(c.state[:, kernel.S_X], rows[:, 1])  # the ideal sleeve is at its command
@@ -198,3 +204,17 @@ def test_the_defaults_are_the_replays():
     assert parameters["rtol"].default == DEFAULT_RTOL
     assert parameters["max_steps"].default == DEFAULT_MAX_STEPS
     assert "integrate_full(st, a, b, xc, k, rtol, 1.0," in inspect.getsource(replay_commands)  # its atol [Pa]
+
+
+def test_only_the_api_is_global_and_no_data_is_mutable(tmp_path):
+    """Several plants may run in one program, on several threads: all the C's data is per state or const."""
+    for name, text in plant_c_sources(RIG).items():
+        (tmp_path / name).write_text(text)
+    obj = tmp_path / "pwmctl_plant.o"
+    subprocess.run(["gcc", "-std=c99", "-O2", "-c", "-o", str(obj), str(tmp_path / "pwmctl_plant.c")], check=True)
+    symbols = [line.split() for line in subprocess.run(["nm", str(obj)], capture_output=True, text=True,
+                                                       check=True).stdout.splitlines()]
+    defined = {s[-1]: s[-2] for s in symbols if len(s) == 3}
+    assert {n for n, kind in defined.items() if kind.isupper()} == {
+        "pwmctl_plant_init", "pwmctl_plant_get_state", "pwmctl_plant_advance"}
+    assert not [n for n, kind in defined.items() if kind in "dDbB"]

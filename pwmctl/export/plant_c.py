@@ -11,10 +11,11 @@ field by field, and::
 
 ``advance`` is :func:`pwmctl.rig.kernel.integrate_full` from the state's time to ``t_end`` with the sleeve command
 held, written out function for function (:mod:`pwmctl.export.plant_c_kernel`): the same breakpoint-aware
-two-stage SDIRK, step control and event location, in the same order of operations. It is driven as
-:func:`pwmctl.rig.replay.replay_commands` drives the kernel: one call per held command, a fresh step-size history
-per call, its tolerances by default. The Python side computes a start (the periodic state of
-:func:`pwmctl.rig.plant.periodic_full`, or :func:`pwmctl.rig.plant.initial_state`) and passes it to ``init``.
+two-stage SDIRK (each pump-pressure stage of Eq. 3.22 the closed-form quadratic, the porting area that of
+Eqs. 3.12-3.21, the sleeve and the load line's stages by Newton), step control and event location, in the same
+order of operations. It is driven as :func:`pwmctl.rig.replay.replay_commands` drives the kernel: one call per
+held command, a fresh step-size history per call, its tolerances by default. The Python side computes a start
+(:func:`periodic_start`, the replay's; or :func:`pwmctl.rig.plant.initial_state`) and passes it to ``init``.
 
 Unlike the kernel, a call that fails leaves the state as it was (the kernel returns the state it reached), and a
 bad argument (a NULL pointer, a non-finite or past ``t_end``, a command that is not finite or off the stroke, which
@@ -31,7 +32,7 @@ import numpy as np
 
 from pwmctl.params import ValveParams, iter_parameters
 from pwmctl.rig import kernel
-from pwmctl.rig.plant import plant_constants
+from pwmctl.rig.plant import periodic_full, plant_constants
 from pwmctl.valve import integrator
 from pwmctl.valve.porting import SQRT2
 
@@ -168,7 +169,8 @@ typedef struct {{
     /* The last outputs at the state's time. */
     double load_flow, load_pressure, check_outlet_pressure;
     /* The cycle in progress (its sums), and the last one completed. A cycle is completed, and logged, when the
-       first step of the next one is taken. */
+       integration enters the next one: in the call that crosses its end (or, when a call ends exactly on it, at
+       the start of the next call). */
     int cycle_open;
     double cycle_index, cycle_duration, cycle_load_volume, cycle_int_load_pressure, cycle_int_pump_pressure;
     double cycle_int_sleeve_position;
@@ -329,6 +331,18 @@ int pwmctl_plant_advance(pwmctl_plant_state *s, const pwmctl_plant_inputs *in, d
     return PWMCTL_PLANT_OK;
 }
 """
+
+
+def periodic_start(params: ValveParams, sleeve_command: float | None = None) -> np.ndarray:
+    """Return the start :func:`pwmctl.rig.replay.replay_commands` takes: the plant's periodic state at a command.
+
+    The state vector (shaft angle 0, t = 0) of :func:`pwmctl.rig.plant.periodic_full` with the sleeve command
+    ``sleeve_command`` [m] held (None: the preset's), for ``pwmctl_plant_init`` or ``periodic_state``.
+    """
+    p = params
+    if sleeve_command is not None:
+        p = params.with_operating(sleeve_factor=2.0 * sleeve_command / params.geometry.diamond_diagonal)
+    return np.asarray(periodic_full(p, with_state=True)["state"], dtype=float)
 
 
 def _params_comment(params: ValveParams) -> str:
