@@ -26,8 +26,8 @@ from pwmctl.export.plant_c import (
     periodic_start,
     plant_c_sources,
 )
-from pwmctl.export.plant_harness import build_plant_harness, kernel_replay
-from pwmctl.params import MM, preset
+from pwmctl.export.plant_harness import build_plant_harness, full_rows, kernel_replay
+from pwmctl.params import MM, RPM, preset
 from pwmctl.rig import kernel
 from pwmctl.rig.plant import initial_state, plant_constants
 from pwmctl.rig.replay import replay_commands
@@ -111,13 +111,31 @@ def test_the_rig_from_its_periodic_state_agrees_with_the_kernel(rig_start, rig_h
     assert np.max(np.abs(balance(py))) <= BALANCE
 
 
+def test_speed_and_needle_changes_agree_with_the_kernel(rig_start, rig_harness):
+    """A replay's rows may change the valve and pump speeds and the needle valve: so may a call's inputs."""
+    rows = full_rows(prbs_rows(RIG, duration=2.0, seed=9))
+    n = len(rows)
+    assert n >= 8
+    rows[n // 4:n // 2, 3] = 1700 * RPM  # the valve's own motor slows
+    rows[n // 3:2 * n // 3, 4] = 1600 * RPM  # the pump slows: less flow
+    rows[n // 2:, 5] = 1.0e-6  # the needle opens from 0.8 to 1 mm^2
+    c = rig_harness.run(rig_start, rows)
+    check_agree(c, kernel_replay(RIG, rig_start, rows))
+    assert np.ptp(c.cycles[:, 1]) > 0.05 * RIG.cycle_period  # the slower valve's cycles are longer
+
+
 def test_the_thesis_plant_agrees_with_the_kernel(tmp_path):
     """omara1992: ideal sleeve, constant load pressure (no line), constant pump flow: Eq. 3.22 alone."""
     rows = prbs_rows(THESIS, duration=2.0, seed=3)
     start = periodic_start(THESIS, rows[0, 1])  # as the replay starts: periodic at the first command
-    c = build_plant_harness(plant_c_sources(THESIS), tmp_path).run(start, rows)
+    harness = build_plant_harness(plant_c_sources(THESIS), tmp_path)
+    c = harness.run(start, rows)
     check_agree(c, kernel_replay(THESIS, start, rows))
     np.testing.assert_array_equal(c.state[:, kernel.S_X], rows[:, 1])  # the ideal sleeve is at its command
+    # no pump drive, no load line: a pump speed or a needle is refused, as the replay refuses its column
+    refused = harness.run(start, [[0.01, 11 * MM, 1e8, 0.0, 1600 * RPM, 0.0], [0.01, 11 * MM, 1e8, 0.0, 0.0, 1e-6],
+                                  [0.01, 11 * MM, 1e8, 1700 * RPM, 0.0, 0.0]])
+    np.testing.assert_array_equal(refused.status, [BAD, BAD, 0])
 
 
 def test_a_line_without_the_end_accumulator_agrees_from_rest(tmp_path):
@@ -137,6 +155,9 @@ def hostile_rows(t, stroke):
         ([t + 0.01, math.nan, n], BAD), ([t + 0.01, math.inf, n], BAD), ([t + 0.01, -math.inf, n], BAD),
         ([math.nan, 11 * MM, n], BAD), ([math.inf, 11 * MM, n], BAD), ([t - 0.01, 11 * MM, n], BAD),
         ([t + 0.01, 1.0, n], BAD), ([t + 0.01, -1e-3, n], BAD), ([t + 0.01, stroke * (1 + 1e-12), n], BAD),
+        ([t + 0.01, 11 * MM, n, math.nan, 0.0, 0.0], BAD), ([t + 0.01, 11 * MM, n, -1.0, 0.0, 0.0], BAD),
+        ([t + 0.01, 11 * MM, n, 0.0, 1e5, 0.0], BAD), ([t + 0.01, 11 * MM, n, 0.0, math.inf, 0.0], BAD),
+        ([t + 0.01, 11 * MM, n, 0.0, 0.0, 1.0], BAD), ([t + 0.01, 11 * MM, n, 0.0, 0.0, -1e-6], BAD),
         ([t + 1e6, 11 * MM, 1000.0], STATUS["TOO_MANY_STEPS"]),
     ]
 
@@ -153,13 +174,13 @@ def test_hostile_calls_under_the_sanitizers_leave_the_state_as_it_was(rig_start,
     good[3, 1], good[5, 1] = 0.0, stroke  # the stroke's ends are commands the replay allows
     good = np.insert(good, 4, good[3], axis=0)  # t_end equal to the state's time: an empty call
     rows, expected, is_good = [], [], []
-    for i, row in enumerate(good):
+    for i, row in enumerate(full_rows(good)):
         rows.append(row)
         expected.append(0)
         is_good.append(True)
         if i in (2, 6):
             for bad, status in hostile_rows(row[0], stroke):
-                rows.append(bad)
+                rows.append(full_rows(bad)[0])
                 expected.append(status)
                 is_good.append(False)
     rows = np.array(rows)
@@ -188,7 +209,7 @@ def test_the_constants_read_back_exactly_and_a_periodic_start_is_compiled_in(rig
         body = re.search(rf"static const double {name}\[\d+\] = \{{(.*?)\}};", source, re.S).group(1)
         return np.array([float(v) for v in body.replace("\n", " ").split(",")])
 
-    np.testing.assert_array_equal(array("K"), plant_constants(RIG))
+    np.testing.assert_array_equal(array("K_PRESET"), plant_constants(RIG))
     np.testing.assert_array_equal(array("PERIODIC_STATE"), rig_start)
     assert "pwmctl_plant_init_periodic" in files["pwmctl_plant.h"]
     assert "load.accumulator_volume_cc = 250" in source  # the preset's parameters, in the comment

@@ -20,7 +20,9 @@ held command, a fresh step-size history per call, its tolerances by default. The
 Unlike the kernel, a call that fails leaves the state as it was (the kernel returns the state it reached), and a
 bad argument (a NULL pointer, a non-finite or past ``t_end``, a command that is not finite or off the stroke, which
 the replay refuses too, a state struct that is not one ``init`` and ``advance`` make) is refused with
-``PWMCTL_PLANT_BAD_INPUT``. The shaft speeds, the pump flow and the needle valve are the constants' (the preset's).
+``PWMCTL_PLANT_BAD_INPUT``. Besides the sleeve command a call holds what a replay's command row may hold: the
+valve and pump shaft speeds and the needle valve's opening (0: the preset's), which set the call's constants as
+:func:`pwmctl.rig.plant.plant_constants` does.
 """
 
 from __future__ import annotations
@@ -144,9 +146,15 @@ def _header(params_comment: str, has_periodic: bool) -> str:
 /* Status codes: the kernel's (pwmctl.valve.integrator), and BAD_INPUT (an argument refused) and NOT_FINITE (the
    integration left the finite numbers). On any status but OK the state is left as it was. */
 {codes}
-/* What a call holds: the sleeve position command [m], within [0, the stroke] (refused outside it). */
+/* What a call holds, as a replay's command row: the sleeve position command within [0, the stroke], and the
+   speeds and needle valve, 0 for the preset's. A value outside what the replay allows is refused: a speed or an
+   area outside its parameter's range, a pump speed without a pump drive, a valve speed on a valve that turns
+   with the pump (give the pump speed), a needle without a load line. */
 typedef struct {{
-    double sleeve_command;
+    double sleeve_command; /* [m] */
+    double valve_speed; /* [rad/s] valve shaft speed; 0: the preset's */
+    double pump_speed; /* [rad/s] pump shaft speed (a plant with a pump drive); 0: the preset's */
+    double needle_valve_area; /* [m^2] needle valve opening (a plant with a load line); 0: the preset's */
 }} pwmctl_plant_inputs;
 
 typedef struct {{
@@ -226,8 +234,44 @@ static int state_ok(const pwmctl_plant_state *s)
            && s->cycle_log_count <= s->cycle_log_capacity;
 }
 
+/* The constants of a call (pwmctl.rig.plant.plant_constants at the inputs' speeds and needle, as the replay's
+   rows set them); 0 where the inputs are refused. */
+static int regime(const pwmctl_plant_inputs *in, double *k)
+{
+    const double vs = in->valve_speed, ps = in->pump_speed, na = in->needle_valve_area;
+    int i;
+    if (!isfinite(vs) || !isfinite(ps) || !isfinite(na)) {
+        return 0;
+    }
+    if (vs != 0.0 && (VALVE_ON_PUMP_SHAFT || vs < SPEED_RANGE[0] || vs > SPEED_RANGE[1])) {
+        return 0;
+    }
+    if (ps != 0.0 && (!HAS_DRIVE || ps < PUMP_SPEED_RANGE[0] || ps > PUMP_SPEED_RANGE[1])) {
+        return 0;
+    }
+    if (na != 0.0 && (K_PRESET[HAS_LOAD] == 0.0 || na < NEEDLE_RANGE[0] || na > NEEDLE_RANGE[1])) {
+        return 0;
+    }
+    for (i = 0; i < N_CONST; i++) {
+        k[i] = K_PRESET[i];
+    }
+    if (vs != 0.0) {
+        k[VALVE_SPEED] = vs;
+    }
+    if (ps != 0.0) {
+        k[PUMP_FLOW] = DISPLACEMENT * ps;
+        if (VALVE_ON_PUMP_SHAFT) {
+            k[VALVE_SPEED] = ps;
+        }
+    }
+    if (na != 0.0) {
+        k[NEEDLE_GAIN] = NEEDLE_CD * na * SQRT_2_OVER_RHO;
+    }
+    return 1;
+}
+
 /* The kernel's start of a call: the node pressures from the stored volumes, the check valve's mode. */
-static void normalize(double *st)
+static void normalize(const double *K, double *st)
 {
     st[S_PA] = K[HAS_LOAD] == 0.0 ? K[LOAD_P]
                : gas_node_pressure(st[S_VA], K[ACC_V0], K[ACC_P0], K[ACC_N], K[C_LINE], max2(st[S_PA], K[ACC_P0]));
@@ -260,8 +304,8 @@ int pwmctl_plant_init(pwmctl_plant_state *s, const double *initial_state)
     w.cycle_log_capacity = 0;
     w.cycle_log_count = 0;
     to_vector(&w, st);
-    normalize(st);
-    state_outputs(&w, st);
+    normalize(K_PRESET, st);
+    state_outputs(K_PRESET, &w, st);
     if (!isfinite(w.load_flow) || !isfinite(w.load_pressure) || !isfinite(w.check_outlet_pressure)) {
         return PWMCTL_PLANT_BAD_INPUT;
     }
@@ -282,22 +326,23 @@ int pwmctl_plant_advance(pwmctl_plant_state *s, const pwmctl_plant_inputs *in, d
                          pwmctl_plant_outputs *out)
 {
     pwmctl_plant_state w;
-    double st[N_STATE], xc;
+    double st[N_STATE], xc, k[N_CONST];
     fragment call = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
     int status;
     if (s == NULL || in == NULL || out == NULL || !state_ok(s)) {
         return PWMCTL_PLANT_BAD_INPUT;
     }
     xc = in->sleeve_command;
-    if (!isfinite(xc) || xc < 0.0 || xc > K[X_MAX] || !isfinite(t_end) || !(t_end >= s->t)) {
+    if (!isfinite(xc) || xc < 0.0 || xc > K_PRESET[X_MAX] || !isfinite(t_end) || !(t_end >= s->t)
+        || !regime(in, k)) {
         return PWMCTL_PLANT_BAD_INPUT;
     }
     w = *s;
     to_vector(&w, st);
-    if (K[HAS_SLEEVE] == 0.0) {
+    if (k[HAS_SLEEVE] == 0.0) {
         st[S_X] = xc; /* an ideal sleeve follows its command at once (pwmctl.rig.plant.run_full) */
     }
-    status = integrate(&w, st, w.t, t_end, xc, &call);
+    status = integrate(k, &w, st, w.t, t_end, xc, &call);
     if (status != PWMCTL_PLANT_OK) {
         return status;
     }
@@ -343,6 +388,24 @@ def periodic_start(params: ValveParams, sleeve_command: float | None = None) -> 
     if sleeve_command is not None:
         p = params.with_operating(sleeve_factor=2.0 * sleeve_command / params.geometry.diamond_diagonal)
     return np.asarray(periodic_full(p, with_state=True)["state"], dtype=float)
+
+
+def _regime_constants(params: ValveParams) -> str:
+    """C constants of what a call may change: the speeds' and the needle's ranges, the pump's displacement."""
+    from pwmctl.rig.replay import _field_range  # the ranges a replay's rows are held to
+
+    drive, load = params.drive, params.load
+    lines = [
+        f"#define HAS_DRIVE {int(drive is not None)}\n",
+        f"#define VALVE_ON_PUMP_SHAFT {int(bool(drive is not None and drive.valve_on_pump_shaft))}\n",
+        _array("SPEED_RANGE", _field_range(params.operating, "shaft_speed")),
+        _array("PUMP_SPEED_RANGE", _field_range(drive, "pump_speed") if drive else (0.0, 0.0)),
+        _array("NEEDLE_RANGE", _field_range(load, "needle_valve_area") if load else (0.0, 0.0)),
+        f"static const double DISPLACEMENT = {_lit(drive.displacement if drive else 0.0)};\n",
+        f"static const double NEEDLE_CD = {_lit(load.needle_discharge_coefficient if load else 0.0)};\n",
+        f"static const double SQRT_2_OVER_RHO = {_lit(math.sqrt(2.0 / params.circuit.oil_density))};\n",
+    ]
+    return "".join(lines)
 
 
 def _params_comment(params: ValveParams) -> str:
@@ -401,9 +464,11 @@ def plant_c_sources(params: ValveParams, *, periodic_state: Sequence[float] | No
 
 /* Indices of the constants and state vectors (pwmctl.rig.kernel). */
 {defines}#define N_STATE {kernel.N_STATE}
+#define N_CONST {kernel.N_CONST}
 
-/* pwmctl.rig.plant.plant_constants of the plant above. */
-{_array("K", list(k))}static const double COMPLIANCE = {_lit(params.circuit.compliance)}; /* C [m^3/Pa] */
+/* pwmctl.rig.plant.plant_constants of the plant above, and what a call's inputs change in it. */
+{_array("K_PRESET", list(k))}{_regime_constants(params)}
+static const double COMPLIANCE = {_lit(params.circuit.compliance)}; /* C [m^3/Pa] */
 static const double GAMMA = {_lit(integrator.GAMMA)}; /* SDIRK: 1 - 1/sqrt(2) */
 static const double SQRT2 = {_lit(SQRT2)};
 static const double TWO_PI = {_lit(2.0 * math.pi)};

@@ -79,7 +79,7 @@ static void add_fragment(pwmctl_plant_state *w, const fragment *fs, fragment *ca
 }
 
 /* The kernel's record at t0: load flow, load pressure and check-valve outlet pressure of the state. */
-static void state_outputs(pwmctl_plant_state *w, const double *st)
+static void state_outputs(const double *K, pwmctl_plant_state *w, const double *st)
 {
     const double pa = st[S_PA];
     if (K[HAS_LOAD] == 0.0) {
@@ -97,7 +97,8 @@ static void state_outputs(pwmctl_plant_state *w, const double *st)
 
 /* pwmctl.rig.kernel.integrate_full from st at t0 to t_end with the sleeve command xc held: the breakpoint-aware
    two-stage SDIRK, its step control, and the events (moving porting kinks, check-valve switching). */
-static int integrate(pwmctl_plant_state *w, double *st, double t0, double t_end, double xc, fragment *call)
+static int integrate(const double *K, pwmctl_plant_state *w, double *st, double t0, double t_end, double xc,
+                     fragment *call)
 {
     const double rtol = w->rtol, atol = w->atol;
     const double v_shaft = K[TRAVEL] * K[VALVE_SPEED] * K[CYCLES_PER_REV] / TWO_PI; /* porting travel speed */
@@ -124,7 +125,7 @@ static int integrate(pwmctl_plant_state *w, double *st, double t0, double t_end,
     if (st[S_MODE] < 0.0) { /* the check valve's mode from the pressures */
         st[S_MODE] = st[S_P] > st[S_PA] ? 1.0 : 0.0;
     }
-    state_outputs(w, st);
+    state_outputs(K, w, st);
     for (row = 0.0; row < n_rows; row += 1.0) {
         const double cyc = c0 + row;
         const double t_cyc = t_cycle0 + row * period;
@@ -176,7 +177,7 @@ static int integrate(pwmctl_plant_state *w, double *st, double t0, double t_end,
                 double h = clipped ? remaining : h_prop;
                 double fac, h_next, pa_end, mode;
                 int event = 0, crossed;
-                step_out n = full_step(t, st, h, s_a, ta, v_shaft, xc, rtol, atol);
+                step_out n = full_step(K, t, st, h, s_a, ta, v_shaft, xc, rtol, atol);
                 if (!(n.ratio <= 1.0)) {
                     fac = step_factor(n.ratio);
                     h_prop = h * fac;
@@ -209,7 +210,7 @@ static int integrate(pwmctl_plant_state *w, double *st, double t0, double t_end,
                             if (!(lo < hm && hm < hi)) {
                                 hm = 0.5 * (lo + hi);
                             }
-                            xm = sleeve_step(st[S_X], st[S_V], hm, xc).x_new;
+                            xm = sleeve_step(K, st[S_X], st[S_V], hm, xc).x_new;
                             kink(s_a + (t + hm - ta) * v_shaft, xm, d, &ga, &gb);
                             gm = which == 0 ? ga : gb;
                             if ((gm > 0.0) == (ghi > 0.0) && gm != 0.0) {
@@ -225,7 +226,7 @@ static int integrate(pwmctl_plant_state *w, double *st, double t0, double t_end,
                         }
                         h = hi;
                         clipped = 0;
-                        n = full_step(t, st, h, s_a, ta, v_shaft, xc, rtol, atol);
+                        n = full_step(K, t, st, h, s_a, ta, v_shaft, xc, rtol, atol);
                         if (!isfinite(n.ratio)) {
                             h_prop = 0.5 * h;
                             continue;
@@ -259,7 +260,7 @@ static int integrate(pwmctl_plant_state *w, double *st, double t0, double t_end,
                         if (!(lo < hm && hm < hi)) {
                             hm = 0.5 * (lo + hi);
                         }
-                        m = full_step(t, st, hm, s_a, ta, v_shaft, xc, rtol, atol);
+                        m = full_step(K, t, st, hm, s_a, ta, v_shaft, xc, rtol, atol);
                         gm = isfinite(m.ratio) ? m.p - m.stage[G_PA2] : glo;
                         if ((gm > 0.0) == (ghi > 0.0) && gm != 0.0) {
                             hi = hm;
@@ -282,7 +283,7 @@ static int integrate(pwmctl_plant_state *w, double *st, double t0, double t_end,
                     }
                     h = hi;
                     clipped = 0;
-                    n = full_step(t, st, h, s_a, ta, v_shaft, xc, rtol, atol);
+                    n = full_step(K, t, st, h, s_a, ta, v_shaft, xc, rtol, atol);
                     event = 1;
                 }
                 /* Accept: the volumes with the stage weights, so that they balance to round-off. */

@@ -9,7 +9,8 @@ evaluates them), so with ``-ffp-contract=off`` the C takes the kernel's steps to
 
 from __future__ import annotations
 
-#: The static functions of ``pwmctl_plant.c``: needs the index macros, ``K``, ``GAMMA``, ``SQRT2`` and ``TWO_PI``.
+#: The static functions of ``pwmctl_plant.c``: need the index macros, ``GAMMA``, ``SQRT2`` and ``TWO_PI``; the
+#: constants vector ``K`` is an argument (the call's: the preset's with the inputs' speeds and needle).
 KERNEL_C = r"""
 static double max2(double a, double b)
 {
@@ -132,7 +133,8 @@ static double gas_node_pressure(double volume, double v0, double p0, double n, d
 }
 
 /* Sleeve acceleration and its derivatives in x and v: servo force with its limit, damping, end stops. */
-static void sleeve_accel(double x, double v, double xc, double *acc, double *dax, double *dav)
+static void sleeve_accel(const double *K, double x, double v, double xc, double *acc, double *dax,
+                         double *dav)
 {
     double force = K[KP] * (xc - x) - K[KD] * v;
     double dfx = -K[KP], dfv = -K[KD];
@@ -163,14 +165,15 @@ static void sleeve_accel(double x, double v, double xc, double *acc, double *dax
 }
 
 /* Solve X = xb + hg*V, V = vb + hg*a(X, V): a scalar Newton in V (the equations are piecewise linear). */
-static void sleeve_stage(double xb, double vb, double hg, double xc, double *x_out, double *v_out, double *a_out)
+static void sleeve_stage(const double *K, double xb, double vb, double hg, double xc, double *x_out,
+                         double *v_out, double *a_out)
 {
     double v = vb, x, acc, dax, dav;
     int i;
     for (i = 0; i < 60; i++) {
         double g, dg, v_new;
         x = xb + hg * v;
-        sleeve_accel(x, v, xc, &acc, &dax, &dav);
+        sleeve_accel(K, x, v, xc, &acc, &dax, &dav);
         g = v - vb - hg * acc;
         dg = 1.0 - hg * (dax * hg + dav);
         v_new = v - g / dg;
@@ -181,7 +184,7 @@ static void sleeve_stage(double xb, double vb, double hg, double xc, double *x_o
         v = v_new;
     }
     x = xb + hg * v;
-    sleeve_accel(x, v, xc, &acc, &dax, &dav);
+    sleeve_accel(K, x, v, xc, &acc, &dax, &dav);
     *x_out = x;
     *v_out = v;
     *a_out = acc;
@@ -192,7 +195,7 @@ typedef struct {
 } sleeve_out;
 
 /* One SDIRK step of the sleeve alone: stage positions, the new state and the error estimate. */
-static sleeve_out sleeve_step(double x0, double v0, double h, double xc)
+static sleeve_out sleeve_step(const double *K, double x0, double v0, double h, double xc)
 {
     const double gh = GAMMA * h;
     sleeve_out o;
@@ -207,10 +210,10 @@ static sleeve_out sleeve_step(double x0, double v0, double h, double xc)
         o.v2 = 0.0;
         return o;
     }
-    sleeve_stage(x0, v0, gh, xc, &o.x1, &v1, &a1);
+    sleeve_stage(K, x0, v0, gh, xc, &o.x1, &v1, &a1);
     xb2 = x0 + (1.0 - GAMMA) * h * v1;
     vb2 = v0 + (1.0 - GAMMA) * h * a1;
-    sleeve_stage(xb2, vb2, gh, xc, &o.x2, &v2, &a2);
+    sleeve_stage(K, xb2, vb2, gh, xc, &o.x2, &v2, &a2);
     o.x_new = x0 + h * ((1.0 - GAMMA) * v1 + GAMMA * v2);
     o.v_new = v0 + h * ((1.0 - GAMMA) * a1 + GAMMA * a2);
     o.ex = h * (1.0 - GAMMA) * (v1 - v2);
@@ -226,8 +229,9 @@ typedef struct {
 
 /* A stage of the pump and the load line: Newton on P_A, Q (and P_B with an end node), with P from the
    closed-form pump stage; the Jacobian is tridiagonal (pwmctl.rig.kernel.load_stage). */
-static load_out load_stage(double pb, double vab, double qb, double vbb, double hg, double area, double mode,
-                           double pa_guess, double q_guess, double pe_guess, double ptol, double qtol)
+static load_out load_stage(const double *K, double pb, double vab, double qb, double vbb, double hg, double area,
+                           double mode, double pa_guess, double q_guess, double pe_guess, double ptol,
+                           double qtol)
 {
     const double qp = K[PUMP_FLOW], leak = K[LEAK], kv = K[ORIFICE_GAIN], gc = K[CHECK_G], inv_c = K[INV_C];
     const double inv_i = 1.0 / K[INERTANCE];
@@ -352,14 +356,14 @@ typedef struct {
 } step_out;
 
 /* One step of the full plant from st at time t (pwmctl.rig.kernel.full_step); ratio = inf: no valid stage. */
-static step_out full_step(double t, const double *st, double h, double s_origin, double t_origin, double v_shaft,
-                          double xc, double rtol, double atol)
+static step_out full_step(const double *K, double t, const double *st, double h, double s_origin,
+                          double t_origin, double v_shaft, double xc, double rtol, double atol)
 {
     const double gh = GAMMA * h, b1 = 1.0 - GAMMA;
     const double p = st[S_P], va = st[S_VA], q = st[S_Q], vb = st[S_VB], x = st[S_X], v = st[S_V];
     const double mode = st[S_MODE];
     const double xcap = 0.5 * K[TRAVEL];
-    sleeve_out sl = sleeve_step(x, v, h, xc);
+    sleeve_out sl = sleeve_step(K, x, v, h, xc);
     double a1, a2, f1, f2, df2, y1, y2, qv1, qv2, qc1, qc2, ql1, ql2, pa1, pa2, pl1, pl2, ratio_load, err;
     double flow_scale, ratio;
     step_out o;
@@ -416,12 +420,12 @@ static step_out full_step(double t, const double *st, double h, double s_origin,
         const double qtol = 1e-3 * rtol * (fabs(q) + K[PUMP_FLOW]);
         double vol, comp, e_va, e_q;
         load_out l1, l2;
-        l1 = load_stage(p, va, q, vb, gh, a1, mode, pa0, q, st[S_PB], ptol, qtol);
+        l1 = load_stage(K, p, va, q, vb, gh, a1, mode, pa0, q, st[S_PB], ptol, qtol);
         if (!l1.ok) {
             return o;
         }
-        l2 = load_stage(p + b1 * h * l1.f, va + b1 * h * l1.dva, q + b1 * h * l1.dq_dt, vb + b1 * h * l1.dvb, gh,
-                        a2, mode, l1.pa, l1.q, l1.pe, ptol, qtol);
+        l2 = load_stage(K, p + b1 * h * l1.f, va + b1 * h * l1.dva, q + b1 * h * l1.dq_dt, vb + b1 * h * l1.dvb,
+                        gh, a2, mode, l1.pa, l1.q, l1.pe, ptol, qtol);
         if (!l2.ok) {
             return o;
         }

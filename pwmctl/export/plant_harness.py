@@ -1,7 +1,7 @@
 """A small C program around the exported plant, and the Python kernel driven the same way, to compare them.
 
 The program (:data:`PLANT_HARNESS_C`) reads, in the machine's doubles on stdin, the kernel's state vector, rtol,
-atol, a count K and K rows (t_end, sleeve command, max_steps), and makes one ``pwmctl_plant_advance`` call per row,
+atol, a count K and K rows (:data:`ROW_COLUMNS`), and makes one ``pwmctl_plant_advance`` call per row,
 as :func:`pwmctl.rig.replay.replay_commands` makes one ``integrate_full`` call per held command. It writes first
 the statuses of calls with NULL pointers and with a spoiled state struct (and whether they left the state as it
 was), then per row the status, whether a refused call changed the state struct (memcmp), the time, the state
@@ -11,6 +11,7 @@ library loaded into Python, so that it runs under AddressSanitizer too (whose ru
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import shutil
 import subprocess
@@ -29,6 +30,8 @@ from .harness import compile_flags
 from .plant_c import CYCLE_FIELDS, OUTPUT_FIELDS, PLANT_FLAGS
 
 N_NULL_CHECKS = 10
+#: A row of a run: the call's end, its inputs (0: the preset's speed or needle) and its step budget.
+ROW_COLUMNS = ("t_end", "sleeve_command", "max_steps", "valve_speed", "pump_speed", "needle_valve_area")
 PLANT_HARNESS_C = r'''/* pwmctl_plant_harness.c: a pwmctl_plant_advance per row read (pwmctl.export.plant_harness). */
 #define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
@@ -39,7 +42,7 @@ PLANT_HARNESS_C = r'''/* pwmctl_plant_harness.c: a pwmctl_plant_advance per row 
 
 #define MAX_ROWS 100000
 #define MAX_CYCLES 200000
-static double rows[MAX_ROWS][3];
+static double rows[MAX_ROWS][6];
 static pwmctl_plant_cycle cycle_log[MAX_CYCLES];
 
 static double now_ns(void)
@@ -87,6 +90,7 @@ int main(void)
     s.atol = head[1];
     s.cycle_log = cycle_log;
     s.cycle_log_capacity = MAX_CYCLES;
+    memset(&in, 0, sizeof in);
     in.sleeve_command = rows[0][1];
     memcpy(&before, &s, sizeof s);
     put((double)pwmctl_plant_advance(NULL, &in, 0.01, &out));
@@ -105,6 +109,9 @@ int main(void)
         int status;
         double t0;
         in.sleeve_command = rows[k][1];
+        in.valve_speed = rows[k][3];
+        in.pump_speed = rows[k][4];
+        in.needle_valve_area = rows[k][5];
         s.max_steps = (long long)rows[k][2];
         memcpy(&before, &s, sizeof s);
         memset(&out, 0, sizeof out);
@@ -159,8 +166,8 @@ class PlantHarness:
 
     def run(self, initial_state: Sequence[float], rows: np.ndarray, *, rtol: float = 1e-2,
             atol: float = 1.0) -> PlantRun:
-        """Run ``rows`` (K x 3: t_end [s], sleeve command [m], max_steps) from ``initial_state`` at t = 0."""
-        rows = np.ascontiguousarray(rows, dtype=float).reshape(-1, 3)
+        """Run ``rows`` (K x :data:`ROW_COLUMNS`; the last three may be left out) from ``initial_state`` at t = 0."""
+        rows = full_rows(rows)
         x0 = np.asarray(initial_state, dtype=float).reshape(kernel.N_STATE)
         payload = np.concatenate([x0, [rtol, atol, rows.shape[0]], rows.ravel()]).tobytes()
         done = subprocess.run([str(self.path)], input=payload, capture_output=True)
@@ -178,6 +185,14 @@ class PlantHarness:
         return PlantRun(status=table[:, 0].astype(int), t=table[:, 2], state=table[:, 3:3 + kernel.N_STATE],
                         outputs=outputs, cycles=cycles, changed=table[:, 1].astype(bool), null_checks=null_checks,
                         seconds=float(rest[-1]) * 1e-9)
+
+
+def full_rows(rows: np.ndarray) -> np.ndarray:
+    """Return ``rows`` with all of :data:`ROW_COLUMNS`: the speeds and needle left out are 0 (the preset's)."""
+    rows = np.atleast_2d(np.asarray(rows, dtype=float))
+    out = np.zeros((rows.shape[0], len(ROW_COLUMNS)))
+    out[:, :rows.shape[1]] = rows
+    return np.ascontiguousarray(out)
 
 
 def build_plant_harness(sources: dict[str, str], directory: str | Path, *, sanitize: bool = False) -> PlantHarness:
@@ -227,7 +242,6 @@ def kernel_replay(params: ValveParams, initial_state: Sequence[float], rows: np.
     Stops at the first status other than OK (its row's state is the kernel's partial one). The outputs are the
     kernel's last record of each call and its statistics summed as the C sums them.
     """
-    k = plant_constants(params)
     st = np.asarray(initial_state, dtype=float).copy()
     first = st.copy()
     names = [name for name, _, _ in OUTPUT_FIELDS]
@@ -235,7 +249,11 @@ def kernel_replay(params: ValveParams, initial_state: Sequence[float], rows: np.
     status, times, states, tables = [], [], [], []
     totals = dict.fromkeys(("pump", "leak", "valve", "load"), 0.0)
     a = 0.0
-    for t_end, xc, max_steps in np.asarray(rows, dtype=float).reshape(-1, 3):
+    for t_end, xc, max_steps, valve_speed, pump_speed, needle in full_rows(rows):
+        p = params  # the row's plant and constants, as the replay's _regime makes them (0: the preset's)
+        if needle != 0.0:
+            p = dataclasses.replace(p, load=dataclasses.replace(p.load, needle_valve_area=needle))
+        k = plant_constants(p, valve_speed=valve_speed or None, pump_speed=pump_speed or None)
         if not k[kernel.HAS_SLEEVE]:
             st[kernel.S_X] = xc  # an ideal sleeve follows its command (run_full)
         cycles = (t_end - a) * k[kernel.VALVE_SPEED] * k[kernel.CYCLES_PER_REV] / (2 * math.pi)
