@@ -66,9 +66,14 @@ def relative(a, b):
 
 
 def balance(run):
+    """Pumped - leaked - bled - delivered - stored since the start, after each call, over the run's pumped volume.
+
+    (Over the volume pumped by then, a call of 1e-12 s would show the stored volumes' round-off, 1e-20 m^3, as a
+    large fraction of its 1e-16 m^3.)
+    """
     o = run.outputs
     return (o["pumped_volume"] - o["leaked_volume"] - o["valve_volume"] - o["delivered_volume"]
-            - o["stored_volume"]) / o["pumped_volume"]
+            - o["stored_volume"]) / o["pumped_volume"][-1]
 
 
 def check_agree(c, py):
@@ -162,13 +167,18 @@ def hostile_rows(t, stroke):
     ]
 
 
-def test_hostile_calls_under_the_sanitizers_leave_the_state_as_it_was(rig_start, tmp_path):
+@pytest.fixture(scope="module")
+def asan_harness(tmp_path_factory):
+    return build_plant_harness(plant_c_sources(RIG), tmp_path_factory.mktemp("asan"), sanitize=True)
+
+
+def test_hostile_calls_under_the_sanitizers_leave_the_state_as_it_was(rig_start, asan_harness):
     """ASan+UBSan: the rig's history with refused calls between holds, the stroke's ends and a zero-length call.
 
     Every refused call returns its status, leaves the state struct byte for byte as it was, and the run goes on
     to the kernel's numbers as if they had not been made.
     """
-    harness = build_plant_harness(plant_c_sources(RIG), tmp_path, sanitize=True)
+    harness = asan_harness
     stroke = RIG.full_stroke
     good = prbs_rows(RIG, duration=1.5, seed=11)
     good[3, 1], good[5, 1] = 0.0, stroke  # the stroke's ends are commands the replay allows
@@ -199,6 +209,35 @@ def test_hostile_calls_under_the_sanitizers_leave_the_state_as_it_was(rig_start,
     assert relative(c.state[is_good], py.state) <= TOLERANCE
     assert relative(c.outputs["load_flow"][is_good], py.outputs["load_flow"]) <= TOLERANCE
     assert relative(c.cycles, py.cycles) <= TOLERANCE
+
+
+def test_random_rows_under_the_sanitizers_agree_with_the_kernel(rig_start, asan_harness):
+    """300 calls of random lengths (down to 1e-12 s), commands (the stroke's ends among them), speeds and needles."""
+    rng = np.random.default_rng(2)
+    n = 300
+    dt = np.where(rng.random(n) < 0.3, 10 ** rng.uniform(-12, -4, n), rng.uniform(1e-4, 0.05, n))
+    command = rng.uniform(0, RIG.full_stroke, n)
+    command[rng.random(n) < 0.1] = 0.0
+    command[rng.random(n) < 0.1] = RIG.full_stroke
+
+    def sometimes(low, high):
+        return np.where(rng.random(n) < 0.3, rng.uniform(low, high, n), 0.0)
+
+    rows = np.column_stack([np.cumsum(dt), command, np.full(n, 1e7), sometimes(600 * RPM, 3000 * RPM),
+                            sometimes(600 * RPM, 3000 * RPM), sometimes(0.3e-6, 2e-6)])
+    c = asan_harness.run(rig_start, rows)
+    check_agree(c, kernel_replay(RIG, rig_start, rows))
+
+
+def test_a_step_too_small_is_the_kernels_status_and_leaves_the_state(rig_start, asan_harness):
+    """With tolerances no step can meet, the kernel gives up (STEP_TOO_SMALL); the C says so and keeps its state."""
+    rows = [[0.01, 11 * MM, 1e8], [0.02, 11 * MM, 1e8]]
+    c = asan_harness.run(rig_start, rows, rtol=1e-300, atol=1e-300)
+    py = kernel_replay(RIG, rig_start, rows, rtol=1e-300, atol=1e-300)
+    np.testing.assert_array_equal(py.status, [STATUS["STEP_TOO_SMALL"]])
+    np.testing.assert_array_equal(c.status, [STATUS["STEP_TOO_SMALL"]] * 2)
+    np.testing.assert_array_equal(c.state, [rig_start, rig_start])
+    assert not c.changed.any()
 
 
 def test_the_constants_read_back_exactly_and_a_periodic_start_is_compiled_in(rig_start):
