@@ -14,8 +14,10 @@ held, written out function for function (:mod:`pwmctl.export.plant_c_kernel`): t
 two-stage SDIRK (each pump-pressure stage of Eq. 3.22 the closed-form quadratic, the porting area that of
 Eqs. 3.12-3.21, the sleeve and the load line's stages by Newton), step control and event location, in the same
 order of operations. It is driven as :func:`pwmctl.rig.replay.replay_commands` drives the kernel: one call per
-held command, a fresh step-size history per call, its tolerances by default. The Python side computes a start
-(:func:`periodic_start`, the replay's; or :func:`pwmctl.rig.plant.initial_state`) and passes it to ``init``.
+held command, a fresh step-size history per call, its tolerances by default. (The same rounding needs IEEE-754
+doubles without excess precision, FLT_EVAL_METHOD 0: any x86-64 or ARM64 compiler; on 32-bit x86, -msse2
+-mfpmath=sse.) The Python side computes a start (:func:`periodic_start`, the replay's; or
+:func:`pwmctl.rig.plant.initial_state`) and passes it to ``init``.
 
 Unlike the kernel, a call that fails leaves the state as it was (the kernel returns the state it reached), and a
 bad argument (a NULL pointer, a non-finite or past ``t_end``, a command that is not finite or off the stroke, which
@@ -27,6 +29,7 @@ valve and pump shaft speeds and the needle valve's opening (0: the preset's), wh
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 
@@ -378,15 +381,23 @@ int pwmctl_plant_advance(pwmctl_plant_state *s, const pwmctl_plant_inputs *in, d
 """
 
 
-def periodic_start(params: ValveParams, sleeve_command: float | None = None) -> np.ndarray:
-    """Return the start :func:`pwmctl.rig.replay.replay_commands` takes: the plant's periodic state at a command.
+def periodic_start(params: ValveParams, sleeve_command: float | None = None, *, valve_speed: float | None = None,
+                   pump_speed: float | None = None, needle_valve_area: float | None = None) -> np.ndarray:
+    """Return the start :func:`pwmctl.rig.replay.replay_commands` takes: the periodic state at the first row's values.
 
     The state vector (shaft angle 0, t = 0) of :func:`pwmctl.rig.plant.periodic_full` with the sleeve command
-    ``sleeve_command`` [m] held (None: the preset's), for ``pwmctl_plant_init`` or ``periodic_state``.
+    [m], the speeds [rad/s] and the needle valve's opening [m^2] held (None: the preset's), for
+    ``pwmctl_plant_init`` or ``periodic_state``.
     """
     p = params
+    if needle_valve_area is not None:
+        p = dataclasses.replace(p, load=dataclasses.replace(p.load, needle_valve_area=needle_valve_area))
     if sleeve_command is not None:
-        p = params.with_operating(sleeve_factor=2.0 * sleeve_command / params.geometry.diamond_diagonal)
+        p = p.with_operating(sleeve_factor=2.0 * sleeve_command / p.geometry.diamond_diagonal)
+    if valve_speed is not None:
+        p = p.with_operating(shaft_speed=valve_speed)
+    if pump_speed is not None:
+        p = dataclasses.replace(p, drive=dataclasses.replace(p.drive, pump_speed=pump_speed))
     return np.asarray(periodic_full(p, with_state=True)["state"], dtype=float)
 
 
