@@ -278,3 +278,47 @@ def test_only_the_api_is_global_and_no_data_is_mutable(tmp_path):
     assert {n for n, kind in defined.items() if kind.isupper()} == {
         "pwmctl_plant_init", "pwmctl_plant_get_state", "pwmctl_plant_advance"}
     assert not [n for n, kind in defined.items() if kind in "dDbB"]
+
+
+def test_the_command_line_writes_the_plant_from_its_periodic_state(tmp_path, capsys):
+    """pwmctl export-plant: the C, its header and plant.json; the start compiled in is the replay's periodic state,
+    and held there the C's cycle means stay put (the start is periodic)."""
+    import json
+
+    from pwmctl.cli import main
+
+    out = tmp_path / "plant"
+    assert main(["export-plant", "--preset", "omara-rig", "--out", str(out)]) == 0
+    assert "pwmctl_plant_init_periodic" in capsys.readouterr().out
+    assert {p.name for p in out.iterdir()} >= {"pwmctl_plant.c", "pwmctl_plant.h", "plant.json"}
+    interface = json.loads((out / "plant.json").read_text())
+    header = (out / "pwmctl_plant.h").read_text()
+    for name, code in interface["status"].items():
+        assert f"#define PWMCTL_PLANT_{name} {code}" in header
+    assert "int pwmctl_plant_init_periodic(pwmctl_plant_state *s);" in header
+    start = np.array(interface["periodic_state"])
+    np.testing.assert_allclose(start, periodic_start(RIG), rtol=1e-12, atol=0.0)
+    sources = {name: (out / name).read_text() for name in ("pwmctl_plant.c", "pwmctl_plant.h")}
+    harness = build_plant_harness(sources, tmp_path / "build")
+    period = RIG.cycle_period
+    rows = np.column_stack([period * np.arange(1, 41), np.full(40, RIG.sleeve_position),
+                            np.full(40, float(DEFAULT_MAX_STEPS))])
+    run = harness.run(start, rows)
+    assert np.all(run.status == STATUS["OK"])
+    flows = run.cycles[:, 2]  # the cycles' mean load flow
+    assert flows.size >= 39 and np.ptp(flows) <= 1e-3 * abs(flows.mean()), flows
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["--target", "fmu"], "--target fmu"),
+    (["--set", "load.needle_valve_area_mm2=-1"], "load.needle_valve_area_mm2 = -1"),
+    (["--preset", "nosuch"], "nosuch"),
+])
+def test_bad_export_plant_arguments_are_one_line_and_write_nothing(tmp_path, capsys, argv, named):
+    from pwmctl.cli import main
+
+    out = tmp_path / "plant"
+    assert main(["export-plant", *argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and named in err[0], err
+    assert not out.exists()

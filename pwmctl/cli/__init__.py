@@ -18,6 +18,7 @@ from pwmctl.cli.plant_commands import (
     _cmd_calibrate,
     _cmd_cycle,
     _cmd_experiment,
+    _cmd_export_plant,
     _cmd_identify,
     _cmd_map,
     _cmd_params,
@@ -79,6 +80,10 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
     "export": (
         "pwmctl export out/step/controller.json --out out/c",
         "pwmctl export out/step/controller.json --target fmu --out out/fmu",
+    ),
+    "export-plant": (
+        "pwmctl export-plant --preset omara-rig --out out/plant",
+        "pwmctl export-plant --preset omara1992 --sleeve-factor 3 --out out/plant-thesis",
     ),
     "scenario": (
         "pwmctl scenario list",
@@ -306,6 +311,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "pwmctl_ctrl.fmu, compiled with gcc against FMPy's FMI headers (pip install 'pwmctl[fmu]')")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser("export-plant", epilog=_examples("export-plant"),
+                       help="export the full switched plant as C99 (pwmctl_plant.c/.h, plant.json) for a "
+                       "hardware-in-the-loop target, from its periodic state at the preset's operating point")
+    _plant_options(p, default_preset="omara-rig")
+    p.add_argument("--target", default="c", metavar="{c}", help="c: pwmctl_plant.c and .h (default; the only one "
+                   "so far)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=_cmd_export_plant)
 
     p = sub.add_parser("scenario", epilog=_examples("scenario"),
                        help="scenario files: list the built-in ones, make a new one from one, check one, print the "

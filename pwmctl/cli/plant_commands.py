@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
+from pathlib import Path
 
 from pwmctl.cli.common import (
     CliError,
@@ -481,3 +483,30 @@ def _cmd_params(args: argparse.Namespace) -> None:
     print(f"# derived: compliance {params.circuit.compliance * BAR * 1e9:.4g} mm^3/bar, porting travel per cycle "
           f"{g.porting_travel_per_cycle / MM:.4g} mm, max sleeve factor {g.max_sleeve_factor:.4g}, "
           f"cycle period {params.cycle_period * 1e3:.4g} ms")
+
+
+def _cmd_export_plant(args: argparse.Namespace) -> None:
+    """``pwmctl export-plant``: the full switched plant as C99 (issue 17), with its start and interface."""
+    from pwmctl.export.plant_c import PlantExportError, periodic_start, plant_c_sources, plant_interface
+    from pwmctl.output import write_json, write_outputs
+    from pwmctl.valve.simulate import SimulationError
+
+    if args.target != "c":
+        raise CliError(f"--target {args.target}: must be c (pwmctl_plant.c/.h); the plant as an FMU is not built "
+                       "yet")
+    params = _params_from(args)
+    try:
+        start = periodic_start(params)
+        sources = plant_c_sources(params, periodic_state=start)
+    except (PlantExportError, SimulationError) as exc:
+        raise CliError(f"--preset {args.preset}: {exc}") from None
+
+    def writer(text: str) -> Callable[[str], None]:
+        def write(path: str) -> None:
+            Path(path).write_text(text)
+        return write
+
+    files = write_outputs(args.out, {**{name: writer(text) for name, text in sources.items()},
+                                     "plant.json": lambda path: write_json(path, plant_interface(params, start))})
+    print(f"wrote {', '.join(f.name for f in files)} to {args.out} (the plant from its periodic state at "
+          f"{params.sleeve_position / MM:.4g} mm: pwmctl_plant_init_periodic)")

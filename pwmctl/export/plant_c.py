@@ -485,3 +485,28 @@ static const double SQRT2 = {_lit(SQRT2)};
 static const double TWO_PI = {_lit(2.0 * math.pi)};
 {KERNEL_C}{INTEGRATE_C}{api}{periodic}"""
     return {"pwmctl_plant.h": _header(comment, periodic_state is not None), "pwmctl_plant.c": source}
+
+
+def plant_interface(params: ValveParams, periodic_state: Sequence[float]) -> dict[str, object]:
+    """Return what ``plant.json`` holds, for a rig's integrator.
+
+    The C interface's fields with their units, the status codes, the solver's defaults, the start compiled in and
+    the plant's parameters (display units).
+    """
+    return {
+        "files": ["pwmctl_plant.h", "pwmctl_plant.c"],
+        "build": "cc -std=c99 -O2 -ffp-contract=off -c pwmctl_plant.c (-ffp-contract=off keeps the Python "
+                 "kernel's rounding; IEEE-754 doubles without excess precision)",
+        "state": [{"name": n, "unit": u, "doc": d} for n, _, u, d in STATE_FIELDS],
+        "inputs": [{"name": "sleeve_command", "unit": "m", "doc": "sleeve position command, within [0, stroke]"},
+                   {"name": "valve_speed", "unit": "rad/s", "doc": "valve shaft speed; 0: the preset's"},
+                   {"name": "pump_speed", "unit": "rad/s", "doc": "pump shaft speed; 0: the preset's"},
+                   {"name": "needle_valve_area", "unit": "m^2", "doc": "needle valve opening; 0: the preset's"}],
+        "outputs": [{"name": n, "unit": u, "doc": d} for n, u, d in OUTPUT_FIELDS],
+        "cycle": [{"name": n, "unit": u, "doc": d} for n, u, d in CYCLE_FIELDS],
+        "status": dict(STATUS),
+        "defaults": {"rtol": DEFAULT_RTOL, "atol_pa": DEFAULT_ATOL, "max_steps": DEFAULT_MAX_STEPS},
+        "stroke_m": params.full_stroke, "cycle_period_s": params.cycle_period,
+        "periodic_state": [float(v) for v in np.asarray(periodic_state, dtype=float).reshape(-1)],
+        "parameters": {name: {"value": value, "unit": unit} for name, value, unit, _ in iter_parameters(params)},
+    }

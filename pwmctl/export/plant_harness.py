@@ -5,8 +5,9 @@ atol, a count K and K rows (:data:`ROW_COLUMNS`), and makes one ``pwmctl_plant_a
 as :func:`pwmctl.rig.replay.replay_commands` makes one ``integrate_full`` call per held command. It writes first
 the statuses of calls with NULL pointers and with a spoiled state struct (and whether they left the state as it
 was), then per row the status, whether a refused call changed the state struct (memcmp), the time, the state
-vector and the outputs, then the logged cycles and the nanoseconds the calls took. It is a program, not a
-library loaded into Python, so that it runs under AddressSanitizer too (whose runtime must come first).
+vector and the outputs, then the logged cycles, the nanoseconds the calls took and the longest call's. It is a
+program, not a library loaded into Python, so that it runs under AddressSanitizer too (whose runtime must come
+first).
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ int main(void)
     pwmctl_plant_state s, before, spoiled;
     pwmctl_plant_inputs in;
     pwmctl_plant_outputs out;
-    double x0[PWMCTL_PLANT_N_STATE], head[3], vec[PWMCTL_PLANT_N_STATE], elapsed = 0.0;
+    double x0[PWMCTL_PLANT_N_STATE], head[3], vec[PWMCTL_PLANT_N_STATE], elapsed = 0.0, worst = 0.0;
     long k, count, i;
     if (sizeof(pwmctl_plant_outputs) != PWMCTL_PLANT_N_OUT * sizeof(double)
         || sizeof(pwmctl_plant_cycle) != PWMCTL_PLANT_N_CYCLE * sizeof(double)) {
@@ -107,7 +108,7 @@ int main(void)
     put(memcmp(&before, &s, sizeof s) == 0 ? 1.0 : 0.0);
     for (k = 0; k < count; k++) {
         int status;
-        double t0;
+        double t0, took;
         in.sleeve_command = rows[k][1];
         in.valve_speed = rows[k][3];
         in.pump_speed = rows[k][4];
@@ -117,7 +118,11 @@ int main(void)
         memset(&out, 0, sizeof out);
         t0 = now_ns();
         status = pwmctl_plant_advance(&s, &in, rows[k][0], &out);
-        elapsed += now_ns() - t0;
+        took = now_ns() - t0;
+        elapsed += took;
+        if (took > worst) {
+            worst = took;
+        }
         put((double)status);
         put(status != PWMCTL_PLANT_OK && memcmp(&before, &s, sizeof s) != 0 ? 1.0 : 0.0);
         put(s.t);
@@ -130,6 +135,7 @@ int main(void)
         fwrite(&cycle_log[i], sizeof cycle_log[i], 1, stdout);
     }
     put(elapsed);
+    put(worst);
     return 0;
 }
 '''
@@ -145,7 +151,8 @@ class PlantRun:
 
     ``status`` (K,), ``t`` (K,), ``state`` (K, N_STATE), ``outputs`` (K, n_out) by :data:`OUTPUT_FIELDS` name,
     ``cycles`` (n, len(CYCLE_FIELDS)) the completed cycles, ``changed`` (K,) whether a refused call changed the
-    state struct, ``null_checks`` the statuses of the harness's NULL-pointer calls, ``seconds`` the calls' time.
+    state struct, ``null_checks`` the statuses of the harness's NULL-pointer calls, ``seconds`` the calls' time
+    and ``worst_call_seconds`` the longest call's.
     """
 
     status: np.ndarray
@@ -156,6 +163,7 @@ class PlantRun:
     changed: np.ndarray
     null_checks: np.ndarray
     seconds: float
+    worst_call_seconds: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -184,7 +192,7 @@ class PlantHarness:
         outputs = {name: table[:, 3 + kernel.N_STATE + i] for i, (name, _, _) in enumerate(OUTPUT_FIELDS)}
         return PlantRun(status=table[:, 0].astype(int), t=table[:, 2], state=table[:, 3:3 + kernel.N_STATE],
                         outputs=outputs, cycles=cycles, changed=table[:, 1].astype(bool), null_checks=null_checks,
-                        seconds=float(rest[-1]) * 1e-9)
+                        seconds=float(rest[-2]) * 1e-9, worst_call_seconds=float(rest[-1]) * 1e-9)
 
 
 def full_rows(rows: np.ndarray) -> np.ndarray:
