@@ -9,6 +9,11 @@ the numba kernel driven the same way (:func:`pwmctl.export.plant_harness.kernel_
 call included). Prints the wall time per simulated second (best of the repeats), the real-time factor against
 the issue's goal (2000x, under 0.5 ms per simulated second, for the rig on one core), and the longest single
 one-cycle call: the budget a real-time target must guarantee.
+
+Then the fixed-step option (the state's ``fixed_step``: steps of T/N without error control, ended early only at
+the porting breakpoints and the events), for N = 20, 50 and 100, against the adaptive steps at rtol 1e-6 over
+the first 3 s: the largest error of a cycle-mean load flow (relative to the mean flow) and of a cycle-mean load
+pressure, the most steps in one cycle, and the wall time; the replay's adaptive rtol 1e-2 beside them.
 """
 
 from __future__ import annotations
@@ -70,6 +75,23 @@ def main() -> None:
         if name == "omara-rig":
             print(f"  goal: {1e3 * GOAL_WALL_PER_SECOND:g} ms per simulated second (2000x real time): "
                   f"{'met' if per_s <= GOAL_WALL_PER_SECOND else f'not met, {per_s / GOAL_WALL_PER_SECOND:.0f}x over'}")
+        with tempfile.TemporaryDirectory() as tmp:
+            harness = build_plant_harness(plant_c_sources(params), tmp)
+            short = rows[rows[:, 0] <= 3.0 + 1e-9]
+            reference = harness.run(x0, short, rtol=1e-6, atol=1e-3)
+            flow, pressure = reference.cycles[:, 2], reference.cycles[:, 3]
+            settings = [("adaptive, rtol 1e-2", {})] + [(f"fixed T/{n}", {"fixed_step": params.cycle_period / n})
+                                                         for n in (20, 50, 100)]
+            for label, options in settings:
+                run = min((harness.run(x0, short, **options) for _ in range(args.repeats)), key=lambda r: r.seconds)
+                m = min(run.cycles.shape[0], flow.size)
+                flow_error = np.max(np.abs(run.cycles[:m, 2] - flow[:m])) / np.mean(np.abs(flow))
+                pressure_error = np.max(np.abs(run.cycles[:m, 3] - pressure[:m]))
+                per = run.seconds / float(short[-1, 0])
+                print(f"  {label:<20} cycle-mean flow within {100 * flow_error:.3f} %, load pressure within "
+                      f"{pressure_error / 1e5:.3f} bar of rtol 1e-6; at most {run.outputs['steps'].max():.0f} steps "
+                      f"in a cycle; {1e3 * per:.2f} ms per simulated second ({1 / per:.0f}x real time), longest "
+                      f"call {1e6 * run.worst_call_seconds:.0f} us")
 
 
 if __name__ == "__main__":

@@ -322,3 +322,25 @@ def test_bad_export_plant_arguments_are_one_line_and_write_nothing(tmp_path, cap
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and named in err[0], err
     assert not out.exists()
+
+
+def test_fixed_steps_bound_the_steps_per_cycle_and_converge_to_the_adaptive_solution(rig_start, rig_harness):
+    """The fixed-step option: at most N + a few steps a cycle (the breakpoints and events end steps early), volumes
+    balanced to round-off, and the cycle means converging on the adaptive ones at rtol 1e-6 as T/N shrinks (on
+    this history T/20 is within 0.2 %, T/100 within 0.01 %: benchmarks/bench_plant_c.py)."""
+    rows = prbs_rows(RIG, duration=2.0)
+    reference = rig_harness.run(rig_start, rows, rtol=1e-6, atol=1e-3)
+    assert np.all(reference.status == 0)
+    period = RIG.cycle_period
+    errors = {}
+    for n in (20, 100):
+        run = rig_harness.run(rig_start, rows, fixed_step=period / n)
+        assert np.all(run.status == 0)
+        assert np.max(np.abs(balance(run))) <= BALANCE
+        calls = np.diff(np.r_[0.0, rows[:, 0]]) / period  # the cycles each call spans (the holds end inside one)
+        assert np.all(run.outputs["steps"] <= (n + 12) * (np.ceil(calls) + 1)), n
+        m = min(run.cycles.shape[0], reference.cycles.shape[0])
+        errors[n] = np.max(np.abs(run.cycles[:m, 2] - reference.cycles[:m, 2])) / np.mean(reference.cycles[:m, 2])
+    assert errors[20] < 5e-3 and errors[100] < 5e-4 and errors[100] < errors[20] / 4, errors
+    bad = rig_harness.run(rig_start, rows[:3], fixed_step=-1.0)  # a state no init makes: refused, left as it was
+    assert np.all(bad.status == BAD) and not bad.changed.any()

@@ -174,6 +174,11 @@ typedef struct {{
     double rtol; /* relative tolerance */
     double atol; /* absolute pressure tolerance [Pa] */
     long long max_steps; /* most accepted steps in one call (more: TOO_MANY_STEPS) */
+    /* [s] 0: adaptive steps, the kernel's. > 0: steps of this length without error control, ended early only
+       at the porting breakpoints and at the events (the sleeve's kinks, the check valve's switching), so that
+       a cycle takes a bounded number of steps (a real-time target's frame); rtol still sets the events'
+       tolerances. Accuracy against the adaptive steps: benchmarks/bench_plant_c.py. */
+    double fixed_step;
     /* Volumes since init [m^3], and the start of the stored ones. */
     double pumped_volume, leaked_volume, valve_volume, check_volume, delivered_volume;
     double p0, va0, vb0;
@@ -233,7 +238,8 @@ static int state_ok(const pwmctl_plant_state *s)
     double st[N_STATE];
     to_vector(s, st);
     return vector_ok(st) && isfinite(s->t) && isfinite(s->rtol) && s->rtol > 0.0 && isfinite(s->atol)
-           && s->atol > 0.0 && s->max_steps >= 0 && s->cycle_log_capacity >= 0 && s->cycle_log_count >= 0
+           && s->atol > 0.0 && s->max_steps >= 0 && isfinite(s->fixed_step) && s->fixed_step >= 0.0
+           && s->cycle_log_capacity >= 0 && s->cycle_log_count >= 0
            && s->cycle_log_count <= s->cycle_log_capacity;
 }
 

@@ -101,6 +101,7 @@ static int integrate(const double *K, pwmctl_plant_state *w, double *st, double 
                      fragment *call)
 {
     const double rtol = w->rtol, atol = w->atol;
+    const double fixed = w->fixed_step; /* 0: adaptive */
     const double v_shaft = K[TRAVEL] * K[VALVE_SPEED] * K[CYCLES_PER_REV] / TWO_PI; /* porting travel speed */
     const double cycle_angle = TWO_PI / K[CYCLES_PER_REV];
     const double d = K[DIAMOND] * SQRT2;
@@ -112,7 +113,7 @@ static int integrate(const double *K, pwmctl_plant_state *w, double *st, double 
     const double h_min = 1.0e-15 * period;
     const double b1 = 1.0 - GAMMA, b2 = GAMMA;
     const int ideal_sleeve = K[HAS_SLEEVE] == 0.0;
-    double h_prop = 1.0e-4 * period;
+    double h_prop = fixed > 0.0 ? fixed : 1.0e-4 * period;
     double first_step[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0}; /* per segment: its first step a cycle earlier */
     double bps[6];
     double row;
@@ -168,7 +169,9 @@ static int integrate(const double *K, pwmctl_plant_state *w, double *st, double 
             }
             s_a = (ta - t_cyc) * v_shaft;
             t = ta;
-            if (first_step[j] > 0.0) {
+            if (fixed > 0.0) {
+                h_prop = fixed;
+            } else if (first_step[j] > 0.0) {
                 h_prop = first_step[j];
             }
             while (t < tb) {
@@ -178,7 +181,8 @@ static int integrate(const double *K, pwmctl_plant_state *w, double *st, double 
                 double fac, h_next, pa_end, mode;
                 int event = 0, crossed;
                 step_out n = full_step(K, t, st, h, s_a, ta, v_shaft, xc, rtol, atol);
-                if (!(n.ratio <= 1.0)) {
+                /* With fixed steps only a failed step (its stages not converged) is retried, shorter. */
+                if (fixed > 0.0 ? !isfinite(n.ratio) : !(n.ratio <= 1.0)) {
                     fac = step_factor(n.ratio);
                     h_prop = h * fac;
                     fs.rejected += 1.0;
@@ -188,7 +192,7 @@ static int integrate(const double *K, pwmctl_plant_state *w, double *st, double 
                     continue;
                 }
                 fac = step_factor(n.ratio);
-                h_next = h * fac;
+                h_next = fixed > 0.0 ? fixed : h * fac;
                 if (clipped && h_next < h_prop) {
                     h_next = h_prop;
                 }

@@ -1,13 +1,13 @@
 """A small C program around the exported plant, and the Python kernel driven the same way, to compare them.
 
 The program (:data:`PLANT_HARNESS_C`) reads, in the machine's doubles on stdin, the kernel's state vector, rtol,
-atol, a count K and K rows (:data:`ROW_COLUMNS`), and makes one ``pwmctl_plant_advance`` call per row,
-as :func:`pwmctl.rig.replay.replay_commands` makes one ``integrate_full`` call per held command. It writes first
-the statuses of calls with NULL pointers and with a spoiled state struct (and whether they left the state as it
-was), then per row the status, whether a refused call changed the state struct (memcmp), the time, the state
-vector and the outputs, then the logged cycles, the nanoseconds the calls took and the longest call's. It is a
-program, not a library loaded into Python, so that it runs under AddressSanitizer too (whose runtime must come
-first).
+atol, the fixed step (0: adaptive), a count K and K rows (:data:`ROW_COLUMNS`), and makes one
+``pwmctl_plant_advance`` call per row, as :func:`pwmctl.rig.replay.replay_commands` makes one ``integrate_full``
+call per held command. It writes first the statuses of calls with NULL pointers and with a spoiled state struct
+(and whether they left the state as it was), then per row the status, whether a refused call changed the state
+struct (memcmp), the time, the state vector and the outputs, then the logged cycles, the nanoseconds the calls
+took and the longest call's. It is a program, not a library loaded into Python, so that it runs under
+AddressSanitizer too (whose runtime must come first).
 """
 
 from __future__ import annotations
@@ -63,19 +63,19 @@ int main(void)
     pwmctl_plant_state s, before, spoiled;
     pwmctl_plant_inputs in;
     pwmctl_plant_outputs out;
-    double x0[PWMCTL_PLANT_N_STATE], head[3], vec[PWMCTL_PLANT_N_STATE], elapsed = 0.0, worst = 0.0;
+    double x0[PWMCTL_PLANT_N_STATE], head[4], vec[PWMCTL_PLANT_N_STATE], elapsed = 0.0, worst = 0.0;
     long k, count, i;
     if (sizeof(pwmctl_plant_outputs) != PWMCTL_PLANT_N_OUT * sizeof(double)
         || sizeof(pwmctl_plant_cycle) != PWMCTL_PLANT_N_CYCLE * sizeof(double)) {
         fprintf(stderr, "pwmctl_plant_harness: the output structs are not arrays of doubles\n");
         return 2;
     }
-    if (fread(x0, sizeof x0, 1, stdin) != 1 || fread(head, sizeof head, 1, stdin) != 1 || !(head[2] >= 0)
-        || head[2] > MAX_ROWS) {
+    if (fread(x0, sizeof x0, 1, stdin) != 1 || fread(head, sizeof head, 1, stdin) != 1 || !(head[3] >= 0)
+        || head[3] > MAX_ROWS) {
         fprintf(stderr, "pwmctl_plant_harness: bad header\n");
         return 2;
     }
-    count = (long)head[2];
+    count = (long)head[3];
     if (count > 0 && fread(rows, sizeof rows[0], (size_t)count, stdin) != (size_t)count) {
         fprintf(stderr, "pwmctl_plant_harness: short input\n");
         return 2;
@@ -89,6 +89,7 @@ int main(void)
     }
     s.rtol = head[0];
     s.atol = head[1];
+    s.fixed_step = head[2];
     s.cycle_log = cycle_log;
     s.cycle_log_capacity = MAX_CYCLES;
     memset(&in, 0, sizeof in);
@@ -173,11 +174,14 @@ class PlantHarness:
     path: Path
 
     def run(self, initial_state: Sequence[float], rows: np.ndarray, *, rtol: float = 1e-2,
-            atol: float = 1.0) -> PlantRun:
-        """Run ``rows`` (K x :data:`ROW_COLUMNS`; the last three may be left out) from ``initial_state`` at t = 0."""
+            atol: float = 1.0, fixed_step: float = 0.0) -> PlantRun:
+        """Run ``rows`` (K x :data:`ROW_COLUMNS`; the last three may be left out) from ``initial_state`` at t = 0.
+
+        ``fixed_step`` [s]: the state's ``fixed_step`` (0: the kernel's adaptive steps).
+        """
         rows = full_rows(rows)
         x0 = np.asarray(initial_state, dtype=float).reshape(kernel.N_STATE)
-        payload = np.concatenate([x0, [rtol, atol, rows.shape[0]], rows.ravel()]).tobytes()
+        payload = np.concatenate([x0, [rtol, atol, fixed_step, rows.shape[0]], rows.ravel()]).tobytes()
         done = subprocess.run([str(self.path)], input=payload, capture_output=True)
         if done.returncode != 0 or done.stderr:
             raise PlantHarnessError(f"{self.path.name} exited {done.returncode}: "
