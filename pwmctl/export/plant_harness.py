@@ -19,6 +19,7 @@ import subprocess
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -307,3 +308,24 @@ def kernel_replay(params: ValveParams, initial_state: Sequence[float], rows: np.
     return PlantRun(status=np.array(status), t=np.array(times), state=np.array(states),
                     outputs={name: np.array(v) for name, v in out.items()}, cycles=merged_cycles(tables),
                     changed=np.zeros(len(status), dtype=bool), null_checks=np.empty(0), seconds=math.nan)
+
+
+def scenario_rows(scenario: Any, time: np.ndarray, sleeve_command: np.ndarray) -> np.ndarray:
+    """Rows (:data:`ROW_COLUMNS`) of a closed-loop run's command history, with the scenario's plant disturbances.
+
+    ``time`` [s] and ``sleeve_command`` [m] are a run's samples (``timeseries.csv``): each command held from its
+    sample to the next, the last to the scenario's end. A needle, pump-speed or valve-speed disturbance starts a
+    row at its time and holds its value from there (0 before it: the preset's).
+    """
+    steps = [d for d in scenario.disturbances if d.kind in ("needle", "pump_speed", "valve_speed")]
+    column = {"valve_speed": 3, "pump_speed": 4, "needle": 5}
+    edges = np.unique(np.r_[time[1:], [d.start for d in steps if 0.0 < d.start < scenario.duration],
+                            scenario.duration])
+    rows = np.zeros((edges.size, len(ROW_COLUMNS)))
+    rows[:, 0] = edges
+    rows[:, 2] = 1e8
+    starts = np.r_[0.0, edges[:-1]]
+    rows[:, 1] = sleeve_command[np.searchsorted(time, starts, side="right") - 1]
+    for d in sorted(steps, key=lambda d: d.start):
+        rows[starts >= d.start - 1e-12, column[d.kind]] = d.value
+    return rows
