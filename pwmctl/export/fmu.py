@@ -228,16 +228,42 @@ def build_fmu(export: CExport, path: str | Path, *, model_name: str = "pwmctl_ct
     missing = {"pwmctl_ctrl.c", "pwmctl_ctrl.h"} - set(export.files)
     if missing:
         raise FmuError(f"the export has no {', '.join(sorted(missing))}")
+    initial = _initial(export, initial_outputs)
+    draft = {"modelDescription.xml": model_description(export, model_name, "@GUID@", initial),
+             "sources/pwmctl_fmu.c": wrapper_source(export, "@GUID@", initial),
+             **{f"sources/{name}": text for name, text in sorted(export.files.items())}}
+    return package_fmu(draft, path, model_name=model_name, compile_sources=("pwmctl_fmu.c", "pwmctl_ctrl.c"))
+
+
+def package_fmu(draft: dict[str, str], path: str | Path, *, model_name: str, compile_sources: Sequence[str],
+                flags: Sequence[str] = ()) -> Path:
+    """Give ``draft`` its GUID, compile its sources into the FMU's binary and zip it all at ``path``; return it.
+
+    Parameters
+    ----------
+    draft
+        ``{member name: text}``: ``modelDescription.xml`` and ``sources/*``, with ``@GUID@`` where the GUID goes.
+    path
+        The ``.fmu`` file to write; replaced only once the FMU is complete.
+    model_name
+        The ``modelIdentifier``: the library is ``binaries/<platform>/<model_name>.so``.
+    compile_sources
+        The ``sources/`` files gcc compiles (:data:`SHARED_FLAGS`, then ``flags``).
+    flags
+        More gcc flags.
+
+    Raises
+    ------
+    FmuError
+        FMPy's headers or gcc are missing, or gcc failed (its messages follow).
+
+    """
     headers = fmi_headers()
     platform, suffix = host_platform()
     gcc = shutil.which("gcc")
     if gcc is None:
         raise FmuError("--target fmu compiles the FMU's binary with gcc, which was not found on PATH")
-    initial = _initial(export, initial_outputs)
     # The GUID: a name-based UUID of everything the FMU is made of, with the GUID itself left out.
-    draft = {"modelDescription.xml": model_description(export, model_name, "@GUID@", initial),
-             "sources/pwmctl_fmu.c": wrapper_source(export, "@GUID@", initial),
-             **{f"sources/{name}": text for name, text in sorted(export.files.items())}}
     guid = "{" + str(uuid.uuid5(uuid.NAMESPACE_URL, "pwmctl-fmu:" + "\0".join(
         f"{name}\0{text}" for name, text in draft.items()))) + "}"
     texts = {name: text.replace("@GUID@", guid) for name, text in draft.items()}
@@ -250,8 +276,8 @@ def build_fmu(export: CExport, path: str | Path, *, model_name: str = "pwmctl_ct
                 (Path(tmp) / name).write_text(text)
         library = Path(tmp) / "binaries" / platform / f"{model_name}{suffix}"
         library.parent.mkdir(parents=True)
-        cmd = [gcc, *SHARED_FLAGS, f"-I{headers}", f"-I{src}", "-o", str(library), str(src / "pwmctl_fmu.c"),
-               str(src / "pwmctl_ctrl.c"), "-lm"]
+        cmd = [gcc, *SHARED_FLAGS, *flags, f"-I{headers}", f"-I{src}", "-o", str(library),
+               *(str(src / name) for name in compile_sources), "-lm"]
         run = subprocess.run(cmd, capture_output=True, text=True)
         if run.returncode != 0:
             raise FmuError(f"gcc failed to build {library.name} ({' '.join(cmd)}):\n{run.stderr.strip()}")
