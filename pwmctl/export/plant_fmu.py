@@ -1,0 +1,190 @@
+"""FMI 2.0 co-simulation FMU of the full switched plant: the plant C (:mod:`pwmctl.export.plant_c`) as a block.
+
+:func:`build_plant_fmu` zips ``modelDescription.xml``, the sources (``pwmctl_plant.c``/``.h`` and the wrapper
+``pwmctl_plant_fmu.c``, :mod:`pwmctl.export.plant_fmu_wrapper`) and ``binaries/<platform>/<modelIdentifier>.so``,
+compiled with gcc against FMPy's FMI 2.0 headers (:func:`pwmctl.export.fmu.fmi_headers`) with the controller FMU's
+flags and the plant's (``-pedantic -ffp-contract=off``: the kernel's rounding), as the controller FMU is built
+(:func:`pwmctl.export.fmu.package_fmu`).
+
+Variables (value references; the Real and the Integer ones do not overlap):
+
+* Real inputs ``0 .. 3`` (discrete: held over a communication step): ``sleeve_command`` [m] (start: the preset's
+  sleeve position), ``valve_speed`` [rad/s], ``pump_speed`` [rad/s], ``needle_valve_area`` [m2] (start 0: the
+  preset's), the fields of ``pwmctl_plant_inputs``;
+* Real outputs ``4 .. 8``: ``load_flow`` [m3/s], ``load_pressure`` [Pa], ``pump_pressure`` [Pa],
+  ``sleeve_position`` [m] at the communication point, and ``last_cycle_mean_load_flow`` [m3/s], the mean load flow
+  of the last PWM cycle completed (0 before one is); ``initial="calculated"`` (the periodic start's), no direct
+  feedthrough (they change only in ``fmi2DoStep``);
+* Integer output ``9``: ``status``, what the last ``pwmctl_plant_advance`` returned (:data:`STATUS`; 0 before any);
+* fixed parameters: Real ``10`` ``rtol``, ``11`` ``atol`` [Pa], Integer ``12`` ``max_steps`` (the replay's by
+  default), set before ``fmi2ExitInitializationMode``.
+
+Timing. ``fmi2DoStep(c, h)`` makes one ``pwmctl_plant_advance`` call to ``c + h`` with the inputs as set, as
+:func:`pwmctl.rig.replay.replay_commands` makes one call per held command (so a run with the communication points
+at a command history's hold ends is that replay, bit for bit). The plant's time is the FMU's less the start time
+of ``fmi2SetupExperiment``, at which the plant is at its periodic start. ``c`` must continue from the last
+communication point (within a thousandth of ``h``) and ``c + h`` must not pass the stop time.
+
+A call the plant refuses or fails on leaves it as it was (the C guarantees it) and returns ``fmi2Error`` with a
+message naming the status and the inputs (``BAD_INPUT``: a non-finite input, a command off the stroke, a speed or
+a needle out of range); ``TOO_MANY_STEPS`` returns ``fmi2Discard`` (``fmi2LastSuccessfulTime`` is ``c``). Either
+way the FMU goes on: set good inputs and call ``fmi2DoStep(c, h)`` again. Argument checks, logging (``logEvents``:
+one message per advance), ``fmi2Reset`` (back to the periodic start and the start values) and the FMU state
+functions are the controller FMU's (:mod:`pwmctl.export.fmu`); the state is plain data (the plant's ``cycle_log``
+stays NULL), checked before it is taken (modes, times, the plant's time, finite numbers, usable tolerances).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import xml.etree.ElementTree as ET
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from pwmctl.params import ValveParams
+
+from .fmu import BASE_UNITS, FmuError, package_fmu
+from .plant_c import (
+    DEFAULT_ATOL,
+    DEFAULT_MAX_STEPS,
+    DEFAULT_RTOL,
+    PLANT_FLAGS,
+    STATUS,
+    PlantExportError,
+    periodic_start,
+    plant_c_sources,
+)
+from .plant_fmu_wrapper import PLANT_WRAPPER
+
+#: The base-unit exponents of the plant FMU's units (FMI 2.0 ``BaseUnit``; "1": dimensionless).
+PLANT_UNITS: dict[str, dict[str, int]] = {**BASE_UNITS, "rad/s": {"rad": 1, "s": -1}, "m2": {"m": 2}, "1": {}}
+#: (name, unit, description) of the Real inputs (value references 0..3), in ``pwmctl_plant_inputs`` order.
+INPUTS = (
+    ("sleeve_command", "m", "sleeve position command, within [0, the stroke]"),
+    ("valve_speed", "rad/s", "valve shaft speed; 0: the preset's"),
+    ("pump_speed", "rad/s", "pump shaft speed (a plant with a pump drive); 0: the preset's"),
+    ("needle_valve_area", "m2", "needle valve opening (a plant with a load line); 0: the preset's"),
+)
+#: (name, unit, description) of the Real outputs (value references 4..8).
+OUTPUTS = (
+    ("load_flow", "m3/s", "flow through the needle valve"),
+    ("load_pressure", "Pa", "load pressure (the needle valve's inlet)"),
+    ("pump_pressure", "Pa", "pump pressure"),
+    ("sleeve_position", "m", "sleeve position"),
+    ("last_cycle_mean_load_flow", "m3/s", "mean load flow over the last completed PWM cycle (0 before one is)"),
+)
+VR_STATUS, VR_RTOL, VR_ATOL, VR_MAX_STEPS = 9, 10, 11, 12
+SOURCES = ("pwmctl_plant_fmu.c", "pwmctl_plant.c")
+
+
+def model_description(params: ValveParams, model_name: str, guid: str) -> str:
+    """Return the plant FMU's ``modelDescription.xml`` (see the module docstring for the variables)."""
+    root = ET.Element("fmiModelDescription", {
+        "fmiVersion": "2.0", "modelName": model_name, "guid": guid,
+        "description": f"pwmctl full switched plant (PWM cycle {params.cycle_period!r} s, stroke "
+                       f"{params.full_stroke!r} m), from its periodic state",
+        "generationTool": "pwmctl", "variableNamingConvention": "flat"})
+    cs = ET.SubElement(root, "CoSimulation", {
+        "modelIdentifier": model_name, "needsExecutionTool": "false",
+        "canHandleVariableCommunicationStepSize": "true", "canInterpolateInputs": "false",
+        "maxOutputDerivativeOrder": "0", "canRunAsynchronuously": "false",
+        "canBeInstantiatedOnlyOncePerProcess": "false", "canNotUseMemoryManagementFunctions": "false",
+        "canGetAndSetFMUstate": "true", "canSerializeFMUstate": "true", "providesDirectionalDerivative": "false"})
+    sources = ET.SubElement(cs, "SourceFiles")
+    for name in SOURCES:
+        ET.SubElement(sources, "File", {"name": name})
+    units = ET.SubElement(root, "UnitDefinitions")
+    for unit in dict.fromkeys(u for _, u, _ in (*INPUTS, *OUTPUTS, ("", "1", ""), ("", "Pa", ""))):
+        ET.SubElement(ET.SubElement(units, "Unit", {"name": unit}), "BaseUnit",
+                      {k: str(v) for k, v in PLANT_UNITS[unit].items()})
+    cats = ET.SubElement(root, "LogCategories")
+    for name, text in (("logEvents", "one message per plant advance (off by default)"),
+                       ("logStatusDiscard", "calls that returned fmi2Discard (always logged)"),
+                       ("logStatusError", "calls that returned fmi2Error (always logged)")):
+        ET.SubElement(cats, "Category", {"name": name, "description": text})
+    ET.SubElement(root, "DefaultExperiment", {"startTime": "0.0", "stepSize": repr(float(params.cycle_period))})
+    variables = ET.SubElement(root, "ModelVariables")
+
+    def variable(name: str, vr: int, description: str, causality: str, variability: str, kind: str,
+                 attributes: dict[str, str], initial: str | None = None) -> None:
+        fields = {"name": name, "valueReference": str(vr), "description": description, "causality": causality,
+                  "variability": variability}
+        if initial is not None:
+            fields["initial"] = initial
+        ET.SubElement(ET.SubElement(variables, "ScalarVariable", fields), kind, attributes)
+
+    starts = (float(params.sleeve_position), 0.0, 0.0, 0.0)
+    for vr, ((name, unit, text), start) in enumerate(zip(INPUTS, starts, strict=True)):
+        variable(name, vr, text, "input", "discrete", "Real", {"unit": unit, "start": repr(start)})
+    for j, (name, unit, text) in enumerate(OUTPUTS):
+        variable(name, len(INPUTS) + j, text, "output", "continuous", "Real", {"unit": unit}, "calculated")
+    codes = ", ".join(f"{code} {name}" for name, code in STATUS.items())
+    variable("status", VR_STATUS, f"status of the last advance ({codes})", "output", "discrete", "Integer",
+             {}, "calculated")
+    variable("rtol", VR_RTOL, "the solver's relative tolerance", "parameter", "fixed", "Real",
+             {"unit": "1", "start": repr(DEFAULT_RTOL)}, "exact")
+    variable("atol", VR_ATOL, "the solver's absolute pressure tolerance", "parameter", "fixed", "Real",
+             {"unit": "Pa", "start": repr(DEFAULT_ATOL)}, "exact")
+    variable("max_steps", VR_MAX_STEPS, "most accepted steps in one advance (more: TOO_MANY_STEPS, fmi2Discard)",
+             "parameter", "fixed", "Integer", {"start": str(DEFAULT_MAX_STEPS)}, "exact")
+    structure = ET.SubElement(root, "ModelStructure")
+    positions = range(len(INPUTS) + 1, len(INPUTS) + len(OUTPUTS) + 2)  # 1-based; no direct feedthrough
+    for section in ("Outputs", "InitialUnknowns"):
+        element = ET.SubElement(structure, section)
+        for index in positions:
+            ET.SubElement(element, "Unknown", {"index": str(index), "dependencies": ""})
+    ET.indent(root, space="  ")
+    return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+
+
+def wrapper_source(params: ValveParams, guid: str) -> str:
+    """Return ``pwmctl_plant_fmu.c``, the FMI 2.0 co-simulation functions around ``pwmctl_plant_advance``."""
+    cases = "".join(f'    case PWMCTL_PLANT_{name}: return "{name}";\n' for name in STATUS)
+    return (PLANT_WRAPPER.replace("@GUID@", guid).replace("@STATUS_CASES@", cases)
+            .replace("@SLEEVE_START@", float(params.sleeve_position).hex())
+            .replace("@STROKE@", float(params.full_stroke).hex()))
+
+
+def build_plant_fmu(params: ValveParams, path: str | Path, *, model_name: str = "pwmctl_plant",
+                    periodic_state: Sequence[float] | None = None) -> Path:
+    """Build the FMI 2.0 co-simulation FMU of the full plant ``params`` at ``path``, all or nothing; return it.
+
+    Parameters
+    ----------
+    params
+        The plant (as :func:`pwmctl.export.plant_c.plant_c_sources` takes it).
+    path
+        The ``.fmu`` file to write; replaced only once the FMU is complete.
+    model_name
+        Model name and ``modelIdentifier`` (a C identifier): the library is ``binaries/<platform>/<name>.so``.
+    periodic_state
+        The start (a kernel state vector); None: :func:`pwmctl.export.plant_c.periodic_start` of ``params``, the
+        periodic state at the preset's sleeve position, which is ``sleeve_command``'s start.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    FmuError
+        FMPy's headers or gcc are missing, gcc failed (its messages follow), or the plant cannot be exported.
+
+    """
+    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", model_name):
+        raise FmuError(f"model_name = {model_name!r}: must be a C identifier (it names the FMU's functions' library)")
+    if not (math.isfinite(params.sleeve_position) and math.isfinite(params.full_stroke)):
+        raise FmuError("the plant's sleeve position and stroke must be finite")
+    try:
+        start = periodic_start(params) if periodic_state is None else np.asarray(periodic_state, dtype=float)
+        sources = plant_c_sources(params, periodic_state=start)
+    except PlantExportError as exc:
+        raise FmuError(f"the plant cannot be exported: {exc}") from None
+    draft = {"modelDescription.xml": model_description(params, model_name, "@GUID@"),
+             "sources/pwmctl_plant_fmu.c": wrapper_source(params, "@GUID@"),
+             **{f"sources/{name}": text for name, text in sorted(sources.items())}}
+    return package_fmu(draft, path, model_name=model_name, compile_sources=SOURCES, flags=PLANT_FLAGS)
