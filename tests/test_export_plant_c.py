@@ -310,7 +310,7 @@ def test_the_command_line_writes_the_plant_from_its_periodic_state(tmp_path, cap
 
 
 @pytest.mark.parametrize("argv, named", [
-    (["--target", "fmu"], "--target fmu"),
+    (["--target", "nosuch"], "--target nosuch"),
     (["--set", "load.needle_valve_area_mm2=-1"], "load.needle_valve_area_mm2 = -1"),
     (["--preset", "nosuch"], "nosuch"),
 ])

@@ -84,6 +84,7 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
     "export-plant": (
         "pwmctl export-plant --preset omara-rig --out out/plant",
         "pwmctl export-plant --preset omara1992 --sleeve-factor 3 --out out/plant-thesis",
+        "pwmctl export-plant --preset omara-rig --target fmu --out out/plant-fmu",
     ),
     "scenario": (
         "pwmctl scenario list",
@@ -313,11 +314,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_export)
 
     p = sub.add_parser("export-plant", epilog=_examples("export-plant"),
-                       help="export the full switched plant as C99 (pwmctl_plant.c/.h, plant.json) for a "
-                       "hardware-in-the-loop target, from its periodic state at the preset's operating point")
+                       help="export the full switched plant as C99 (pwmctl_plant.c/.h, plant.json) or as an FMI "
+                       "2.0 co-simulation FMU (pwmctl_plant.fmu) for a hardware-in-the-loop target, from its "
+                       "periodic state at the preset's operating point")
     _plant_options(p, default_preset="omara-rig")
-    p.add_argument("--target", default="c", metavar="{c}", help="c: pwmctl_plant.c and .h (default; the only one "
-                   "so far)")
+    p.add_argument("--target", default="c", metavar="{c,fmu}", help="c: pwmctl_plant.c and .h, plant.json "
+                   "(default); fmu: pwmctl_plant.fmu, FMI 2.0 co-simulation, compiled with gcc against FMPy's FMI "
+                   "headers (pip install 'pwmctl[fmu]')")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_export_plant)
 

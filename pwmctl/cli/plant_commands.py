@@ -485,21 +485,42 @@ def _cmd_params(args: argparse.Namespace) -> None:
           f"cycle period {params.cycle_period * 1e3:.4g} ms")
 
 
+#: The plant FMU's model name (its modelIdentifier and file name).
+PLANT_FMU_NAME = "pwmctl_plant"
+
+
 def _cmd_export_plant(args: argparse.Namespace) -> None:
     """``pwmctl export-plant``: the full switched plant as C99 (issue 17), with its start and interface."""
     from pwmctl.export.plant_c import PlantExportError, periodic_start, plant_c_sources, plant_interface
     from pwmctl.output import write_json, write_outputs
     from pwmctl.valve.simulate import SimulationError
 
-    if args.target != "c":
-        raise CliError(f"--target {args.target}: must be c (pwmctl_plant.c/.h); the plant as an FMU is not built "
-                       "yet")
+    if args.target not in ("c", "fmu"):
+        raise CliError(f"--target {args.target}: must be c (pwmctl_plant.c/.h, plant.json) or fmu "
+                       f"({PLANT_FMU_NAME}.fmu)")
     params = _params_from(args)
     try:
         start = periodic_start(params)
         sources = plant_c_sources(params, periodic_state=start)
     except (PlantExportError, SimulationError) as exc:
         raise CliError(f"--preset {args.preset}: {exc}") from None
+    if args.target == "fmu":
+        from pwmctl.export.c import ExportError
+        from pwmctl.export.plant_fmu import build_plant_fmu
+
+        name = f"{PLANT_FMU_NAME}.fmu"
+
+        def write_fmu(path: str) -> None:
+            build_plant_fmu(params, path, model_name=PLANT_FMU_NAME, periodic_state=start)
+
+        try:
+            write_outputs(args.out, {name: write_fmu})
+        except ExportError as exc:  # FmuError: FMPy's headers or gcc missing, gcc failed
+            problem = " | ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+            raise CliError(f"{Path(args.out) / name}: {problem}") from None
+        print(f"wrote {name} to {args.out} (FMI 2.0 co-simulation of the full plant from its periodic state at "
+              f"{params.sleeve_position / MM:.4g} mm, step {params.cycle_period:g} s)")
+        return
 
     def writer(text: str) -> Callable[[str], None]:
         def write(path: str) -> None:
