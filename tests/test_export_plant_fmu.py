@@ -1,0 +1,240 @@
+"""FMI 2.0 co-simulation FMU of the full plant: valid, equal to the plant C and the kernel call for call, robust.
+
+The FMU makes one ``pwmctl_plant_advance`` per ``fmi2DoStep``, so a run of FMPy's is the C harness (and the
+numba kernel, :func:`kernel_replay`) driven with the same holds: the tests expect bit-identity and allow 1e-9
+relative. The three builds (the FMU, the harness, the CLI's FMU) run at once in the module fixture: gcc takes
+most of the time.
+"""
+
+import math
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
+
+import fmpy
+import numpy as np
+import pytest
+from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import fmi2LastSuccessfulTime
+from fmpy.validation import validate_fmu
+from test_export_fmu import Calls, open_slave, start
+
+from pwmctl.export.fmu import FmuError
+from pwmctl.export.plant_c import DEFAULT_MAX_STEPS, STATUS, periodic_start, plant_c_sources
+from pwmctl.export.plant_fmu import OUTPUTS, VR_MAX_STEPS, VR_RTOL, VR_STATUS, build_plant_fmu
+from pwmctl.export.plant_harness import build_plant_harness, kernel_replay
+from pwmctl.params import MM, preset
+
+RIG = preset("omara-rig")
+TOLERANCE = 1e-9
+OUT_NAMES = [name for name, _, _ in OUTPUTS]
+OUT_VRS = list(range(4, 4 + len(OUTPUTS)))
+MEMBERS = {"modelDescription.xml", "sources/pwmctl_plant.c", "sources/pwmctl_plant.h",
+           "sources/pwmctl_plant_fmu.c", "binaries/linux64/pwmctl_plant.so"}
+LEVELS = (9.0 * MM, 11.0 * MM, 13.4 * MM, 15.0 * MM)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """The FMU, the C harness and ``pwmctl export-plant --target fmu``'s folder, built at once."""
+    from pwmctl.cli import main
+
+    folder = tmp_path_factory.mktemp("plant_fmu")
+    x0 = periodic_start(RIG)
+    with ThreadPoolExecutor(3) as pool:
+        fmu = pool.submit(build_plant_fmu, RIG, folder / "rig.fmu", periodic_state=x0)
+        harness = pool.submit(build_plant_harness, plant_c_sources(RIG, periodic_state=x0), folder / "harness")
+        cli = pool.submit(main, ["export-plant", "--preset", "omara-rig", "--target", "fmu", "--out",
+                                 str(folder / "cli")])
+        return {"fmu": fmu.result(), "harness": harness.result(), "cli": (cli.result(), folder / "cli"), "x0": x0}
+
+
+def prbs_commands(steps, seed=3):
+    """A PRBS-like sleeve command per communication step: holds of 3 to 15 steps at random levels [m]."""
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < steps:
+        out += [float(rng.choice(LEVELS))] * int(rng.integers(3, 16))
+    return np.array(out[:steps])
+
+
+def held_input(commands, h):
+    """FMPy's input table: command k held over [k h, (k + 1) h], the speeds and needle the preset's."""
+    t = np.arange(len(commands) + 1) * h
+    names = ("sleeve_command", "valve_speed", "pump_speed", "needle_valve_area")
+    table = np.zeros(2 * len(commands), dtype=[("time", float), *((n, float) for n in names)])
+    table["time"] = np.column_stack([t[:-1], t[1:]]).ravel()
+    table["sleeve_command"] = np.repeat(commands, 2)  # the others 0: the preset's
+    return table
+
+
+def relative(a, b):
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300)))
+
+
+def drive(slave, commands, t, h):
+    """Set each command and doStep(t, h), t accumulated; return the outputs and statuses after each step."""
+    out, status = [], []
+    for command in commands:
+        slave.setReal([0], [float(command)])
+        slave.doStep(t, h)
+        t += h
+        out.append(slave.getReal(OUT_VRS))
+        status.append(slave.getInteger([VR_STATUS])[0])
+    return np.array(out), np.array(status)
+
+
+def test_fmu_is_valid_and_every_real_variable_has_a_unit(built):
+    path = built["fmu"]
+    assert validate_fmu(str(path)) == []
+    with zipfile.ZipFile(path) as zf:
+        assert set(zf.namelist()) == MEMBERS
+    md = fmpy.read_model_description(str(path), validate=True)
+    assert md.coSimulation.modelIdentifier == "pwmctl_plant" and md.coSimulation.canGetAndSetFMUstate
+    assert float(md.defaultExperiment.stepSize) == RIG.cycle_period
+    units = {u.name for u in md.unitDefinitions}
+    variables = {v.name: v for v in md.modelVariables}
+    assert all(v.unit in units for v in md.modelVariables if v.type == "Real")
+    assert [(n, variables[n].unit, variables[n].causality) for n in ("sleeve_command", "valve_speed", "pump_speed",
+                                                                      "needle_valve_area")] == [
+        ("sleeve_command", "m", "input"), ("valve_speed", "rad/s", "input"), ("pump_speed", "rad/s", "input"),
+        ("needle_valve_area", "m2", "input")]
+    assert float(variables["sleeve_command"].start) == RIG.sleeve_position
+    assert [v.name for v in md.modelVariables if v.causality == "output"] == [*OUT_NAMES, "status"]
+    assert [variables[n].unit for n in OUT_NAMES] == ["m3/s", "Pa", "Pa", "m", "m3/s"]
+    assert variables["status"].type == "Integer" and variables["max_steps"].start == str(DEFAULT_MAX_STEPS)
+    assert all(u.dependencies == [] for u in md.outputs)  # no direct feedthrough
+
+
+@pytest.mark.parametrize("fraction", [1, 2])
+def test_fmpy_simulation_is_the_plant_c_and_the_kernel_call_for_call(built, fraction):
+    """fmpy.simulate_fmu over a 2 s PRBS command on omara-rig, a doStep of a PWM cycle or half of one."""
+    h = RIG.cycle_period / fraction
+    steps = int(round(2.0 / h))
+    commands = prbs_commands(steps)
+    result = fmpy.simulate_fmu(str(built["fmu"]), start_time=0.0, stop_time=steps * h, step_size=h,
+                               output_interval=h, input=held_input(commands, h),
+                               output=[*OUT_NAMES, "status", "sleeve_command"])
+    assert len(result) == steps + 1
+    t = result["time"]
+    assert np.array_equal(result["sleeve_command"][1:], commands)  # the command each doStep held
+    rows = np.column_stack([t[:-1] + (t[1:] - t[:-1]), commands, np.full(steps, float(DEFAULT_MAX_STEPS))])
+    c = built["harness"].run(built["x0"], rows)
+    py = kernel_replay(RIG, built["x0"], rows)
+    assert np.all(c.status == 0) and np.all(py.status == 0) and np.all(result["status"] == 0)
+    worst_c = max(relative(result[n][1:], c.outputs[n]) for n in OUT_NAMES)
+    worst_py = max(relative(result[n][1:], py.outputs[n]) for n in OUT_NAMES[:4])
+    print(f"h = T/{fraction}: {steps} steps, largest relative difference FMU - C {worst_c:.3g}, "
+          f"FMU - kernel {worst_py:.3g}")
+    assert worst_c <= TOLERANCE and worst_py <= TOLERANCE
+    assert np.ptp(result["last_cycle_mean_load_flow"][-steps // 2:]) > 0.05 * np.mean(result["load_flow"])
+
+
+def test_fmu_state_round_trip_and_serialization(built, tmp_path):
+    h = RIG.cycle_period
+    commands = prbs_commands(80, seed=5)
+    calls = Calls()
+    slave, _ = open_slave(built["fmu"], tmp_path, calls)
+    start(slave, 0.0)
+    drive(slave, commands[:40], 0.0, h)
+    state = slave.getFMUstate()
+    blob = slave.serializeFMUstate(state)
+    after, _ = drive(slave, commands[40:], 40 * h, h)
+    slave.setFMUstate(state)
+    again, _ = drive(slave, commands[40:], 40 * h, h)
+    slave.reset()
+    restored = slave.deSerializeFMUstate(blob)
+    slave.setFMUstate(restored)
+    third, _ = drive(slave, commands[40:], 40 * h, h)
+    spoiled = bytearray(blob)
+    spoiled[-8:] = b"\xff" * 8  # the tail of the state: not one of this FMU's
+    with pytest.raises(FMICallException):
+        slave.deSerializeFMUstate(blob[:-1])
+    with pytest.raises(FMICallException):
+        slave.deSerializeFMUstate(bytes(spoiled))
+    assert "mode" in calls.messages[-1][2]
+    slave.freeFMUstate(state)
+    slave.freeFMUstate(restored)
+    slave.terminate()
+    slave.freeInstance()
+    assert np.array_equal(after, again) and np.array_equal(after, third)
+    assert calls.live == {}
+
+
+def test_hostile_calls_return_fmi2error_with_a_message_and_the_fmu_goes_on(built, tmp_path):
+    h = RIG.cycle_period
+    calls = Calls()
+    slave, _ = open_slave(built["fmu"], tmp_path, calls)
+    with pytest.raises(FMICallException):
+        slave.doStep(0.0, h)  # before initialization
+    slave.setupExperiment(startTime=0.0)
+    slave.enterInitializationMode()
+    slave.exitInitializationMode()
+    first = slave.getReal(OUT_VRS)
+    assert first[0] > 0 and first[3] == pytest.approx(RIG.sleeve_position, rel=1e-3)
+    good = [12.0 * MM, 12.0 * MM, 10.0 * MM]
+
+    def refused(call, *args, status=3):
+        before = len(calls.messages)
+        with pytest.raises(FMICallException) as info:
+            call(*args)
+        assert info.value.status == status
+        assert len(calls.messages) == before + 1
+        return calls.messages[-1][2]
+
+    for bad in (math.nan, math.inf, -1e-3, 1.01 * RIG.full_stroke):
+        slave.setReal([0], [bad])
+        message = refused(slave.doStep, 0.0, h)
+        assert "BAD_INPUT" in message and "sleeve_command" in message, message
+        assert slave.getInteger([VR_STATUS]) == [STATUS["BAD_INPUT"]]
+        assert slave.getReal(OUT_VRS) == first  # the plant is left as it was
+    assert "output" in refused(slave.setReal, [4], [1.0])
+    assert "99" in refused(slave.setReal, [99], [1.0])
+    assert "99" in refused(slave.getReal, [99])
+    assert "status" in refused(slave.setInteger, [VR_STATUS], [0])
+    assert "fixed parameter" in refused(slave.setReal, [VR_RTOL], [1e-3])
+    assert "continue" in refused(slave.doStep, 1.0, h)
+    assert "step > 0" in refused(slave.doStep, 0.0, -h)
+    assert refused(slave.setFMUstate, None)
+    out, status = drive(slave, good, 0.0, h)  # after the refusals: as if none had happened
+    slave.reset()
+    slave.setupExperiment(startTime=0.0)
+    slave.enterInitializationMode()
+    slave.exitInitializationMode()
+    assert slave.getReal(OUT_VRS) == first and slave.getReal([0]) == [RIG.sleeve_position]
+    fresh, fresh_status = drive(slave, good, 0.0, h)
+    assert np.array_equal(out, fresh) and np.all(status == 0) and np.all(fresh_status == 0)
+    # a step budget too small: fmi2Discard, the plant stays at the last communication point
+    slave.reset()
+    slave.setInteger([VR_MAX_STEPS], [1])
+    start(slave, 0.0)
+    slave.setReal([0], [good[0]])
+    message = refused(slave.doStep, 0.0, h, status=2)
+    assert "TOO_MANY_STEPS" in message and slave.getRealStatus(fmi2LastSuccessfulTime) == 0.0
+    assert slave.getInteger([VR_STATUS]) == [STATUS["TOO_MANY_STEPS"]] and slave.getReal(OUT_VRS) == first
+    slave.terminate()
+    slave.freeInstance()
+    assert calls.live == {}
+    assert all(m[1] in ("logStatusError", "logStatusDiscard") for m in calls.messages)
+
+
+def test_cli_export_plant_writes_the_fmu_or_refuses(built, tmp_path, capsys, monkeypatch):
+    from pwmctl.cli import main
+
+    code, out = built["cli"]
+    assert code == 0
+    assert sorted(p.name for p in out.iterdir()) == [".pwmctl-outputs.json", "pwmctl_plant.fmu"]
+    assert validate_fmu(str(out / "pwmctl_plant.fmu")) == []
+    guid = fmpy.read_model_description(str(out / "pwmctl_plant.fmu")).guid
+    assert guid == fmpy.read_model_description(str(built["fmu"])).guid  # the same FMU as build_plant_fmu's
+
+    import pwmctl.export.fmu as fmu
+
+    monkeypatch.setattr(fmu, "find_spec", lambda name: None)
+    assert main(["export-plant", "--target", "fmu", "--out", str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err
+    assert "pwmctl_plant.fmu" in err and "pip install" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "none").exists()
+    with pytest.raises(FmuError, match="C identifier"):
+        build_plant_fmu(RIG, tmp_path / "x.fmu", model_name="pwmctl-plant")
+    assert list(tmp_path.iterdir()) == []
