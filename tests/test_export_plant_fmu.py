@@ -22,9 +22,10 @@ from pwmctl.export.fmu import FmuError
 from pwmctl.export.plant_c import DEFAULT_MAX_STEPS, STATUS, periodic_start, plant_c_sources
 from pwmctl.export.plant_fmu import OUTPUTS, VR_MAX_STEPS, VR_RTOL, VR_STATUS, build_plant_fmu
 from pwmctl.export.plant_harness import build_plant_harness, kernel_replay
-from pwmctl.params import MM, preset
+from pwmctl.params import MM, RPM, preset
 
 RIG = preset("omara-rig")
+THESIS = preset("omara1992")
 TOLERANCE = 1e-9
 OUT_NAMES = [name for name, _, _ in OUTPUTS]
 OUT_VRS = list(range(4, 4 + len(OUTPUTS)))
@@ -238,3 +239,64 @@ def test_cli_export_plant_writes_the_fmu_or_refuses(built, tmp_path, capsys, mon
     with pytest.raises(FmuError, match="C identifier"):
         build_plant_fmu(RIG, tmp_path / "x.fmu", model_name="pwmctl-plant")
     assert list(tmp_path.iterdir()) == []
+
+
+def slave_run(slave, rows):
+    """doStep from each row's start to its end (rows of ROW_COLUMNS) with its inputs; the outputs after each."""
+    t, out = 0.0, []
+    for t_end, command, _, valve_speed, pump_speed, needle in rows:
+        slave.setReal([0, 1, 2, 3], [command, valve_speed, pump_speed, needle])
+        slave.doStep(t, t_end - t)
+        t = t_end
+        out.append(slave.getReal(OUT_VRS))
+    return np.array(out)
+
+
+def test_speed_and_needle_inputs_are_the_plant_cs(built, tmp_path):
+    """The valve and pump speeds and the needle valve, as inputs, change the plant as the C's inputs do."""
+    n, h = 60, RIG.cycle_period
+    rows = np.zeros((n, 6))
+    rows[:, 0] = h * np.arange(1, n + 1)
+    rows[:, 1] = prbs_commands(n, seed=11)
+    rows[:, 2] = float(DEFAULT_MAX_STEPS)
+    rows[n // 4:n // 2, 3] = 1700 * RPM
+    rows[n // 3:2 * n // 3, 4] = 1600 * RPM
+    rows[n // 2:, 5] = 1.0e-6
+    slave, _ = open_slave(built["fmu"], tmp_path)
+    start(slave, 0.0)
+    fmu_out = slave_run(slave, rows)
+    slave.terminate()
+    slave.freeInstance()
+    c = built["harness"].run(built["x0"], rows)
+    assert np.all(c.status == 0)
+    assert max(relative(fmu_out[:, j], c.outputs[name]) for j, name in enumerate(OUT_NAMES)) <= TOLERANCE
+
+
+def test_the_thesis_plant_as_an_fmu_is_its_c(tmp_path):
+    """omara1992 (ideal sleeve, no load line, no pump drive): a pump speed is refused, the sleeve follows."""
+    x0 = periodic_start(THESIS)
+    with ThreadPoolExecutor(2) as pool:
+        fmu = pool.submit(build_plant_fmu, THESIS, tmp_path / "thesis.fmu", model_name="thesis")
+        harness = pool.submit(build_plant_harness, plant_c_sources(THESIS, periodic_state=x0), tmp_path / "c")
+        path, harness = fmu.result(), harness.result()
+    assert validate_fmu(str(path)) == []
+    n = 40
+    rows = np.zeros((n, 6))
+    rows[:, 0] = THESIS.cycle_period * np.arange(1, n + 1)
+    rows[:, 1] = prbs_commands(n, seed=13)
+    rows[:, 2] = float(DEFAULT_MAX_STEPS)
+    calls = Calls()
+    slave, _ = open_slave(path, tmp_path, calls)
+    start(slave, 0.0)
+    fmu_out = slave_run(slave, rows)
+    c = harness.run(x0, rows)
+    assert np.all(c.status == 0)
+    assert max(relative(fmu_out[:, j], c.outputs[name]) for j, name in enumerate(OUT_NAMES)) <= TOLERANCE
+    assert np.array_equal(fmu_out[:, 3], rows[:, 1])  # the ideal sleeve is at its command
+    slave.setReal([2], [1600 * RPM])  # no pump drive
+    with pytest.raises(FMICallException):
+        slave.doStep(rows[-1, 0], THESIS.cycle_period)
+    assert "BAD_INPUT" in calls.messages[-1][2] and "pump_speed = " in calls.messages[-1][2]
+    slave.terminate()
+    slave.freeInstance()
+    assert calls.live == {}
