@@ -300,3 +300,148 @@ def test_the_thesis_plant_as_an_fmu_is_its_c(tmp_path):
     slave.terminate()
     slave.freeInstance()
     assert calls.live == {}
+
+
+DRIVER_C = r'''/* Calls the plant FMU's functions directly, hostile ones too, under AddressSanitizer and UBSan. */
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include "fmi2Functions.h"
+
+static long live = 0;
+static long errors = 0;
+
+static void *allocate(size_t n, size_t size)
+{
+    void *p = calloc(n, size);
+    live += p != NULL;
+    return p;
+}
+
+static void release(void *p)
+{
+    live -= p != NULL;
+    free(p);
+}
+
+static void logger(fmi2ComponentEnvironment env, fmi2String name, fmi2Status status, fmi2String category,
+                   fmi2String message, ...)
+{
+    (void)env;
+    (void)name;
+    (void)category;
+    (void)message;
+    errors += status == fmi2Error;
+}
+
+#define CHECK(cond) do { if (!(cond)) { fprintf(stderr, "line %d: %s\n", __LINE__, #cond); return 1; } } while (0)
+
+static int run(fmi2Component c, double *t, double h, int n, double *out)
+{
+    const fmi2ValueReference in[1] = {0}, outs[5] = {4, 5, 6, 7, 8};
+    int k;
+    for (k = 0; k < n; k++) {
+        const double x = (k / 5) % 2 ? 0.009 : 0.013;
+        if (fmi2SetReal(c, in, 1, &x) != fmi2OK || fmi2DoStep(c, *t, h, fmi2True) != fmi2OK) {
+            return 0;
+        }
+        *t += h;
+    }
+    return fmi2GetReal(c, outs, 5, out) == fmi2OK;
+}
+
+int main(int argc, char **argv)
+{
+    fmi2CallbackFunctions cb = {logger, allocate, release, NULL, NULL};
+    const fmi2ValueReference in[1] = {0}, outs[5] = {4, 5, 6, 7, 8};
+    double h, stroke, t = 0.0, ref[5], out[5], saved_t, bad[4];
+    fmi2Component c;
+    fmi2FMUstate s = NULL, s2 = NULL;
+    fmi2Byte *blob;
+    size_t size, i;
+    long taken = 0;
+    int k;
+    if (argc != 4) {
+        return 2;
+    }
+    h = atof(argv[2]);
+    stroke = atof(argv[3]);
+    bad[0] = strtod("nan", NULL);
+    bad[1] = INFINITY;
+    bad[2] = -1e-3;
+    bad[3] = 1.01 * stroke;
+    CHECK(fmi2Instantiate("asan", fmi2CoSimulation, argv[1], "", NULL, fmi2False, fmi2False) == NULL);
+    CHECK(fmi2Instantiate("asan", fmi2CoSimulation, "{nope}", "", &cb, fmi2False, fmi2False) == NULL);
+    c = fmi2Instantiate("asan", fmi2CoSimulation, argv[1], "", &cb, fmi2False, fmi2False);
+    CHECK(c != NULL);
+    CHECK(fmi2DoStep(NULL, 0.0, h, fmi2True) == fmi2Error);
+    CHECK(fmi2DoStep(c, 0.0, h, fmi2True) == fmi2Error);
+    CHECK(fmi2SetupExperiment(c, fmi2False, 0.0, 0.0, fmi2False, 0.0) == fmi2OK);
+    CHECK(fmi2EnterInitializationMode(c) == fmi2OK && fmi2ExitInitializationMode(c) == fmi2OK);
+    CHECK(fmi2GetReal(c, NULL, 1, out) == fmi2Error && fmi2GetReal(c, outs, 1, NULL) == fmi2Error);
+    CHECK(fmi2SetReal(c, outs, 1, ref) == fmi2Error && fmi2SetDebugLogging(c, fmi2True, 1, NULL) == fmi2Error);
+    CHECK(fmi2GetFMUstate(c, NULL) == fmi2Error && fmi2SetFMUstate(c, NULL) == fmi2Error);
+    CHECK(run(c, &t, h, 30, out));
+    for (k = 0; k < 4; k++) {
+        CHECK(fmi2SetReal(c, in, 1, &bad[k]) == fmi2OK && fmi2DoStep(c, t, h, fmi2True) == fmi2Error);
+        CHECK(fmi2GetReal(c, outs, 5, ref) == fmi2OK && memcmp(ref, out, sizeof out) == 0);
+    }
+    CHECK(fmi2GetFMUstate(c, &s) == fmi2OK && fmi2SerializedFMUstateSize(c, s, &size) == fmi2OK);
+    blob = (fmi2Byte *)malloc(size);
+    CHECK(blob != NULL && fmi2SerializeFMUstate(c, s, blob, size) == fmi2OK);
+    CHECK(fmi2SerializeFMUstate(c, s, blob, size - 1) == fmi2Error);
+    saved_t = t;
+    CHECK(run(c, &t, h, 10, ref));
+    CHECK(fmi2SetFMUstate(c, s) == fmi2OK);
+    t = saved_t;
+    CHECK(run(c, &t, h, 10, out) && memcmp(ref, out, sizeof out) == 0);
+    CHECK(fmi2DeSerializeFMUstate(c, blob, size - 1, &s2) == fmi2Error);
+    for (i = 0; i < size; i++) { /* every byte spoiled in turn: refused, or a state this FMU can be in */
+        blob[i] ^= 0x5a;
+        if (fmi2DeSerializeFMUstate(c, blob, size, &s2) == fmi2OK) {
+            CHECK(fmi2SetFMUstate(c, s2) == fmi2OK);
+            taken++;
+        }
+        blob[i] ^= 0x5a;
+    }
+    CHECK(fmi2SetFMUstate(c, s) == fmi2OK);
+    t = saved_t;
+    CHECK(run(c, &t, h, 10, out) && memcmp(ref, out, sizeof out) == 0);
+    CHECK(fmi2Reset(c) == fmi2OK && fmi2GetReal(c, outs, 5, out) == fmi2OK);
+    CHECK(fmi2FreeFMUstate(c, &s) == fmi2OK && fmi2FreeFMUstate(c, &s2) == fmi2OK && s == NULL);
+    free(blob);
+    fmi2FreeInstance(c);
+    CHECK(live == 0);
+    printf("%ld %lu %ld\n", errors, (unsigned long)size, taken);
+    return 0;
+}
+'''
+
+
+def test_the_fmu_sources_under_the_sanitizers(built, tmp_path):
+    """The FMU's own sources and a driver calling its functions, hostile calls and spoiled states too, with
+    AddressSanitizer and UBSan: no fault, every allocation freed, every spoiled serialized state refused or taken
+    as one the FMU can be in."""
+    import shutil
+    import subprocess
+
+    from pwmctl.export.fmu import fmi_headers
+    from pwmctl.export.harness import compile_flags
+    from pwmctl.export.plant_c import PLANT_FLAGS
+
+    with zipfile.ZipFile(built["fmu"]) as zf:
+        zf.extractall(tmp_path)
+    src = tmp_path / "sources"
+    (src / "driver.c").write_text(DRIVER_C)
+    exe = tmp_path / "driver"
+    subprocess.run([shutil.which("gcc"), *compile_flags(True), *PLANT_FLAGS, f"-I{fmi_headers()}", f"-I{src}",
+                    "-o", str(exe), str(src / "driver.c"), str(src / "pwmctl_plant_fmu.c"),
+                    str(src / "pwmctl_plant.c"), "-lm"], check=True, capture_output=True)
+    guid = fmpy.read_model_description(str(built["fmu"])).guid
+    done = subprocess.run([str(exe), guid, repr(RIG.cycle_period), repr(RIG.full_stroke)], capture_output=True,
+                          text=True)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
+    errors, size, taken = map(int, done.stdout.split())
+    print(f"{errors} errors logged; {taken} of {size} spoiled serialized states taken")
+    assert errors >= 12 and 0 < taken < size  # some bytes are padding or a number's low bits: still a state
