@@ -445,3 +445,28 @@ def test_the_fmu_sources_under_the_sanitizers(built, tmp_path):
     errors, size, taken = map(int, done.stdout.split())
     print(f"{errors} errors logged; {taken} of {size} spoiled serialized states taken")
     assert errors >= 12 and 0 < taken < size  # some bytes are padding or a number's low bits: still a state
+
+
+def test_only_the_fmi_functions_are_exported_and_the_tolerances_are_parameters(built, tmp_path):
+    """The plant's own functions stay hidden; rtol and atol set as start values are the C's rtol and atol."""
+    import shutil
+    import subprocess
+
+    with zipfile.ZipFile(built["fmu"]) as zf:
+        zf.extract("binaries/linux64/pwmctl_plant.so", tmp_path)
+    listing = subprocess.run([shutil.which("nm"), "-D", "--defined-only",
+                              str(tmp_path / "binaries/linux64/pwmctl_plant.so")],
+                             capture_output=True, text=True, check=True).stdout
+    names = {line.split()[-1] for line in listing.splitlines() if line.strip()}
+    assert names and all(n.startswith("fmi2") for n in names), sorted(names)
+    h, steps = RIG.cycle_period, 30
+    commands = prbs_commands(steps, seed=17)
+    result = fmpy.simulate_fmu(str(built["fmu"]), start_time=0.0, stop_time=steps * h, step_size=h,
+                               output_interval=h, input=held_input(commands, h), output=OUT_NAMES,
+                               start_values={"rtol": 1e-3, "atol": 0.5})
+    t = result["time"]
+    rows = np.column_stack([t[:-1] + (t[1:] - t[:-1]), commands, np.full(steps, float(DEFAULT_MAX_STEPS))])
+    tight = built["harness"].run(built["x0"], rows, rtol=1e-3, atol=0.5)
+    loose = built["harness"].run(built["x0"], rows)
+    assert max(relative(result[n][1:], tight.outputs[n]) for n in OUT_NAMES) <= TOLERANCE
+    assert max(relative(result[n][1:], loose.outputs[n]) for n in OUT_NAMES) > TOLERANCE  # it is the tolerance

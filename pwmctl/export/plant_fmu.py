@@ -145,7 +145,8 @@ def wrapper_source(params: ValveParams, guid: str) -> str:
     cases = "".join(f'    case PWMCTL_PLANT_{name}: return "{name}";\n' for name in STATUS)
     return (PLANT_WRAPPER.replace("@GUID@", guid).replace("@STATUS_CASES@", cases)
             .replace("@SLEEVE_START@", float(params.sleeve_position).hex())
-            .replace("@STROKE@", float(params.full_stroke).hex()))
+            .replace("@STROKE@", float(params.full_stroke).hex())
+            .replace("@MAX_STATUS@", str(max(STATUS.values()))))
 
 
 def build_plant_fmu(params: ValveParams, path: str | Path, *, model_name: str = "pwmctl_plant",

@@ -1,14 +1,14 @@
 """The C text of ``pwmctl_plant_fmu.c``: FMI 2.0 co-simulation functions around ``pwmctl_plant_advance``.
 
 :func:`pwmctl.export.plant_fmu.build_plant_fmu` fills in ``@GUID@``, ``@SLEEVE_START@`` (the preset's sleeve
-position, a hex float), ``@STROKE@`` and ``@STATUS_CASES@`` (the names of :data:`pwmctl.export.plant_c.STATUS`).
-The wrapper follows the controller FMU's (:mod:`pwmctl.export.fmu`): the same modes, argument checks, logger
-messages and state functions.
+position, a hex float), ``@STROKE@``, ``@STATUS_CASES@`` (the names of :data:`pwmctl.export.plant_c.STATUS`) and
+``@MAX_STATUS@`` (its largest code). The wrapper follows the controller FMU's (:mod:`pwmctl.export.fmu`): the same
+modes, argument checks, logger messages and state functions.
 """
 
 from __future__ import annotations
 
-PLANT_WRAPPER = r'''/* pwmctl_plant_fmu.c: FMI 2.0 co-simulation interface of the pwmctl full switched plant (generated). C99.
+PLANT_WRAPPER = r'''/* pwmctl_plant_fmu.c: FMI 2.0 co-simulation interface of the pwmctl full plant (generated). C99.
 
    Value references: Real inputs 0-3 (sleeve_command, valve_speed, pump_speed, needle_valve_area), Real outputs
    4-8 (load_flow, load_pressure, pump_pressure, sleeve_position, last_cycle_mean_load_flow), Integer output 9
@@ -223,7 +223,7 @@ static const char *invalid_state(const fmu_dynamic *d)
     if (d->plant.t != d->time - d->t_start) {
         return "the plant's time is not the FMU's time less its start time";
     }
-    if (d->calls < 0 || d->status < 0 || d->status > 64) {
+    if (d->calls < 0 || d->status < 0 || d->status > @MAX_STATUS@) {
         return "its call count or status is not one an advance leaves";
     }
     return invalid_plant(&d->plant);
