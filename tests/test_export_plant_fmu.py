@@ -20,7 +20,7 @@ from test_export_fmu import Calls, open_slave, start
 
 from pwmctl.export.fmu import FmuError
 from pwmctl.export.plant_c import DEFAULT_MAX_STEPS, STATUS, periodic_start, plant_c_sources
-from pwmctl.export.plant_fmu import OUTPUTS, VR_MAX_STEPS, VR_RTOL, VR_STATUS, build_plant_fmu
+from pwmctl.export.plant_fmu import OUTPUTS, VR_FIXED_STEP, VR_MAX_STEPS, VR_RTOL, VR_STATUS, build_plant_fmu
 from pwmctl.export.plant_harness import build_plant_harness, kernel_replay
 from pwmctl.params import MM, RPM, preset
 
@@ -194,6 +194,7 @@ def test_hostile_calls_return_fmi2error_with_a_message_and_the_fmu_goes_on(built
     assert "99" in refused(slave.getReal, [99])
     assert "status" in refused(slave.setInteger, [VR_STATUS], [0])
     assert "fixed parameter" in refused(slave.setReal, [VR_RTOL], [1e-3])
+    assert "fixed parameter" in refused(slave.setReal, [VR_FIXED_STEP], [1e-3])
     assert "continue" in refused(slave.doStep, 1.0, h)
     assert "step > 0" in refused(slave.doStep, 0.0, -h)
     assert refused(slave.setFMUstate, None)
@@ -207,6 +208,8 @@ def test_hostile_calls_return_fmi2error_with_a_message_and_the_fmu_goes_on(built
     assert np.array_equal(out, fresh) and np.all(status == 0) and np.all(fresh_status == 0)
     # a step budget too small: fmi2Discard, the plant stays at the last communication point
     slave.reset()
+    assert "fixed_step = -1" in refused(slave.setReal, [VR_FIXED_STEP], [-1.0])
+    assert "max_steps = 0" in refused(slave.setInteger, [VR_MAX_STEPS], [0])
     slave.setInteger([VR_MAX_STEPS], [1])
     start(slave, 0.0)
     slave.setReal([0], [good[0]])
@@ -447,8 +450,8 @@ def test_the_fmu_sources_under_the_sanitizers(built, tmp_path):
     assert errors >= 12 and 0 < taken < size  # some bytes are padding or a number's low bits: still a state
 
 
-def test_only_the_fmi_functions_are_exported_and_the_tolerances_are_parameters(built, tmp_path):
-    """The plant's own functions stay hidden; rtol and atol set as start values are the C's rtol and atol."""
+def test_only_the_fmi_functions_are_exported_and_the_solver_settings_are_parameters(built, tmp_path):
+    """The plant's own functions stay hidden; rtol, atol and fixed_step set as start values are the C's."""
     import shutil
     import subprocess
 
@@ -470,3 +473,10 @@ def test_only_the_fmi_functions_are_exported_and_the_tolerances_are_parameters(b
     loose = built["harness"].run(built["x0"], rows)
     assert max(relative(result[n][1:], tight.outputs[n]) for n in OUT_NAMES) <= TOLERANCE
     assert max(relative(result[n][1:], loose.outputs[n]) for n in OUT_NAMES) > TOLERANCE  # it is the tolerance
+    fixed = fmpy.simulate_fmu(str(built["fmu"]), start_time=0.0, stop_time=steps * h, step_size=h,
+                              output_interval=h, input=held_input(commands, h), output=OUT_NAMES,
+                              start_values={"fixed_step": h / 20})
+    assert np.array_equal(fixed["time"], t)
+    c_fixed = built["harness"].run(built["x0"], rows, fixed_step=h / 20)
+    assert max(relative(fixed[n][1:], c_fixed.outputs[n]) for n in OUT_NAMES) <= TOLERANCE
+    assert max(relative(fixed[n][1:], loose.outputs[n]) for n in OUT_NAMES) > TOLERANCE

@@ -17,7 +17,8 @@ Variables (value references; the Real and the Integer ones do not overlap):
   feedthrough (they change only in ``fmi2DoStep``);
 * Integer output ``9``: ``status``, what the last ``pwmctl_plant_advance`` returned (:data:`STATUS`; 0 before any);
 * fixed parameters: Real ``10`` ``rtol``, ``11`` ``atol`` [Pa], Integer ``12`` ``max_steps`` (the replay's by
-  default), set before ``fmi2ExitInitializationMode``.
+  default), Real ``13`` ``fixed_step`` [s] (0, the default: the kernel's adaptive steps; > 0: the plant C's fixed
+  steps), set before ``fmi2ExitInitializationMode``.
 
 Timing. ``fmi2DoStep(c, h)`` makes one ``pwmctl_plant_advance`` call to ``c + h`` with the inputs as set, as
 :func:`pwmctl.rig.replay.replay_commands` makes one call per held command (so a run with the communication points
@@ -76,7 +77,7 @@ OUTPUTS = (
     ("sleeve_position", "m", "sleeve position"),
     ("last_cycle_mean_load_flow", "m3/s", "mean load flow over the last completed PWM cycle (0 before one is)"),
 )
-VR_STATUS, VR_RTOL, VR_ATOL, VR_MAX_STEPS = 9, 10, 11, 12
+VR_STATUS, VR_RTOL, VR_ATOL, VR_MAX_STEPS, VR_FIXED_STEP = 9, 10, 11, 12, 13
 SOURCES = ("pwmctl_plant_fmu.c", "pwmctl_plant.c")
 
 
@@ -97,7 +98,7 @@ def model_description(params: ValveParams, model_name: str, guid: str) -> str:
     for name in SOURCES:
         ET.SubElement(sources, "File", {"name": name})
     units = ET.SubElement(root, "UnitDefinitions")
-    for unit in dict.fromkeys(u for _, u, _ in (*INPUTS, *OUTPUTS, ("", "1", ""), ("", "Pa", ""))):
+    for unit in dict.fromkeys(u for _, u, _ in (*INPUTS, *OUTPUTS, ("", "1", ""), ("", "Pa", ""), ("", "s", ""))):
         ET.SubElement(ET.SubElement(units, "Unit", {"name": unit}), "BaseUnit",
                       {k: str(v) for k, v in PLANT_UNITS[unit].items()})
     cats = ET.SubElement(root, "LogCategories")
@@ -130,6 +131,9 @@ def model_description(params: ValveParams, model_name: str, guid: str) -> str:
              {"unit": "Pa", "start": repr(DEFAULT_ATOL)}, "exact")
     variable("max_steps", VR_MAX_STEPS, "most accepted steps in one advance (more: TOO_MANY_STEPS, fmi2Discard)",
              "parameter", "fixed", "Integer", {"start": str(DEFAULT_MAX_STEPS)}, "exact")
+    variable("fixed_step", VR_FIXED_STEP, "0: adaptive steps (the kernel's); > 0: steps of this length without "
+             "error control, ended early at the porting breakpoints and events", "parameter", "fixed", "Real",
+             {"unit": "s", "start": "0.0"}, "exact")
     structure = ET.SubElement(root, "ModelStructure")
     positions = range(len(INPUTS) + 1, len(INPUTS) + len(OUTPUTS) + 2)  # 1-based; no direct feedthrough
     for section in ("Outputs", "InitialUnknowns"):

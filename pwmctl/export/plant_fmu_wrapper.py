@@ -12,7 +12,7 @@ PLANT_WRAPPER = r'''/* pwmctl_plant_fmu.c: FMI 2.0 co-simulation interface of th
 
    Value references: Real inputs 0-3 (sleeve_command, valve_speed, pump_speed, needle_valve_area), Real outputs
    4-8 (load_flow, load_pressure, pump_pressure, sleeve_position, last_cycle_mean_load_flow), Integer output 9
-   (status), Real parameters 10-11 (rtol, atol), Integer parameter 12 (max_steps).
+   (status), Real parameters 10-11 (rtol, atol) and 13 (fixed_step), Integer parameter 12 (max_steps).
    fmi2DoStep(c, h): one pwmctl_plant_advance from the plant's time to c + h, with the inputs held as set.
    Build as a shared library against the FMI 2.0 headers, with the plant's own symbols hidden:
    gcc -std=c99 -Wall -Wextra -Werror -O2 -fPIC -shared -fvisibility=hidden -pedantic -ffp-contract=off
@@ -34,6 +34,7 @@ PLANT_WRAPPER = r'''/* pwmctl_plant_fmu.c: FMI 2.0 co-simulation interface of th
 #define VR_RTOL 10
 #define VR_ATOL 11
 #define VR_MAX_STEPS 12
+#define VR_FIXED_STEP 13
 #define STATE_HEADER (sizeof FMU_GUID - 1) /* a serialized state starts with the GUID */
 
 static const double SLEEVE_START = @SLEEVE_START@; /* [m] the preset's sleeve position, the periodic start's */
@@ -168,6 +169,17 @@ static double *input_slot(pwmctl_plant_inputs *in, fmi2ValueReference vr)
     }
 }
 
+/* Whether vr is a Real variable's value reference. */
+static int is_real(fmi2ValueReference vr)
+{
+    return vr <= VR_LAST_OUT || vr == VR_RTOL || vr == VR_ATOL || vr == VR_FIXED_STEP;
+}
+
+static const char *parameter_name(fmi2ValueReference vr)
+{
+    return vr == VR_RTOL ? "rtol" : vr == VR_ATOL ? "atol" : "fixed_step";
+}
+
 static int all_finite(const double *x, size_t n)
 {
     size_t i;
@@ -197,8 +209,9 @@ static const char *invalid_plant(const pwmctl_plant_state *s)
     if (!all_finite(sums, sizeof sums / sizeof sums[0]) || (s->cycle_open != 0 && s->cycle_open != 1)) {
         return "a volume, output or cycle sum of the plant is not finite";
     }
-    if (!(isfinite(s->rtol) && s->rtol > 0.0 && isfinite(s->atol) && s->atol > 0.0 && s->max_steps >= 1)) {
-        return "its rtol, atol or max_steps is not one this FMU takes";
+    if (!(isfinite(s->rtol) && s->rtol > 0.0 && isfinite(s->atol) && s->atol > 0.0 && s->max_steps >= 1
+          && isfinite(s->fixed_step) && s->fixed_step >= 0.0)) {
+        return "its rtol, atol, fixed_step or max_steps is not one this FMU takes";
     }
     if (s->cycle_log != NULL || s->cycle_log_capacity != 0 || s->cycle_log_count != 0) {
         return "it has a cycle log (this FMU keeps none)";
@@ -418,9 +431,9 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         return fmi2Error;
     }
     for (i = 0; i < nvr; i++) {
-        if (vr[i] > VR_ATOL || vr[i] == VR_STATUS) {
-            return fail(m, "fmi2GetReal: no Real variable has value reference %u (0 to %d, %d and %d)",
-                        (unsigned)vr[i], VR_LAST_OUT, VR_RTOL, VR_ATOL);
+        if (!is_real(vr[i])) {
+            return fail(m, "fmi2GetReal: no Real variable has value reference %u (0 to %d, %d, %d and %d)",
+                        (unsigned)vr[i], VR_LAST_OUT, VR_RTOL, VR_ATOL, VR_FIXED_STEP);
         }
     }
     s = &m->d.plant;
@@ -433,6 +446,7 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         case 8: value[i] = s->last_cycle.mean_load_flow; break;
         case VR_RTOL: value[i] = s->rtol; break;
         case VR_ATOL: value[i] = s->atol; break;
+        case VR_FIXED_STEP: value[i] = s->fixed_step; break;
         default: value[i] = *input_slot(&m->d.in, vr[i]); break;
         }
     }
@@ -493,17 +507,18 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
             return fail(m, "fmi2SetReal: value reference %u is an output; only the inputs 0 to %d and the "
                         "parameters %d and %d can be set", (unsigned)vr[i], N_IN - 1, VR_RTOL, VR_ATOL);
         }
-        if (vr[i] == VR_STATUS || vr[i] > VR_ATOL) {
+        if (!is_real(vr[i])) {
             return fail(m, "fmi2SetReal: no Real variable has value reference %u (inputs are 0 to %d)",
                         (unsigned)vr[i], N_IN - 1);
         }
         if (vr[i] >= VR_RTOL && !(m->d.mode & MODE_BEFORE_STEP)) {
             return fail(m, "fmi2SetReal: %s (value reference %u) is a fixed parameter: set it before "
-                        "fmi2ExitInitializationMode", vr[i] == VR_RTOL ? "rtol" : "atol", (unsigned)vr[i]);
+                        "fmi2ExitInitializationMode", parameter_name(vr[i]), (unsigned)vr[i]);
         }
-        if (vr[i] >= VR_RTOL && !(isfinite(value[i]) && value[i] > 0.0)) {
-            return fail(m, "fmi2SetReal: %s = %g: must be finite and > 0", vr[i] == VR_RTOL ? "rtol" : "atol",
-                        value[i]);
+        if (vr[i] == VR_FIXED_STEP ? !(isfinite(value[i]) && value[i] >= 0.0)
+                                   : vr[i] >= VR_RTOL && !(isfinite(value[i]) && value[i] > 0.0)) {
+            return fail(m, "fmi2SetReal: %s = %g: must be finite and %s", parameter_name(vr[i]), value[i],
+                        vr[i] == VR_FIXED_STEP ? ">= 0 (0: adaptive steps)" : "> 0");
         }
     }
     for (i = 0; i < nvr; i++) {
@@ -511,6 +526,8 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
             m->d.plant.rtol = value[i];
         } else if (vr[i] == VR_ATOL) {
             m->d.plant.atol = value[i];
+        } else if (vr[i] == VR_FIXED_STEP) {
+            m->d.plant.fixed_step = value[i];
         } else {
             *input_slot(&m->d.in, vr[i]) = value[i]; /* any number: fmi2DoStep refuses the bad ones */
         }
