@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from pwmctl.cli.common import CliError, _number, _number_list, _Parser, _plant_options, _SubParser
-from pwmctl.cli.loop_commands import _cmd_export, _cmd_limit, _cmd_report, _cmd_run, _cmd_scenario
+from pwmctl.cli.loop_commands import _cmd_cosim, _cmd_export, _cmd_limit, _cmd_report, _cmd_run, _cmd_scenario
 from pwmctl.cli.plant_commands import (
     _cmd_calibrate,
     _cmd_cycle,
@@ -85,6 +85,10 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
         "pwmctl export-plant --preset omara-rig --out out/plant",
         "pwmctl export-plant --preset omara1992 --sleeve-factor 3 --out out/plant-thesis",
         "pwmctl export-plant --preset omara-rig --target fmu --out out/plant-fmu",
+    ),
+    "cosim": (
+        "pwmctl cosim setpoint-step --out out/cosim",
+        "pwmctl cosim scenarios/load-disturbance.toml --compare --out out/cosim-load",
     ),
     "scenario": (
         "pwmctl scenario list",
@@ -323,6 +327,18 @@ def build_parser() -> argparse.ArgumentParser:
                    "headers (pip install 'pwmctl[fmu]')")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_export_plant)
+
+    p = sub.add_parser("cosim", epilog=_examples("cosim"),
+                       help="co-simulate a scenario: the exported controller FMU against the exported plant FMU under "
+                       "an FMI 2.0 master (timeseries.csv, metrics.json, report.html, controller.fmu, plant.fmu)")
+    p.add_argument("scenario", help="scenario file or a built-in scenario's name (without [sweep])")
+    p.add_argument("--out", help="output folder: timeseries.csv, metrics.json, controller.json, report.html, "
+                   "controller.fmu, plant.fmu (and comparison.json with --compare)")
+    p.add_argument("--compare", action="store_true", help="also run pwmctl run's loop, with the FMU's one-sample "
+                   "delay and without, and report how the co-simulation differs from each (comparison.json)")
+    p.add_argument("--json", action="store_true", help="print the metrics (and the comparison) as one JSON object")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_cosim)
 
     p = sub.add_parser("scenario", epilog=_examples("scenario"),
                        help="scenario files: list the built-in ones, make a new one from one, check one, print the "

@@ -88,12 +88,51 @@ def _cmd_scenario(args: argparse.Namespace) -> None:
     print(f"wrote {target} (from the built-in {args.source}); check it with `pwmctl scenario check {target}`")
 
 
+def _json_writer(obj: object, exact: bool) -> Callable[[str], None]:
+    """Return a writer of ``obj`` as JSON: exact (every digit) or readable (rounded for reading)."""
+    from pwmctl.output import json_ready, readable
+
+    def write(path: str) -> None:
+        with open(path, "w") as fh:
+            json.dump(json_ready(obj) if exact else readable(obj), fh, indent=1, allow_nan=False)
+            fh.write("\n")
+    return write
+
+
+def _summary_parts(scenario: Any, m: dict[str, Any]) -> list[str]:
+    """Return the phrases of a run's one-line summary (``pwmctl run``, ``pwmctl cosim``)."""
+
+    def fmt(label: str, key: str, unit: str, source: dict | None = None) -> str:
+        v = (m if source is None else source).get(key)
+        return f"{label} {'-' if v is None else f'{v:.3g}'} {unit}".rstrip()
+
+    parts = []
+    if scenario.reference.steps:  # a run without a reference step has no step response to describe
+        settling = "never" if m.get("settling_time_s") is None else f"{m['settling_time_s']:.3g} s"
+        parts += [fmt("rise", "rise_time_s", "s"), fmt("overshoot", "overshoot_pct", "%"),
+                  f"settling (2 %) {settling}"]
+    parts += [fmt("steady-state error", "steady_state_error_pct", "%"), fmt("IAE", "iae", "(L/min) s"),
+              fmt("ripple", "load_flow_ripple_lpm", "L/min"), fmt("efficiency", "efficiency", "")]
+    for d in m.get("disturbances", []):
+        parts.append(f"{d['kind']} at {d['at_s']:g} s: " + fmt("peak error", "peak_error_lpm", "L/min", d) + ", "
+                     + fmt("recovery", "recovery_time_s", "s", d))
+    if "solve_time_median_ms" in m:
+        parts.append(f"solve time median {m['solve_time_median_ms']:.3g} ms, max {m['solve_time_max_ms']:.3g} ms")
+    ratios = [f"{name} {m[key]:.2f}x" for name, key in (("rise", "rise_time_vs_limit"),
+                                                         ("settling", "settling_time_vs_limit"),
+                                                         ("recovery", "recovery_time_vs_limit"))
+              if m.get(key) is not None]
+    if ratios:
+        parts.append("against the physical limit: " + ", ".join(ratios))
+    return parts
+
+
 def _cmd_run(args: argparse.Namespace) -> int | None:
     import dataclasses
 
     from pwmctl.closedloop.runner import run_scenario
     from pwmctl.closedloop.scenario_file import load_scenario
-    from pwmctl.output import json_ready, readable, write_outputs
+    from pwmctl.output import write_outputs
     from pwmctl.reports.scenario import scenario_report_writers
 
     if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
@@ -124,46 +163,18 @@ def _cmd_run(args: argparse.Namespace) -> int | None:
     result = run_scenario(scenario, progress=progress, limit=with_limit)
     m = result.metrics
 
-    def write_json(obj: object, exact: bool) -> Callable[[str], None]:
-        def write(path: str) -> None:
-            with open(path, "w") as fh:
-                json.dump(json_ready(obj) if exact else readable(obj), fh, indent=1, allow_nan=False)
-                fh.write("\n")
-        return write
-
     if args.out:
         progress("report", 0, 1)
         files = write_outputs(args.out, {"timeseries.csv": result.loop.write_csv,
-                                         "metrics.json": write_json(m, exact=False),
-                                         "controller.json": write_json(result.controller_file, exact=True),
+                                         "metrics.json": _json_writer(m, exact=False),
+                                         "controller.json": _json_writer(result.controller_file, exact=True),
                                          **scenario_report_writers(result)})
         progress("report", 1, 1)
     if args.json:
         _print_json(m)
         return
 
-    def fmt(label: str, key: str, unit: str, source: dict | None = None) -> str:
-        v = (m if source is None else source).get(key)
-        return f"{label} {'-' if v is None else f'{v:.3g}'} {unit}".rstrip()
-
-    parts = []
-    if scenario.reference.steps:  # a run without a reference step has no step response to describe
-        settling = "never" if m.get("settling_time_s") is None else f"{m['settling_time_s']:.3g} s"
-        parts += [fmt("rise", "rise_time_s", "s"), fmt("overshoot", "overshoot_pct", "%"),
-                  f"settling (2 %) {settling}"]
-    parts += [fmt("steady-state error", "steady_state_error_pct", "%"), fmt("IAE", "iae", "(L/min) s"),
-              fmt("ripple", "load_flow_ripple_lpm", "L/min"), fmt("efficiency", "efficiency", "")]
-    for d in m.get("disturbances", []):
-        parts.append(f"{d['kind']} at {d['at_s']:g} s: " + fmt("peak error", "peak_error_lpm", "L/min", d) + ", "
-                     + fmt("recovery", "recovery_time_s", "s", d))
-    if "solve_time_median_ms" in m:
-        parts.append(f"solve time median {m['solve_time_median_ms']:.3g} ms, max {m['solve_time_max_ms']:.3g} ms")
-    ratios = [f"{name} {m[key]:.2f}x" for name, key in (("rise", "rise_time_vs_limit"),
-                                                         ("settling", "settling_time_vs_limit"),
-                                                         ("recovery", "recovery_time_vs_limit"))
-              if m.get(key) is not None]
-    if ratios:
-        parts.append("against the physical limit: " + ", ".join(ratios))
+    parts = _summary_parts(scenario, m)
     where = f"; wrote {len(files)} files to {args.out}" if args.out else ""
     if m.get("limit_note"):
         limit_note = "; " + m["limit_note"]
@@ -398,3 +409,69 @@ def _cmd_export(args: argparse.Namespace) -> None:
 
     files = write_outputs(args.out, {name: writer(text) for name, text in export.files.items()})
     print(f"wrote {', '.join(f.name for f in files)} to {args.out}")
+
+
+def _cmd_cosim(args: argparse.Namespace) -> int | None:
+    import shutil
+    import tempfile
+
+    from pwmctl.closedloop.scenario_file import load_scenario
+    from pwmctl.export.cosim import CosimError, compare_runs, cosim_scenario
+    from pwmctl.output import write_outputs
+    from pwmctl.reports.scenario import scenario_report_writers
+
+    if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
+        raise CliError(f"--out {args.out!r} exists and is not a directory")
+    scenario = load_scenario(_scenario_file(args.scenario))
+    if scenario.sweep is not None:
+        raise CliError(f"{args.scenario}: has a [sweep] table; pwmctl cosim runs one plant (give a scenario without "
+                       "[sweep])")
+    _announce_compilation(args.quiet)
+    progress = _Stages(f"cosim {scenario.name}", enabled=not args.quiet, bars=("co-simulation",))
+    with tempfile.TemporaryDirectory(prefix="pwmctl-cosim-fmus-") as kept:
+        try:
+            result = cosim_scenario(scenario, keep_fmus=kept, progress=progress)
+        except CosimError as exc:
+            raise CliError(f"{args.scenario}: {exc}") from None
+        m = result.metrics
+        comparison = None
+        if args.compare:
+            from pwmctl.closedloop.runner import run_scenario
+
+            progress("pwmctl run's loop, delayed", 0, 1)
+            delayed = run_scenario(scenario, delay_samples=1)
+            progress("pwmctl run's loop, delayed", 1, 1)
+            progress("pwmctl run's loop", 0, 1)
+            direct = run_scenario(scenario)
+            progress("pwmctl run's loop", 1, 1)
+            comparison = {"against_the_delayed_loop": compare_runs(result, delayed),
+                          "against_pwmctl_run": compare_runs(result, direct)}
+        files: list[Any] = []
+        if args.out:
+            def copier(name: str) -> Callable[[str], None]:
+                return lambda path: shutil.copyfile(Path(kept) / name, path)
+
+            writers = {"timeseries.csv": result.loop.write_csv, "metrics.json": _json_writer(m, exact=False),
+                       "controller.json": _json_writer(result.controller_file, exact=True),
+                       "controller.fmu": copier("controller.fmu"), "plant.fmu": copier("plant.fmu"),
+                       **scenario_report_writers(result)}
+            if comparison is not None:
+                writers["comparison.json"] = _json_writer(comparison, exact=True)
+            progress("report", 0, 1)
+            files = write_outputs(args.out, writers)
+            progress("report", 1, 1)
+    if args.json:
+        _print_json(m if comparison is None else {**m, "comparison": comparison})
+        return None
+    parts = _summary_parts(scenario, m)
+    where = f"; wrote {len(files)} files to {args.out}" if args.out else ""
+    print(f"{scenario.name} (co-simulation: the {m['controller']} FMU on the {m['feedback']}, the plant FMU): "
+          + ", ".join(parts) + where)
+    if comparison is not None:
+        for label, key in (("the same loop in Python with the FMU's one-sample delay", "against_the_delayed_loop"),
+                           ("pwmctl run (no delay)", "against_pwmctl_run")):
+            c = comparison[key]
+            print(f"  against {label}: metrics within {c['max_relative_metric_difference']:.2g} relative; "
+                  f"flow within {c['timeseries']['flow_true']:.2g} m^3/s, command within "
+                  f"{c['timeseries']['command']:.2g} m")
+    return None

@@ -100,6 +100,59 @@ def _check_disturbances(params: ValveParams, disturbances: Sequence[LoopDisturba
             raise ParameterError(f"{where}.sensor = {d.sensor!r}: must be 'flow' or 'pressure'")
 
 
+def sample_instant(k: int, sample_time: float, flow_sensor: FlowSensorParams,
+                   pressure_sensor: PressureSensorParams) -> float:
+    """Return the loop's sample instant ``t_k = k Ts``, snapped onto a sensor's sample grid where it coincides."""
+    t_next = k * sample_time
+    for rate in (flow_sensor.sample_rate, pressure_sensor.sample_rate):
+        k_sample = round(t_next * rate)  # snap onto a sensor's sample grid where it coincides
+        if abs(t_next * rate - k_sample) < 1e-9:
+            t_next = k_sample / rate
+            break
+    return t_next
+
+
+def read_samples(mf: Any, mp: Any, disturbances: Sequence[LoopDisturbance], interval_start: float, t_next: float,
+                 extra_rng: np.random.Generator) -> tuple[float, float]:
+    """Return the (flow, pressure) samples the controller reads at ``t_next``.
+
+    Each stream's latest, with the sensor disturbances (dropout, outlier, extra noise) applied; NaN where a
+    stream took none.
+
+    Parameters
+    ----------
+    mf, mp
+        The flow and pressure streams' :class:`pwmctl.rig.sensors.Measurement` over the interval.
+    disturbances
+        The run's disturbances (the plant's are skipped).
+    interval_start, t_next
+        The interval (interval_start, t_next] whose samples are read.
+    extra_rng
+        The extra noise's generator (seed + 2), drawn from in the loop's order.
+
+    """
+    flow = float(mf.value[-1]) if len(mf) else math.nan
+    pressure = float(mp.value[-1]) if len(mp) else math.nan
+    for d in disturbances:
+        if d.kind not in SENSOR_DISTURBANCES:
+            continue
+        ts = (mf.t[-1] if len(mf) else math.nan) if d.sensor == "flow" else (mp.t[-1] if len(mp) else math.nan)
+        if d.kind == "dropout" and d.start <= ts < d.end:
+            flow, pressure = (math.nan, pressure) if d.sensor == "flow" else (flow, math.nan)
+        elif d.kind == "outlier" and interval_start < d.start <= t_next:  # the sample read for this interval
+            if d.sensor == "flow":
+                flow += d.value
+            else:
+                pressure += d.value
+        elif d.kind == "noise" and d.start <= ts < d.end:
+            extra = float(extra_rng.normal(0.0, d.value))
+            if d.sensor == "flow":
+                flow += extra
+            else:
+                pressure += extra
+    return flow, pressure
+
+
 def run_loop(params: ValveParams, controller: Any, reference: Callable[[float], float], duration: float, *,
              state: np.ndarray, command: float, flow_sensor: FlowSensorParams, pressure_sensor: PressureSensorParams,
              disturbances: Sequence[LoopDisturbance] = (), seed: int = 0, estimator: Any = None,
@@ -165,12 +218,7 @@ def run_loop(params: ValveParams, controller: Any, reference: Callable[[float], 
     t = 0.0
     change = 0
     for i in range(n):
-        t_next = (i + 1) * Ts
-        for rate in (flow_sensor.sample_rate, pressure_sensor.sample_rate):
-            k_sample = round(t_next * rate)  # snap onto a sensor's sample grid where it coincides
-            if abs(t_next * rate - k_sample) < 1e-9:
-                t_next = k_sample / rate
-                break
+        t_next = sample_instant(i + 1, Ts, flow_sensor, pressure_sensor)
         interval_start = t
         segments_t, segments_q, segments_p = [], [], []
         vol = dur = int_p = int_pl = int_x = 0.0
@@ -217,25 +265,7 @@ def run_loop(params: ValveParams, controller: Any, reference: Callable[[float], 
             pp = np.concatenate([[pressure_stream.signal_last], *segments_p])
         mf = flow_stream.advance(tt, qq)
         mp = pressure_stream.advance(tt, pp)
-        flow = float(mf.value[-1]) if len(mf) else math.nan
-        pressure = float(mp.value[-1]) if len(mp) else math.nan
-        for d in disturbances:
-            if d.kind not in SENSOR_DISTURBANCES:
-                continue
-            ts = (mf.t[-1] if len(mf) else math.nan) if d.sensor == "flow" else (mp.t[-1] if len(mp) else math.nan)
-            if d.kind == "dropout" and d.start <= ts < d.end:
-                flow, pressure = (math.nan, pressure) if d.sensor == "flow" else (flow, math.nan)
-            elif d.kind == "outlier" and interval_start < d.start <= t_next:  # the sample read for this interval
-                if d.sensor == "flow":
-                    flow += d.value
-                else:
-                    pressure += d.value
-            elif d.kind == "noise" and d.start <= ts < d.end:
-                extra = float(extra_rng.normal(0.0, d.value))
-                if d.sensor == "flow":
-                    flow += extra
-                else:
-                    pressure += extra
+        flow, pressure = read_samples(mf, mp, disturbances, interval_start, t_next, extra_rng)
         last_flow, last_pressure = flow, pressure
         y = np.array([last_flow, last_pressure])
         r = reference(t_next)

@@ -290,14 +290,84 @@ def initial_point(scenario: Any, model: LinearModel, *, tol: float = 2e-3, max_i
 
 
 @single_threaded_blas
+class DelayedFeedback:
+    """A controller fed its samples ``delay`` steps late: ``step(r, y_k)`` runs the block on (r, y_{k-delay}).
+
+    ``pwmctl run``'s loop computes the command at t_k from the samples of t_k (no computation delay). A controller
+    FMU has no direct feedthrough: under an FMI master the command it gives at t_{k+1} comes from the inputs set at
+    t_k. Wrapped in this, the loop has that timing, so the co-simulation can be compared with it.
+    """
+
+    def __init__(self, block: Any, y0: Any, delay: int = 1) -> None:
+        if not (isinstance(delay, int) and delay >= 1):
+            raise ParameterError(f"delay = {delay!r}: must be an integer >= 1")
+        self.block = block
+        self.sample_time = block.sample_time
+        self._queue = [np.array(y0, dtype=float) for _ in range(delay)]
+
+    def step(self, u: float, y: Any) -> float:
+        """Run the block on ``u`` and the samples of ``delay`` calls ago; keep ``y`` for later."""
+        self._queue.append(np.array(y, dtype=float))
+        return self.block.step(u, self._queue.pop(0))
+
+    @property
+    def info(self) -> dict[str, Any]:
+        """The block's info."""
+        return self.block.info
+
+    @property
+    def status(self) -> int:
+        """The block's status bits."""
+        return self.block.status
+
+
+def start_point(scenario: Any, design: Design) -> tuple[Any, list[float]]:
+    """Settle the scenario's plant at its initial reference (:func:`initial_point`) and reset the design there.
+
+    Returns the point and the samples the controller was reset on, ``[flow, nan]``. Refuses a start the
+    controller's stroke does not allow (it would not be bumpless).
+    """
+    point = initial_point(scenario, design.model)
+    command = point.command
+    lo, hi = design.stroke
+    if not lo <= command <= hi:
+        raise ParameterError(f"{scenario.path}: reference.initial_lpm = {scenario.reference.initial / LPM:g} needs "
+                             f"a sleeve position of {command / MM:.3g} mm, outside the controller's stroke "
+                             f"[{lo / MM:g}, {hi / MM:g}] mm (controller.stroke_min_mm / stroke_max_mm): the start "
+                             "would not be bumpless")
+    # After settling the load pressure is the point's; the run's plant keeps the scenario's parameters.
+    y0 = [point.load_flow, math.nan]
+    design.controller.reset(command, y0)
+    if design.estimator is not None and design.controller is design.law:
+        design.estimator.reset(command, y0)
+    return point, y0
+
+
+def scenario_metrics(scenario: Any, design: Design, point: Any, loop: LoopResult) -> dict[str, Any]:
+    """Return the metrics of a scenario's run (:func:`pwmctl.closedloop.metrics.loop_metrics` and the run's facts)."""
+    ref = scenario.reference
+    steps = [(s.at, ref.value(s.at - 1e-9), s.value) for s in ref.steps]
+    disturbance_times = [(d.kind, d.start) for d in scenario.disturbances if d.kind in PLANT_DISTURBANCES]
+    metrics = loop_metrics(loop, steps, disturbance_times, ref.value)
+    metrics["controller"] = scenario.controller.kind
+    metrics["feedback"] = scenario.controller.feedback
+    metrics["estimator_sensors"] = list(scenario.estimator.sensors) if scenario.estimator.enabled else []
+    metrics["initial_flow_lpm"] = point.load_flow / LPM
+    metrics["tuning"] = design.tuning.to_dict() if design.tuning is not None else None
+    return metrics
+
+
 def run_scenario(scenario: Any, *, design: Design | None = None,
-                 progress: Callable[[str, int, int], None] | None = None, limit: bool = False) -> ScenarioResult:
+                 progress: Callable[[str, int, int], None] | None = None, limit: bool = False,
+                 delay_samples: int = 0) -> ScenarioResult:
     """Design, settle and run ``scenario``; return the run with its metrics.
 
     With ``design`` (from :func:`design_controller`, e.g. on the nominal plant of a robustness study) that
     design is used as it is: its controller is reset here, so pass a fresh one per run. With ``limit`` the
     scenario's physical limit is computed too (:func:`pwmctl.closedloop.limit.compute_limit`; its model file must
-    hold a nonlinear model), and the metrics get ``limit`` and the ``*_vs_limit`` ratios.
+    hold a nonlinear model), and the metrics get ``limit`` and the ``*_vs_limit`` ratios. ``delay_samples`` > 0
+    feeds the controller its samples that many steps late (:class:`DelayedFeedback`: the timing of a controller
+    FMU without direct feedthrough under an FMI master, ``pwmctl cosim``).
     """
     def tick(stage: str, done: int, total: int) -> None:
         if progress is not None:
@@ -308,35 +378,16 @@ def run_scenario(scenario: Any, *, design: Design | None = None,
         design = design_controller(scenario)
     tick("design", 1, 1)
     tick("settle", 0, 1)
-    point = initial_point(scenario, design.model)
-    command = point.command
-    lo, hi = design.stroke
-    if not lo <= command <= hi:
-        raise ParameterError(f"{scenario.path}: reference.initial_lpm = {scenario.reference.initial / LPM:g} needs "
-                             f"a sleeve position of {command / MM:.3g} mm, outside the controller's stroke "
-                             f"[{lo / MM:g}, {hi / MM:g}] mm (controller.stroke_min_mm / stroke_max_mm): the start "
-                             "would not be bumpless")
+    point, y0 = start_point(scenario, design)
     tick("settle", 1, 1)
-    # After settling the load pressure is the point's; the run's plant keeps the scenario's parameters.
-    y0 = [point.load_flow, math.nan]
-    design.controller.reset(command, y0)
-    if design.estimator is not None and design.controller is design.law:
-        design.estimator.reset(command, y0)
     monitor = design.estimator if design.controller is design.law else None
     controller_file = design.to_dict()
-    ref = scenario.reference
-    loop = run_from_point(scenario, point, design.controller, estimator=monitor, stroke=design.stroke,
+    controller = design.controller if delay_samples == 0 else DelayedFeedback(design.controller, y0, delay_samples)
+    loop = run_from_point(scenario, point, controller, estimator=monitor, stroke=design.stroke,
                           progress=lambda d, n: tick("closed loop", d, n))
-    steps = []
-    for s in ref.steps:
-        steps.append((s.at, ref.value(s.at - 1e-9), s.value))
-    disturbance_times = [(d.kind, d.start) for d in scenario.disturbances if d.kind in PLANT_DISTURBANCES]
-    metrics = loop_metrics(loop, steps, disturbance_times, ref.value)
-    metrics["controller"] = scenario.controller.kind
-    metrics["feedback"] = scenario.controller.feedback
-    metrics["estimator_sensors"] = list(scenario.estimator.sensors) if scenario.estimator.enabled else []
-    metrics["initial_flow_lpm"] = point.load_flow / LPM
-    metrics["tuning"] = design.tuning.to_dict() if design.tuning is not None else None
+    metrics = scenario_metrics(scenario, design, point, loop)
+    if delay_samples:
+        metrics["feedback_delay_samples"] = delay_samples
     limit_result = None
     if limit:
         from pwmctl.closedloop.limit import compute_limit, limit_summary, ratios_to_limit

@@ -42,6 +42,7 @@ __all__ = [
     "SensorStream",
     "TURBINE_FLOW_METER",
     "measure",
+    "readout",
     "response",
 ]
 
@@ -297,8 +298,12 @@ def _sample_times(first: int, last: int, rate: float) -> np.ndarray:
     return np.arange(first, last + 1, dtype=np.int64).astype(float) / rate if last >= first else np.empty(0)
 
 
-def _readout(params: SensorParams, ts: np.ndarray, filtered: np.ndarray, rng: np.random.Generator) -> Measurement:
-    """Add noise, quantize and saturate: what the controller sees."""
+def readout(params: SensorParams, ts: np.ndarray, filtered: np.ndarray, rng: np.random.Generator) -> Measurement:
+    """Add noise (one draw of ``rng`` per sample), quantize and saturate the filtered samples.
+
+    What the controller sees: the last step of :func:`measure` and :meth:`SensorStream.advance`; a co-simulation
+    master applies it to the filter outputs of the plant FMU's transducers.
+    """
     value = filtered + params.noise_std * rng.standard_normal(ts.size)
     if params.quantization > 0.0:
         value = params.quantization * np.round(value / params.quantization)
@@ -400,7 +405,7 @@ def measure(
     ts = _sample_times(_first_index(lo, rate), _last_index(hi, rate), rate)
     filtered = np.empty(ts.size)
     _run(t, u, y0, 0.0, params.time_constant, params.highpass_time_constant, ts, filtered)
-    return _readout(params, ts, filtered, rng)
+    return readout(params, ts, filtered, rng)
 
 
 class SensorStream:
@@ -493,4 +498,4 @@ class SensorStream:
         self.lowpass_state, self.highpass_state = float(y), float(w)
         self.t_last, self.signal_last = float(t[-1]), float(u[-1])
         self.next_index = max(first, last + 1)
-        return _readout(self.params, ts, filtered, self.rng)
+        return readout(self.params, ts, filtered, self.rng)

@@ -1,0 +1,146 @@
+"""``pwmctl cosim``: the exported controller FMU against the exported plant FMU, against ``pwmctl run``'s loop.
+
+The co-simulation's controller FMU has no direct feedthrough, so it acts on the samples one step late. With that
+delay put into ``pwmctl run``'s own loop (``run_scenario(..., delay_samples=1)``) the two are the same
+computation in two implementations: the plant's C (bit-identical to the kernel, tests/test_export_plant_c.py)
+over the same spans, the transducers' filters in C on the kernel's steps, the noise from the same seeds, the
+controller's C (equal to the Python controller, tests/test_export_c.py). So they must agree to round-off.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from pwmctl.cli import main
+from pwmctl.closedloop.builtin import builtin_scenario
+from pwmctl.closedloop.metrics import cycle_ripple
+from pwmctl.closedloop.runner import run_scenario
+from pwmctl.closedloop.scenario_file import load_scenario
+from pwmctl.export.cosim import compare_runs, cosim_scenario
+from pwmctl.params import LPM, MM
+from pwmctl.reports.scenario import ripple_band
+
+#: Every shipped scenario that runs one plant (monte-carlo-robustness is a study of 200).
+SCENARIOS = ("setpoint-step", "setpoint-step-mpc", "setpoint-step-nmpc", "load-disturbance",
+             "load-disturbance-nmpc", "sensor-dropout", "shaft-speed-change")
+#: Timeseries agreement: flows [m^3/s] (1e-9 of the 8e-5 m^3/s scale), commands and positions [m], pressures [Pa].
+TOLERANCE = {"flow_true": 1e-13, "flow_measured": 1e-13, "flow_estimated": 1e-13, "command": 1e-12,
+             "sleeve_position": 1e-12, "pump_pressure": 1e-3, "load_pressure": 1e-3}
+
+
+@pytest.fixture(scope="module", params=SCENARIOS)
+def pair(request):
+    scenario = load_scenario(builtin_scenario(request.param))
+    return scenario, cosim_scenario(scenario), run_scenario(scenario, delay_samples=1)
+
+
+def test_the_cosimulation_is_the_delayed_loop_to_round_off(pair):
+    scenario, cosim, delayed = pair
+    c = compare_runs(cosim, delayed)
+    for name, bound in TOLERANCE.items():
+        assert c["timeseries"][name] <= bound, (scenario.name, name, c["timeseries"][name])
+    assert c["max_relative_metric_difference"] <= 1e-9, {k: v for k, v in c["metrics"].items() if v["difference"]}
+    # the controller FMU against its Python twin, fed the same samples
+    assert cosim.metrics["cosim"]["command_vs_python_max_m"] <= 1e-12
+    assert cosim.metrics["feedback_delay_samples"] == 1 and delayed.metrics["feedback_delay_samples"] == 1
+
+
+def test_the_cycle_table_conserves_volume_and_time(pair):
+    scenario, cosim, delayed = pair
+    table, reference = cosim.loop.cycle_table, delayed.loop.cycle_table
+    from pwmctl.rig import kernel
+
+    assert table.shape[0] == reference.shape[0]
+    assert table[:, kernel.F_DURATION].sum() == pytest.approx(scenario.duration, rel=1e-12)
+    # the volume delivered: the cycles' sum is the samples' sum (each interval's mean times its length)
+    s = cosim.loop.samples
+    volume = np.sum(s["flow_true"][1:] * np.diff(s["t"]))
+    assert table[:, kernel.F_LOAD_VOLUME].sum() == pytest.approx(volume, rel=1e-9)
+    for column in (kernel.F_DURATION, kernel.F_LOAD_ENERGY, kernel.F_PUMP_ENERGY, kernel.F_CYCLE):
+        np.testing.assert_allclose(table[:, column], reference[:, column], rtol=1e-9, atol=1e-20)
+    # a fragment's extremes are its cycle's so far (the FMU reports a cycle's): merged per cycle they are the same
+    for mine, theirs in zip(ripple_band(table), ripple_band(reference), strict=True):
+        np.testing.assert_allclose(mine, theirs, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(cycle_ripple(table), cycle_ripple(reference), rtol=1e-12, atol=0)
+
+
+def test_what_one_sample_of_delay_costs_is_what_separates_it_from_pwmctl_run():
+    scenario = load_scenario(builtin_scenario("setpoint-step"))
+    cosim = cosim_scenario(scenario)
+    direct = run_scenario(scenario)
+    c = compare_runs(cosim, direct)
+    # the delay changes the run (it is a different loop) but not the plant: the same step, the same start
+    assert c["timeseries"]["command"] > 1e-6
+    assert cosim.metrics["initial_flow_lpm"] == direct.metrics["initial_flow_lpm"]
+    assert cosim.loop.samples["command"][0] == direct.loop.samples["command"][0]
+    # and it stays a good run: within 1.5 points of overshoot and 10 % of IAE of the undelayed loop
+    assert abs(cosim.metrics["overshoot_pct"] - direct.metrics["overshoot_pct"]) < 1.5
+    assert cosim.metrics["iae"] == pytest.approx(direct.metrics["iae"], rel=0.1)
+
+
+def test_an_asynchronous_logger_and_a_leaking_transducer_are_cosimulated_as_the_loop_samples_them():
+    base = load_scenario(builtin_scenario("setpoint-step"))
+    flow = dataclasses.replace(base.flow_sensor, sample_rate=100.0)
+    pressure = dataclasses.replace(base.pressure_sensor, sample_rate=250.0, highpass_time_constant=0.5)
+    scenario = dataclasses.replace(base, flow_sensor=flow, pressure_sensor=pressure, duration=1.5)
+    cosim, delayed = cosim_scenario(scenario), run_scenario(scenario, delay_samples=1)
+    c = compare_runs(cosim, delayed)
+    assert c["timeseries"]["flow_measured"] <= 1e-13
+    assert c["timeseries"]["command"] <= 1e-12
+    p1, p2 = cosim.loop.samples["pressure_measured"], delayed.loop.samples["pressure_measured"]
+    np.testing.assert_allclose(p1, p2, rtol=0, atol=1e-3)
+
+
+def test_pwmctl_cosim_writes_one_runs_complete_set(tmp_path, capsys):
+    out = tmp_path / "cosim"
+    assert main(["cosim", "setpoint-step", "--out", str(out), "--compare", "--quiet"]) == 0
+    line = capsys.readouterr().out
+    assert "co-simulation" in line and "against the same loop in Python" in line
+    names = {p.name for p in out.iterdir()}
+    assert {"timeseries.csv", "metrics.json", "controller.json", "report.html", "controller.fmu", "plant.fmu",
+            "comparison.json"} <= names
+    comparison = json.loads((out / "comparison.json").read_text())
+    assert comparison["against_the_delayed_loop"]["max_relative_metric_difference"] <= 1e-9
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["feedback_delay_samples"] == 1
+    # the FMUs written are the ones that ran: FMPy validates both
+    from fmpy.validation import validate_fmu
+
+    for name in ("controller.fmu", "plant.fmu"):
+        assert validate_fmu(str(out / name)) == [], name
+    header = (out / "timeseries.csv").read_text().splitlines()[0]
+    assert header.startswith("t_s,")
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["cosim", "monte-carlo-robustness"], "has a [sweep] table"),
+    (["cosim", "no-such-scenario.toml"], "no-such-scenario.toml"),
+])
+def test_pwmctl_cosim_refuses_in_one_line(argv, expected, capsys, tmp_path):
+    assert main([*argv, "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert expected in err and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_without_gcc_pwmctl_cosim_says_so_in_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("PATH", str(tmp_path))  # no gcc on the path
+    assert main(["cosim", "setpoint-step", "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "gcc" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "x").exists()
+
+
+def test_units_at_the_edge_are_the_runs():
+    scenario = load_scenario(builtin_scenario("setpoint-step"))
+    cosim = cosim_scenario(scenario)
+    s = cosim.loop.samples
+    assert 3.0 * LPM < np.nanmean(s["flow_true"]) < 8.0 * LPM
+    assert 0.0 <= np.min(s["command"]) and np.max(s["command"]) <= scenario.params.full_stroke + 1e-12
+    assert math.isfinite(cosim.metrics["iae"])
+    assert np.max(s["sleeve_position"]) < 30 * MM
