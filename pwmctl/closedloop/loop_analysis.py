@@ -148,6 +148,9 @@ def _refined_grid(model: LinearModel, poles: Sequence[np.ndarray]) -> np.ndarray
             if 1e-3 < fp < nyquist:
                 parts.append(fp * np.linspace(0.9, 1.1, 201))
     f = np.unique(np.concatenate(parts))
+    # A pole and its conjugate give the same frequency to round-off: two points 1e-15 apart are one point (an
+    # interpolating spline through the response, as python-control's FRD smoothing builds, refuses them).
+    f = f[np.r_[True, np.diff(f) > 1e-9 * f[1:]]]
     return f[(f > 0) & (f < nyquist)]
 
 
