@@ -81,7 +81,8 @@ def check_agree(c, py):
     assert np.all(c.status == 0) and np.all(py.status == 0)
     assert relative(c.state, py.state) <= TOLERANCE
     for name, _, _ in OUTPUT_FIELDS:
-        if name in ("cycles_completed", "last_cycle_index", "last_cycle_mean_load_flow"):
+        if name in ("cycles_completed", "last_cycle_index", "last_cycle_mean_load_flow") or name.startswith(
+                ("last_cycle_", "open_cycle_", "flow_sensor_", "pressure_sensor_")):
             continue  # the C's own bookkeeping: checked through the cycle log below
         assert relative(c.outputs[name], py.outputs[name]) <= TOLERANCE, name
     assert c.cycles.shape == py.cycles.shape
@@ -276,7 +277,7 @@ def test_only_the_api_is_global_and_no_data_is_mutable(tmp_path):
                                                        check=True).stdout.splitlines()]
     defined = {s[-1]: s[-2] for s in symbols if len(s) == 3}
     assert {n for n, kind in defined.items() if kind.isupper()} == {
-        "pwmctl_plant_init", "pwmctl_plant_get_state", "pwmctl_plant_advance"}
+        "pwmctl_plant_init", "pwmctl_plant_get_state", "pwmctl_plant_advance", "pwmctl_plant_set_sensor"}
     assert not [n for n, kind in defined.items() if kind in "dDbB"]
 
 

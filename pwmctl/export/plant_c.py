@@ -43,6 +43,7 @@ from pwmctl.valve.porting import SQRT2
 
 from .plant_c_integrate import INTEGRATE_C
 from .plant_c_kernel import KERNEL_C
+from .plant_c_sensors import PAIRWISE_C, SENSOR_C
 
 #: The replay's tolerances and step budget (:func:`pwmctl.rig.replay.replay_commands`; its atol is fixed at 1 Pa).
 DEFAULT_RTOL = 1e-2
@@ -93,6 +94,27 @@ OUTPUT_FIELDS = (
     ("steps", "-", "steps accepted in this call"),
     ("rejected", "-", "steps rejected in this call"),
     ("events", "-", "steps ended on an event (a porting kink, the check valve) in this call"),
+    # The last completed cycle (as pwmctl_plant_cycle; 0 before one is) and the open one, its running sums.
+    ("last_cycle_duration", "s", "integrated time of the last completed cycle"),
+    ("last_cycle_load_volume", "m^3", "int load flow dt over the last completed cycle"),
+    ("last_cycle_load_energy", "J", "int load pressure * load flow dt over the last completed cycle"),
+    ("last_cycle_pump_energy", "J", "int pump flow * pump pressure dt over the last completed cycle"),
+    ("last_cycle_load_flow_max", "m^3/s", "largest load flow at a stage of the last completed cycle"),
+    ("last_cycle_load_flow_min", "m^3/s", "smallest load flow at a stage of the last completed cycle"),
+    ("open_cycle_index", "-", "index of the cycle in progress (-1: none)"),
+    ("open_cycle_duration", "s", "integrated time of the cycle in progress, so far"),
+    ("open_cycle_load_volume", "m^3", "int load flow dt over the cycle in progress, so far"),
+    ("open_cycle_load_energy", "J", "int load pressure * load flow dt over the cycle in progress, so far"),
+    ("open_cycle_pump_energy", "J", "int pump flow * pump pressure dt over the cycle in progress, so far"),
+    ("open_cycle_load_flow_max", "m^3/s", "largest load flow at a stage of the cycle in progress (-1e300: none)"),
+    ("open_cycle_load_flow_min", "m^3/s", "smallest load flow at a stage of the cycle in progress (1e300: none)"),
+    # The sensors' noise-free filtered samples (pwmctl.rig.sensors.SensorStream's Measurement.filtered).
+    ("flow_sensor_samples", "-", "samples the flow sensor has taken since init (0: off or none yet)"),
+    ("flow_sensor_sample_time", "s", "time k/sample_rate of the flow sensor's latest sample (0: none)"),
+    ("flow_sensor_filtered", "m^3/s", "the flow sensor's latest sample, filtered, before noise (0: none)"),
+    ("pressure_sensor_samples", "-", "samples the pump-pressure sensor has taken since init (0: off or none yet)"),
+    ("pressure_sensor_sample_time", "s", "time k/sample_rate of the pressure sensor's latest sample (0: none)"),
+    ("pressure_sensor_filtered", "Pa", "the pressure sensor's latest sample, filtered, before noise (0: none)"),
 )
 CYCLE_FIELDS = (
     ("index", "-", "cycle index: shaft angle over the cycle angle, floored"),
@@ -101,7 +123,29 @@ CYCLE_FIELDS = (
     ("mean_load_pressure", "Pa", "mean load pressure"),
     ("mean_pump_pressure", "Pa", "mean pump pressure"),
     ("mean_sleeve_position", "m", "mean sleeve position"),
+    ("load_volume", "m^3", "int load flow dt (F_LOAD_VOLUME)"),
+    ("load_energy", "J", "int load pressure * load flow dt (F_LOAD_ENERGY)"),
+    ("pump_energy", "J", "int pump flow * pump pressure dt (F_PUMP_ENERGY)"),
+    ("q_max", "m^3/s", "largest load flow at a stage (F_Q_MAX)"),
+    ("q_min", "m^3/s", "smallest load flow at a stage (F_Q_MIN)"),
 )
+#: A sensor's settings and state (``pwmctl_plant_sensor``): (C type, name, unit, meaning).
+SENSOR_FIELDS = (
+    ("double", "bandwidth", "Hz", "low-pass bandwidth f, tau = 1/(2 pi f); 0: the sensor is off"),
+    ("double", "highpass_time_constant", "s", "high-pass time constant tau_h; 0: none"),
+    ("double", "sample_rate", "Hz", "samples at k/sample_rate"),
+    ("int", "started", "-", "1 once the first advance has started the filter (settings fixed from then on)"),
+    ("double", "t_last", "s", "the signal's last point (a record point of the kernel)"),
+    ("double", "signal_last", "SI", "the signal there"),
+    ("double", "lowpass", "SI", "low-pass state y at t_last"),
+    ("double", "highpass", "SI", "high-pass state w at t_last"),
+    ("double", "next_index", "-", "k of the next sample"),
+    ("double", "samples", "-", "samples taken since init"),
+    ("double", "sample_time", "s", "time of the latest sample (0: none)"),
+    ("double", "filtered", "SI", "the latest sample's filtered value (w with a high-pass, else y; 0: none)"),
+)
+#: Which sensor ``pwmctl_plant_set_sensor`` sets.
+SENSORS = {"flow": 0, "pressure": 1}
 # Indices of the constants vector and of the state vector, as the kernel defines them.
 _CONST_NAMES = ("TRAVEL", "DIAMOND", "CYCLES_PER_REV", "ORIFICE_GAIN", "INV_C", "CHECK_G", "LOAD_P", "PUMP_FLOW",
                 "LEAK", "VALVE_SPEED", "HAS_SLEEVE", "MASS", "DAMPING", "KP", "KD", "FORCE_MAX", "K_STOP", "C_STOP",
@@ -135,6 +179,8 @@ def _members(fields: Sequence[tuple[str, str, str]], indent: str = "    ") -> st
 def _header(params_comment: str, has_periodic: bool) -> str:
     state = "".join(f"    double {name}; /* [{unit}] {doc} */\n" for name, _, unit, doc in STATE_FIELDS)
     codes = "".join(f"#define PWMCTL_PLANT_{name} {code}\n" for name, code in STATUS.items())
+    sensor = "".join(f"    {ctype} {name}; /* [{unit}] {doc} */\n" for ctype, name, unit, doc in SENSOR_FIELDS)
+    which = "".join(f"#define PWMCTL_PLANT_{name.upper()}_SENSOR {code}\n" for name, code in SENSORS.items())
     periodic = ("/* The start the generator was given (the Python side's periodic state), as init takes it. */\n"
                 "int pwmctl_plant_init_periodic(pwmctl_plant_state *s);\n") if has_periodic else ""
     return f"""/* pwmctl_plant.h: the full switched plant of pwmctl (pwmctl.rig.kernel), generated by
@@ -163,10 +209,17 @@ typedef struct {{
 typedef struct {{
 {_members(OUTPUT_FIELDS)}}} pwmctl_plant_outputs;
 
-/* A completed PWM cycle (cycle-synchronous means: the switching ripple drops out). */
+/* A completed PWM cycle (cycle-synchronous means: the switching ripple drops out), and its sums. */
 typedef struct {{
 {_members(CYCLE_FIELDS)}}} pwmctl_plant_cycle;
 
+/* A sensor's filter (pwmctl.rig.sensors.SensorStream without its noise, quantization and range): its input
+   (load flow, pump pressure) at the kernel's record points, linear in between, through the low-pass and the
+   optional high-pass, sampled at k/sample_rate from the first advance's start. Set by pwmctl_plant_set_sensor
+   before the first advance; init leaves it off. */
+typedef struct {{
+{sensor}}} pwmctl_plant_sensor;
+{which}
 typedef struct {{
     double t; /* [s] time of the state */
     /* The kernel's state vector, in its order (pwmctl.rig.kernel.S_*). */
@@ -189,7 +242,7 @@ typedef struct {{
        the start of the next call). */
     int cycle_open;
     double cycle_index, cycle_duration, cycle_load_volume, cycle_int_load_pressure, cycle_int_pump_pressure;
-    double cycle_int_sleeve_position;
+    double cycle_int_sleeve_position, cycle_load_energy, cycle_pump_energy, cycle_q_max, cycle_q_min;
     double cycles_completed;
     pwmctl_plant_cycle last_cycle;
     /* Optional log of completed cycles (init: none): the caller's buffer of cycle_log_capacity entries; the
@@ -197,6 +250,8 @@ typedef struct {{
     pwmctl_plant_cycle *cycle_log;
     long cycle_log_capacity;
     long cycle_log_count;
+    /* The sensors on the load flow and on the pump pressure. */
+    pwmctl_plant_sensor flow_sensor, pressure_sensor;
 }} pwmctl_plant_state;
 
 /* Set s from the kernel's state vector (PWMCTL_PLANT_N_STATE doubles, as pwmctl.rig.plant.initial_state or
@@ -207,6 +262,11 @@ int pwmctl_plant_get_state(const pwmctl_plant_state *s, double *state_vector);
 /* Integrate from s->t to t_end with in held (pwmctl.rig.kernel.integrate_full); out is written on OK. */
 int pwmctl_plant_advance(pwmctl_plant_state *s, const pwmctl_plant_inputs *in, double t_end,
                          pwmctl_plant_outputs *out);
+/* Set a sensor (PWMCTL_PLANT_FLOW_SENSOR, PWMCTL_PLANT_PRESSURE_SENSOR) before the first advance: bandwidth [Hz]
+   (0: off), high-pass time constant [s] (0: none), sample rate [Hz]. BAD_INPUT (s unchanged): a value not finite
+   or negative, a bandwidth or rate of 0 on a sensor that is on, a sensor already started. */
+int pwmctl_plant_set_sensor(pwmctl_plant_state *s, int which, double bandwidth, double highpass_time_constant,
+                            double sample_rate);
 
 #endif
 """
@@ -240,7 +300,8 @@ static int state_ok(const pwmctl_plant_state *s)
     return vector_ok(st) && isfinite(s->t) && isfinite(s->rtol) && s->rtol > 0.0 && isfinite(s->atol)
            && s->atol > 0.0 && s->max_steps >= 0 && isfinite(s->fixed_step) && s->fixed_step >= 0.0
            && s->cycle_log_capacity >= 0 && s->cycle_log_count >= 0
-           && s->cycle_log_count <= s->cycle_log_capacity;
+           && s->cycle_log_count <= s->cycle_log_capacity && sensor_ok(&s->flow_sensor)
+           && sensor_ok(&s->pressure_sensor);
 }
 
 /* The constants of a call (pwmctl.rig.plant.plant_constants at the inputs' speeds and needle, as the replay's
@@ -336,7 +397,8 @@ int pwmctl_plant_advance(pwmctl_plant_state *s, const pwmctl_plant_inputs *in, d
 {
     pwmctl_plant_state w;
     double st[N_STATE], xc, k[N_CONST];
-    fragment call = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
+    fragment call;
+    pairwise sums;
     int status;
     if (s == NULL || in == NULL || out == NULL || !state_ok(s)) {
         return PWMCTL_PLANT_BAD_INPUT;
@@ -347,11 +409,12 @@ int pwmctl_plant_advance(pwmctl_plant_state *s, const pwmctl_plant_inputs *in, d
         return PWMCTL_PLANT_BAD_INPUT;
     }
     w = *s;
+    memset(&call, 0, sizeof call);
     to_vector(&w, st);
     if (k[HAS_SLEEVE] == 0.0) {
         st[S_X] = xc; /* an ideal sleeve follows its command at once (pwmctl.rig.plant.run_full) */
     }
-    status = integrate(k, &w, st, w.t, t_end, xc, &call);
+    status = integrate(k, &w, st, w.t, t_end, xc, &call, &sums);
     if (status != PWMCTL_PLANT_OK) {
         return status;
     }
@@ -365,11 +428,11 @@ int pwmctl_plant_advance(pwmctl_plant_state *s, const pwmctl_plant_inputs *in, d
     out->pump_pressure = w.p;
     out->check_outlet_pressure = w.check_outlet_pressure;
     out->sleeve_position = w.x;
-    out->duration = call.duration;
-    out->load_volume = call.load;
-    out->int_load_pressure = call.int_pload;
-    out->int_pump_pressure = call.int_p;
-    out->int_sleeve_position = call.int_x;
+    out->duration = sums.total[0]; /* as numpy sums the call's table: table[:, F].sum() */
+    out->load_volume = sums.total[1];
+    out->int_load_pressure = sums.total[2];
+    out->int_pump_pressure = sums.total[3];
+    out->int_sleeve_position = sums.total[4];
     out->pumped_volume = w.pumped_volume;
     out->leaked_volume = w.leaked_volume;
     out->valve_volume = w.valve_volume;
@@ -381,7 +444,44 @@ int pwmctl_plant_advance(pwmctl_plant_state *s, const pwmctl_plant_inputs *in, d
     out->steps = call.steps;
     out->rejected = call.rejected;
     out->events = call.events;
+    out->last_cycle_duration = w.last_cycle.duration;
+    out->last_cycle_load_volume = w.last_cycle.load_volume;
+    out->last_cycle_load_energy = w.last_cycle.load_energy;
+    out->last_cycle_pump_energy = w.last_cycle.pump_energy;
+    out->last_cycle_load_flow_max = w.last_cycle.q_max;
+    out->last_cycle_load_flow_min = w.last_cycle.q_min;
+    out->open_cycle_index = w.cycle_open ? w.cycle_index : -1.0;
+    out->open_cycle_duration = w.cycle_open ? w.cycle_duration : 0.0;
+    out->open_cycle_load_volume = w.cycle_open ? w.cycle_load_volume : 0.0;
+    out->open_cycle_load_energy = w.cycle_open ? w.cycle_load_energy : 0.0;
+    out->open_cycle_pump_energy = w.cycle_open ? w.cycle_pump_energy : 0.0;
+    out->open_cycle_load_flow_max = w.cycle_open ? w.cycle_q_max : -1e300;
+    out->open_cycle_load_flow_min = w.cycle_open ? w.cycle_q_min : 1e300;
+    out->flow_sensor_samples = w.flow_sensor.samples;
+    out->flow_sensor_sample_time = w.flow_sensor.sample_time;
+    out->flow_sensor_filtered = w.flow_sensor.filtered;
+    out->pressure_sensor_samples = w.pressure_sensor.samples;
+    out->pressure_sensor_sample_time = w.pressure_sensor.sample_time;
+    out->pressure_sensor_filtered = w.pressure_sensor.filtered;
     *s = w;
+    return PWMCTL_PLANT_OK;
+}
+
+int pwmctl_plant_set_sensor(pwmctl_plant_state *s, int which, double bandwidth, double highpass_time_constant,
+                            double sample_rate)
+{
+    pwmctl_plant_sensor *f;
+    if (s == NULL || (which != PWMCTL_PLANT_FLOW_SENSOR && which != PWMCTL_PLANT_PRESSURE_SENSOR)) {
+        return PWMCTL_PLANT_BAD_INPUT;
+    }
+    f = which == PWMCTL_PLANT_FLOW_SENSOR ? &s->flow_sensor : &s->pressure_sensor;
+    if (f->started || !sensor_settings_ok(bandwidth, highpass_time_constant, sample_rate)) {
+        return PWMCTL_PLANT_BAD_INPUT;
+    }
+    memset(f, 0, sizeof *f);
+    f->bandwidth = bandwidth;
+    f->highpass_time_constant = highpass_time_constant;
+    f->sample_rate = sample_rate;
     return PWMCTL_PLANT_OK;
 }
 """
@@ -489,7 +589,7 @@ static const double COMPLIANCE = {_lit(params.circuit.compliance)}; /* C [m^3/Pa
 static const double GAMMA = {_lit(integrator.GAMMA)}; /* SDIRK: 1 - 1/sqrt(2) */
 static const double SQRT2 = {_lit(SQRT2)};
 static const double TWO_PI = {_lit(2.0 * math.pi)};
-{KERNEL_C}{INTEGRATE_C}{api}{periodic}"""
+{KERNEL_C}{PAIRWISE_C}{SENSOR_C}{INTEGRATE_C}{api}{periodic}"""
     return {"pwmctl_plant.h": _header(comment, periodic_state is not None), "pwmctl_plant.c": source}
 
 

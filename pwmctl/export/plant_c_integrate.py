@@ -11,7 +11,16 @@ INTEGRATE_C = r"""
 /* One row of the kernel's statistics: the part of a cycle inside one call. */
 typedef struct {
     double duration, valve, check, load, leak, pump, int_p, int_pload, int_x, steps, rejected, events;
+    double load_energy, pump_energy, q_max, q_min; /* F_LOAD_ENERGY, F_PUMP_ENERGY, F_Q_MAX, F_Q_MIN */
 } fragment;
+
+/* A fragment before its first step, as the kernel's row starts (its extremes at -+1e300). */
+static void fragment_start(fragment *f)
+{
+    memset(f, 0, sizeof *f);
+    f->q_max = -1e300;
+    f->q_min = 1e300;
+}
 
 /* Log the open cycle (its means) and close it. */
 static void close_cycle(pwmctl_plant_state *w)
@@ -30,6 +39,11 @@ static void close_cycle(pwmctl_plant_state *w)
     c.mean_load_pressure = w->cycle_int_load_pressure / w->cycle_duration;
     c.mean_pump_pressure = w->cycle_int_pump_pressure / w->cycle_duration;
     c.mean_sleeve_position = w->cycle_int_sleeve_position / w->cycle_duration;
+    c.load_volume = w->cycle_load_volume;
+    c.load_energy = w->cycle_load_energy;
+    c.pump_energy = w->cycle_pump_energy;
+    c.q_max = w->cycle_q_max;
+    c.q_min = w->cycle_q_min;
     w->last_cycle = c;
     w->cycles_completed += 1.0;
     if (w->cycle_log != NULL && w->cycle_log_count < w->cycle_log_capacity) {
@@ -53,11 +67,23 @@ static void open_cycle(pwmctl_plant_state *w, double cyc)
         w->cycle_int_load_pressure = 0.0;
         w->cycle_int_pump_pressure = 0.0;
         w->cycle_int_sleeve_position = 0.0;
+        w->cycle_load_energy = 0.0;
+        w->cycle_pump_energy = 0.0;
+        w->cycle_q_max = -1e300;
+        w->cycle_q_min = 1e300;
     }
 }
 
-static void add_fragment(pwmctl_plant_state *w, const fragment *fs, fragment *call)
+/* A fragment into its cycle (the rows of one cycle add up in order, their extremes by max and min, as
+   FullTrajectory.cycles merges them), the totals and the call: its sums as numpy sums the call's table. */
+static void add_fragment(pwmctl_plant_state *w, const fragment *fs, fragment *call, pairwise *sums)
 {
+    const double row[PW_COLS] = {fs->duration, fs->load, fs->int_pload, fs->int_p, fs->int_x};
+    pw_add(sums, row);
+    w->cycle_load_energy += fs->load_energy;
+    w->cycle_pump_energy += fs->pump_energy;
+    w->cycle_q_max = max2(w->cycle_q_max, fs->q_max);
+    w->cycle_q_min = min2(w->cycle_q_min, fs->q_min);
     w->cycle_duration += fs->duration;
     w->cycle_load_volume += fs->load;
     w->cycle_int_load_pressure += fs->int_pload;
@@ -68,11 +94,6 @@ static void add_fragment(pwmctl_plant_state *w, const fragment *fs, fragment *ca
     w->valve_volume += fs->valve;
     w->check_volume += fs->check;
     w->delivered_volume += fs->load;
-    call->duration += fs->duration;
-    call->load += fs->load;
-    call->int_pload += fs->int_pload;
-    call->int_p += fs->int_p;
-    call->int_x += fs->int_x;
     call->steps += fs->steps;
     call->rejected += fs->rejected;
     call->events += fs->events;
@@ -98,7 +119,7 @@ static void state_outputs(const double *K, pwmctl_plant_state *w, const double *
 /* pwmctl.rig.kernel.integrate_full from st at t0 to t_end with the sleeve command xc held: the breakpoint-aware
    two-stage SDIRK, its step control, and the events (moving porting kinks, check-valve switching). */
 static int integrate(const double *K, pwmctl_plant_state *w, double *st, double t0, double t_end, double xc,
-                     fragment *call)
+                     fragment *call, pairwise *sums)
 {
     const double rtol = w->rtol, atol = w->atol;
     const double fixed = w->fixed_step; /* 0: adaptive */
@@ -117,6 +138,7 @@ static int integrate(const double *K, pwmctl_plant_state *w, double *st, double 
     double first_step[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0}; /* per segment: its first step a cycle earlier */
     double bps[6];
     double row;
+    long n_call = 0;
     long long total = 0;
     st[S_PA] = K[HAS_LOAD] == 0.0 ? K[LOAD_P]
                : gas_node_pressure(st[S_VA], K[ACC_V0], K[ACC_P0], K[ACC_N], K[C_LINE], max2(st[S_PA], K[ACC_P0]));
@@ -127,15 +149,22 @@ static int integrate(const double *K, pwmctl_plant_state *w, double *st, double 
         st[S_MODE] = st[S_P] > st[S_PA] ? 1.0 : 0.0;
     }
     state_outputs(K, w, st);
+    sensor_start(&w->flow_sensor, t0, w->load_flow); /* the first call's start: the kernel's first record */
+    sensor_start(&w->pressure_sensor, t0, st[S_P]);
+    for (row = 0.0; row < n_rows && t_cycle0 + row * period < t_end; row += 1.0) {
+        n_call++; /* the call's rows, known before the first for the pairwise sums */
+    }
+    pw_start(sums, n_call);
     for (row = 0.0; row < n_rows; row += 1.0) {
         const double cyc = c0 + row;
         const double t_cyc = t_cycle0 + row * period;
-        fragment fs = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
+        fragment fs;
         double cand[5];
         int nc, nb = 0, i, j;
         if (t_cyc >= t_end) {
             break;
         }
+        fragment_start(&fs);
         open_cycle(w, cyc);
         /* Breakpoints in porting travel: fixed ones, and with an ideal sleeve the two that move with x. */
         if (ideal_sleeve) {
@@ -306,6 +335,13 @@ static int integrate(const double *K, pwmctl_plant_state *w, double *st, double 
                     fs.int_p += h * (b1 * y1 + b2 * y2);
                     fs.int_pload += h * (b1 * n.stage[G_PL1] + b2 * n.stage[G_PL2]);
                     fs.int_x += h * 0.5 * (st[S_X] + n.x);
+                    fs.load_energy += h * (b1 * n.stage[G_PL1] * n.stage[G_QL1]
+                                           + b2 * n.stage[G_PL2] * n.stage[G_QL2]);
+                    fs.pump_energy += h * K[PUMP_FLOW] * (b1 * y1 + b2 * y2);
+                    fs.q_max = max2(fs.q_max, n.stage[G_QL1]);
+                    fs.q_min = min2(fs.q_min, n.stage[G_QL1]);
+                    fs.q_max = max2(fs.q_max, n.stage[G_QL2]);
+                    fs.q_min = min2(fs.q_min, n.stage[G_QL2]);
                 }
                 fs.steps += 1.0;
                 if (event) {
@@ -332,14 +368,18 @@ static int integrate(const double *K, pwmctl_plant_state *w, double *st, double 
                 w->load_flow = n.stage[G_QL2];
                 w->load_pressure = n.stage[G_PL2];
                 w->check_outlet_pressure = n.stage[G_PA2];
+                sensor_point(&w->flow_sensor, t, n.stage[G_QL2]); /* the kernel's record: R_Q, R_P at t */
+                sensor_point(&w->pressure_sensor, t, st[S_P]);
                 total++;
                 if (total > w->max_steps) {
                     return PWMCTL_PLANT_TOO_MANY_STEPS;
                 }
             }
         }
-        add_fragment(w, &fs, call);
+        add_fragment(w, &fs, call, sums);
     }
+    sensor_end(&w->flow_sensor);
+    sensor_end(&w->pressure_sensor);
     st[S_ANGLE] = st[S_ANGLE] + K[VALVE_SPEED] * (t_end - t0);
     return PWMCTL_PLANT_OK;
 }

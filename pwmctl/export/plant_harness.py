@@ -1,7 +1,8 @@
 """A small C program around the exported plant, and the Python kernel driven the same way, to compare them.
 
 The program (:data:`PLANT_HARNESS_C`) reads, in the machine's doubles on stdin, the kernel's state vector, rtol,
-atol, the fixed step (0: adaptive), a count K and K rows (:data:`ROW_COLUMNS`), and makes one
+atol, the fixed step (0: adaptive), a count K, the two sensors' settings (:data:`SENSOR_COLUMNS`) and K rows
+(:data:`ROW_COLUMNS`), and makes one
 ``pwmctl_plant_advance`` call per row, as :func:`pwmctl.rig.replay.replay_commands` makes one ``integrate_full``
 call per held command. It writes first the statuses of calls with NULL pointers and with a spoiled state struct
 (and whether they left the state as it was), then per row the status, whether a refused call changed the state
@@ -34,6 +35,9 @@ from .plant_c import CYCLE_FIELDS, OUTPUT_FIELDS, PLANT_FLAGS
 N_NULL_CHECKS = 10
 #: A row of a run: the call's end, its inputs (0: the preset's speed or needle) and its step budget.
 ROW_COLUMNS = ("t_end", "sleeve_command", "max_steps", "valve_speed", "pump_speed", "needle_valve_area")
+#: The sensors' settings the harness passes to ``pwmctl_plant_set_sensor`` (bandwidth 0: off, the default).
+SENSOR_COLUMNS = ("flow_bandwidth", "flow_highpass_time_constant", "flow_sample_rate", "pressure_bandwidth",
+                  "pressure_highpass_time_constant", "pressure_sample_rate")
 PLANT_HARNESS_C = r'''/* pwmctl_plant_harness.c: a pwmctl_plant_advance per row read (pwmctl.export.plant_harness). */
 #define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
@@ -64,7 +68,7 @@ int main(void)
     pwmctl_plant_state s, before, spoiled;
     pwmctl_plant_inputs in;
     pwmctl_plant_outputs out;
-    double x0[PWMCTL_PLANT_N_STATE], head[4], vec[PWMCTL_PLANT_N_STATE], elapsed = 0.0, worst = 0.0;
+    double x0[PWMCTL_PLANT_N_STATE], head[10], vec[PWMCTL_PLANT_N_STATE], elapsed = 0.0, worst = 0.0;
     long k, count, i;
     if (sizeof(pwmctl_plant_outputs) != PWMCTL_PLANT_N_OUT * sizeof(double)
         || sizeof(pwmctl_plant_cycle) != PWMCTL_PLANT_N_CYCLE * sizeof(double)) {
@@ -91,6 +95,12 @@ int main(void)
     s.rtol = head[0];
     s.atol = head[1];
     s.fixed_step = head[2];
+    if (pwmctl_plant_set_sensor(&s, PWMCTL_PLANT_FLOW_SENSOR, head[4], head[5], head[6]) != PWMCTL_PLANT_OK
+        || pwmctl_plant_set_sensor(&s, PWMCTL_PLANT_PRESSURE_SENSOR, head[7], head[8], head[9])
+               != PWMCTL_PLANT_OK) {
+        fprintf(stderr, "pwmctl_plant_harness: set_sensor refuses the settings\n");
+        return 3;
+    }
     s.cycle_log = cycle_log;
     s.cycle_log_capacity = MAX_CYCLES;
     memset(&in, 0, sizeof in);
@@ -175,14 +185,16 @@ class PlantHarness:
     path: Path
 
     def run(self, initial_state: Sequence[float], rows: np.ndarray, *, rtol: float = 1e-2,
-            atol: float = 1.0, fixed_step: float = 0.0) -> PlantRun:
+            atol: float = 1.0, fixed_step: float = 0.0, sensors: Sequence[float] = (0.0,) * 6) -> PlantRun:
         """Run ``rows`` (K x :data:`ROW_COLUMNS`; the last three may be left out) from ``initial_state`` at t = 0.
 
-        ``fixed_step`` [s]: the state's ``fixed_step`` (0: the kernel's adaptive steps).
+        ``fixed_step`` [s]: the state's ``fixed_step`` (0: the kernel's adaptive steps). ``sensors``: the
+        settings of :data:`SENSOR_COLUMNS` (SI, Hz; default both off).
         """
         rows = full_rows(rows)
         x0 = np.asarray(initial_state, dtype=float).reshape(kernel.N_STATE)
-        payload = np.concatenate([x0, [rtol, atol, fixed_step, rows.shape[0]], rows.ravel()]).tobytes()
+        settings = np.asarray(sensors, dtype=float).reshape(len(SENSOR_COLUMNS))
+        payload = np.concatenate([x0, [rtol, atol, fixed_step, rows.shape[0]], settings, rows.ravel()]).tobytes()
         done = subprocess.run([str(self.path)], input=payload, capture_output=True)
         if done.returncode != 0 or done.stderr:
             raise PlantHarnessError(f"{self.path.name} exited {done.returncode}: "
@@ -230,21 +242,28 @@ def build_plant_harness(sources: dict[str, str], directory: str | Path, *, sanit
     return PlantHarness(exe)
 
 
-def merged_cycles(tables: Sequence[np.ndarray]) -> np.ndarray:
+def merged_cycles(tables: Sequence[np.ndarray], *, keep_last: bool = False) -> np.ndarray:
     """Merge the kernel's per-call statistics rows by cycle index (as FullTrajectory.cycles); drop the last.
 
-    Returns rows of :data:`CYCLE_FIELDS`: the completed cycles, as the C logs them.
+    Returns rows of :data:`CYCLE_FIELDS`: the completed cycles, as the C logs them (with ``keep_last``, the open
+    last one too).
     """
     merged: list[list[float]] = []
-    sums = (kernel.F_DURATION, kernel.F_LOAD_VOLUME, kernel.F_INT_PLOAD, kernel.F_INT_P, kernel.F_INT_X)
+    sums = (kernel.F_DURATION, kernel.F_LOAD_VOLUME, kernel.F_INT_PLOAD, kernel.F_INT_P, kernel.F_INT_X,
+            kernel.F_LOAD_ENERGY, kernel.F_PUMP_ENERGY)
     for table in tables:
         for row in table:
             if merged and merged[-1][0] == row[kernel.F_CYCLE]:
                 for i, col in enumerate(sums):
                     merged[-1][1 + i] += row[col]
+                merged[-1][-2] = max(merged[-1][-2], row[kernel.F_Q_MAX])
+                merged[-1][-1] = min(merged[-1][-1], row[kernel.F_Q_MIN])
             else:
-                merged.append([row[kernel.F_CYCLE], *(row[col] for col in sums)])
-    out = [[c, d, lv / d, pl / d, p / d, x / d] for c, d, lv, pl, p, x in merged[:-1] if d > 0.0]
+                merged.append([row[kernel.F_CYCLE], *(row[col] for col in sums), row[kernel.F_Q_MAX],
+                               row[kernel.F_Q_MIN]])
+    done = merged if keep_last else merged[:-1]
+    out = [[c, d, lv / d, pl / d, p / d, x / d, lv, le, pe, qmax, qmin]
+           for c, d, lv, pl, p, x, le, pe, qmax, qmin in done if d > 0.0]
     return np.array(out).reshape(-1, len(CYCLE_FIELDS))
 
 

@@ -1,0 +1,181 @@
+"""The plant C's per-advance sums, full cycle statistics and sensor filters against the closed loop's own.
+
+A co-simulation master steps the plant at the loop's boundaries (pwmctl.closedloop.loop.run_loop) and must
+reproduce it: the interval means (sums / duration), the cycle table's rows merged per cycle, and the sensors'
+noise-free samples. Here run_loop runs a scripted command history with noise-free sensors (noise 0, no
+quantization, a range that never clips), so what it reads is ``Measurement.filtered`` itself, and the C is driven
+by the harness with one advance per interval; everything is compared bit for bit.
+"""
+
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from pwmctl.closedloop import metrics
+from pwmctl.closedloop.loop import run_loop
+from pwmctl.export.plant_c import CYCLE_FIELDS, DEFAULT_MAX_STEPS, periodic_start, plant_c_sources
+from pwmctl.export.plant_harness import PlantHarnessError, build_plant_harness, merged_cycles
+from pwmctl.params import MM, preset
+from pwmctl.rig import kernel
+from pwmctl.rig.plant import plant_constants
+from pwmctl.rig.sensors import FlowSensorParams, PressureSensorParams, SensorStream
+
+RIG = preset("omara-rig")
+# 100 Hz: asynchronous to the 60 Hz PWM; the pressure sensor with a high-pass that acts within the run.
+FLOW = FlowSensorParams(noise_std=0.0, quantization=0.0, sample_rate=100.0, range_min=-0.1, range_max=0.1)
+PRESSURE = PressureSensorParams(noise_std=0.0, quantization=0.0, sample_rate=100.0, highpass_time_constant=0.05,
+                                range_min=-5e8, range_max=5e8)
+LEVELS = (9.0 * MM, 11.0 * MM, 13.4 * MM, 15.0 * MM)
+
+
+def settings(flow, pressure):
+    return (flow.bandwidth, flow.highpass_time_constant, flow.sample_rate, pressure.bandwidth,
+            pressure.highpass_time_constant, pressure.sample_rate)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def need_gcc():
+    if shutil.which("gcc") is None:
+        pytest.fail("gcc is needed for the plant export tests")
+
+
+@pytest.fixture(scope="module")
+def harness(tmp_path_factory):
+    return build_plant_harness(plant_c_sources(RIG), tmp_path_factory.mktemp("sensors"))
+
+
+class Scripted:
+    """A controller that issues a fixed command sequence (sample_time, step, info, status: what run_loop uses)."""
+
+    def __init__(self, sample_time, commands):
+        self.sample_time = sample_time
+        self.commands = list(commands)
+        self.i = 0
+        self.info = {}
+        self.status = 0
+
+    def step(self, reference, y):
+        c = self.commands[min(self.i, len(self.commands) - 1)]
+        self.i += 1
+        return c
+
+
+def loop_and_c(harness, cycles_per_sample, n, seed=3):
+    """run_loop with noise-free sensors over a scripted history, and the C with one advance per interval."""
+    rng = np.random.default_rng(seed)
+    commands = rng.choice(LEVELS, n)
+    ts = cycles_per_sample * RIG.cycle_period
+    start = periodic_start(RIG, LEVELS[1])
+    res = run_loop(RIG, Scripted(ts, commands), lambda t: 0.0, n * ts, state=start, command=LEVELS[1],
+                   flow_sensor=FLOW, pressure_sensor=PRESSURE)
+    s = res.samples
+    rows = np.column_stack([s["t"][1:], s["command"][:-1], np.full(n, float(DEFAULT_MAX_STEPS))])
+    c = harness.run(start, rows, sensors=settings(FLOW, PRESSURE))
+    assert np.all(c.status == 0)
+    return res, c
+
+
+@pytest.mark.parametrize("cycles_per_sample", [1.5, 9.7])
+def test_interval_means_cycles_and_sensor_samples_are_the_loops_bit_for_bit(harness, cycles_per_sample):
+    """1.5 cycles a sample (cycles in two advances, samples on the boundaries every other interval: 100 Hz and
+    40 Hz meet), and 9.7 (10-11 rows an advance: numpy's pairwise sum, not a sequential one)."""
+    n = 40 if cycles_per_sample < 2 else 8
+    res, c = loop_and_c(harness, cycles_per_sample, n)
+    s, o = res.samples, c.outputs
+    # The interval means: the advance's sums over its duration, as the loop divides them.
+    for name, total in (("flow_true", "load_volume"), ("pump_pressure", "int_pump_pressure"),
+                        ("load_pressure", "int_load_pressure"), ("sleeve_position", "int_sleeve_position")):
+        assert np.array_equal(s[name][1:], o[total] / o["duration"]), name
+    # The sensors: the latest noise-free sample of each interval, NaN where none fell in it.
+    for name, prefix in (("flow_measured", "flow_sensor"), ("pressure_measured", "pressure_sensor")):
+        count = np.diff(np.r_[0.0, o[f"{prefix}_samples"]])
+        assert np.all(count[1:] >= 1) or cycles_per_sample < 2
+        expected = np.where(count > 0, o[f"{prefix}_filtered"], math.nan)
+        assert np.array_equal(s[name][1:], expected, equal_nan=True), name
+    # Total samples: k/100 for k = 0 .. floor(100 t_end).
+    assert o["flow_sensor_samples"][-1] == math.floor(100.0 * s["t"][-1] + 1e-9) + 1
+    assert o["pressure_sensor_samples"][-1] == o["flow_sensor_samples"][-1]
+    # The cycles: the loop's table merged per cycle is the C's log, the open one its running sums.
+    table = res.cycle_table
+    merged = merged_cycles([table], keep_last=True)
+    assert np.array_equal(c.cycles, merged[:-1])
+    last = merged[-1]
+    fields = [name for name, _, _ in CYCLE_FIELDS]
+    assert o["open_cycle_index"][-1] == last[0]
+    for name, field in (("duration", "duration"), ("load_volume", "load_volume"), ("load_energy", "load_energy"),
+                        ("pump_energy", "pump_energy"), ("load_flow_max", "q_max"), ("load_flow_min", "q_min")):
+        assert o[f"open_cycle_{name}"][-1] == last[fields.index(field)], name
+        assert o[f"last_cycle_{name}"][-1] == c.cycles[-1, fields.index(field)], name
+    assert o["cycles_completed"][-1] == len(c.cycles) and o["last_cycle_index"][-1] == c.cycles[-1, 0]
+    # The ripple metric from the C's cycles (completed and open), as metrics.cycle_ripple takes the table.
+    ripple = metrics.cycle_ripple(table)
+    rows = np.vstack([c.cycles, [last]])
+    assert np.array_equal(ripple, (rows[:, fields.index("q_max")] - rows[:, fields.index("q_min")])[1:-1])
+    assert np.ptp(s["pressure_measured"][1:][np.isfinite(s["pressure_measured"][1:])]) > 0.0
+
+
+def test_a_long_advance_sums_its_rows_as_numpy_does(harness):
+    """One advance of 200 cycles (pairwise sums split in halves above 128 rows) and a few short ones."""
+    start = periodic_start(RIG, LEVELS[2])
+    period = RIG.cycle_period
+    ends = np.array([200.3, 203.6, 204.1, 204.2, 215.0]) * period
+    rows = np.column_stack([ends, np.full(ends.size, LEVELS[2]), np.full(ends.size, float(DEFAULT_MAX_STEPS))])
+    c = harness.run(start, rows)
+    consts = plant_constants(RIG)
+    st, t0 = start.copy(), 0.0
+    for i, t_end in enumerate(ends):
+        status, st, table, _, _ = kernel.integrate_full(st, t0, t_end, LEVELS[2], consts, 1e-2, 1.0, 0, 10**8)
+        assert status == 0
+        for name, col in (("duration", kernel.F_DURATION), ("load_volume", kernel.F_LOAD_VOLUME),
+                          ("int_pump_pressure", kernel.F_INT_P), ("int_load_pressure", kernel.F_INT_PLOAD),
+                          ("int_sleeve_position", kernel.F_INT_X)):
+            assert c.outputs[name][i] == table[:, col].sum(), (i, name)
+        t0 = t_end
+    assert c.outputs["flow_sensor_samples"][-1] == 0  # both sensors off by default
+
+
+def test_the_sensor_samples_are_sensor_streams_one_by_one(harness):
+    """Advances shorter than the sample period (at most one sample each): every sample of the C's filters is
+    SensorStream's, fed the kernel's record point by point, with the preset's sensors but at 100 Hz."""
+    flow = FlowSensorParams(sample_rate=100.0)
+    pressure = PressureSensorParams(sample_rate=100.0, highpass_time_constant=0.02, bandwidth=300.0)
+    start = periodic_start(RIG, LEVELS[0])
+    rng = np.random.default_rng(11)
+    ends = np.cumsum(rng.uniform(0.2e-2, 0.9e-2, 60))
+    xc = rng.choice(LEVELS, ends.size)
+    rows = np.column_stack([ends, xc, np.full(ends.size, float(DEFAULT_MAX_STEPS))])
+    c = harness.run(start, rows, sensors=settings(flow, pressure))
+    consts = plant_constants(RIG)
+    streams = [SensorStream(flow, 0, t_start=0.0), SensorStream(pressure, 1, t_start=0.0)]
+    st, t0 = start.copy(), 0.0
+    seen = [[], []]
+    for i, t_end in enumerate(ends):
+        status, st, _, rec, n = kernel.integrate_full(st, t0, t_end, xc[i], consts, 1e-2, 1.0, 10**5, 10**8)
+        assert status == 0
+        for j, (stream, col) in enumerate(zip(streams, (kernel.R_Q, kernel.R_P), strict=True)):
+            if i == 0:
+                m = stream.advance(rec[:n, kernel.R_T], rec[:n, col])
+            else:
+                m = stream.advance(np.r_[stream.t_last, rec[1:n, kernel.R_T]],
+                                   np.r_[stream.signal_last, rec[1:n, col]])
+            seen[j].extend(zip(m.t, m.filtered, strict=True))
+            prefix = ("flow_sensor", "pressure_sensor")[j]
+            assert c.outputs[f"{prefix}_samples"][i] == len(seen[j])
+            if len(m):
+                assert c.outputs[f"{prefix}_sample_time"][i] == m.t[-1]
+                assert c.outputs[f"{prefix}_filtered"][i] == m.filtered[-1], (i, j)
+        t0 = t_end
+    assert len(seen[0]) == math.floor(100.0 * ends[-1]) + 1
+
+
+@pytest.mark.parametrize("bad", [(math.nan, 0.0, 60.0), (-1.0, 0.0, 60.0), (math.inf, 0.0, 60.0),
+                                 (8.0, -1.0, 60.0), (8.0, math.inf, 60.0), (8.0, 0.0, 0.0), (8.0, 0.0, -60.0),
+                                 (8.0, 0.0, math.nan), (1e308, 0.0, 60.0)])
+def test_hostile_sensor_settings_are_refused(harness, bad):
+    rows = np.array([[0.01, LEVELS[0], 1e8]])
+    with pytest.raises(PlantHarnessError, match="set_sensor refuses"):
+        harness.run(periodic_start(RIG, LEVELS[0]), rows, sensors=(*bad, 0.0, 0.0, 0.0))
+    with pytest.raises(PlantHarnessError, match="set_sensor refuses"):
+        harness.run(periodic_start(RIG, LEVELS[0]), rows, sensors=(0.0, 0.0, 0.0, *bad))
