@@ -20,7 +20,18 @@ from test_export_fmu import Calls, open_slave, start
 
 from pwmctl.export.fmu import FmuError
 from pwmctl.export.plant_c import DEFAULT_MAX_STEPS, STATUS, periodic_start, plant_c_sources
-from pwmctl.export.plant_fmu import OUTPUTS, VR_FIXED_STEP, VR_MAX_STEPS, VR_RTOL, VR_STATUS, build_plant_fmu
+from pwmctl.export.plant_fmu import (
+    INTEGER_OUTPUTS,
+    OUTPUTS,
+    REAL_OUTPUTS,
+    SENSOR_PARAMETERS,
+    VR_FIXED_STEP,
+    VR_MAX_STEPS,
+    VR_RTOL,
+    VR_STATUS,
+    build_plant_fmu,
+    sensor_starts,
+)
 from pwmctl.export.plant_harness import build_plant_harness, kernel_replay
 from pwmctl.params import MM, RPM, preset
 
@@ -101,7 +112,12 @@ def test_fmu_is_valid_and_every_real_variable_has_a_unit(built):
         ("sleeve_command", "m", "input"), ("valve_speed", "rad/s", "input"), ("pump_speed", "rad/s", "input"),
         ("needle_valve_area", "m2", "input")]
     assert float(variables["sleeve_command"].start) == RIG.sleeve_position
-    assert [v.name for v in md.modelVariables if v.causality == "output"] == [*OUT_NAMES, "status"]
+    assert [v.name for v in md.modelVariables if v.causality == "output"] == [
+        *OUT_NAMES, "status", *(name for name, *_ in REAL_OUTPUTS), *(name for name, *_ in INTEGER_OUTPUTS)]
+    assert [variables[name].unit for name, *_ in REAL_OUTPUTS] == [unit for _, unit, *_ in REAL_OUTPUTS]
+    assert all(variables[name].type == "Integer" for name, *_ in INTEGER_OUTPUTS)
+    assert [(variables[name].causality, variables[name].variability, float(variables[name].start))
+            for name, *_ in SENSOR_PARAMETERS] == [("parameter", "fixed", v) for v in sensor_starts(None, None)]
     assert [variables[n].unit for n in OUT_NAMES] == ["m3/s", "Pa", "Pa", "m", "m3/s"]
     assert variables["status"].type == "Integer" and variables["max_steps"].start == str(DEFAULT_MAX_STEPS)
     assert all(u.dependencies == [] for u in md.outputs)  # no direct feedthrough

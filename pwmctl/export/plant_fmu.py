@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from pwmctl.params import ValveParams
+from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER, SensorParams
 
 from .fmu import BASE_UNITS, FmuError, package_fmu
 from .plant_c import (
@@ -61,7 +62,10 @@ from .plant_c import (
 from .plant_fmu_wrapper import PLANT_WRAPPER
 
 #: The base-unit exponents of the plant FMU's units (FMI 2.0 ``BaseUnit``; "1": dimensionless).
-PLANT_UNITS: dict[str, dict[str, int]] = {**BASE_UNITS, "rad/s": {"rad": 1, "s": -1}, "m2": {"m": 2}, "1": {}}
+PLANT_UNITS: dict[str, dict[str, int]] = {**BASE_UNITS, "rad/s": {"rad": 1, "s": -1}, "m2": {"m": 2}, "1": {},
+                                          "m3": {"m": 3}, "J": {"kg": 1, "m": 2, "s": -2},
+                                          "Pa.s": {"kg": 1, "m": -1, "s": -1}, "m.s": {"m": 1, "s": 1},
+                                          "Hz": {"s": -1}}
 #: (name, unit, description) of the Real inputs (value references 0..3), in ``pwmctl_plant_inputs`` order.
 INPUTS = (
     ("sleeve_command", "m", "sleeve position command, within [0, the stroke]"),
@@ -78,11 +82,90 @@ OUTPUTS = (
     ("last_cycle_mean_load_flow", "m3/s", "mean load flow over the last completed PWM cycle (0 before one is)"),
 )
 VR_STATUS, VR_RTOL, VR_ATOL, VR_MAX_STEPS, VR_FIXED_STEP = 9, 10, 11, 12, 13
+#: Real outputs from 14 on: (name, unit, description, the value in the C: a field of the last OK advance's
+#: pwmctl_plant_outputs ``o``, zero before the first but for the indices, -1).
+REAL_OUTPUTS = (
+    ("advance_duration", "s", "integrated time of the last step (its sums over it: interval means)", "o->duration"),
+    ("advance_load_volume", "m3", "int load flow dt over the last step", "o->load_volume"),
+    ("advance_int_pump_pressure", "Pa.s", "int pump pressure dt over the last step", "o->int_pump_pressure"),
+    ("advance_int_load_pressure", "Pa.s", "int load pressure dt over the last step", "o->int_load_pressure"),
+    ("advance_int_sleeve_position", "m.s", "int sleeve position dt over the last step", "o->int_sleeve_position"),
+    ("last_cycle_duration", "s", "integrated time of the last completed PWM cycle", "o->last_cycle_duration"),
+    ("last_cycle_load_volume", "m3", "int load flow dt over the last completed cycle", "o->last_cycle_load_volume"),
+    ("last_cycle_load_energy", "J", "int load pressure * load flow dt over the last completed cycle",
+     "o->last_cycle_load_energy"),
+    ("last_cycle_pump_energy", "J", "int pump flow * pump pressure dt over the last completed cycle",
+     "o->last_cycle_pump_energy"),
+    ("last_cycle_load_flow_max", "m3/s", "largest load flow at a stage of the last completed cycle",
+     "o->last_cycle_load_flow_max"),
+    ("last_cycle_load_flow_min", "m3/s", "smallest load flow at a stage of the last completed cycle",
+     "o->last_cycle_load_flow_min"),
+    ("open_cycle_duration", "s", "integrated time of the cycle in progress, so far", "o->open_cycle_duration"),
+    ("open_cycle_load_volume", "m3", "int load flow dt over the cycle in progress, so far",
+     "o->open_cycle_load_volume"),
+    ("open_cycle_load_energy", "J", "int load pressure * load flow dt over the cycle in progress, so far",
+     "o->open_cycle_load_energy"),
+    ("open_cycle_pump_energy", "J", "int pump flow * pump pressure dt over the cycle in progress, so far",
+     "o->open_cycle_pump_energy"),
+    ("open_cycle_load_flow_max", "m3/s", "largest load flow at a stage of the cycle in progress (-1e300: none)",
+     "o->open_cycle_load_flow_max"),
+    ("open_cycle_load_flow_min", "m3/s", "smallest load flow at a stage of the cycle in progress (1e300: none)",
+     "o->open_cycle_load_flow_min"),
+    ("flow_sensor_sample_time", "s", "time k/sample_rate of the flow sensor's latest sample (0: none)",
+     "o->flow_sensor_sample_time"),
+    ("flow_sensor_filtered", "m3/s", "the flow sensor's latest sample, filtered, before noise and quantization",
+     "o->flow_sensor_filtered"),
+    ("pressure_sensor_sample_time", "s", "time k/sample_rate of the pressure sensor's latest sample (0: none)",
+     "o->pressure_sensor_sample_time"),
+    ("pressure_sensor_filtered", "Pa", "the pump-pressure sensor's latest sample, filtered, before noise",
+     "o->pressure_sensor_filtered"),
+)
+VR_FIRST_REAL_OUTPUT = 14
+#: Integer outputs after them: (name, description, the value in the C).
+INTEGER_OUTPUTS = (
+    ("cycles_completed", "PWM cycles completed since the start", "o->cycles_completed"),
+    ("last_cycle_index", "index of the last completed cycle (-1: none yet)", "o->last_cycle_index"),
+    ("open_cycle_index", "index of the cycle in progress (-1: none)", "o->open_cycle_index"),
+    ("flow_sensor_samples", "samples the flow sensor has taken since the start (0: off)", "o->flow_sensor_samples"),
+    ("pressure_sensor_samples", "samples the pump-pressure sensor has taken since the start (0: off)",
+     "o->pressure_sensor_samples"),
+)
+VR_FIRST_INTEGER_OUTPUT = VR_FIRST_REAL_OUTPUT + len(REAL_OUTPUTS)
+#: Fixed Real parameters after them: (name, unit, description, sensor, field of pwmctl_plant_sensor).
+SENSOR_PARAMETERS = (
+    ("flow_sensor_bandwidth", "Hz", "flow sensor's low-pass bandwidth (0: the sensor is off)", "flow", "bandwidth"),
+    ("flow_sensor_highpass_time_constant", "s", "flow sensor's high-pass time constant (0: none)", "flow",
+     "highpass_time_constant"),
+    ("flow_sensor_sample_rate", "Hz", "flow sensor's sample rate: samples at k/rate", "flow", "sample_rate"),
+    ("pressure_sensor_bandwidth", "Hz", "pump-pressure sensor's low-pass bandwidth (0: the sensor is off)",
+     "pressure", "bandwidth"),
+    ("pressure_sensor_highpass_time_constant", "s", "pump-pressure sensor's high-pass time constant (0: none)",
+     "pressure", "highpass_time_constant"),
+    ("pressure_sensor_sample_rate", "Hz", "pump-pressure sensor's sample rate: samples at k/rate", "pressure",
+     "sample_rate"),
+)
+VR_FIRST_SENSOR = VR_FIRST_INTEGER_OUTPUT + len(INTEGER_OUTPUTS)
 SOURCES = ("pwmctl_plant_fmu.c", "pwmctl_plant.c")
 
 
-def model_description(params: ValveParams, model_name: str, guid: str) -> str:
-    """Return the plant FMU's ``modelDescription.xml`` (see the module docstring for the variables)."""
+def sensor_starts(flow_sensor: SensorParams | None, pressure_sensor: SensorParams | None) -> tuple[float, ...]:
+    """Return the sensor parameters' start values: of the sensors given, or of the preset's default ones."""
+    flow = TURBINE_FLOW_METER if flow_sensor is None else flow_sensor
+    pressure = PUMP_PRESSURE_TRANSDUCER if pressure_sensor is None else pressure_sensor
+    for name, sensor in (("flow_sensor", flow), ("pressure_sensor", pressure)):
+        if not isinstance(sensor, SensorParams):
+            raise FmuError(f"{name} must be a SensorParams, got {type(sensor).__name__}")
+    return tuple(float(getattr(flow if which == "flow" else pressure, field))
+                 for _, _, _, which, field in SENSOR_PARAMETERS)
+
+
+def model_description(params: ValveParams, model_name: str, guid: str,
+                      sensors: Sequence[float] | None = None) -> str:
+    """Return the plant FMU's ``modelDescription.xml`` (see the module docstring for the variables).
+
+    ``sensors``: the sensor parameters' start values (:func:`sensor_starts`; None: the default sensors').
+    """
+    sensors = sensor_starts(None, None) if sensors is None else tuple(sensors)
     root = ET.Element("fmiModelDescription", {
         "fmiVersion": "2.0", "modelName": model_name, "guid": guid,
         "description": f"pwmctl full switched plant (PWM cycle {params.cycle_period!r} s, stroke "
@@ -98,7 +181,9 @@ def model_description(params: ValveParams, model_name: str, guid: str) -> str:
     for name in SOURCES:
         ET.SubElement(sources, "File", {"name": name})
     units = ET.SubElement(root, "UnitDefinitions")
-    for unit in dict.fromkeys(u for _, u, _ in (*INPUTS, *OUTPUTS, ("", "1", ""), ("", "Pa", ""), ("", "s", ""))):
+    more = [("", u, "") for _, u, *_ in (*REAL_OUTPUTS, *SENSOR_PARAMETERS)]
+    for unit in dict.fromkeys(u for _, u, _ in (*INPUTS, *OUTPUTS, ("", "1", ""), ("", "Pa", ""), ("", "s", ""),
+                                                *more)):
         ET.SubElement(ET.SubElement(units, "Unit", {"name": unit}), "BaseUnit",
                       {k: str(v) for k, v in PLANT_UNITS[unit].items()})
     cats = ET.SubElement(root, "LogCategories")
@@ -134,8 +219,15 @@ def model_description(params: ValveParams, model_name: str, guid: str) -> str:
     variable("fixed_step", VR_FIXED_STEP, "0: adaptive steps (the kernel's); > 0: steps of this length without "
              "error control, ended early at the porting breakpoints and events", "parameter", "fixed", "Real",
              {"unit": "s", "start": "0.0"}, "exact")
+    for j, (name, unit, text, _) in enumerate(REAL_OUTPUTS):
+        variable(name, VR_FIRST_REAL_OUTPUT + j, text, "output", "discrete", "Real", {"unit": unit}, "calculated")
+    for j, (name, text, _) in enumerate(INTEGER_OUTPUTS):
+        variable(name, VR_FIRST_INTEGER_OUTPUT + j, text, "output", "discrete", "Integer", {}, "calculated")
+    for j, ((name, unit, text, _, _), start) in enumerate(zip(SENSOR_PARAMETERS, sensors, strict=True)):
+        variable(name, VR_FIRST_SENSOR + j, text, "parameter", "fixed", "Real",
+                 {"unit": unit, "start": repr(float(start))}, "exact")
     structure = ET.SubElement(root, "ModelStructure")
-    positions = range(len(INPUTS) + 1, len(INPUTS) + len(OUTPUTS) + 2)  # 1-based; no direct feedthrough
+    positions = [i + 1 for i, v in enumerate(variables) if v.get("causality") == "output"]  # 1-based
     for section in ("Outputs", "InitialUnknowns"):
         element = ET.SubElement(structure, section)
         for index in positions:
@@ -144,17 +236,33 @@ def model_description(params: ValveParams, model_name: str, guid: str) -> str:
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
 
 
-def wrapper_source(params: ValveParams, guid: str) -> str:
+def wrapper_source(params: ValveParams, guid: str, sensors: Sequence[float] | None = None) -> str:
     """Return ``pwmctl_plant_fmu.c``, the FMI 2.0 co-simulation functions around ``pwmctl_plant_advance``."""
+    sensors = sensor_starts(None, None) if sensors is None else tuple(sensors)
     cases = "".join(f'    case PWMCTL_PLANT_{name}: return "{name}";\n' for name in STATUS)
+    real = "".join(f"        case {VR_FIRST_REAL_OUTPUT + j}: value[i] = {expr}; break;\n"
+                   for j, (*_, expr) in enumerate(REAL_OUTPUTS))
+    integer = "".join(f"    case {VR_FIRST_INTEGER_OUTPUT + j}: return to_integer({expr});\n"
+                      for j, (*_, expr) in enumerate(INTEGER_OUTPUTS))
+    slots = "".join(f"    case {VR_FIRST_SENSOR + j}: return &s->{which}_sensor.{field};\n"
+                    for j, (_, _, _, which, field) in enumerate(SENSOR_PARAMETERS))
+    names = ", ".join(f'"{name}"' for name, *_ in SENSOR_PARAMETERS)
+    starts = ", ".join(float(v).hex() for v in sensors)
     return (PLANT_WRAPPER.replace("@GUID@", guid).replace("@STATUS_CASES@", cases)
+            .replace("@REAL_OUTPUT_CASES@", real).replace("@INTEGER_OUTPUT_CASES@", integer)
+            .replace("@SENSOR_SLOTS@", slots).replace("@SENSOR_NAMES@", names).replace("@SENSOR_STARTS@", starts)
+            .replace("@VR_FIRST_REAL_OUTPUT@", str(VR_FIRST_REAL_OUTPUT))
+            .replace("@VR_FIRST_INTEGER_OUTPUT@", str(VR_FIRST_INTEGER_OUTPUT))
+            .replace("@VR_FIRST_SENSOR@", str(VR_FIRST_SENSOR))
+            .replace("@N_SENSOR_PARAMETERS@", str(len(SENSOR_PARAMETERS)))
             .replace("@SLEEVE_START@", float(params.sleeve_position).hex())
             .replace("@STROKE@", float(params.full_stroke).hex())
             .replace("@MAX_STATUS@", str(max(STATUS.values()))))
 
 
 def build_plant_fmu(params: ValveParams, path: str | Path, *, model_name: str = "pwmctl_plant",
-                    periodic_state: Sequence[float] | None = None) -> Path:
+                    periodic_state: Sequence[float] | None = None, flow_sensor: SensorParams | None = None,
+                    pressure_sensor: SensorParams | None = None) -> Path:
     """Build the FMI 2.0 co-simulation FMU of the full plant ``params`` at ``path``, all or nothing; return it.
 
     Parameters
@@ -168,6 +276,10 @@ def build_plant_fmu(params: ValveParams, path: str | Path, *, model_name: str = 
     periodic_state
         The start (a kernel state vector); None: :func:`pwmctl.export.plant_c.periodic_start` of ``params``, the
         periodic state at the preset's sleeve position, which is ``sleeve_command``'s start.
+    flow_sensor, pressure_sensor
+        The start values of the sensor parameters (bandwidth, high-pass time constant, sample rate; their noise,
+        quantization and range are the master's); None: :data:`pwmctl.rig.sensors.TURBINE_FLOW_METER` and
+        :data:`pwmctl.rig.sensors.PUMP_PRESSURE_TRANSDUCER`.
 
     Returns
     -------
@@ -189,7 +301,8 @@ def build_plant_fmu(params: ValveParams, path: str | Path, *, model_name: str = 
         sources = plant_c_sources(params, periodic_state=start)
     except PlantExportError as exc:
         raise FmuError(f"the plant cannot be exported: {exc}") from None
-    draft = {"modelDescription.xml": model_description(params, model_name, "@GUID@"),
-             "sources/pwmctl_plant_fmu.c": wrapper_source(params, "@GUID@"),
+    sensors = sensor_starts(flow_sensor, pressure_sensor)
+    draft = {"modelDescription.xml": model_description(params, model_name, "@GUID@", sensors),
+             "sources/pwmctl_plant_fmu.c": wrapper_source(params, "@GUID@", sensors),
              **{f"sources/{name}": text for name, text in sorted(sources.items())}}
     return package_fmu(draft, path, model_name=model_name, compile_sources=SOURCES, flags=PLANT_FLAGS)

@@ -2,7 +2,10 @@
 
 :func:`pwmctl.export.plant_fmu.build_plant_fmu` fills in ``@GUID@``, ``@SLEEVE_START@`` (the preset's sleeve
 position, a hex float), ``@STROKE@``, ``@STATUS_CASES@`` (the names of :data:`pwmctl.export.plant_c.STATUS`) and
-``@MAX_STATUS@`` (its largest code). The wrapper follows the controller FMU's (:mod:`pwmctl.export.fmu`): the same
+``@MAX_STATUS@`` (its largest code), and from the tables of :mod:`pwmctl.export.plant_fmu` the cases of the
+outputs from 14 on (``@REAL_OUTPUT_CASES@``, ``@INTEGER_OUTPUT_CASES@``) and of the sensor parameters
+(``@SENSOR_SLOTS@``, ``@SENSOR_NAMES@``, ``@SENSOR_STARTS@``) with their value references. The wrapper follows
+the controller FMU's (:mod:`pwmctl.export.fmu`): the same
 modes, argument checks, logger messages and state functions.
 """
 
@@ -12,7 +15,10 @@ PLANT_WRAPPER = r'''/* pwmctl_plant_fmu.c: FMI 2.0 co-simulation interface of th
 
    Value references: Real inputs 0-3 (sleeve_command, valve_speed, pump_speed, needle_valve_area), Real outputs
    4-8 (load_flow, load_pressure, pump_pressure, sleeve_position, last_cycle_mean_load_flow), Integer output 9
-   (status), Real parameters 10-11 (rtol, atol) and 13 (fixed_step), Integer parameter 12 (max_steps).
+   (status), Real parameters 10-11 (rtol, atol) and 13 (fixed_step), Integer parameter 12 (max_steps); then
+   Real outputs from VR_FIRST_REAL_OUTPUT (the last step's sums, the last and the open cycle, the sensors' latest
+   samples), Integer outputs from VR_FIRST_INTEGER_OUTPUT (cycle and sample counts, cycle indices) and the
+   sensors' Real parameters from VR_FIRST_SENSOR (see modelDescription.xml).
    fmi2DoStep(c, h): one pwmctl_plant_advance from the plant's time to c + h, with the inputs held as set.
    Build as a shared library against the FMI 2.0 headers, with the plant's own symbols hidden:
    gcc -std=c99 -Wall -Wextra -Werror -O2 -fPIC -shared -fvisibility=hidden -pedantic -ffp-contract=off
@@ -35,11 +41,19 @@ PLANT_WRAPPER = r'''/* pwmctl_plant_fmu.c: FMI 2.0 co-simulation interface of th
 #define VR_ATOL 11
 #define VR_MAX_STEPS 12
 #define VR_FIXED_STEP 13
+#define VR_FIRST_REAL_OUTPUT @VR_FIRST_REAL_OUTPUT@
+#define VR_FIRST_INTEGER_OUTPUT @VR_FIRST_INTEGER_OUTPUT@
+#define VR_FIRST_SENSOR @VR_FIRST_SENSOR@
+#define N_SENSOR_PARAMETERS @N_SENSOR_PARAMETERS@
+#define VR_LAST_SENSOR (VR_FIRST_SENSOR + N_SENSOR_PARAMETERS - 1)
 #define STATE_HEADER (sizeof FMU_GUID - 1) /* a serialized state starts with the GUID */
 
 static const double SLEEVE_START = @SLEEVE_START@; /* [m] the preset's sleeve position, the periodic start's */
 static const double STROKE = @STROKE@; /* [m] */
 static const char *const INPUT_NAMES[N_IN] = {"sleeve_command", "valve_speed", "pump_speed", "needle_valve_area"};
+static const char *const SENSOR_NAMES[N_SENSOR_PARAMETERS] = {@SENSOR_NAMES@};
+/* The sensor parameters' start values: flow bandwidth, high-pass, rate, then the pressure sensor's. */
+static const double SENSOR_STARTS[N_SENSOR_PARAMETERS] = {@SENSOR_STARTS@};
 
 enum { MODE_INSTANTIATED = 1, MODE_INITIALIZATION = 2, MODE_STEP = 4, MODE_TERMINATED = 8 };
 #define MODE_ANY (MODE_INSTANTIATED | MODE_INITIALIZATION | MODE_STEP | MODE_TERMINATED)
@@ -49,6 +63,7 @@ enum { MODE_INSTANTIATED = 1, MODE_INITIALIZATION = 2, MODE_STEP = 4, MODE_TERMI
 typedef struct {
     pwmctl_plant_state plant; /* its time is the FMU's time less t_start */
     pwmctl_plant_inputs in;
+    pwmctl_plant_outputs out; /* the last advance that returned OK (before any: 0, the indices -1) */
     double t_start;   /* [s] */
     double time;      /* [s], the last communication point reached */
     double stop_time; /* [s], if stop_defined */
@@ -149,8 +164,36 @@ static int restart(fmu_instance *m)
     m->d.in.valve_speed = 0.0;
     m->d.in.pump_speed = 0.0;
     m->d.in.needle_valve_area = 0.0;
+    m->d.out.last_cycle_index = -1.0;
+    m->d.out.open_cycle_index = -1.0;
+    if (pwmctl_plant_set_sensor(&m->d.plant, PWMCTL_PLANT_FLOW_SENSOR, SENSOR_STARTS[0], SENSOR_STARTS[1],
+                                SENSOR_STARTS[2]) != PWMCTL_PLANT_OK
+        || pwmctl_plant_set_sensor(&m->d.plant, PWMCTL_PLANT_PRESSURE_SENSOR, SENSOR_STARTS[3], SENSOR_STARTS[4],
+                                   SENSOR_STARTS[5]) != PWMCTL_PLANT_OK) {
+        return 0;
+    }
     m->d.mode = MODE_INSTANTIATED;
     return 1;
+}
+
+/* Where a sensor parameter is held: the plant's sensor settings (set again by fmi2ExitInitializationMode). */
+static double *sensor_slot(pwmctl_plant_state *s, fmi2ValueReference vr)
+{
+    switch (vr) {
+@SENSOR_SLOTS@    default: return &s->pressure_sensor.sample_rate;
+    }
+}
+
+static fmi2Integer to_integer(double v)
+{
+    return v >= 2147483647.0 ? 2147483647 : v <= -2147483647.0 ? -2147483647 : (fmi2Integer)v;
+}
+
+static fmi2Integer integer_output(const pwmctl_plant_outputs *o, fmi2ValueReference vr)
+{
+    switch (vr) {
+@INTEGER_OUTPUT_CASES@    default: return 0;
+    }
 }
 
 /* The slack on communication points: a thousandth of the step plus a few ulps of the times. */
@@ -172,12 +215,25 @@ static double *input_slot(pwmctl_plant_inputs *in, fmi2ValueReference vr)
 /* Whether vr is a Real variable's value reference. */
 static int is_real(fmi2ValueReference vr)
 {
-    return vr <= VR_LAST_OUT || vr == VR_RTOL || vr == VR_ATOL || vr == VR_FIXED_STEP;
+    return vr <= VR_LAST_OUT || vr == VR_RTOL || vr == VR_ATOL || vr == VR_FIXED_STEP
+           || (vr >= VR_FIRST_REAL_OUTPUT && vr < VR_FIRST_INTEGER_OUTPUT)
+           || (vr >= VR_FIRST_SENSOR && vr <= VR_LAST_SENSOR);
+}
+
+static int is_real_output(fmi2ValueReference vr)
+{
+    return (vr >= VR_FIRST_OUT && vr <= VR_LAST_OUT) || (vr >= VR_FIRST_REAL_OUTPUT && vr < VR_FIRST_INTEGER_OUTPUT);
+}
+
+static int is_sensor(fmi2ValueReference vr)
+{
+    return vr >= VR_FIRST_SENSOR && vr <= VR_LAST_SENSOR;
 }
 
 static const char *parameter_name(fmi2ValueReference vr)
 {
-    return vr == VR_RTOL ? "rtol" : vr == VR_ATOL ? "atol" : "fixed_step";
+    return is_sensor(vr) ? SENSOR_NAMES[vr - VR_FIRST_SENSOR]
+           : vr == VR_RTOL ? "rtol" : vr == VR_ATOL ? "atol" : "fixed_step";
 }
 
 static int all_finite(const double *x, size_t n)
@@ -216,6 +272,19 @@ static const char *invalid_plant(const pwmctl_plant_state *s)
     if (s->cycle_log != NULL || s->cycle_log_capacity != 0 || s->cycle_log_count != 0) {
         return "it has a cycle log (this FMU keeps none)";
     }
+    {
+        const pwmctl_plant_sensor *f[2] = {&s->flow_sensor, &s->pressure_sensor};
+        int i;
+        for (i = 0; i < 2; i++) {
+            const double v[] = {f[i]->bandwidth, f[i]->highpass_time_constant, f[i]->sample_rate, f[i]->t_last,
+                                f[i]->signal_last, f[i]->lowpass, f[i]->highpass, f[i]->next_index, f[i]->samples,
+                                f[i]->sample_time, f[i]->filtered};
+            if (!all_finite(v, sizeof v / sizeof v[0]) || f[i]->bandwidth < 0.0 || f[i]->highpass_time_constant < 0.0
+                || f[i]->sample_rate < 0.0 || (f[i]->started != 0 && f[i]->started != 1)) {
+                return "a sensor's settings or filter state are not finite, or negative";
+            }
+        }
+    }
     return NULL;
 }
 
@@ -238,6 +307,9 @@ static const char *invalid_state(const fmu_dynamic *d)
     }
     if (d->calls < 0 || d->status < 0 || d->status > @MAX_STATUS@) {
         return "its call count or status is not one an advance leaves";
+    }
+    if (!all_finite((const double *)&d->out, PWMCTL_PLANT_N_OUT)) {
+        return "an output of its last step is not finite";
     }
     return invalid_plant(&d->plant);
 }
@@ -378,8 +450,25 @@ fmi2Status fmi2EnterInitializationMode(fmi2Component c)
 fmi2Status fmi2ExitInitializationMode(fmi2Component c)
 {
     fmu_instance *m = instance(c, "fmi2ExitInitializationMode", MODE_INITIALIZATION);
+    pwmctl_plant_state *s;
+    pwmctl_plant_sensor flow, pressure;
     if (m == NULL) {
         return fmi2Error;
+    }
+    s = &m->d.plant;
+    flow = s->flow_sensor;
+    pressure = s->pressure_sensor;
+    if (pwmctl_plant_set_sensor(s, PWMCTL_PLANT_FLOW_SENSOR, flow.bandwidth, flow.highpass_time_constant,
+                                flow.sample_rate) != PWMCTL_PLANT_OK
+        || pwmctl_plant_set_sensor(s, PWMCTL_PLANT_PRESSURE_SENSOR, pressure.bandwidth,
+                                   pressure.highpass_time_constant, pressure.sample_rate) != PWMCTL_PLANT_OK) {
+        s->flow_sensor = flow;
+        s->pressure_sensor = pressure;
+        return fail(m, "fmi2ExitInitializationMode: the sensor parameters are refused (flow: bandwidth %g Hz, "
+                    "high-pass %g s, rate %g Hz; pressure: %g Hz, %g s, %g Hz): a sensor that is on (bandwidth > 0) "
+                    "needs a sample rate > 0, and the low-pass time constant 1/(2 pi bandwidth) must be > 0",
+                    flow.bandwidth, flow.highpass_time_constant, flow.sample_rate, pressure.bandwidth,
+                    pressure.highpass_time_constant, pressure.sample_rate);
     }
     m->d.time = m->d.t_start;
     m->d.mode = MODE_STEP;
@@ -426,18 +515,25 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
 {
     fmu_instance *m = instance(c, "fmi2GetReal", MODE_ANY);
     const pwmctl_plant_state *s;
+    const pwmctl_plant_outputs *o;
     size_t i;
     if (m == NULL || check_arrays(m, "fmi2GetReal", vr, nvr, value) != fmi2OK) {
         return fmi2Error;
     }
     for (i = 0; i < nvr; i++) {
         if (!is_real(vr[i])) {
-            return fail(m, "fmi2GetReal: no Real variable has value reference %u (0 to %d, %d, %d and %d)",
-                        (unsigned)vr[i], VR_LAST_OUT, VR_RTOL, VR_ATOL, VR_FIXED_STEP);
+            return fail(m, "fmi2GetReal: no Real variable has value reference %u (0 to %d, %d, %d, %d, %d to %d "
+                        "and %d to %d)", (unsigned)vr[i], VR_LAST_OUT, VR_RTOL, VR_ATOL, VR_FIXED_STEP,
+                        VR_FIRST_REAL_OUTPUT, VR_FIRST_INTEGER_OUTPUT - 1, VR_FIRST_SENSOR, VR_LAST_SENSOR);
         }
     }
     s = &m->d.plant;
+    o = &m->d.out;
     for (i = 0; i < nvr; i++) {
+        if (is_sensor(vr[i])) {
+            value[i] = *sensor_slot(&m->d.plant, vr[i]);
+            continue;
+        }
         switch (vr[i]) {
         case 4: value[i] = s->load_flow; break;
         case 5: value[i] = s->load_pressure; break;
@@ -447,7 +543,7 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         case VR_RTOL: value[i] = s->rtol; break;
         case VR_ATOL: value[i] = s->atol; break;
         case VR_FIXED_STEP: value[i] = s->fixed_step; break;
-        default: value[i] = *input_slot(&m->d.in, vr[i]); break;
+@REAL_OUTPUT_CASES@        default: value[i] = *input_slot(&m->d.in, vr[i]); break;
         }
     }
     return fmi2OK;
@@ -461,13 +557,16 @@ fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t
         return fmi2Error;
     }
     for (i = 0; i < nvr; i++) {
-        if (vr[i] != VR_STATUS && vr[i] != VR_MAX_STEPS) {
+        if (vr[i] != VR_STATUS && vr[i] != VR_MAX_STEPS
+            && !(vr[i] >= VR_FIRST_INTEGER_OUTPUT && vr[i] < VR_FIRST_SENSOR)) {
             return fail(m, "fmi2GetInteger: no Integer variable has value reference %u (status is %d, max_steps "
-                        "%d)", (unsigned)vr[i], VR_STATUS, VR_MAX_STEPS);
+                        "%d, outputs %d to %d)", (unsigned)vr[i], VR_STATUS, VR_MAX_STEPS, VR_FIRST_INTEGER_OUTPUT,
+                        VR_FIRST_SENSOR - 1);
         }
     }
     for (i = 0; i < nvr; i++) {
-        value[i] = vr[i] == VR_STATUS ? m->d.status : (fmi2Integer)m->d.plant.max_steps;
+        value[i] = vr[i] == VR_STATUS ? m->d.status : vr[i] == VR_MAX_STEPS ? (fmi2Integer)m->d.plant.max_steps
+                   : integer_output(&m->d.out, vr[i]);
     }
     return fmi2OK;
 }
@@ -503,9 +602,10 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         return fmi2Error;
     }
     for (i = 0; i < nvr; i++) { /* all checked before any is set */
-        if (vr[i] >= VR_FIRST_OUT && vr[i] <= VR_LAST_OUT) {
+        if (is_real_output(vr[i])) {
             return fail(m, "fmi2SetReal: value reference %u is an output; only the inputs 0 to %d and the "
-                        "parameters %d and %d can be set", (unsigned)vr[i], N_IN - 1, VR_RTOL, VR_ATOL);
+                        "parameters %d, %d, %d and %d to %d can be set", (unsigned)vr[i], N_IN - 1, VR_RTOL, VR_ATOL,
+                        VR_FIXED_STEP, VR_FIRST_SENSOR, VR_LAST_SENSOR);
         }
         if (!is_real(vr[i])) {
             return fail(m, "fmi2SetReal: no Real variable has value reference %u (inputs are 0 to %d)",
@@ -514,6 +614,12 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
         if (vr[i] >= VR_RTOL && !(m->d.mode & MODE_BEFORE_STEP)) {
             return fail(m, "fmi2SetReal: %s (value reference %u) is a fixed parameter: set it before "
                         "fmi2ExitInitializationMode", parameter_name(vr[i]), (unsigned)vr[i]);
+        }
+        if (is_sensor(vr[i]) && !(isfinite(value[i]) && value[i] >= 0.0)) {
+            return fail(m, "fmi2SetReal: %s = %g: must be finite and >= 0", parameter_name(vr[i]), value[i]);
+        }
+        if (is_sensor(vr[i])) {
+            continue;
         }
         if (vr[i] == VR_FIXED_STEP ? !(isfinite(value[i]) && value[i] >= 0.0)
                                    : vr[i] >= VR_RTOL && !(isfinite(value[i]) && value[i] > 0.0)) {
@@ -528,6 +634,8 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
             m->d.plant.atol = value[i];
         } else if (vr[i] == VR_FIXED_STEP) {
             m->d.plant.fixed_step = value[i];
+        } else if (is_sensor(vr[i])) {
+            *sensor_slot(&m->d.plant, vr[i]) = value[i]; /* checked with the others at fmi2ExitInitializationMode */
         } else {
             *input_slot(&m->d.in, vr[i]) = value[i]; /* any number: fmi2DoStep refuses the bad ones */
         }
@@ -543,8 +651,9 @@ fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t
         return fmi2Error;
     }
     for (i = 0; i < nvr; i++) {
-        if (vr[i] == VR_STATUS) {
-            return fail(m, "fmi2SetInteger: value reference %u (status) is an output", (unsigned)vr[i]);
+        if (vr[i] == VR_STATUS || (vr[i] >= VR_FIRST_INTEGER_OUTPUT && vr[i] < VR_FIRST_SENSOR)) {
+            return fail(m, "fmi2SetInteger: value reference %u (%s) is an output", (unsigned)vr[i],
+                        vr[i] == VR_STATUS ? "status" : "a count or a cycle index");
         }
         if (vr[i] != VR_MAX_STEPS) {
             return fail(m, "fmi2SetInteger: no Integer variable has value reference %u (max_steps is %d)",
@@ -776,6 +885,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
                     m->d.in.pump_speed, INPUT_NAMES[3], m->d.in.needle_valve_area, what, m->d.time);
     }
     m->d.calls += 1;
+    m->d.out = out;
     m->d.time = end;
     if (m->log_events) {
         fmu_log(m, fmi2OK, "logEvents", "advance %lld to t = %.17g s: load flow %.17g m3/s, %.0f steps, %.0f "
