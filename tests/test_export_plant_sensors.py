@@ -16,6 +16,7 @@ import pytest
 from pwmctl.closedloop import metrics
 from pwmctl.closedloop.loop import run_loop
 from pwmctl.export.plant_c import CYCLE_FIELDS, DEFAULT_MAX_STEPS, periodic_start, plant_c_sources
+from pwmctl.export.plant_fmu import SENSOR_PARAMETERS, build_plant_fmu
 from pwmctl.export.plant_harness import PlantHarnessError, build_plant_harness, merged_cycles
 from pwmctl.params import MM, preset
 from pwmctl.rig import kernel
@@ -179,3 +180,91 @@ def test_hostile_sensor_settings_are_refused(harness, bad):
         harness.run(periodic_start(RIG, LEVELS[0]), rows, sensors=(*bad, 0.0, 0.0, 0.0))
     with pytest.raises(PlantHarnessError, match="set_sensor refuses"):
         harness.run(periodic_start(RIG, LEVELS[0]), rows, sensors=(0.0, 0.0, 0.0, *bad))
+
+
+@pytest.fixture(scope="module")
+def sensor_fmu(tmp_path_factory):
+    return build_plant_fmu(RIG, tmp_path_factory.mktemp("fmu") / "plant.fmu", flow_sensor=FLOW,
+                           pressure_sensor=PRESSURE, periodic_state=periodic_start(RIG, LEVELS[1]))
+
+
+def open_fmu(path, tmp_path):
+    from test_export_fmu import Calls, open_slave
+
+    calls = Calls()
+    slave, md = open_slave(path, tmp_path, calls)
+    return slave, {v.name: v.valueReference for v in md.modelVariables}, calls
+
+
+def test_the_fmu_stepped_at_the_loops_boundaries_is_the_loop(harness, sensor_fmu, tmp_path):
+    """FMPy's FMU2Slave, one doStep per sample interval (t_k, t_k+1], the command set before it: the interval
+    means from the step's sums, the sensors' samples and the cycle statistics are run_loop's, bit for bit."""
+    res, c = loop_and_c(harness, 1.5, 30)
+    s = res.samples
+    slave, vr, _ = open_fmu(sensor_fmu, tmp_path)
+    slave.setupExperiment(startTime=0.0)
+    slave.enterInitializationMode()
+    slave.exitInitializationMode()
+    reals = ["advance_duration", "advance_load_volume", "advance_int_pump_pressure", "advance_int_load_pressure",
+             "advance_int_sleeve_position", "flow_sensor_filtered", "flow_sensor_sample_time",
+             "pressure_sensor_filtered", "open_cycle_load_flow_max", "last_cycle_load_energy"]
+    ints = ["flow_sensor_samples", "pressure_sensor_samples", "cycles_completed", "open_cycle_index"]
+    got = {name: [] for name in reals + ints}
+    t = 0.0
+    for i in range(len(s["t"]) - 1):
+        slave.setReal([vr["sleeve_command"]], [float(s["command"][i])])
+        h = s["t"][i + 1] - t
+        assert t + h == s["t"][i + 1]  # the loop's boundary exactly (Sterbenz: t_k+1 <= 2 t_k after the first)
+        slave.doStep(t, h)
+        t += h
+        for name, value in zip(reals, slave.getReal([vr[n] for n in reals]), strict=True):
+            got[name].append(value)
+        for name, value in zip(ints, slave.getInteger([vr[n] for n in ints]), strict=True):
+            got[name].append(value)
+    got = {name: np.array(v) for name, v in got.items()}
+    dur = got["advance_duration"]
+    assert np.array_equal(s["flow_true"][1:], got["advance_load_volume"] / dur)
+    assert np.array_equal(s["pump_pressure"][1:], got["advance_int_pump_pressure"] / dur)
+    assert np.array_equal(s["load_pressure"][1:], got["advance_int_load_pressure"] / dur)
+    assert np.array_equal(s["sleeve_position"][1:], got["advance_int_sleeve_position"] / dur)
+    for name, prefix in (("flow_measured", "flow_sensor"), ("pressure_measured", "pressure_sensor")):
+        count = np.diff(np.r_[0, got[f"{prefix}_samples"]])
+        assert np.array_equal(s[name][1:], np.where(count > 0, got[f"{prefix}_filtered"], math.nan),
+                              equal_nan=True)
+    for name in reals + ints:  # the FMU is the plant C (the harness) call for call
+        assert np.array_equal(got[name], c.outputs[name.removeprefix("advance_")]), name
+    slave.terminate()
+    slave.freeInstance()
+
+
+@pytest.mark.parametrize("name", ["flow_sensor_bandwidth", "flow_sensor_highpass_time_constant",
+                                  "flow_sensor_sample_rate", "pressure_sensor_bandwidth",
+                                  "pressure_sensor_highpass_time_constant", "pressure_sensor_sample_rate"])
+def test_hostile_sensor_parameters_are_refused_by_the_fmu(sensor_fmu, tmp_path, name):
+    from fmpy.fmi1 import FMICallException
+
+    slave, vr, calls = open_fmu(sensor_fmu, tmp_path)
+    slave.setupExperiment(startTime=0.0)
+    slave.enterInitializationMode()
+    for bad in (math.nan, -1.0, math.inf, -math.inf):
+        with pytest.raises(FMICallException):
+            slave.setReal([vr[name]], [bad])
+        assert name in calls.messages[-1][2]
+    starts = dict(zip((n for n, *_ in SENSOR_PARAMETERS), settings(FLOW, PRESSURE), strict=True))
+    assert slave.getReal([vr[name]]) == [starts[name]]  # unchanged
+    if name.endswith("sample_rate"):  # a sensor that is on with a rate of 0: refused when initialization ends
+        slave.setReal([vr[name]], [0.0])
+        with pytest.raises(FMICallException):
+            slave.exitInitializationMode()
+        assert "sensor parameters are refused" in calls.messages[-1][2]
+        slave.setReal([vr[name]], [100.0])
+    elif name.endswith("bandwidth"):  # 0: the sensor is off
+        slave.setReal([vr[name]], [0.0])
+    slave.exitInitializationMode()
+    slave.setReal([vr["sleeve_command"]], [LEVELS[1]])
+    slave.doStep(0.0, 0.05)
+    samples = slave.getInteger([vr[f"{name.split('_')[0]}_sensor_samples"]])[0]
+    assert samples == (0 if name.endswith("bandwidth") else 6)  # 100 Hz: k = 0 .. 5
+    with pytest.raises(FMICallException):  # a fixed parameter: not in step mode
+        slave.setReal([vr[name]], [10.0])
+    slave.freeInstance()
