@@ -168,6 +168,10 @@ def hostile_rows(t, stroke):
     ]
 
 
+#: Both sensors on under the sanitizers: 100 Hz, the pressure one with a high-pass.
+ASAN_SENSORS = (8.0, 0.0, 100.0, 5000.0, 0.05, 100.0)
+
+
 @pytest.fixture(scope="module")
 def asan_harness(tmp_path_factory):
     return build_plant_harness(plant_c_sources(RIG), tmp_path_factory.mktemp("asan"), sanitize=True)
@@ -196,8 +200,9 @@ def test_hostile_calls_under_the_sanitizers_leave_the_state_as_it_was(rig_start,
                 is_good.append(False)
     rows = np.array(rows)
     is_good = np.array(is_good)
-    c = harness.run(rig_start, rows)
+    c = harness.run(rig_start, rows, sensors=ASAN_SENSORS)
     np.testing.assert_array_equal(c.status, expected)
+    assert c.outputs["flow_sensor_samples"][-1] == math.floor(100.0 * c.t[-1] + 1e-9) + 1
     assert not c.changed.any()
     assert np.all(np.isfinite(c.state))
     # a refused call's state is the one before it
@@ -226,8 +231,10 @@ def test_random_rows_under_the_sanitizers_agree_with_the_kernel(rig_start, asan_
 
     rows = np.column_stack([np.cumsum(dt), command, np.full(n, 1e7), sometimes(600 * RPM, 3000 * RPM),
                             sometimes(600 * RPM, 3000 * RPM), sometimes(0.3e-6, 2e-6)])
-    c = asan_harness.run(rig_start, rows)
+    c = asan_harness.run(rig_start, rows, sensors=ASAN_SENSORS)
     check_agree(c, kernel_replay(RIG, rig_start, rows))
+    assert c.outputs["pressure_sensor_samples"][-1] == math.floor(100.0 * c.t[-1] + 1e-9) + 1
+    assert all(np.all(np.isfinite(c.outputs[f"{p}_sensor_filtered"])) for p in ("flow", "pressure"))
 
 
 def test_a_step_too_small_is_the_kernels_status_and_leaves_the_state(rig_start, asan_harness):
