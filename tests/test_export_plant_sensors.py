@@ -268,3 +268,21 @@ def test_hostile_sensor_parameters_are_refused_by_the_fmu(sensor_fmu, tmp_path, 
     with pytest.raises(FMICallException):  # a fixed parameter: not in step mode
         slave.setReal([vr[name]], [10.0])
     slave.freeInstance()
+
+
+def test_cli_export_plant_takes_the_sensor_settings(tmp_path):
+    import json
+
+    import fmpy
+
+    from pwmctl.cli import main
+
+    main(["export-plant", "--target", "fmu", "--preset", "omara-rig", "--set", "sensors.flow.sample_rate_hz=100",
+          "--set", "sensors.pressure.highpass_time_constant=0.05", "--out", str(tmp_path / "fmu")])
+    md = fmpy.read_model_description(str(tmp_path / "fmu" / "pwmctl_plant.fmu"))
+    starts = {v.name: float(v.start) for v in md.modelVariables if v.name.endswith(("_rate", "_constant"))}
+    assert starts["flow_sensor_sample_rate"] == 100.0 and starts["pressure_sensor_highpass_time_constant"] == 0.05
+    main(["export-plant", "--target", "c", "--preset", "omara-rig", "--set", "sensors.flow.bandwidth_hz=4",
+          "--out", str(tmp_path / "c")])
+    sensors = json.loads((tmp_path / "c" / "plant.json").read_text())["sensors"]
+    assert sensors["flow"]["bandwidth_hz"] == 4.0 and sensors["pressure"]["sample_rate_hz"] == 60.0

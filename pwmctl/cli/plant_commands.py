@@ -493,12 +493,16 @@ def _cmd_export_plant(args: argparse.Namespace) -> None:
     """``pwmctl export-plant``: the full switched plant as C99 (issue 17), with its start and interface."""
     from pwmctl.export.plant_c import PlantExportError, periodic_start, plant_c_sources, plant_interface
     from pwmctl.output import write_json, write_outputs
+    from pwmctl.rig.replay import sensor_overrides
     from pwmctl.valve.simulate import SimulationError
 
     if args.target not in ("c", "fmu"):
         raise CliError(f"--target {args.target}: must be c (pwmctl_plant.c/.h, plant.json) or fmu "
                        f"({PLANT_FMU_NAME}.fmu)")
-    params = _params_from(args)
+    # --set sensors.flow.<name>=... and sensors.pressure.<name>=...: the FMU's sensor parameters' start values
+    # (their bandwidth, high-pass and rate; plant.json lists them for pwmctl_plant_set_sensor).
+    plant_overrides, flow_sensor, pressure_sensor = sensor_overrides(args.overrides)
+    params = _params_from(argparse.Namespace(**{**vars(args), "overrides": plant_overrides}))
     try:
         start = periodic_start(params)
         sources = plant_c_sources(params, periodic_state=start)
@@ -511,7 +515,8 @@ def _cmd_export_plant(args: argparse.Namespace) -> None:
         name = f"{PLANT_FMU_NAME}.fmu"
 
         def write_fmu(path: str) -> None:
-            build_plant_fmu(params, path, model_name=PLANT_FMU_NAME, periodic_state=start)
+            build_plant_fmu(params, path, model_name=PLANT_FMU_NAME, periodic_state=start, flow_sensor=flow_sensor,
+                            pressure_sensor=pressure_sensor)
 
         try:
             write_outputs(args.out, {name: write_fmu})
@@ -522,12 +527,17 @@ def _cmd_export_plant(args: argparse.Namespace) -> None:
               f"{params.sleeve_position / MM:.4g} mm, step {params.cycle_period:g} s)")
         return
 
+    interface = plant_interface(params, start)
+    interface["sensors"] = {name: {"bandwidth_hz": sensor.bandwidth, "highpass_time_constant_s":
+                                   sensor.highpass_time_constant, "sample_rate_hz": sensor.sample_rate}
+                            for name, sensor in (("flow", flow_sensor), ("pressure", pressure_sensor))}
+
     def writer(text: str) -> Callable[[str], None]:
         def write(path: str) -> None:
             Path(path).write_text(text)
         return write
 
     files = write_outputs(args.out, {**{name: writer(text) for name, text in sources.items()},
-                                     "plant.json": lambda path: write_json(path, plant_interface(params, start))})
+                                     "plant.json": lambda path: write_json(path, interface)})
     print(f"wrote {', '.join(f.name for f in files)} to {args.out} (the plant from its periodic state at "
           f"{params.sleeve_position / MM:.4g} mm: pwmctl_plant_init_periodic)")

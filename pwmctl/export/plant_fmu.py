@@ -19,6 +19,16 @@ Variables (value references; the Real and the Integer ones do not overlap):
 * fixed parameters: Real ``10`` ``rtol``, ``11`` ``atol`` [Pa], Integer ``12`` ``max_steps`` (the replay's by
   default), Real ``13`` ``fixed_step`` [s] (0, the default: the kernel's adaptive steps; > 0: the plant C's fixed
   steps), set before ``fmi2ExitInitializationMode``.
+* Real outputs ``14 .. 34`` (:data:`REAL_OUTPUTS`): the last step's sums (``advance_duration``,
+  ``advance_load_volume``, ``advance_int_*``: a master's interval means are sums / duration, as run_loop's), the
+  last completed and the open PWM cycle's duration, load volume, load and pump energy and load-flow extremes, and
+  each sensor's latest sample time and noise-free filtered value; Integer outputs ``35 .. 39``
+  (:data:`INTEGER_OUTPUTS`): ``cycles_completed``, ``last_cycle_index``, ``open_cycle_index`` and the sensors'
+  cumulative sample counts;
+* fixed Real parameters ``40 .. 45`` (:data:`SENSOR_PARAMETERS`): each sensor's bandwidth [Hz] (0: off),
+  high-pass time constant [s] (0: none) and sample rate [Hz]; start values from ``build_plant_fmu``'s sensors
+  (default the preset's); a value not finite or negative is refused by ``fmi2SetReal``, a sensor on with a rate
+  of 0 by ``fmi2ExitInitializationMode``.
 
 Timing. ``fmi2DoStep(c, h)`` makes one ``pwmctl_plant_advance`` call to ``c + h`` with the inputs as set, as
 :func:`pwmctl.rig.replay.replay_commands` makes one call per held command (so a run with the communication points
