@@ -4,7 +4,12 @@ The co-simulation's controller FMU has no direct feedthrough, so it acts on the 
 delay put into ``pwmctl run``'s own loop (``run_scenario(..., delay_samples=1)``) the two are the same
 computation in two implementations: the plant's C (bit-identical to the kernel, tests/test_export_plant_c.py)
 over the same spans, the transducers' filters in C on the kernel's steps, the noise from the same seeds, the
-controller's C (equal to the Python controller, tests/test_export_c.py). So they must agree to round-off.
+controller's C (equal to the Python controller to its last bits, tests/test_export_c.py).
+
+Driven by the Python controller's commands, the co-simulated plant is the loop bit for bit. Driven by the
+controller FMU's, whose commands differ from Python's by an ulp now and then (5e-18 m), the adaptive integrator
+(rtol 1e-2) turns those ulps at its step-size decisions into differences that grow to about 1e-7 of the
+pressures over a run, 1e-5 on the MPC's setpoint step: the tolerances below are that, with a margin of about 10.
 """
 
 from __future__ import annotations
@@ -24,13 +29,26 @@ from pwmctl.closedloop.scenario_file import load_scenario
 from pwmctl.export.cosim import compare_runs, cosim_scenario
 from pwmctl.params import LPM, MM
 from pwmctl.reports.scenario import ripple_band
+from pwmctl.rig import kernel
 
 #: Every shipped scenario that runs one plant (monte-carlo-robustness is a study of 200).
 SCENARIOS = ("setpoint-step", "setpoint-step-mpc", "setpoint-step-nmpc", "load-disturbance",
              "load-disturbance-nmpc", "sensor-dropout", "shaft-speed-change")
-#: Timeseries agreement: flows [m^3/s] (1e-9 of the 8e-5 m^3/s scale), commands and positions [m], pressures [Pa].
-TOLERANCE = {"flow_true": 1e-13, "flow_measured": 1e-13, "flow_estimated": 1e-13, "command": 1e-12,
-             "sleeve_position": 1e-12, "pump_pressure": 1e-3, "load_pressure": 1e-3}
+#: Timeseries agreement with the FMU's commands (SI): 1e-5 of the flow (8e-5 m^3/s) and of the pressures (100 bar);
+#: the samples are quantized (0.01 L/min, 0.1 bar), so they agree exactly but where a sample sits on a step's edge.
+TOLERANCE = {"flow_true": 1e-9, "flow_estimated": 1e-9, "command": 1e-15, "sleeve_position": 1e-9,
+             "pump_pressure": 1e3, "load_pressure": 1e3, "flow_measured": 0.0, "pressure_measured": 0.0}
+
+
+def metric_tolerance(key: str) -> float:
+    """How far a metric may move with the plant's 1e-7: times are whole samples, the rest in their own units."""
+    if key.endswith("_s") and key != "sample_time_s":
+        return 0.0
+    if key.endswith("_pct"):
+        return 1e-2  # percentage points
+    if key.endswith("_lpm"):
+        return 1e-4
+    return 1e-4  # efficiency, IAE [(L/min) s], counts (exact)
 
 
 @pytest.fixture(scope="module", params=SCENARIOS)
@@ -39,34 +57,53 @@ def pair(request):
     return scenario, cosim_scenario(scenario), run_scenario(scenario, delay_samples=1)
 
 
-def test_the_cosimulation_is_the_delayed_loop_to_round_off(pair):
+def test_the_cosimulation_meets_the_delayed_loop(pair):
     scenario, cosim, delayed = pair
     c = compare_runs(cosim, delayed)
     for name, bound in TOLERANCE.items():
         assert c["timeseries"][name] <= bound, (scenario.name, name, c["timeseries"][name])
-    assert c["max_relative_metric_difference"] <= 1e-9, {k: v for k, v in c["metrics"].items() if v["difference"]}
-    # the controller FMU against its Python twin, fed the same samples
-    assert cosim.metrics["cosim"]["command_vs_python_max_m"] <= 1e-12
+    for key, row in c["metrics"].items():
+        assert row["difference"] <= metric_tolerance(key), (scenario.name, key, row)
+    for a, b in zip(cosim.metrics["disturbances"], delayed.metrics["disturbances"], strict=True):
+        assert a["recovery_time_s"] == b["recovery_time_s"]
+        assert a["peak_error_lpm"] == pytest.approx(b["peak_error_lpm"], abs=1e-4)
+    # the controller FMU against its Python twin, fed the same samples: a few ulps (the NMPC: 5e-17 m)
+    assert cosim.metrics["cosim"]["command_vs_python_max_m"] <= 1e-14
     assert cosim.metrics["feedback_delay_samples"] == 1 and delayed.metrics["feedback_delay_samples"] == 1
 
 
-def test_the_cycle_table_conserves_volume_and_time(pair):
-    scenario, cosim, delayed = pair
+@pytest.mark.parametrize("name", ["sensor-dropout", "shaft-speed-change", "load-disturbance"])
+def test_driven_by_the_python_controller_the_cosimulated_plant_is_the_loop_bit_for_bit(name):
+    """Dropouts and an outlier, both sensors, a pump-speed step and a needle step (the plant's steps split there)."""
+    scenario = load_scenario(builtin_scenario(name))
+    cosim = cosim_scenario(scenario, commands_from="python")
+    delayed = run_scenario(scenario, delay_samples=1)
+    for column in ("flow_true", "flow_measured", "pressure_measured", "flow_estimated", "command",
+                   "sleeve_position", "pump_pressure", "load_pressure"):
+        np.testing.assert_array_equal(cosim.loop.samples[column], delayed.loop.samples[column], err_msg=column)
+    c = compare_runs(cosim, delayed)
+    assert c["max_relative_metric_difference"] <= 1e-12
+    # the cycle table, rebuilt from the FMU's cycle outputs: the loop's fragments, to the round-off of a difference
     table, reference = cosim.loop.cycle_table, delayed.loop.cycle_table
-    from pwmctl.rig import kernel
+    assert table.shape == reference.shape
+    for column in (kernel.F_DURATION, kernel.F_LOAD_VOLUME, kernel.F_LOAD_ENERGY, kernel.F_PUMP_ENERGY):
+        np.testing.assert_allclose(table[:, column], reference[:, column], rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(table[:, kernel.F_CYCLE], reference[:, kernel.F_CYCLE])
+    # a fragment's extremes are its cycle's so far (the FMU reports a cycle's): merged per cycle they are the same
+    for mine, theirs in zip(ripple_band(table), ripple_band(reference), strict=True):
+        np.testing.assert_allclose(mine, theirs, rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(cycle_ripple(table), cycle_ripple(reference))
 
-    assert table.shape[0] == reference.shape[0]
+
+def test_the_cosimulation_conserves_time_and_volume(pair):
+    scenario, cosim, delayed = pair
+    table = cosim.loop.cycle_table
+    assert table.shape[0] == delayed.loop.cycle_table.shape[0]
     assert table[:, kernel.F_DURATION].sum() == pytest.approx(scenario.duration, rel=1e-12)
     # the volume delivered: the cycles' sum is the samples' sum (each interval's mean times its length)
     s = cosim.loop.samples
     volume = np.sum(s["flow_true"][1:] * np.diff(s["t"]))
-    assert table[:, kernel.F_LOAD_VOLUME].sum() == pytest.approx(volume, rel=1e-9)
-    for column in (kernel.F_DURATION, kernel.F_LOAD_ENERGY, kernel.F_PUMP_ENERGY, kernel.F_CYCLE):
-        np.testing.assert_allclose(table[:, column], reference[:, column], rtol=1e-9, atol=1e-20)
-    # a fragment's extremes are its cycle's so far (the FMU reports a cycle's): merged per cycle they are the same
-    for mine, theirs in zip(ripple_band(table), ripple_band(reference), strict=True):
-        np.testing.assert_allclose(mine, theirs, rtol=1e-12, atol=0)
-    np.testing.assert_allclose(cycle_ripple(table), cycle_ripple(reference), rtol=1e-12, atol=0)
+    assert table[:, kernel.F_LOAD_VOLUME].sum() == pytest.approx(volume, rel=1e-12)
 
 
 def test_what_one_sample_of_delay_costs_is_what_separates_it_from_pwmctl_run():
@@ -129,7 +166,9 @@ def test_pwmctl_cosim_refuses_in_one_line(argv, expected, capsys, tmp_path):
 
 
 def test_without_gcc_pwmctl_cosim_says_so_in_one_line(tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("PATH", str(tmp_path))  # no gcc on the path
+    import pwmctl.export.fmu as fmu
+
+    monkeypatch.setattr(fmu.shutil, "which", lambda name: None)  # no gcc on the path
     assert main(["cosim", "setpoint-step", "--out", str(tmp_path / "x"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert "gcc" in err and len(err.splitlines()) == 1

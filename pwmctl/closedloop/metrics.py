@@ -182,7 +182,9 @@ def loop_metrics(result: LoopResult, steps: list[tuple[float, float, float]],
     # 55 bar and the released gas energy lifts the whole-run ratio to 0.98 (measured on load-disturbance.toml).
     # Both are reported; "efficiency" is the final window's.
     t_end = np.cumsum(table[:, kernel.F_DURATION])
-    window = t_end > 0.75 * t_end[-1]
+    # A row is in the window when its middle is: the window's start (a quarter before the end) is often a sample
+    # instant, where rows end, and a row ending on it would fall in or out by the last bit of the sum of durations.
+    window = t_end - 0.5 * table[:, kernel.F_DURATION] > 0.75 * t_end[-1]
     for key, sel in (("efficiency", window), ("efficiency_whole_run", np.ones_like(window))):
         pump = table[sel, kernel.F_PUMP_ENERGY].sum()
         out[key] = float(table[sel, kernel.F_LOAD_ENERGY].sum() / pump) if pump > 0 else math.nan

@@ -28,7 +28,6 @@ round-off, and the metrics' difference from ``pwmctl run`` is what one sample of
 
 from __future__ import annotations
 
-import copy
 import math
 import tempfile
 from collections.abc import Callable
@@ -37,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from controllers.base import block_from_dict
 from pwmctl.closedloop.loop import PLANT_DISTURBANCES, LoopDisturbance, LoopResult, read_samples, sample_instant
 from pwmctl.closedloop.runner import (
     DelayedFeedback,
@@ -120,7 +120,8 @@ class _Slave:
 
 
 def cosim_scenario(scenario: Any, *, workdir: str | Path | None = None, keep_fmus: str | Path | None = None,
-                   progress: Callable[[str, int, int], None] | None = None) -> ScenarioResult:
+                   progress: Callable[[str, int, int], None] | None = None,
+                   commands_from: str = "fmu") -> ScenarioResult:
     """Run ``scenario`` with the exported controller FMU against the exported plant FMU.
 
     Parameters
@@ -133,6 +134,10 @@ def cosim_scenario(scenario: Any, *, workdir: str | Path | None = None, keep_fmu
         A folder to copy the two FMUs into (``controller.fmu``, ``plant.fmu``), or None.
     progress
         Called with (stage, done, total): "design", "settle", "build FMUs", then "co-simulation" per sample.
+    commands_from
+        "fmu": the plant FMU takes the controller FMU's commands (the co-simulation). "python": it takes the
+        controller's Python twin's (fed the same samples), and the controller FMU runs beside it; a check that
+        separates the plant's path from the controller C's last bits.
 
     Returns
     -------
@@ -146,6 +151,8 @@ def cosim_scenario(scenario: Any, *, workdir: str | Path | None = None, keep_fmu
         An FMU could not be built, or refused a call or a step.
 
     """
+    if commands_from not in ("fmu", "python"):
+        raise ParameterError(f"commands_from = {commands_from!r}: must be 'fmu' or 'python'")
     if scenario.sweep is not None:
         raise ParameterError(f"{scenario.path}: has a [sweep] table; a co-simulation runs one plant (give a "
                              "scenario without [sweep])")
@@ -173,7 +180,7 @@ def cosim_scenario(scenario: Any, *, workdir: str | Path | None = None, keep_fmu
             raise CosimError(f"building the FMUs: {problem}") from None
         tick("build FMUs", 1, 1)
         loop, steps, twin_gap = _master(scenario, design, point, y0, work,
-                                        lambda d, n: tick("co-simulation", d, n))
+                                        lambda d, n: tick("co-simulation", d, n), commands_from)
         if keep_fmus is not None:
             import shutil
 
@@ -216,24 +223,31 @@ class _Cycles:
             row[column] = fields[name] - (before[name] if before is not None and name not in _EXTREMES else 0.0)
         return row
 
-    def after_advance(self, t: float) -> None:
+    def after_advance(self, t: float, duration: float) -> None:
+        """Log the rows of the advance that ended at ``t`` and integrated ``duration``."""
         completed, now = self._read()
-        if completed == self.completed + 1:
+        closed = completed - self.completed
+        # A call that ends exactly on a cycle's end closes that cycle at the start of the next call: then the cycle
+        # open before this advance got nothing from it, and one more cycle than it crossed is completed.
+        untouched = (self.open["duration"] > 0 and closed >= 1
+                     and abs(duration - (self._cycle("last")["duration"] if closed == 2 else 0.0)
+                             - now["duration"]) <= 1e-12 * duration)
+        if closed == 1 or (closed == 2 and untouched):
             last = self._cycle("last")
             same = self.open["duration"] > 0 and self.open["index"] == last["index"]
             row = self._row(last, self.open if same else None)
-            if row[kernel.F_DURATION] > 0:  # not a call that ended exactly on the cycle's end
+            if row[kernel.F_DURATION] > 0:  # not the cycle that a call ended exactly on
                 self.rows.append(row)
             if now["duration"] > 0:
                 self.rows.append(self._row(now, None))
-        elif completed == self.completed:
+        elif closed == 0:
             if now["duration"] > 0:
                 same = self.open["duration"] > 0 and self.open["index"] == now["index"]
                 self.rows.append(self._row(now, self.open if same else None))
         else:
-            raise CosimError(f"the plant FMU completed {completed - self.completed} PWM cycles in one "
-                             f"communication step ending at t = {t:g} s; the master handles at most one (give a "
-                             "controller.sample_time_s of at most one PWM cycle)")
+            raise CosimError(f"the plant FMU completed {closed} PWM cycles in one communication step ending at "
+                             f"t = {t:g} s; the master can log at most one (give a controller.sample_time_s of at "
+                             "most one PWM cycle)")
         self.completed, self.open = completed, now
 
     def table(self) -> np.ndarray:
@@ -241,7 +255,7 @@ class _Cycles:
 
 
 def _master(scenario: Any, design: Any, point: Any, y0: list[float], work: Path,
-            progress: Callable[[int, int], None]) -> tuple[LoopResult, int, float]:
+            progress: Callable[[int, int], None], commands_from: str) -> tuple[LoopResult, int, float]:
     """Run the FMI master's loop (see the module docstring).
 
     Returns the run as the loop's result, the plant FMU's step count, and the largest difference between the
@@ -265,8 +279,11 @@ def _master(scenario: Any, design: Any, point: Any, y0: list[float], work: Path,
     cols = {name: np.full(n + 1, math.nan) for name in names}
     cols["t"][0], cols["reference"][0] = 0.0, scenario.reference.value(0.0)
     cols["command"][0], cols["status"][0] = point.command, 0
-    monitor = copy.deepcopy(design.estimator) if design.controller is design.law else None
-    twin = DelayedFeedback(copy.deepcopy(design.controller), y0)
+    # twins rebuilt from their files (a casadi solver does not copy), at the state the design was reset to
+    monitor = None
+    if design.estimator is not None and design.controller is design.law:
+        monitor = block_from_dict(design.estimator.to_dict())
+    twin = DelayedFeedback(block_from_dict(design.controller.to_dict()), y0)
     twin_gap = 0.0
     ctrl = plant = None
     steps = 0
@@ -302,8 +319,9 @@ def _master(scenario: Any, design: Any, point: Any, y0: list[float], work: Path,
                     raise CosimError(f"the plant FMU's fmi2DoStep from t = {a:g} to {b:g} s failed ({exc}; plant "
                                      f"status {code})") from None
                 steps += 1
-                sums += plant.reals(_SUMS)
-                cycles.after_advance(b)
+                advance = plant.reals(_SUMS)
+                sums += advance
+                cycles.after_advance(b, advance[0])
                 a = b
             samples = {}
             for sensor, prefix in _SENSORS:
@@ -319,7 +337,10 @@ def _master(scenario: Any, design: Any, point: Any, y0: list[float], work: Path,
             new_command = float(ctrl.reals(("sleeve_command",))[0])
             if monitor is not None:
                 cols["flow_estimated"][i + 1] = monitor.step(command, y)
-            twin_gap = max(twin_gap, abs(twin.step(r, y) - new_command))
+            twin_command = twin.step(r, y)
+            twin_gap = max(twin_gap, abs(twin_command - new_command))
+            if commands_from == "python":
+                new_command = twin_command
             if "estimate" in twin.info:
                 cols["flow_estimated"][i + 1] = twin.info["estimate"]
             duration_k = sums[0]
@@ -358,8 +379,8 @@ def _master(scenario: Any, design: Any, point: Any, y0: list[float], work: Path,
 
 
 #: The timeseries columns the comparison reports (flow_estimated is NaN where no estimator runs).
-COMPARED_COLUMNS = ("flow_true", "flow_measured", "command", "sleeve_position", "pump_pressure", "load_pressure",
-                    "flow_estimated")
+COMPARED_COLUMNS = ("flow_true", "flow_measured", "pressure_measured", "command", "sleeve_position", "pump_pressure",
+                    "load_pressure", "flow_estimated")
 
 
 def compare_runs(cosim: ScenarioResult, reference: ScenarioResult) -> dict[str, Any]:
