@@ -95,7 +95,11 @@ def fit_model(points: list[dict[str, Any]], period: float, order: int, guess: di
         if meter and len(start) == n_model:
             start = np.r_[start, p0[-1]]
         p0 = np.clip(start, np.array(lo) + 1e-12, np.array(hi) - 1e-12)
-    sol = least_squares(residual, p0, bounds=(lo, hi), x_scale="jac", max_nfev=200)
+    # Converged to the minimum, not to least_squares' default 1e-8 tolerances: stopped there the coefficients sit
+    # 3e-6 from the minimum, and where they stop moves with the numpy/scipy release (the shipped model, made with
+    # an older one, was 1.6e-6 off a fresh fit under scipy 1.17). At 1e-12 a fit takes 7-125 evaluations.
+    sol = least_squares(residual, p0, bounds=(lo, hi), x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
+                        max_nfev=1000)
     label = f"identified, order {order}" + (" + actuator" if actuator else "") + (
         f" + the plant's actuator ({fixed_actuator[0]:g} Hz)" if fixed_actuator and not actuator else "") + (
         f" and PWM edge ({fixed_edge:.3f} of the cycle)" if fixed_edge is not None else "")
