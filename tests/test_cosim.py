@@ -68,7 +68,7 @@ def test_the_cosimulation_meets_the_delayed_loop(pair):
         assert a["recovery_time_s"] == b["recovery_time_s"]
         assert a["peak_error_lpm"] == pytest.approx(b["peak_error_lpm"], abs=1e-4)
     # the controller FMU against its Python twin, fed the same samples: a few ulps (the NMPC: 5e-17 m)
-    assert cosim.metrics["cosim"]["command_vs_python_max_m"] <= 1e-14
+    assert cosim.metrics["cosim"]["command_vs_python_max_mm"] <= 1e-11
     assert cosim.metrics["feedback_delay_samples"] == 1 and delayed.metrics["feedback_delay_samples"] == 1
 
 
@@ -150,8 +150,12 @@ def test_pwmctl_cosim_writes_one_runs_complete_set(tmp_path, capsys):
 
     for name in ("controller.fmu", "plant.fmu"):
         assert validate_fmu(str(out / name)) == [], name
+    # the columns pwmctl run writes, in its units
+    reference = tmp_path / "run.csv"
+    run_scenario(load_scenario(builtin_scenario("setpoint-step"))).loop.write_csv(str(reference))
     header = (out / "timeseries.csv").read_text().splitlines()[0]
-    assert header.startswith("t_s,")
+    assert header == reference.read_text().splitlines()[0]
+    assert header.startswith("time_s,reference_lpm,load_flow_true_lpm,")
 
 
 @pytest.mark.parametrize("argv, expected", [

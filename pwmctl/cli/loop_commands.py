@@ -418,6 +418,7 @@ def _cmd_cosim(args: argparse.Namespace) -> int | None:
     from pwmctl.closedloop.scenario_file import load_scenario
     from pwmctl.export.cosim import CosimError, compare_runs, cosim_scenario
     from pwmctl.output import write_outputs
+    from pwmctl.params import LPM, MM
     from pwmctl.reports.scenario import scenario_report_writers
 
     if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
@@ -472,6 +473,6 @@ def _cmd_cosim(args: argparse.Namespace) -> int | None:
                            ("pwmctl run (no delay)", "against_pwmctl_run")):
             c = comparison[key]
             print(f"  against {label}: metrics within {c['max_relative_metric_difference']:.2g} relative; "
-                  f"flow within {c['timeseries']['flow_true']:.2g} m^3/s, command within "
-                  f"{c['timeseries']['command']:.2g} m")
+                  f"flow within {c['timeseries']['flow_true'] / LPM:.2g} L/min, command within "
+                  f"{c['timeseries']['command'] / MM:.2g} mm")
     return None

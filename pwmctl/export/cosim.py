@@ -45,7 +45,7 @@ from pwmctl.closedloop.runner import (
     scenario_metrics,
     start_point,
 )
-from pwmctl.params import ParameterError
+from pwmctl.params import MM, ParameterError
 from pwmctl.rig import kernel
 from pwmctl.rig.sensors import readout
 
@@ -189,7 +189,7 @@ def cosim_scenario(scenario: Any, *, workdir: str | Path | None = None, keep_fmu
     metrics = scenario_metrics(scenario, design, point, loop)
     metrics["feedback_delay_samples"] = 1
     metrics["cosim"] = {"controller_fmu": "pwmctl_ctrl", "plant_fmu": "pwmctl_plant", "plant_steps": steps,
-                        "command_vs_python_max_m": twin_gap}
+                        "command_vs_python_max_mm": twin_gap / MM}
     return ScenarioResult(scenario=scenario, design=design, loop=loop, metrics=metrics,
                           controller_file=controller_file, initial=point)
 

@@ -71,6 +71,12 @@ METRIC_LABELS = {
     "gain_margin_db": "gain margin [dB]",
     "bandwidth_hz": "bandwidth [Hz]",
     "sensor_time_constant_s": "meter lag in the loop [s]",
+    "feedback_delay_samples": "feedback delay beyond pwmctl run's [samples]",
+    "cosim": "co-simulation",
+    "controller_fmu": "controller FMU",
+    "plant_fmu": "plant FMU",
+    "plant_steps": "plant FMU steps",
+    "command_vs_python_max_mm": "controller FMU against its Python twin, largest command difference [mm]",
 }
 
 #: The tuning's achieved loop properties, in the order the page shows them near its top.
@@ -323,6 +329,11 @@ def scenario_report_html(result: Any, figures: list[RenderedFigure] | None = Non
                                 num("steady-state error", "steady_state_error_pct", " %"),
                                 num("IAE", "iae", " (L/min) s"), num("ripple", "load_flow_ripple_lpm", " L/min")])
                    + ".")
+    if "cosim" in m:  # pwmctl cosim: the exported controller FMU against the exported plant FMU
+        intro = escape("Co-simulation: the exported controller FMU against the exported plant FMU, the controller "
+                       f"acting on the samples {m.get('feedback_delay_samples', 1)} sample late (no direct "
+                       "feedthrough). ") + intro
+        return document(f"Co-simulation: {sc.name}", parts, intro)
     return document(f"Scenario run: {sc.name}", parts, intro)
 
 
