@@ -354,18 +354,20 @@ def test_fixed_steps_bound_the_steps_per_cycle_and_converge_to_the_adaptive_solu
     assert np.all(bad.status == BAD) and not bad.changed.any()
 
 
-@pytest.mark.parametrize("name", ["setpoint-step", "load-disturbance", "shaft-speed-change"])
+@pytest.mark.parametrize("name", ["setpoint-step", "setpoint-step-mpc", "setpoint-step-nmpc", "load-disturbance",
+                                  "load-disturbance-nmpc", "sensor-dropout", "shaft-speed-change"])
 def test_a_shipped_scenarios_command_history_agrees_with_the_kernel(name, tmp_path, rig_harness):
     """The sleeve commands a closed-loop run gave (pwmctl run), with the scenario's needle and pump-speed steps,
-    through the C and the kernel: the same states, cycle means and volumes (every scenario's PI runs here; the
-    MPC, NMPC and Monte Carlo ones drive the plant through the same calls with other commands)."""
+    through the C and the kernel: the same states, cycle means and volumes. Every shipped scenario but the Monte
+    Carlo study, whose 200 plants are drawn around the same preset and driven through the same calls."""
     from pwmctl.cli import main
     from pwmctl.closedloop.builtin import builtin_scenario as scenario_path
+    from pwmctl.closedloop.loop import PLANT_DISTURBANCES
     from pwmctl.closedloop.scenario_file import load_scenario
     from pwmctl.export.plant_harness import scenario_rows
 
     scenario = load_scenario(scenario_path(name))
-    assert main(["run", str(scenario_path(name)), "--out", str(tmp_path / "run"), "--quiet"]) == 0
+    assert main(["run", str(scenario_path(name)), "--out", str(tmp_path / "run"), "--quiet", "--no-limit"]) == 0
     table = np.genfromtxt(tmp_path / "run" / "timeseries.csv", delimiter=",", names=True)
     rows = scenario_rows(scenario, table["time_s"], table["sleeve_command_mm"] * MM)
     assert rows.shape[0] >= scenario.duration / RIG.cycle_period - 1
@@ -374,5 +376,5 @@ def test_a_shipped_scenarios_command_history_agrees_with_the_kernel(name, tmp_pa
     start = periodic_start(params, float(rows[0, 1]))
     c, py = harness.run(start, rows), kernel_replay(params, start, rows)
     check_agree(c, py)
-    if scenario.disturbances:  # the disturbance is in the rows, and moved the plant
+    if any(d.kind in PLANT_DISTURBANCES for d in scenario.disturbances):  # in the rows (a sensor's is not)
         assert np.any(rows[:, 3:] != 0.0)
