@@ -27,28 +27,27 @@ from pwmctl.closedloop.metrics import cycle_ripple
 from pwmctl.closedloop.runner import run_scenario
 from pwmctl.closedloop.scenario_file import load_scenario
 from pwmctl.export.cosim import compare_runs, cosim_scenario
-from pwmctl.params import LPM, MM
 from pwmctl.reports.scenario import ripple_band
 from pwmctl.rig import kernel
 
 #: Every shipped scenario that runs one plant (monte-carlo-robustness is a study of 200).
 SCENARIOS = ("setpoint-step", "setpoint-step-mpc", "setpoint-step-nmpc", "load-disturbance",
              "load-disturbance-nmpc", "sensor-dropout", "shaft-speed-change")
-#: Timeseries agreement with the FMU's commands (SI): 1e-5 of the flow (8e-5 m^3/s) and of the pressures (100 bar);
-#: the samples are quantized (0.01 L/min, 0.1 bar), so they agree exactly but where a sample sits on a step's edge.
-TOLERANCE = {"flow_true": 1e-9, "flow_estimated": 1e-9, "command": 1e-15, "sleeve_position": 1e-9,
-             "pump_pressure": 1e3, "load_pressure": 1e3, "flow_measured": 0.0, "pressure_measured": 0.0}
+#: Timeseries agreement with the FMU's commands (SI), about 10 times the largest difference measured on the seven
+#: scenarios: flows 3e-11 m^3/s, sleeve 2.7e-10 m, pressures 7.6 Pa, commands 5e-17 m (the NMPC's). The samples the
+#: controllers read are the same bits (their quantization steps, 0.01 L/min and 0.1 bar, were never straddled).
+TOLERANCE = {"flow_true": 3e-10, "flow_estimated": 1e-15, "command": 5e-16, "sleeve_position": 3e-9,
+             "pump_pressure": 100.0, "load_pressure": 100.0, "flow_measured": 0.0, "pressure_measured": 0.0}
+#: Metrics: times (rise, settling, recovery) are whole samples and equal; the rest within 5e-5 relative, ten times
+#: the largest measured (the MPC's steady-state error, 4.5e-6).
+METRIC_RELATIVE = 5e-5
 
 
-def metric_tolerance(key: str) -> float:
-    """How far a metric may move with the plant's 1e-7: times are whole samples, the rest in their own units."""
-    if key.endswith("_s") and key != "sample_time_s":
+def metric_bound(key: str, reference: float | None) -> float:
+    """How far a metric may move with the plant's last bits: 0 for times, else relative."""
+    if reference is None or (key.endswith("_s") and key != "sample_time_s"):
         return 0.0
-    if key.endswith("_pct"):
-        return 1e-2  # percentage points
-    if key.endswith("_lpm"):
-        return 1e-4
-    return 1e-4  # efficiency, IAE [(L/min) s], counts (exact)
+    return METRIC_RELATIVE * max(abs(reference), 1e-12)
 
 
 @pytest.fixture(scope="module", params=SCENARIOS)
@@ -63,10 +62,8 @@ def test_the_cosimulation_meets_the_delayed_loop(pair):
     for name, bound in TOLERANCE.items():
         assert c["timeseries"][name] <= bound, (scenario.name, name, c["timeseries"][name])
     for key, row in c["metrics"].items():
-        assert row["difference"] <= metric_tolerance(key), (scenario.name, key, row)
-    for a, b in zip(cosim.metrics["disturbances"], delayed.metrics["disturbances"], strict=True):
-        assert a["recovery_time_s"] == b["recovery_time_s"]
-        assert a["peak_error_lpm"] == pytest.approx(b["peak_error_lpm"], abs=1e-4)
+        assert row["difference"] <= metric_bound(key, row["run"]), (scenario.name, key, row)
+    assert any(key.startswith(("steps[", "disturbances[")) for key in c["metrics"]), "the nested metrics compared"
     # the controller FMU against its Python twin, fed the same samples: a few ulps (the NMPC: 5e-17 m)
     assert cosim.metrics["cosim"]["command_vs_python_max_mm"] <= 1e-11
     assert cosim.metrics["feedback_delay_samples"] == 1 and delayed.metrics["feedback_delay_samples"] == 1
@@ -169,21 +166,88 @@ def test_pwmctl_cosim_refuses_in_one_line(argv, expected, capsys, tmp_path):
     assert not (tmp_path / "x").exists()
 
 
-def test_without_gcc_pwmctl_cosim_says_so_in_one_line(tmp_path, monkeypatch, capsys):
-    import pwmctl.export.fmu as fmu
+def scenario_file(tmp_path, text_edit):
+    """A copy of setpoint-step.toml changed by ``text_edit`` (its model is the built-in one, found anywhere)."""
+    text = text_edit(builtin_scenario("setpoint-step").read_text())
+    path = tmp_path / "edited.toml"
+    path.write_text(text)
+    return path
 
-    monkeypatch.setattr(fmu.shutil, "which", lambda name: None)  # no gcc on the path
-    assert main(["cosim", "setpoint-step", "--out", str(tmp_path / "x"), "--quiet"]) == 2
+
+@pytest.mark.parametrize("edit, expected", [
+    (lambda t: t.replace("[controller]\n", "[controller]\nsample_time_s = 0.03333333333333333\n"),
+     "controller.sample_time_s = 0.0333333 is longer than the PWM cycle (0.0166667 s) at the plant's valve speed"),
+    (lambda t: t + '\n[[disturbances]]\nkind = "valve_speed"\nat_s = 1.0\nvalve_speed_rpm = 2050.0\n',
+     "disturbances[0].valve_speed_rpm = 2050"),
+])
+def test_what_the_master_cannot_log_is_refused_before_the_fmus_are_built(edit, expected, tmp_path, capsys,
+                                                                        monkeypatch):
+    import pwmctl.export.cosim as cosim
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("built an FMU for a run that is refused")
+
+    monkeypatch.setattr(cosim, "build_fmu", no_build)
+    path = scenario_file(tmp_path, edit)
+    assert main(["run", str(path), "--no-limit", "--quiet", "--json"]) == 0  # pwmctl run has no such limit
+    capsys.readouterr()
+    assert main(["cosim", str(path), "--out", str(tmp_path / "x"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
-    assert "gcc" in err and len(err.splitlines()) == 1
+    assert expected in err and "at most one cycle" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "x").exists()
 
 
-def test_units_at_the_edge_are_the_runs():
+@pytest.mark.parametrize("missing", ["gcc", "fmpy"])
+def test_without_its_tools_pwmctl_cosim_says_so_at_once_in_one_line(missing, tmp_path, monkeypatch, capsys):
+    import pwmctl.export.cosim as cosim
+    import pwmctl.export.fmu as fmu
+
+    if missing == "gcc":
+        monkeypatch.setattr(fmu.shutil, "which", lambda name: None)
+    else:
+        monkeypatch.setattr(fmu, "find_spec", lambda name: None)
+    monkeypatch.setattr(cosim, "design_controller", lambda s: pytest.fail("designed before checking the tools"))
+    assert main(["cosim", "setpoint-step", "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "pwmctl cosim" in err and missing.replace("fmpy", "pip install 'pwmctl[fmu]'") in err
+    assert len(err.splitlines()) == 1 and "--target" not in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_pwmctl_cosim_json_and_an_out_that_is_a_file(tmp_path, capsys):
+    assert main(["cosim", "setpoint-step", "--json", "--quiet"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["feedback_delay_samples"] == 1 and data["cosim"]["plant_steps"] == 180
+    assert 3.0 < data["overshoot_pct"] < 6.0
+    (tmp_path / "file").write_text("x")
+    assert main(["cosim", "setpoint-step", "--out", str(tmp_path / "file"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "file" in err and len(err.splitlines()) == 1
+    assert (tmp_path / "file").read_text() == "x"
+
+
+def test_on_the_measurement_the_estimator_watches_as_in_the_loop():
+    """A PI on the meter with the estimator beside it (no shipped scenario runs so): the monitor's path."""
+    base = load_scenario(builtin_scenario("setpoint-step"))
+    scenario = dataclasses.replace(base, controller=dataclasses.replace(base.controller, feedback="measurement"),
+                                   duration=1.5)
+    cosim = cosim_scenario(scenario, commands_from="python")
+    delayed = run_scenario(scenario, delay_samples=1)
+    estimate = cosim.loop.samples["flow_estimated"]
+    assert np.isfinite(estimate[1:]).all()
+    np.testing.assert_array_equal(estimate, delayed.loop.samples["flow_estimated"])
+    np.testing.assert_array_equal(cosim.loop.samples["command"], delayed.loop.samples["command"])
+
+
+def test_a_metric_one_run_has_and_the_other_has_not_differs_by_infinity():
     scenario = load_scenario(builtin_scenario("setpoint-step"))
     cosim = cosim_scenario(scenario)
-    s = cosim.loop.samples
-    assert 3.0 * LPM < np.nanmean(s["flow_true"]) < 8.0 * LPM
-    assert 0.0 <= np.min(s["command"]) and np.max(s["command"]) <= scenario.params.full_stroke + 1e-12
-    assert math.isfinite(cosim.metrics["iae"])
-    assert np.max(s["sleeve_position"]) < 30 * MM
+    other = dataclasses.replace(cosim, metrics={**cosim.metrics, "settling_time_s": None})
+    c = compare_runs(cosim, other)
+    assert c["metrics"]["settling_time_s"]["difference"] == math.inf
+    assert c["max_relative_metric_difference"] == math.inf
+    assert c["metrics"]["steps[0].rise_time_s"]["difference"] == 0.0
+    # the columns the plant FMU does not report are NaN, not zeros that look like numbers
+    table = cosim.loop.cycle_table
+    assert np.isnan(table[:, kernel.F_STEPS]).all() and np.isfinite(table[:, kernel.F_LOAD_ENERGY]).all()
+    assert cosim.loop.samples["command"][0] == cosim.initial.command

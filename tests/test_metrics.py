@@ -62,6 +62,30 @@ def test_iae_of_a_first_order_step_is_step_times_tau():
     assert m["efficiency"] == pytest.approx(0.8)
 
 
+def test_the_efficiency_window_does_not_turn_on_the_last_bit_of_a_row_ending_at_its_start():
+    """Rows of T, the window's start (3/4 of 16 T) on a row's end: a row counts by its middle, so the durations'
+    last bits (a co-simulation's rows are differences of sums) do not move it in or out."""
+    t = np.arange(0, 17) * T
+    samples = {k: np.full(t.size, math.nan) for k in ("flow_measured", "pressure_measured", "flow_estimated",
+                                                      "command", "sleeve_position", "pump_pressure",
+                                                      "load_pressure", "solve_time")}
+    samples.update(t=t, reference=np.full(t.size, LPM), flow_true=np.full(t.size, LPM), status=np.zeros(t.size))
+    efficiencies = []
+    for row, nudge in ((None, 0), (11, -1), (11, 1), (15, -1), (15, 1)):  # the row ending at 12 T, the last
+        table = np.zeros((16, kernel.N_FULL_STATS))
+        table[:, kernel.F_DURATION] = T
+        if row is not None:
+            table[row, kernel.F_DURATION] = np.nextafter(T, T + nudge)
+        table[:, kernel.F_PUMP_ENERGY] = 1.0
+        table[:, kernel.F_LOAD_ENERGY] = np.where(np.arange(16) < 12, 0.5, 0.9)
+        table[:, kernel.F_CYCLE] = np.arange(16)
+        result = LoopResult(samples=samples, cycle_table=table, params=preset("omara-rig"), sample_time=T,
+                            stroke=(0.0, 0.02), rate_limit=1.0,
+                            events=[{"event": "constraint check", "violations": 0}])
+        efficiencies.append(loop_metrics(result, [], [])["efficiency"])
+    assert efficiencies == [pytest.approx(0.9, abs=1e-12)] * 5  # the last four rows, whatever the bits
+
+
 def test_interval_reference_is_the_value_held_over_each_interval():
     r = np.array([1.0, 1.0, 2.0, 2.0, 3.0])
     np.testing.assert_array_equal(interval_reference(r), [1.0, 1.0, 1.0, 2.0, 2.0])

@@ -153,6 +153,16 @@ def read_samples(mf: Any, mp: Any, disturbances: Sequence[LoopDisturbance], inte
     return flow, pressure
 
 
+def constraint_violations(command: np.ndarray, stroke: tuple[float, float], rate_limit: float,
+                          sample_time: float) -> int:
+    """Count the samples whose command leaves the stroke or moves faster than ``rate_limit`` [m/s]."""
+    lo, hi = stroke
+    tol = 1e-9 * max(abs(hi), 1.0) if math.isfinite(hi) else 0.0
+    du = np.abs(np.diff(command))
+    return int(np.sum((command < lo - tol) | (command > hi + tol))
+               + np.sum(du > rate_limit * sample_time * (1 + 1e-9) + 1e-15))
+
+
 def run_loop(params: ValveParams, controller: Any, reference: Callable[[float], float], duration: float, *,
              state: np.ndarray, command: float, flow_sensor: FlowSensorParams, pressure_sensor: PressureSensorParams,
              disturbances: Sequence[LoopDisturbance] = (), seed: int = 0, estimator: Any = None,
@@ -295,10 +305,7 @@ def run_loop(params: ValveParams, controller: Any, reference: Callable[[float], 
     for name in ("flow_true", "sleeve_position", "pump_pressure", "load_pressure"):
         cols[name][0] = cols[name][1]
     lo, hi = stroke if stroke is not None else (-math.inf, math.inf)
-    u = cols["command"]
-    du = np.abs(np.diff(u))
-    tol = 1e-9 * max(abs(hi), 1.0) if math.isfinite(hi) else 0.0
-    viol = int(np.sum((u < lo - tol) | (u > hi + tol)) + np.sum(du > rate_limit * Ts * (1 + 1e-9) + 1e-15))
+    viol = constraint_violations(cols["command"], (lo, hi), rate_limit, Ts)
     events.append({"t": duration, "event": "constraint check", "violations": viol})
     return LoopResult(samples=cols, cycle_table=np.concatenate(tables), params=params, sample_time=Ts,
                       stroke=(lo, hi), rate_limit=rate_limit, events=events)

@@ -289,7 +289,6 @@ def initial_point(scenario: Any, model: LinearModel, *, tol: float = 2e-3, max_i
                         load_flow=sol["mean_load_flow_lpm"] * LPM)
 
 
-@single_threaded_blas
 class DelayedFeedback:
     """A controller fed its samples ``delay`` steps late: ``step(r, y_k)`` runs the block on (r, y_{k-delay}).
 
@@ -357,6 +356,7 @@ def scenario_metrics(scenario: Any, design: Design, point: Any, loop: LoopResult
     return metrics
 
 
+@single_threaded_blas
 def run_scenario(scenario: Any, *, design: Design | None = None,
                  progress: Callable[[str, int, int], None] | None = None, limit: bool = False,
                  delay_samples: int = 0) -> ScenarioResult:

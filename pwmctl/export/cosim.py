@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -37,7 +38,14 @@ from typing import Any
 import numpy as np
 
 from controllers.base import block_from_dict
-from pwmctl.closedloop.loop import PLANT_DISTURBANCES, LoopDisturbance, LoopResult, read_samples, sample_instant
+from pwmctl.closedloop.loop import (
+    PLANT_DISTURBANCES,
+    LoopDisturbance,
+    LoopResult,
+    constraint_violations,
+    read_samples,
+    sample_instant,
+)
 from pwmctl.closedloop.runner import (
     DelayedFeedback,
     ScenarioResult,
@@ -50,7 +58,8 @@ from pwmctl.rig import kernel
 from pwmctl.rig.sensors import readout
 
 from .c import generate_c
-from .fmu import FmuError, build_fmu, operating_outputs
+from .fmu import FmuError, build_fmu, fmi_headers, fmu_compiler, operating_outputs
+from .plant_c import STATUS
 from .plant_fmu import VR_STATUS, build_plant_fmu
 
 #: The plant FMU's input for each plant disturbance kind.
@@ -71,30 +80,37 @@ class CosimError(Exception):
     """A co-simulation failed: an FMU could not be built, or refused a call or a step."""
 
 
-def _call(what: str, t: float, function: Callable[..., Any], *args: Any) -> Any:
+def _call(what: str, t: float | None, function: Callable[..., Any], *args: Any) -> Any:
     """Call an FMU function; an FMPy exception (a status above fmi2Warning) becomes one :class:`CosimError`."""
     try:
         return function(*args)
-    except Exception as exc:  # FMPy's FMICallException, or OSError from the library
-        raise CosimError(f"{what} at t = {t:g} s failed: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - FMPy's FMICallException, OSError from the library, a bad file
+        when = "" if t is None else f" at t = {t:g} s"
+        raise CosimError(f"{what}{when} failed: {' '.join(str(exc).split())}") from None
 
 
 class _Slave:
-    """An FMU2Slave from instantiation to free, its variables by name."""
+    """An FMU2Slave from instantiation to free, its variables by name; every call's failure a :class:`CosimError`."""
 
     def __init__(self, path: Path, name: str, duration: float, unzip: Path) -> None:
         from fmpy import extract, read_model_description
         from fmpy.fmi2 import FMU2Slave
 
-        md = read_model_description(str(path))
-        directory = extract(str(path), unzipdir=str(unzip / name))
         self.name = name
+        self._live = False
+        md = _call(f"reading the {name} FMU", 0.0, read_model_description, str(path))
+        directory = _call(f"unpacking the {name} FMU", 0.0, lambda: extract(str(path), unzipdir=str(unzip / name)))
         self.vr = {v.name: v.valueReference for v in md.modelVariables}
-        self.fmu = FMU2Slave(guid=md.guid, unzipDirectory=directory,
-                             modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
-        self.fmu.instantiate()
+        self.fmu = _call(f"loading the {name} FMU", 0.0, lambda: FMU2Slave(
+            guid=md.guid, unzipDirectory=directory, modelIdentifier=md.coSimulation.modelIdentifier,
+            instanceName=name))
+        _call(f"the {name} FMU's fmi2Instantiate", 0.0, self.fmu.instantiate)
         self._live = True
-        _call(f"the {name} FMU's initialization", 0.0, self._initialize, duration)
+        try:
+            _call(f"the {name} FMU's initialization", 0.0, self._initialize, duration)
+        except CosimError:
+            self.close()
+            raise
 
     def _initialize(self, duration: float) -> None:
         self.fmu.setupExperiment(startTime=0.0, stopTime=duration)
@@ -102,21 +118,54 @@ class _Slave:
         self.fmu.exitInitializationMode()
 
     def reals(self, names: tuple[str, ...]) -> list[float]:
-        return self.fmu.getReal([self.vr[n] for n in names])
+        return _call(f"reading the {self.name} FMU's {', '.join(names)}", None, self.fmu.getReal,
+                     [self.vr[n] for n in names])
 
     def integers(self, names: tuple[str, ...]) -> list[int]:
-        return self.fmu.getInteger([self.vr[n] for n in names])
+        return _call(f"reading the {self.name} FMU's {', '.join(names)}", None, self.fmu.getInteger,
+                     [self.vr[n] for n in names])
 
-    def set_reals(self, values: dict[str, float]) -> None:
-        self.fmu.setReal([self.vr[n] for n in values], list(values.values()))
+    def set_reals(self, values: dict[str, float], t: float) -> None:
+        _call(f"setting the {self.name} FMU's {', '.join(values)}", t, self.fmu.setReal,
+              [self.vr[n] for n in values], list(values.values()))
 
     def close(self) -> None:
+        """Terminate and free the instance, once; a failure here is not the run's (it has ended or failed)."""
         if self._live:
             self._live = False
             try:
                 self.fmu.terminate()
-            finally:
+            except Exception:  # noqa: BLE001 - an instance that failed may refuse fmi2Terminate
+                pass
+            try:
                 self.fmu.freeInstance()
+            except Exception:  # noqa: BLE001
+                pass
+
+
+def check_cosim(scenario: Any, sample_time: float) -> None:
+    """Refuse, in one line, what the master cannot run: a sweep, or a sample longer than a PWM cycle.
+
+    The master rebuilds the loop's cycle table from the plant FMU's last completed and open cycle, so a
+    communication step may complete at most one cycle (two where the previous step ended exactly on a cycle's end):
+    the controller's sample must not be longer than the PWM cycle at the fastest valve speed the scenario reaches.
+    """
+    from pwmctl.closedloop.loop import _constants
+
+    if scenario.sweep is not None:
+        raise ParameterError(f"{scenario.path}: has a [sweep] table; a co-simulation runs one plant (give a "
+                             "scenario without [sweep])")
+    speeds = [(None, "the plant's valve speed")] + [
+        (d.value, f"disturbances[{i}].valve_speed_rpm = {d.value * 60 / (2 * math.pi):g}")
+        for i, d in enumerate(scenario.disturbances) if d.kind == "valve_speed"]
+    for speed, where in speeds:
+        k = _constants(scenario.params, None, None, speed)
+        period = 2 * math.pi / (k[kernel.VALVE_SPEED] * k[kernel.CYCLES_PER_REV])
+        if sample_time > period * (1 + 1e-9):
+            raise ParameterError(f"{scenario.path}: controller.sample_time_s = {sample_time:g} is longer than the "
+                                 f"PWM cycle ({period:g} s) at {where}: pwmctl cosim steps the plant FMU once per "
+                                 "sample and logs at most one PWM cycle a step; give a sample time of at most one "
+                                 "cycle (pwmctl run has no such limit)")
 
 
 def cosim_scenario(scenario: Any, *, workdir: str | Path | None = None, keep_fmus: str | Path | None = None,
@@ -154,14 +203,19 @@ def cosim_scenario(scenario: Any, *, workdir: str | Path | None = None, keep_fmu
     if commands_from not in ("fmu", "python"):
         raise ParameterError(f"commands_from = {commands_from!r}: must be 'fmu' or 'python'")
     if scenario.sweep is not None:
-        raise ParameterError(f"{scenario.path}: has a [sweep] table; a co-simulation runs one plant (give a "
-                             "scenario without [sweep])")
+        check_cosim(scenario, math.inf)
+    try:  # the tools first: a refusal after the design's seconds helps nobody
+        fmi_headers("pwmctl cosim")
+        fmu_compiler("pwmctl cosim")
+    except FmuError as exc:
+        raise CosimError(str(exc)) from None
     def tick(stage: str, done: int, total: int) -> None:
         if progress is not None:
             progress(stage, done, total)
 
     tick("design", 0, 1)
     design = design_controller(scenario)
+    check_cosim(scenario, float(design.controller.sample_time))
     tick("design", 1, 1)
     tick("settle", 0, 1)
     point, y0 = start_point(scenario, design)
@@ -217,7 +271,7 @@ class _Cycles:
         return self.slave.integers(("cycles_completed",))[0], self._cycle("open")
 
     def _row(self, fields: dict[str, float], before: dict[str, float] | None) -> np.ndarray:
-        row = np.zeros(kernel.N_FULL_STATS)
+        row = np.full(kernel.N_FULL_STATS, math.nan)  # the columns the FMU does not report (steps, valve flow...)
         row[kernel.F_CYCLE] = fields["index"]
         for name, column in _CYCLE_COLUMNS.items():
             row[column] = fields[name] - (before[name] if before is not None and name not in _EXTREMES else 0.0)
@@ -287,6 +341,7 @@ def _master(scenario: Any, design: Any, point: Any, y0: list[float], work: Path,
     twin_gap = 0.0
     ctrl = plant = None
     steps = 0
+    events: list[dict[str, Any]] = []
     try:
         ctrl = _Slave(work / "controller.fmu", "controller", duration, work)
         plant = _Slave(work / "plant.fmu", "plant", duration, work)
@@ -299,25 +354,33 @@ def _master(scenario: Any, design: Any, point: Any, y0: list[float], work: Path,
         for i in range(n):
             t_next = sample_instant(i + 1, Ts, fs, ps)
             r = scenario.reference.value(t_next)
-            ctrl.set_reals({"reference_flow": r, "measured_flow": float(y[0]), "pump_pressure": float(y[1])})
-            plant.set_reals({"sleeve_command": command})
+            ctrl.set_reals({"reference_flow": r, "measured_flow": float(y[0]), "pump_pressure": float(y[1])}, t)
+            plant.set_reals({"sleeve_command": command}, t)
+            started = time.perf_counter()
             _call("the controller FMU's fmi2DoStep", t, ctrl.fmu.doStep, t, t_next - t)
+            cols["solve_time"][i + 1] = time.perf_counter() - started  # the C's step, with FMPy's call around it
             sums = np.zeros(len(_SUMS))
             a = t
             while a < t_next - 1e-12 * Ts:
                 while change < len(plant_changes) and plant_changes[change][0] <= a + 1e-12 * Ts:
                     _, kind, value = plant_changes[change]
-                    plant.set_reals({_DISTURBANCE_INPUT[kind]: value})
+                    plant.set_reals({_DISTURBANCE_INPUT[kind]: value}, a)
+                    events.append({"t": a, "event": f"{kind} change", "value": value})
                     change += 1
                 b = t_next
                 if change < len(plant_changes) and plant_changes[change][0] < t_next:
                     b = plant_changes[change][0]
                 try:
                     plant.fmu.doStep(a, b - a)
-                except Exception as exc:  # FMPy's FMICallException: fmi2Discard or fmi2Error
-                    code = plant.fmu.getInteger([VR_STATUS])[0]
-                    raise CosimError(f"the plant FMU's fmi2DoStep from t = {a:g} to {b:g} s failed ({exc}; plant "
-                                     f"status {code})") from None
+                except Exception as exc:  # noqa: BLE001 - FMPy's FMICallException: fmi2Discard or fmi2Error
+                    try:
+                        code = plant.fmu.getInteger([VR_STATUS])[0]
+                        status = next((name for name, c in STATUS.items() if c == code), str(code))
+                    except Exception:  # noqa: BLE001 - an instance that failed may refuse this too
+                        status = "unknown"
+                    raise CosimError(f"the plant FMU's fmi2DoStep from t = {a:g} to {b:g} s failed ("
+                                     f"{' '.join(str(exc).split())}; plant status {status}, sleeve command "
+                                     f"{command / MM:.6g} mm)") from None
                 steps += 1
                 advance = plant.reals(_SUMS)
                 sums += advance
@@ -353,7 +416,7 @@ def _master(scenario: Any, design: Any, point: Any, y0: list[float], work: Path,
             cols["sleeve_position"][i + 1] = sums[4] / duration_k
             cols["pump_pressure"][i + 1] = sums[2] / duration_k
             cols["load_pressure"][i + 1] = sums[3] / duration_k
-            cols["status"][i + 1] = ctrl.fmu.getInteger([ctrl.vr["status"]])[0]
+            cols["status"][i + 1] = ctrl.integers(("status",))[0]
             if not math.isfinite(new_command):
                 raise CosimError(f"the controller FMU returned a non-finite command at t = {t_next:g} s")
             command = new_command
@@ -367,13 +430,10 @@ def _master(scenario: Any, design: Any, point: Any, y0: list[float], work: Path,
                 slave.close()
     for name in ("flow_true", "sleeve_position", "pump_pressure", "load_pressure"):
         cols[name][0] = cols[name][1]
-    lo, hi = design.stroke
-    u = cols["command"]
     rate_limit = scenario.controller.rate_limit
-    tol = 1e-9 * max(abs(hi), 1.0) if math.isfinite(hi) else 0.0
-    viol = int(np.sum((u < lo - tol) | (u > hi + tol))
-               + np.sum(np.abs(np.diff(u)) > rate_limit * Ts * (1 + 1e-9) + 1e-15))
-    events = [{"t": duration, "event": "constraint check", "violations": viol}]
+    viol = constraint_violations(cols["command"], design.stroke, rate_limit, Ts)
+    events.append({"t": duration, "event": "constraint check", "violations": viol})
+    lo, hi = design.stroke
     return LoopResult(samples=cols, cycle_table=table, params=point.params, sample_time=Ts, stroke=(lo, hi),
                       rate_limit=rate_limit, events=events), steps, twin_gap
 
@@ -383,27 +443,45 @@ COMPARED_COLUMNS = ("flow_true", "flow_measured", "pressure_measured", "command"
                     "load_pressure", "flow_estimated")
 
 
+def _numbers(metrics: dict[str, Any]) -> dict[str, float | None]:
+    """Return the metrics' numbers by name, the steps' and disturbances' as ``steps[0].rise_time_s`` and so on."""
+    out: dict[str, float | None] = {}
+    for key, value in metrics.items():
+        if key in ("feedback_delay_samples", "cosim", "tuning", "limit") or key.startswith("solve_time"):
+            continue  # the machine's wall time, not the run's
+        if isinstance(value, bool):
+            continue
+        if value is None or isinstance(value, (int, float)):
+            out[key] = None if value is None else float(value)
+        elif key in ("steps", "disturbances") and isinstance(value, list):
+            for i, row in enumerate(value):
+                for name, number in row.items():
+                    if number is None or (isinstance(number, (int, float)) and not isinstance(number, bool)):
+                        out[f"{key}[{i}].{name}"] = None if number is None else float(number)
+    return out
+
+
 def compare_runs(cosim: ScenarioResult, reference: ScenarioResult) -> dict[str, Any]:
     """How a co-simulation's run differs from a ``pwmctl run`` of the same scenario.
 
     Returns ``{"metrics": {key: {"cosim", "run", "difference"}}, "timeseries": {column: largest absolute
     difference (SI)}, "max_relative_metric_difference": the largest |cosim - run| / max(|run|, 1e-12)}``, over the
-    numeric top-level metrics both hold.
+    numeric metrics either holds (the steps' and disturbances' too; not the solve times, which time the machine). A
+    metric one run has and the other has not (a settling time against "never", None) differs by infinity.
     """
+    mine, theirs = _numbers(cosim.metrics), _numbers(reference.metrics)
     rows: dict[str, Any] = {}
     worst = 0.0
-    for key, value in reference.metrics.items():
-        other = cosim.metrics.get(key)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not isinstance(other, (int, float)):
-            continue
-        if key in ("feedback_delay_samples",):
-            continue
-        a, b = float(other), float(value)
-        if math.isnan(a) and math.isnan(b):
+    for key in dict.fromkeys([*theirs, *mine]):
+        a, b = mine.get(key), theirs.get(key)
+        if (a is None) != (b is None) or key not in mine or key not in theirs:
+            diff = math.inf
+        elif a is None or (math.isnan(a) and math.isnan(b)):
             diff = 0.0
         else:
-            diff = abs(a - b)
-            worst = max(worst, diff / max(abs(b), 1e-12)) if math.isfinite(diff) else math.inf
+            diff = abs(a - b) if not (math.isnan(a) or math.isnan(b)) else math.inf
+        if diff:
+            worst = max(worst, diff / max(abs(b), 1e-12)) if b is not None and math.isfinite(diff) else math.inf
         rows[key] = {"cosim": a, "run": b, "difference": diff}
     series = {}
     for name in COMPARED_COLUMNS:

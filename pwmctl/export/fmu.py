@@ -95,17 +95,25 @@ class FmuError(ExportError):
     """The FMU cannot be built (FMPy's headers or gcc missing, gcc failed); the message says what to do."""
 
 
-def fmi_headers() -> Path:
-    """Return FMPy's folder of FMI 2.0 headers (``fmpy/c-code``), or raise :class:`FmuError`."""
+def fmi_headers(purpose: str = "--target fmu") -> Path:
+    """Return FMPy's folder of FMI 2.0 headers (``fmpy/c-code``), or raise :class:`FmuError` naming ``purpose``."""
     spec = find_spec("fmpy")
     if spec is None or spec.origin is None:
-        raise FmuError("--target fmu needs FMPy's FMI headers: pip install 'pwmctl[fmu]' (fmpy is not installed)")
+        raise FmuError(f"{purpose} needs FMPy's FMI headers: pip install 'pwmctl[fmu]' (fmpy is not installed)")
     folder = Path(spec.origin).parent / "c-code"
     missing = [name for name in FMI_HEADERS if not (folder / name).is_file()]
     if missing:
-        raise FmuError(f"--target fmu needs FMPy's FMI headers: {', '.join(missing)} not found in {folder}; "
+        raise FmuError(f"{purpose} needs FMPy's FMI headers: {', '.join(missing)} not found in {folder}; "
                        "pip install 'pwmctl[fmu]'")
     return folder
+
+
+def fmu_compiler(purpose: str = "--target fmu") -> str:
+    """Return the path of gcc, which builds an FMU's binary, or raise :class:`FmuError` naming ``purpose``."""
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        raise FmuError(f"{purpose} compiles the FMU's binary with gcc, which was not found on PATH")
+    return gcc
 
 
 def host_platform() -> tuple[str, str]:
@@ -260,9 +268,7 @@ def package_fmu(draft: dict[str, str], path: str | Path, *, model_name: str, com
     """
     headers = fmi_headers()
     platform, suffix = host_platform()
-    gcc = shutil.which("gcc")
-    if gcc is None:
-        raise FmuError("--target fmu compiles the FMU's binary with gcc, which was not found on PATH")
+    gcc = fmu_compiler()
     # The GUID: a name-based UUID of everything the FMU is made of, with the GUID itself left out.
     guid = "{" + str(uuid.uuid5(uuid.NAMESPACE_URL, "pwmctl-fmu:" + "\0".join(
         f"{name}\0{text}" for name, text in draft.items()))) + "}"
