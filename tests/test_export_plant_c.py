@@ -170,6 +170,8 @@ def hostile_rows(t, stroke):
 
 #: Both sensors on under the sanitizers: 100 Hz, the pressure one with a high-pass.
 ASAN_SENSORS = (8.0, 0.0, 100.0, 5000.0, 0.05, 100.0)
+#: And their readings: noise, quantization, a range that clips, a seed with its high bit set.
+ASAN_READINGS = (1e-5, 1e-6, -1e-4, 1e-3, 5, 2e4, 1e3, -1e5, 1e8, 2**63 + 7)
 
 
 @pytest.fixture(scope="module")
@@ -200,7 +202,7 @@ def test_hostile_calls_under_the_sanitizers_leave_the_state_as_it_was(rig_start,
                 is_good.append(False)
     rows = np.array(rows)
     is_good = np.array(is_good)
-    c = harness.run(rig_start, rows, sensors=ASAN_SENSORS)
+    c = harness.run(rig_start, rows, sensors=ASAN_SENSORS, readings=ASAN_READINGS)
     np.testing.assert_array_equal(c.status, expected)
     assert c.outputs["flow_sensor_samples"][-1] == math.floor(100.0 * c.t[-1] + 1e-9) + 1
     assert not c.changed.any()
@@ -210,7 +212,7 @@ def test_hostile_calls_under_the_sanitizers_leave_the_state_as_it_was(rig_start,
         np.testing.assert_array_equal(c.state[i], c.state[i - 1])
         assert c.t[i] == c.t[i - 1]
     # NULL pointers (init, advance, get_state) and a spoiled state struct: refused, the state untouched
-    np.testing.assert_array_equal(c.null_checks, [BAD] * 9 + [1.0])
+    np.testing.assert_array_equal(c.null_checks, [BAD] * 9 + [1.0] + [BAD] * 14 + [1.0])
     py = kernel_replay(RIG, rig_start, good)
     assert relative(c.state[is_good], py.state) <= TOLERANCE
     assert relative(c.outputs["load_flow"][is_good], py.outputs["load_flow"]) <= TOLERANCE
@@ -231,10 +233,12 @@ def test_random_rows_under_the_sanitizers_agree_with_the_kernel(rig_start, asan_
 
     rows = np.column_stack([np.cumsum(dt), command, np.full(n, 1e7), sometimes(600 * RPM, 3000 * RPM),
                             sometimes(600 * RPM, 3000 * RPM), sometimes(0.3e-6, 2e-6)])
-    c = asan_harness.run(rig_start, rows, sensors=ASAN_SENSORS)
+    c = asan_harness.run(rig_start, rows, sensors=ASAN_SENSORS, readings=ASAN_READINGS)
     check_agree(c, kernel_replay(RIG, rig_start, rows))
     assert c.outputs["pressure_sensor_samples"][-1] == math.floor(100.0 * c.t[-1] + 1e-9) + 1
     assert all(np.all(np.isfinite(c.outputs[f"{p}_sensor_filtered"])) for p in ("flow", "pressure"))
+    assert all(np.all(np.isfinite(c.outputs[f"{p}_sensor_reading"])) for p in ("flow", "pressure"))
+    assert np.any(c.outputs["flow_sensor_reading"] != c.outputs["flow_sensor_filtered"])  # the noise is on
 
 
 def test_a_step_too_small_is_the_kernels_status_and_leaves_the_state(rig_start, asan_harness):
@@ -284,7 +288,8 @@ def test_only_the_api_is_global_and_no_data_is_mutable(tmp_path):
                                                        check=True).stdout.splitlines()]
     defined = {s[-1]: s[-2] for s in symbols if len(s) == 3}
     assert {n for n, kind in defined.items() if kind.isupper()} == {
-        "pwmctl_plant_init", "pwmctl_plant_get_state", "pwmctl_plant_advance", "pwmctl_plant_set_sensor"}
+        "pwmctl_plant_init", "pwmctl_plant_get_state", "pwmctl_plant_advance", "pwmctl_plant_set_sensor",
+        "pwmctl_plant_set_sensor_reading"}
     assert not [n for n, kind in defined.items() if kind in "dDbB"]
 
 

@@ -286,3 +286,149 @@ def test_cli_export_plant_takes_the_sensor_settings(tmp_path):
           "--out", str(tmp_path / "c")])
     sensors = json.loads((tmp_path / "c" / "plant.json").read_text())["sensors"]
     assert sensors["flow"]["bandwidth_hz"] == 4.0 and sensors["pressure"]["sample_rate_hz"] == 60.0
+
+
+# --- the transducers' readings: noise, quantization and range in the plant C ----------------------------------
+
+M64 = 2**64 - 1
+WIDE = (-1.7976931348623157e308, 1.7976931348623157e308)
+RATE = 20000.0  # samples a second: one advance per sample
+
+
+class Xoshiro:
+    """The plant C's generator written again from its spec: xoshiro256** seeded by splitmix64, polar normals."""
+
+    def __init__(self, seed):
+        x, self.s = seed % 2**64, []
+        for _ in range(4):
+            x = (x + 0x9E3779B97F4A7C15) & M64
+            z = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & M64
+            z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & M64
+            self.s.append(z ^ (z >> 31))
+
+    @staticmethod
+    def rotl(x, k):
+        return ((x << k) | (x >> (64 - k))) & M64
+
+    def next(self):
+        s = self.s
+        result = (self.rotl((s[1] * 5) & M64, 7) * 9) & M64
+        t = (s[1] << 17) & M64
+        s[2] ^= s[0]
+        s[3] ^= s[1]
+        s[1] ^= s[2]
+        s[0] ^= s[3]
+        s[2] ^= t
+        s[3] = self.rotl(s[3], 45)
+        return result
+
+    def normal(self):
+        while True:
+            u = 2.0 * ((self.next() >> 11) * (1.0 / 9007199254740992.0)) - 1.0
+            v = 2.0 * ((self.next() >> 11) * (1.0 / 9007199254740992.0)) - 1.0
+            r = u * u + v * v
+            if 0.0 < r < 1.0:
+                return u * math.sqrt(-2.0 * math.log(r) / r)
+
+
+def test_the_generators_twin_is_splitmix64_and_xoshiro256starstar():
+    assert Xoshiro(0).s[0] == 0xE220A8397B1DCDAF  # splitmix64's first output from 0 (Vigna's reference)
+    g = Xoshiro(0)
+    g.s = [1, 2, 3, 4]
+    assert [g.next() for _ in range(3)] == [11520, 0, 1509978240]  # from (1, 2, 3, 4): rand_xoshiro's vector
+
+
+def reading_run(harness, n, flow_reading=(0.0, 0.0, *WIDE, 0), pressure_reading=(0.0, 0.0, *WIDE, 1),
+                pressure_on=True, rate=RATE):
+    """n advances to (k + 0.5)/rate, k = 0 .. n-1: one sample each; both sensors at ``rate``."""
+    start = periodic_start(RIG, LEVELS[1])
+    ends = (np.arange(n) + 0.5) / rate
+    rng = np.random.default_rng(5)
+    xc = np.repeat(rng.choice(LEVELS, n // 200 + 1), 200)[:n]
+    rows = np.column_stack([ends, xc, np.full(n, float(DEFAULT_MAX_STEPS))])
+    sensors = (8.0, 0.0, rate, 5000.0 if pressure_on else 0.0, 0.05, rate)
+    c = harness.run(start, rows, sensors=sensors, readings=(*flow_reading, *pressure_reading))
+    assert np.all(c.status == 0)
+    assert np.array_equal(c.outputs["flow_sensor_samples"], np.arange(1, n + 1))
+    return c.outputs
+
+
+def test_a_reading_without_noise_quantization_or_range_is_the_filtered_value(harness):
+    o = reading_run(harness, 400)
+    for p in ("flow", "pressure"):
+        assert np.array_equal(o[f"{p}_sensor_reading"], o[f"{p}_sensor_filtered"])
+    o = reading_run(harness, 400, (0.0, 0.0, -1.0, 1.0, 7), (0.0, 0.0, -1e9, 1e9, 99))
+    for p in ("flow", "pressure"):
+        assert np.array_equal(o[f"{p}_sensor_reading"], o[f"{p}_sensor_filtered"])
+
+
+def test_quantization_and_range_are_numpys_on_the_cs_own_filtered_value(harness):
+    """Noise-free: numpy's quantize and clip of the C's filtered samples; with noise: of the filtered value plus
+    noise_std times the generator's normals (the twin's), bit for bit."""
+    o = reading_run(harness, 400)
+    flow, pressure = o["flow_sensor_filtered"], o["pressure_sensor_filtered"]
+    q_flow, q_p = np.ptp(flow) / 37.0, np.ptp(pressure) / 23.0
+    lo, hi = np.quantile(flow, 0.2), np.quantile(flow, 0.7)  # a range that clips at both ends
+    plo, phi = np.quantile(pressure, 0.1), np.quantile(pressure, 0.95)
+    got = reading_run(harness, 400, (0.0, q_flow, lo, hi, 0), (0.0, q_p, plo, phi, 1))
+    assert np.array_equal(got["flow_sensor_filtered"], flow)
+    expected = np.clip(q_flow * np.round(flow / q_flow), lo, hi)
+    assert np.array_equal(got["flow_sensor_reading"], expected)
+    assert np.any(expected == lo) and np.any(expected == hi) and np.unique(expected).size > 5
+    assert np.array_equal(got["pressure_sensor_reading"], np.clip(q_p * np.round(pressure / q_p), plo, phi))
+    # A range wholly above the flow and wholly below the pressure: the readings are its ends.
+    ends = reading_run(harness, 400, (0.0, 0.0, flow.max() + 1e-6, 1.0, 0),
+                       (0.0, 0.0, -1e9, pressure.min() - 1.0, 1))
+    assert np.all(ends["flow_sensor_reading"] == flow.max() + 1e-6)
+    assert np.all(ends["pressure_sensor_reading"] == pressure.min() - 1.0)
+    # With noise: the twin's normals, one per sample, in the sample order.
+    noise = 0.3 * q_flow
+    got = reading_run(harness, 400, (noise, q_flow, lo, hi, 12345), (2e4, q_p, plo, phi, 2**64 - 1))
+    z = np.array([g.normal() for g in [Xoshiro(12345)] for _ in range(400)])
+    assert np.array_equal(got["flow_sensor_reading"], np.clip(q_flow * np.round((flow + noise * z) / q_flow), lo, hi))
+    zp = np.array([g.normal() for g in [Xoshiro(2**64 - 1)] for _ in range(400)])
+    assert np.array_equal(got["pressure_sensor_reading"],
+                          np.clip(q_p * np.round((pressure + 2e4 * zp) / q_p), plo, phi))
+
+
+def test_the_noise_is_white_standard_normal(harness):
+    """24000 samples at 20 kHz: the mean, the std, the lag-1 autocorrelation and the mass beyond 2 sigma of
+    (reading - filtered) / noise_std, for both sensors."""
+    n = 24000
+    o = reading_run(harness, n, (1e-5, 0.0, *WIDE, 2024), (1e4, 0.0, *WIDE, 2025))
+    for p, noise in (("flow", 1e-5), ("pressure", 1e4)):
+        z = (o[f"{p}_sensor_reading"] - o[f"{p}_sensor_filtered"]) / noise
+        assert abs(z.mean()) < 4 / math.sqrt(n), p
+        assert abs(z.std() - 1.0) < 0.03, p
+        c = z - z.mean()
+        assert abs(np.dot(c[1:], c[:-1]) / np.dot(c, c)) < 4 / math.sqrt(n), p
+        beyond = np.mean(np.abs(z) > 2.0)
+        assert abs(beyond - 0.0455) < 4 * math.sqrt(0.0455 * 0.9545 / n), (p, beyond)
+
+
+def test_the_seed_sets_the_readings_and_each_sensor_has_its_own_generator(harness):
+    flow = (1e-5, 0.0, *WIDE, 77)
+    a = reading_run(harness, 300, flow, (1e4, 0.0, *WIDE, 78))
+    b = reading_run(harness, 300, flow, (1e4, 0.0, *WIDE, 78))
+    assert np.array_equal(a["flow_sensor_reading"], b["flow_sensor_reading"])
+    assert np.array_equal(a["pressure_sensor_reading"], b["pressure_sensor_reading"])
+    other = reading_run(harness, 300, (1e-5, 0.0, *WIDE, 76), (1e4, 0.0, *WIDE, 79))
+    assert np.all(other["flow_sensor_reading"] != a["flow_sensor_reading"])
+    assert np.all(other["pressure_sensor_reading"] != a["pressure_sensor_reading"])
+    off = reading_run(harness, 300, flow, pressure_on=False)  # the pressure sensor off: the flow's noise the same
+    assert np.array_equal(off["flow_sensor_reading"], a["flow_sensor_reading"])
+    assert np.all(off["pressure_sensor_samples"] == 0) and np.all(off["pressure_sensor_reading"] == 0.0)
+    quiet = reading_run(harness, 300, (2e-5, 0.0, *WIDE, 77), (0.0, 0.0, *WIDE, 78))  # one normal a sample
+    assert np.allclose((quiet["flow_sensor_reading"] - quiet["flow_sensor_filtered"]) / 2,
+                       a["flow_sensor_reading"] - a["flow_sensor_filtered"], rtol=1e-6, atol=1e-15)
+
+
+@pytest.mark.parametrize("bad", [(math.nan, 0.0, -1.0, 1.0), (-1e-9, 0.0, -1.0, 1.0), (math.inf, 0.0, -1.0, 1.0),
+                                 (0.0, math.nan, -1.0, 1.0), (0.0, -1.0, -1.0, 1.0), (0.0, math.inf, -1.0, 1.0),
+                                 (0.0, 0.0, 1.0, 1.0), (0.0, 0.0, 2.0, 1.0), (0.0, 0.0, math.nan, 1.0),
+                                 (0.0, 0.0, -1.0, math.inf)])
+def test_hostile_reading_settings_are_refused(harness, bad):
+    rows = np.array([[0.01, LEVELS[0], 1e8]])
+    for readings in ((*bad, 0, 0.0, 0.0, *WIDE, 1), (0.0, 0.0, *WIDE, 0, *bad, 1)):
+        with pytest.raises(PlantHarnessError, match="set_sensor_reading refuses"):
+            harness.run(periodic_start(RIG, LEVELS[0]), rows, readings=readings)

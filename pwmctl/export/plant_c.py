@@ -43,7 +43,7 @@ from pwmctl.valve.porting import SQRT2
 
 from .plant_c_integrate import INTEGRATE_C
 from .plant_c_kernel import KERNEL_C
-from .plant_c_sensors import PAIRWISE_C, SENSOR_C
+from .plant_c_sensors import NOISE_C, PAIRWISE_C, SENSOR_C
 
 #: The replay's tolerances and step budget (:func:`pwmctl.rig.replay.replay_commands`; its atol is fixed at 1 Pa).
 DEFAULT_RTOL = 1e-2
@@ -115,6 +115,10 @@ OUTPUT_FIELDS = (
     ("pressure_sensor_samples", "-", "samples the pump-pressure sensor has taken since init (0: off or none yet)"),
     ("pressure_sensor_sample_time", "s", "time k/sample_rate of the pressure sensor's latest sample (0: none)"),
     ("pressure_sensor_filtered", "Pa", "the pressure sensor's latest sample, filtered, before noise (0: none)"),
+    # The transducers' readings: clip(quantize(filtered + noise_std z)), z from the sensor's own generator.
+    ("flow_sensor_reading", "m^3/s", "the flow sensor's latest sample as the transducer reads it: noise, "
+     "quantization, range (0: none)"),
+    ("pressure_sensor_reading", "Pa", "the pressure sensor's latest sample as the transducer reads it (0: none)"),
 )
 CYCLE_FIELDS = (
     ("index", "-", "cycle index: shaft angle over the cycle angle, floored"),
@@ -143,6 +147,13 @@ SENSOR_FIELDS = (
     ("double", "samples", "-", "samples taken since init"),
     ("double", "sample_time", "s", "time of the latest sample (0: none)"),
     ("double", "filtered", "SI", "the latest sample's filtered value (w with a high-pass, else y; 0: none)"),
+    ("double", "noise_std", "SI", "standard deviation of the reading's white noise (0: none)"),
+    ("double", "quantization", "SI", "the reading's quantization step (0: none)"),
+    ("double", "range_min", "SI", "lower end of the reading's range (saturation)"),
+    ("double", "range_max", "SI", "upper end of the reading's range (saturation)"),
+    ("uint64_t", "seed", "-", "the seed the generator was started from"),
+    ("uint64_t", "rng[4]", "-", "xoshiro256** state (never all zero): one standard normal drawn per sample"),
+    ("double", "reading", "SI", "the latest sample's reading: clip(quantize(filtered + noise_std z)) (0: none)"),
 )
 #: Which sensor ``pwmctl_plant_set_sensor`` sets.
 SENSORS = {"flow": 0, "pressure": 1}
@@ -189,6 +200,8 @@ def _header(params_comment: str, has_periodic: bool) -> str:
 #ifndef PWMCTL_PLANT_H
 #define PWMCTL_PLANT_H
 
+#include <stdint.h>
+
 #define PWMCTL_PLANT_N_STATE {kernel.N_STATE}
 #define PWMCTL_PLANT_N_OUT {len(OUTPUT_FIELDS)}
 #define PWMCTL_PLANT_N_CYCLE {len(CYCLE_FIELDS)}
@@ -213,10 +226,14 @@ typedef struct {{
 typedef struct {{
 {_members(CYCLE_FIELDS)}}} pwmctl_plant_cycle;
 
-/* A sensor's filter (pwmctl.rig.sensors.SensorStream without its noise, quantization and range): its input
-   (load flow, pump pressure) at the kernel's record points, linear in between, through the low-pass and the
-   optional high-pass, sampled at k/sample_rate from the first advance's start. Set by pwmctl_plant_set_sensor
-   before the first advance; init leaves it off. */
+/* A sensor (pwmctl.rig.sensors.SensorStream): its input (load flow, pump pressure) at the kernel's record
+   points, linear in between, through the low-pass and the optional high-pass, sampled at k/sample_rate from the
+   first advance's start (filtered: bit-identical to SensorStream's noise-free samples); then the transducer's
+   reading, clip(quantize(filtered + noise_std z)), z a standard normal of the sensor's own xoshiro256**
+   generator (seeded by splitmix64), exactly one drawn per sample taken. Not numpy's sequence: a master that
+   must match pwmctl run draws its own noise on filtered. Set by pwmctl_plant_set_sensor and
+   pwmctl_plant_set_sensor_reading before the first advance; init leaves it off, with noise 0, no quantization,
+   the range [-DBL_MAX, DBL_MAX] (reading == filtered) and seeds 0 (flow) and 1 (pressure). */
 typedef struct {{
 {sensor}}} pwmctl_plant_sensor;
 {which}
@@ -267,6 +284,13 @@ int pwmctl_plant_advance(pwmctl_plant_state *s, const pwmctl_plant_inputs *in, d
    or negative, a bandwidth or rate of 0 on a sensor that is on, a sensor already started. */
 int pwmctl_plant_set_sensor(pwmctl_plant_state *s, int which, double bandwidth, double highpass_time_constant,
                             double sample_rate);
+/* Set a sensor's reading before the first advance (set_sensor keeps it): noise_std (0: none) and quantization
+   (0: none) in the sensor's SI unit, the range [range_min, range_max], and the seed of its generator (restarted
+   from it by splitmix64; the noise sequence is this generator's, not numpy's). BAD_INPUT (s unchanged): a noise
+   or quantization not finite or negative, a range not finite or with range_min >= range_max, a sensor already
+   started. */
+int pwmctl_plant_set_sensor_reading(pwmctl_plant_state *s, int which, double noise_std, double quantization,
+                                    double range_min, double range_max, uint64_t seed);
 
 #endif
 """
@@ -353,6 +377,17 @@ static void normalize(const double *K, double *st)
     }
 }
 
+/* A sensor's reading as init leaves it: no noise, no quantization, [-DBL_MAX, DBL_MAX], the seed's generator. */
+static void reading_defaults(pwmctl_plant_sensor *f, uint64_t seed)
+{
+    f->noise_std = 0.0;
+    f->quantization = 0.0;
+    f->range_min = -DBL_MAX;
+    f->range_max = DBL_MAX;
+    f->seed = seed;
+    rng_seed(f->rng, seed);
+}
+
 int pwmctl_plant_init(pwmctl_plant_state *s, const double *initial_state)
 {
     pwmctl_plant_state w;
@@ -373,6 +408,8 @@ int pwmctl_plant_init(pwmctl_plant_state *s, const double *initial_state)
     w.cycle_log = NULL;
     w.cycle_log_capacity = 0;
     w.cycle_log_count = 0;
+    reading_defaults(&w.flow_sensor, 0);
+    reading_defaults(&w.pressure_sensor, 1);
     to_vector(&w, st);
     normalize(K_PRESET, st);
     state_outputs(K_PRESET, &w, st);
@@ -463,6 +500,8 @@ int pwmctl_plant_advance(pwmctl_plant_state *s, const pwmctl_plant_inputs *in, d
     out->pressure_sensor_samples = w.pressure_sensor.samples;
     out->pressure_sensor_sample_time = w.pressure_sensor.sample_time;
     out->pressure_sensor_filtered = w.pressure_sensor.filtered;
+    out->flow_sensor_reading = w.flow_sensor.reading;
+    out->pressure_sensor_reading = w.pressure_sensor.reading;
     *s = w;
     return PWMCTL_PLANT_OK;
 }
@@ -470,7 +509,7 @@ int pwmctl_plant_advance(pwmctl_plant_state *s, const pwmctl_plant_inputs *in, d
 int pwmctl_plant_set_sensor(pwmctl_plant_state *s, int which, double bandwidth, double highpass_time_constant,
                             double sample_rate)
 {
-    pwmctl_plant_sensor *f;
+    pwmctl_plant_sensor *f, keep;
     if (s == NULL || (which != PWMCTL_PLANT_FLOW_SENSOR && which != PWMCTL_PLANT_PRESSURE_SENSOR)) {
         return PWMCTL_PLANT_BAD_INPUT;
     }
@@ -478,10 +517,38 @@ int pwmctl_plant_set_sensor(pwmctl_plant_state *s, int which, double bandwidth, 
     if (f->started || !sensor_settings_ok(bandwidth, highpass_time_constant, sample_rate)) {
         return PWMCTL_PLANT_BAD_INPUT;
     }
+    keep = *f;
     memset(f, 0, sizeof *f);
     f->bandwidth = bandwidth;
     f->highpass_time_constant = highpass_time_constant;
     f->sample_rate = sample_rate;
+    f->noise_std = keep.noise_std; /* the reading's settings and generator are set_sensor_reading's */
+    f->quantization = keep.quantization;
+    f->range_min = keep.range_min;
+    f->range_max = keep.range_max;
+    f->seed = keep.seed;
+    memcpy(f->rng, keep.rng, sizeof f->rng);
+    return PWMCTL_PLANT_OK;
+}
+
+int pwmctl_plant_set_sensor_reading(pwmctl_plant_state *s, int which, double noise_std, double quantization,
+                                    double range_min, double range_max, uint64_t seed)
+{
+    pwmctl_plant_sensor *f;
+    if (s == NULL || (which != PWMCTL_PLANT_FLOW_SENSOR && which != PWMCTL_PLANT_PRESSURE_SENSOR)) {
+        return PWMCTL_PLANT_BAD_INPUT;
+    }
+    f = which == PWMCTL_PLANT_FLOW_SENSOR ? &s->flow_sensor : &s->pressure_sensor;
+    if (f->started || !reading_settings_ok(noise_std, quantization, range_min, range_max)) {
+        return PWMCTL_PLANT_BAD_INPUT;
+    }
+    f->noise_std = noise_std;
+    f->quantization = quantization;
+    f->range_min = range_min;
+    f->range_max = range_max;
+    f->seed = seed;
+    rng_seed(f->rng, seed);
+    f->reading = 0.0;
     return PWMCTL_PLANT_OK;
 }
 """
@@ -574,8 +641,10 @@ def plant_c_sources(params: ValveParams, *, periodic_state: Sequence[float] | No
     source = f"""/* pwmctl_plant.c: the full switched plant (pwmctl.rig.kernel.integrate_full) in C99, generated by
    pwmctl.export.plant_c. Build with -ffp-contract=off to keep the kernel's rounding.
 {comment}*/
+#include <float.h>
 #include <math.h>
 #include <stddef.h>
+#include <stdint.h>
 #include <string.h>
 #include "pwmctl_plant.h"
 
@@ -589,7 +658,7 @@ static const double COMPLIANCE = {_lit(params.circuit.compliance)}; /* C [m^3/Pa
 static const double GAMMA = {_lit(integrator.GAMMA)}; /* SDIRK: 1 - 1/sqrt(2) */
 static const double SQRT2 = {_lit(SQRT2)};
 static const double TWO_PI = {_lit(2.0 * math.pi)};
-{KERNEL_C}{PAIRWISE_C}{SENSOR_C}{INTEGRATE_C}{api}{periodic}"""
+{KERNEL_C}{PAIRWISE_C}{NOISE_C}{SENSOR_C}{INTEGRATE_C}{api}{periodic}"""
     return {"pwmctl_plant.h": _header(comment, periodic_state is not None), "pwmctl_plant.c": source}
 
 

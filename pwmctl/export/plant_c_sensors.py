@@ -9,6 +9,14 @@
   low-pass and optional high-pass solved in closed form on each linear segment between the kernel's record points
   (the call's start, then every accepted step's end), sampled at k/sample_rate with the same expressions
   (``_propagate``, ``_phi``, ``_run``, ``_first_index``), in the same order of operations.
+* :data:`NOISE_C`: the transducer's reading, ``clip(quantize(filtered + noise_std * z))`` as
+  :func:`pwmctl.rig.sensors.readout` makes it, with z a standard normal of the sensor's own generator:
+  xoshiro256** 1.0 (Blackman and Vigna), its four words seeded from a 64-bit seed by splitmix64, uniforms from
+  its top 53 bits, normals by the polar (Marsaglia) Box-Muller method, the pair's second value discarded. Every
+  sample a sensor takes draws exactly one standard normal (with noise_std 0 too), so a sensor's sequence depends
+  only on its seed and its sample count: not on the other sensor, nor on its own noise level. The sequence is not
+  numpy's (``default_rng(seed).standard_normal``); it is the same on every IEEE-754 target up to the libm's
+  ``log`` (``sqrt`` is correctly rounded everywhere).
 """
 
 from __future__ import annotations
@@ -130,7 +138,86 @@ static void pw_add(pairwise *a, const double *x)
 }
 """
 
-#: The sensors' filters; needs ``pwmctl_plant_sensor`` and TWO_PI.
+#: The transducers' noise generator and reading (needs ``pwmctl_plant_sensor``, <stdint.h>, <math.h>).
+NOISE_C = r"""
+/* xoshiro256** 1.0 (D. Blackman, S. Vigna, "Scrambled linear pseudorandom number generators", 2018; the
+   reference code at prng.di.unimi.it, public domain), in portable C99 on uint64_t: a sensor's noise. */
+static uint64_t rng_rotl(uint64_t x, int k)
+{
+    return (x << k) | (x >> (64 - k));
+}
+
+static uint64_t rng_next(uint64_t *s)
+{
+    const uint64_t result = rng_rotl(s[1] * UINT64_C(5), 7) * UINT64_C(9);
+    const uint64_t t = s[1] << 17;
+    s[2] ^= s[0];
+    s[3] ^= s[1];
+    s[1] ^= s[2];
+    s[0] ^= s[3];
+    s[2] ^= t;
+    s[3] = rng_rotl(s[3], 45);
+    return result;
+}
+
+/* splitmix64 (Vigna's reference): the generator's four words from a seed, as its authors recommend. Four
+   consecutive outputs are distinct (a bijection of distinct counters), so never all zero. */
+static uint64_t rng_splitmix64(uint64_t *x)
+{
+    uint64_t z = (*x += UINT64_C(0x9E3779B97F4A7C15));
+    z = (z ^ (z >> 30)) * UINT64_C(0xBF58476D1CE4E5B9);
+    z = (z ^ (z >> 27)) * UINT64_C(0x94D049BB133111EB);
+    return z ^ (z >> 31);
+}
+
+static void rng_seed(uint64_t *s, uint64_t seed)
+{
+    uint64_t x = seed;
+    int i;
+    for (i = 0; i < 4; i++) {
+        s[i] = rng_splitmix64(&x);
+    }
+}
+
+/* A uniform double in [0, 1): the top 53 bits times 2^-53 (exact). */
+static double rng_uniform(uint64_t *s)
+{
+    return (double)(rng_next(s) >> 11) * (1.0 / 9007199254740992.0);
+}
+
+/* A standard normal by the polar method (Marsaglia and Bray, 1964): u, v uniform on (-1, 1) until 0 < r < 1,
+   then u sqrt(-2 ln r / r); the pair's second normal, v sqrt(...), is not kept (one draw per sample, no cache). */
+static double rng_normal(uint64_t *s)
+{
+    double u, v, r;
+    do {
+        u = 2.0 * rng_uniform(s) - 1.0;
+        v = 2.0 * rng_uniform(s) - 1.0;
+        r = u * u + v * v;
+    } while (r >= 1.0 || r == 0.0);
+    return u * sqrt(-2.0 * log(r) / r);
+}
+
+/* pwmctl.rig.sensors.readout of one sample: filtered + noise_std z, to the nearest multiple of the quantization
+   (rint: ties to even in the default rounding mode, as numpy.round), clipped to [range_min, range_max]. */
+static double sensor_reading(const pwmctl_plant_sensor *f, double filtered, double z)
+{
+    double v = filtered + f->noise_std * z;
+    if (f->quantization > 0.0) {
+        v = f->quantization * rint(v / f->quantization);
+    }
+    return v < f->range_min ? f->range_min : v > f->range_max ? f->range_max : v;
+}
+
+/* Whether a reading's settings are usable: noise and quantization finite and >= 0, a finite range, min < max. */
+static int reading_settings_ok(double noise_std, double quantization, double range_min, double range_max)
+{
+    return isfinite(noise_std) && noise_std >= 0.0 && isfinite(quantization) && quantization >= 0.0
+           && isfinite(range_min) && isfinite(range_max) && range_min < range_max;
+}
+"""
+
+#: The sensors' filters; needs ``pwmctl_plant_sensor``, TWO_PI and :data:`NOISE_C`.
 SENSOR_C = r"""
 /* pwmctl.rig.sensors._phi: (1 - e^-x)/x for x >= 0, phi(0) = 1. */
 static double sensor_phi(double x)
@@ -172,6 +259,7 @@ static void sensor_take(pwmctl_plant_sensor *f, double t, double y, double w)
     f->samples += 1.0;
     f->sample_time = t;
     f->filtered = f->highpass_time_constant > 0.0 ? w : y;
+    f->reading = sensor_reading(f, f->filtered, rng_normal(f->rng)); /* one standard normal a sample, always */
     f->next_index += 1.0;
 }
 
@@ -249,13 +337,16 @@ static int sensor_settings_ok(double bandwidth, double highpass_time_constant, d
            && sample_rate > 0.0;
 }
 
-/* Whether f is a sensor init, set_sensor and advance make. */
+/* Whether f is a sensor init, set_sensor, set_sensor_reading and advance make (a generator of four zero words
+   never leaves zero: refused). */
 static int sensor_ok(const pwmctl_plant_sensor *f)
 {
     const double v[] = {f->t_last, f->signal_last, f->lowpass, f->highpass, f->next_index, f->samples,
-                        f->sample_time, f->filtered};
+                        f->sample_time, f->filtered, f->reading};
     size_t i;
     if (!sensor_settings_ok(f->bandwidth, f->highpass_time_constant, f->sample_rate)
+        || !reading_settings_ok(f->noise_std, f->quantization, f->range_min, f->range_max)
+        || (f->rng[0] == 0 && f->rng[1] == 0 && f->rng[2] == 0 && f->rng[3] == 0)
         || (f->started != 0 && f->started != 1) || (f->started && f->bandwidth == 0.0)) {
         return 0;
     }

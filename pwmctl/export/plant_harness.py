@@ -1,11 +1,13 @@
 """A small C program around the exported plant, and the Python kernel driven the same way, to compare them.
 
 The program (:data:`PLANT_HARNESS_C`) reads, in the machine's doubles on stdin, the kernel's state vector, rtol,
-atol, the fixed step (0: adaptive), a count K, the two sensors' settings (:data:`SENSOR_COLUMNS`) and K rows
-(:data:`ROW_COLUMNS`), and makes one
+atol, the fixed step (0: adaptive), a count K, the two sensors' settings (:data:`SENSOR_COLUMNS`), their
+readings' (:data:`READING_COLUMNS`, the seeds as the bits of a uint64) and K rows (:data:`ROW_COLUMNS`), and
+makes one
 ``pwmctl_plant_advance`` call per row, as :func:`pwmctl.rig.replay.replay_commands` makes one ``integrate_full``
 call per held command. It writes first the statuses of calls with NULL pointers and with a spoiled state struct
-(and whether they left the state as it was), then per row the status, whether a refused call changed the state
+(and whether they left the state as it was), of hostile ``pwmctl_plant_set_sensor_reading`` calls (and whether
+they left it as it was), then per row the status, whether a refused call changed the state
 struct (memcmp), the time, the state vector and the outputs, then the logged cycles, the nanoseconds the calls
 took and the longest call's. It is a program, not a library loaded into Python, so that it runs under
 AddressSanitizer too (whose runtime must come first).
@@ -33,13 +35,23 @@ from .harness import compile_flags
 from .plant_c import CYCLE_FIELDS, OUTPUT_FIELDS, PLANT_FLAGS
 
 N_NULL_CHECKS = 10
+#: Hostile set_sensor_reading calls the harness makes (each BAD_INPUT), then whether the state was left as it was.
+N_READING_CHECKS = 14
 #: A row of a run: the call's end, its inputs (0: the preset's speed or needle) and its step budget.
 ROW_COLUMNS = ("t_end", "sleeve_command", "max_steps", "valve_speed", "pump_speed", "needle_valve_area")
 #: The sensors' settings the harness passes to ``pwmctl_plant_set_sensor`` (bandwidth 0: off, the default).
 SENSOR_COLUMNS = ("flow_bandwidth", "flow_highpass_time_constant", "flow_sample_rate", "pressure_bandwidth",
                   "pressure_highpass_time_constant", "pressure_sample_rate")
+#: The readings' settings it passes to ``pwmctl_plant_set_sensor_reading`` (default: init's, seeds 0 and 1).
+READING_COLUMNS = ("flow_noise_std", "flow_quantization", "flow_range_min", "flow_range_max", "flow_seed",
+                   "pressure_noise_std", "pressure_quantization", "pressure_range_min", "pressure_range_max",
+                   "pressure_seed")
+DEFAULT_READINGS = (0.0, 0.0, -1.7976931348623157e308, 1.7976931348623157e308, 0,
+                    0.0, 0.0, -1.7976931348623157e308, 1.7976931348623157e308, 1)
 PLANT_HARNESS_C = r'''/* pwmctl_plant_harness.c: a pwmctl_plant_advance per row read (pwmctl.export.plant_harness). */
 #define _POSIX_C_SOURCE 199309L
+#include <math.h>
+#include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -68,7 +80,8 @@ int main(void)
     pwmctl_plant_state s, before, spoiled;
     pwmctl_plant_inputs in;
     pwmctl_plant_outputs out;
-    double x0[PWMCTL_PLANT_N_STATE], head[10], vec[PWMCTL_PLANT_N_STATE], elapsed = 0.0, worst = 0.0;
+    double x0[PWMCTL_PLANT_N_STATE], head[20], vec[PWMCTL_PLANT_N_STATE], elapsed = 0.0, worst = 0.0;
+    uint64_t seeds[2];
     long k, count, i;
     if (sizeof(pwmctl_plant_outputs) != PWMCTL_PLANT_N_OUT * sizeof(double)
         || sizeof(pwmctl_plant_cycle) != PWMCTL_PLANT_N_CYCLE * sizeof(double)) {
@@ -101,6 +114,15 @@ int main(void)
         fprintf(stderr, "pwmctl_plant_harness: set_sensor refuses the settings\n");
         return 3;
     }
+    memcpy(&seeds[0], &head[14], sizeof seeds[0]);
+    memcpy(&seeds[1], &head[19], sizeof seeds[1]);
+    if (pwmctl_plant_set_sensor_reading(&s, PWMCTL_PLANT_FLOW_SENSOR, head[10], head[11], head[12], head[13],
+                                        seeds[0]) != PWMCTL_PLANT_OK
+        || pwmctl_plant_set_sensor_reading(&s, PWMCTL_PLANT_PRESSURE_SENSOR, head[15], head[16], head[17],
+                                           head[18], seeds[1]) != PWMCTL_PLANT_OK) {
+        fprintf(stderr, "pwmctl_plant_harness: set_sensor_reading refuses the settings\n");
+        return 3;
+    }
     s.cycle_log = cycle_log;
     s.cycle_log_capacity = MAX_CYCLES;
     memset(&in, 0, sizeof in);
@@ -118,6 +140,27 @@ int main(void)
     spoiled.p = strtod("nan", NULL);
     put((double)pwmctl_plant_advance(&spoiled, &in, 0.01, &out));
     put(memcmp(&before, &s, sizeof s) == 0 ? 1.0 : 0.0);
+    {
+        const double nan = strtod("nan", NULL), inf = HUGE_VAL;
+        const int f = PWMCTL_PLANT_FLOW_SENSOR;
+        put((double)pwmctl_plant_set_sensor_reading(NULL, f, 0.0, 0.0, -1.0, 1.0, 0));
+        put((double)pwmctl_plant_set_sensor_reading(&s, 2, 0.0, 0.0, -1.0, 1.0, 0));
+        put((double)pwmctl_plant_set_sensor_reading(&s, f, nan, 0.0, -1.0, 1.0, 0));
+        put((double)pwmctl_plant_set_sensor_reading(&s, f, inf, 0.0, -1.0, 1.0, 0));
+        put((double)pwmctl_plant_set_sensor_reading(&s, f, -1e-9, 0.0, -1.0, 1.0, 0));
+        put((double)pwmctl_plant_set_sensor_reading(&s, f, 0.0, nan, -1.0, 1.0, 0));
+        put((double)pwmctl_plant_set_sensor_reading(&s, f, 0.0, inf, -1.0, 1.0, 0));
+        put((double)pwmctl_plant_set_sensor_reading(&s, f, 0.0, -1.0, -1.0, 1.0, 0));
+        put((double)pwmctl_plant_set_sensor_reading(&s, f, 0.0, 0.0, nan, 1.0, 0));
+        put((double)pwmctl_plant_set_sensor_reading(&s, f, 0.0, 0.0, -1.0, nan, 0));
+        put((double)pwmctl_plant_set_sensor_reading(&s, f, 0.0, 0.0, 1.0, 1.0, 0));
+        put((double)pwmctl_plant_set_sensor_reading(&s, f, 0.0, 0.0, 2.0, 1.0, 0));
+        put((double)pwmctl_plant_set_sensor_reading(&s, f, 0.0, 0.0, -inf, 1.0, 0));
+        spoiled = s;
+        spoiled.flow_sensor.started = 1; /* a sensor already started */
+        put((double)pwmctl_plant_set_sensor_reading(&spoiled, f, 0.0, 0.0, -1.0, 1.0, 0));
+        put(memcmp(&before, &s, sizeof s) == 0 ? 1.0 : 0.0);
+    }
     for (k = 0; k < count; k++) {
         int status;
         double t0, took;
@@ -185,22 +228,30 @@ class PlantHarness:
     path: Path
 
     def run(self, initial_state: Sequence[float], rows: np.ndarray, *, rtol: float = 1e-2,
-            atol: float = 1.0, fixed_step: float = 0.0, sensors: Sequence[float] = (0.0,) * 6) -> PlantRun:
+            atol: float = 1.0, fixed_step: float = 0.0, sensors: Sequence[float] = (0.0,) * 6,
+            readings: Sequence[float] = DEFAULT_READINGS) -> PlantRun:
         """Run ``rows`` (K x :data:`ROW_COLUMNS`; the last three may be left out) from ``initial_state`` at t = 0.
 
         ``fixed_step`` [s]: the state's ``fixed_step`` (0: the kernel's adaptive steps). ``sensors``: the
-        settings of :data:`SENSOR_COLUMNS` (SI, Hz; default both off).
+        settings of :data:`SENSOR_COLUMNS` (SI, Hz; default both off). ``readings``: those of
+        :data:`READING_COLUMNS` (SI; the seeds integers, taken modulo 2**64; default init's).
         """
         rows = full_rows(rows)
         x0 = np.asarray(initial_state, dtype=float).reshape(kernel.N_STATE)
         settings = np.asarray(sensors, dtype=float).reshape(len(SENSOR_COLUMNS))
-        payload = np.concatenate([x0, [rtol, atol, fixed_step, rows.shape[0]], settings, rows.ravel()]).tobytes()
+        reading = np.asarray(readings, dtype=object).reshape(len(READING_COLUMNS))
+        values = np.array([float(v) for v in reading])
+        for i in (4, 9):  # the seeds: a uint64's bits
+            values.view(np.uint64)[i] = int(reading[i]) % 2**64
+        payload = np.concatenate([x0, [rtol, atol, fixed_step, rows.shape[0]], settings, values,
+                                  rows.ravel()]).tobytes()
         done = subprocess.run([str(self.path)], input=payload, capture_output=True)
         if done.returncode != 0 or done.stderr:
             raise PlantHarnessError(f"{self.path.name} exited {done.returncode}: "
                                     f"{done.stderr.decode(errors='replace')}")
         data = np.frombuffer(done.stdout, dtype=float)
-        null_checks, data = data[:N_NULL_CHECKS], data[N_NULL_CHECKS:]
+        n_checks = N_NULL_CHECKS + N_READING_CHECKS + 1
+        null_checks, data = data[:n_checks], data[n_checks:]
         width = 3 + kernel.N_STATE + len(OUTPUT_FIELDS)
         table = data[:rows.shape[0] * width].reshape(rows.shape[0], width)
         rest = data[rows.shape[0] * width:]
