@@ -23,11 +23,13 @@ from pwmctl.export.plant_c import DEFAULT_MAX_STEPS, STATUS, periodic_start, pla
 from pwmctl.export.plant_fmu import (
     INTEGER_OUTPUTS,
     OUTPUTS,
+    READING_OUTPUTS,
     REAL_OUTPUTS,
     SENSOR_PARAMETERS,
     VR_FIXED_STEP,
     VR_MAX_STEPS,
     VR_RTOL,
+    VR_SENSOR_SEED,
     VR_STATUS,
     build_plant_fmu,
     sensor_starts,
@@ -113,7 +115,13 @@ def test_fmu_is_valid_and_every_real_variable_has_a_unit(built):
         ("needle_valve_area", "m2", "input")]
     assert float(variables["sleeve_command"].start) == RIG.sleeve_position
     assert [v.name for v in md.modelVariables if v.causality == "output"] == [
-        *OUT_NAMES, "status", *(name for name, *_ in REAL_OUTPUTS), *(name for name, *_ in INTEGER_OUTPUTS)]
+        *OUT_NAMES, "status", *(name for name, *_ in REAL_OUTPUTS), *(name for name, *_ in INTEGER_OUTPUTS),
+        *(name for name, *_ in READING_OUTPUTS)]
+    assert [variables[name].unit for name, *_ in READING_OUTPUTS] == ["m3/s", "Pa"]
+    assert variables["sensor_seed"].type == "Integer" and variables["sensor_seed"].start == "0"
+    assert variables["sensor_seed"].valueReference == VR_SENSOR_SEED == 56
+    assert [variables[n].valueReference for n in ("flow_sensor_noise_std", "pressure_sensor_range_max",
+                                                  "flow_sensor_reading", "pressure_sensor_reading")] == [46, 53, 54, 55]
     assert [variables[name].unit for name, *_ in REAL_OUTPUTS] == [unit for _, unit, *_ in REAL_OUTPUTS]
     assert all(variables[name].type == "Integer" for name, *_ in INTEGER_OUTPUTS)
     assert [(variables[name].causality, variables[name].variability, float(variables[name].start))

@@ -16,7 +16,7 @@ import pytest
 from pwmctl.closedloop import metrics
 from pwmctl.closedloop.loop import run_loop
 from pwmctl.export.plant_c import CYCLE_FIELDS, DEFAULT_MAX_STEPS, periodic_start, plant_c_sources
-from pwmctl.export.plant_fmu import SENSOR_PARAMETERS, build_plant_fmu
+from pwmctl.export.plant_fmu import SENSOR_PARAMETERS, build_plant_fmu, sensor_starts
 from pwmctl.export.plant_harness import PlantHarnessError, build_plant_harness, merged_cycles
 from pwmctl.params import MM, preset
 from pwmctl.rig import kernel
@@ -250,7 +250,7 @@ def test_hostile_sensor_parameters_are_refused_by_the_fmu(sensor_fmu, tmp_path, 
         with pytest.raises(FMICallException):
             slave.setReal([vr[name]], [bad])
         assert name in calls.messages[-1][2]
-    starts = dict(zip((n for n, *_ in SENSOR_PARAMETERS), settings(FLOW, PRESSURE), strict=True))
+    starts = dict(zip((n for n, *_ in SENSOR_PARAMETERS), sensor_starts(FLOW, PRESSURE), strict=True))
     assert slave.getReal([vr[name]]) == [starts[name]]  # unchanged
     if name.endswith("sample_rate"):  # a sensor that is on with a rate of 0: refused when initialization ends
         slave.setReal([vr[name]], [0.0])

@@ -325,6 +325,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--target", default="c", metavar="{c,fmu}", help="c: pwmctl_plant.c and .h, plant.json "
                    "(default); fmu: pwmctl_plant.fmu, FMI 2.0 co-simulation, compiled with gcc against FMPy's FMI "
                    "headers (pip install 'pwmctl[fmu]')")
+    p.add_argument("--seed", type=_number(0, 2**31 - 1, integer=True), default=0,
+                   help="seed of the transducers' noise in the plant (the FMU's sensor_seed; plant.json's seeds for "
+                   "pwmctl_plant_set_sensor_reading): the flow sensor's generator from it, the pressure sensor's "
+                   "from it + 1 (default 0); the noise level, quantization and range are --set sensors.flow.* and "
+                   "sensors.pressure.* keys")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_cmd_export_plant)
 

@@ -500,7 +500,8 @@ def _cmd_export_plant(args: argparse.Namespace) -> None:
         raise CliError(f"--target {args.target}: must be c (pwmctl_plant.c/.h, plant.json) or fmu "
                        f"({PLANT_FMU_NAME}.fmu)")
     # --set sensors.flow.<name>=... and sensors.pressure.<name>=...: the FMU's sensor parameters' start values
-    # (their bandwidth, high-pass and rate; plant.json lists them for pwmctl_plant_set_sensor).
+    # (their bandwidth, high-pass and rate, noise, quantization and range; plant.json lists them for
+    # pwmctl_plant_set_sensor and pwmctl_plant_set_sensor_reading), --seed the generators' seed.
     plant_overrides, flow_sensor, pressure_sensor = sensor_overrides(args.overrides)
     params = _params_from(argparse.Namespace(**{**vars(args), "overrides": plant_overrides}))
     try:
@@ -516,7 +517,7 @@ def _cmd_export_plant(args: argparse.Namespace) -> None:
 
         def write_fmu(path: str) -> None:
             build_plant_fmu(params, path, model_name=PLANT_FMU_NAME, periodic_state=start, flow_sensor=flow_sensor,
-                            pressure_sensor=pressure_sensor)
+                            pressure_sensor=pressure_sensor, sensor_seed=args.seed)
 
         try:
             write_outputs(args.out, {name: write_fmu})
@@ -528,9 +529,18 @@ def _cmd_export_plant(args: argparse.Namespace) -> None:
         return
 
     interface = plant_interface(params, start)
+    units = {"flow": "m3/s", "pressure": "Pa"}
     interface["sensors"] = {name: {"bandwidth_hz": sensor.bandwidth, "highpass_time_constant_s":
-                                   sensor.highpass_time_constant, "sample_rate_hz": sensor.sample_rate}
-                            for name, sensor in (("flow", flow_sensor), ("pressure", pressure_sensor))}
+                                   sensor.highpass_time_constant, "sample_rate_hz": sensor.sample_rate,
+                                   f"noise_std_{units[name]}": sensor.noise_std,
+                                   f"quantization_{units[name]}": sensor.quantization,
+                                   f"range_min_{units[name]}": sensor.range_min,
+                                   f"range_max_{units[name]}": sensor.range_max, "seed": args.seed + offset}
+                            for offset, (name, sensor) in enumerate((("flow", flow_sensor),
+                                                                     ("pressure", pressure_sensor)))}
+    interface["sensors"]["noise"] = ("pwmctl_plant_set_sensor_reading(s, which, noise_std, quantization, "
+                                     "range_min, range_max, seed): xoshiro256** seeded by splitmix64, one standard "
+                                     "normal (polar method) a sample; not numpy's sequence")
 
     def writer(text: str) -> Callable[[str], None]:
         def write(path: str) -> None:

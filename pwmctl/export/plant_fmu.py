@@ -28,7 +28,22 @@ Variables (value references; the Real and the Integer ones do not overlap):
 * fixed Real parameters ``40 .. 45`` (:data:`SENSOR_PARAMETERS`): each sensor's bandwidth [Hz] (0: off),
   high-pass time constant [s] (0: none) and sample rate [Hz]; start values from ``build_plant_fmu``'s sensors
   (default the preset's); a value not finite or negative is refused by ``fmi2SetReal``, a sensor on with a rate
-  of 0 by ``fmi2ExitInitializationMode``.
+  of 0 by ``fmi2ExitInitializationMode``;
+* fixed Real parameters ``46 .. 53``: each sensor's reading, ``flow_sensor_noise_std``, ``_quantization``,
+  ``_range_min``, ``_range_max`` [m3/s], then ``pressure_sensor_*`` [Pa] (start values the sensors'
+  ``noise_std``, ``quantization``, ``range_min``, ``range_max``); a noise or quantization not finite or
+  negative, a range end not finite, is refused by ``fmi2SetReal``, a range with min >= max by
+  ``fmi2ExitInitializationMode``;
+* Real outputs ``54``, ``55`` (:data:`READING_OUTPUTS`): ``flow_sensor_reading`` [m3/s],
+  ``pressure_sensor_reading`` [Pa], the latest sample as the transducer reads it, clip(quantize(filtered +
+  noise_std z)), z a standard normal of the sensor's own xoshiro256** generator (one a sample;
+  :mod:`pwmctl.export.plant_c_sensors`); its sequence is not numpy's ``default_rng(seed).standard_normal``, so
+  pwmctl's co-simulation master (:mod:`pwmctl.export.cosim`) reads ``*_filtered`` and draws its noise itself, to
+  match ``pwmctl run`` sample for sample;
+* Integer fixed parameter ``56`` ``sensor_seed`` (start ``build_plant_fmu``'s ``sensor_seed``, default 0): the
+  flow sensor's generator is seeded (splitmix64) from it, the pressure sensor's from it + 1, both as 64-bit
+  integers (a negative seed sign-extended), when initialization ends. The generators' states are part of the FMU
+  state: a state got or deserialized and set again gives the same readings after it.
 
 Timing. ``fmi2DoStep(c, h)`` makes one ``pwmctl_plant_advance`` call to ``c + h`` with the inputs as set, as
 :func:`pwmctl.rig.replay.replay_commands` makes one call per held command (so a run with the communication points
@@ -153,8 +168,32 @@ SENSOR_PARAMETERS = (
      "pressure", "highpass_time_constant"),
     ("pressure_sensor_sample_rate", "Hz", "pump-pressure sensor's sample rate: samples at k/rate", "pressure",
      "sample_rate"),
+    # The transducers' readings (value references 46 .. 53): noise, quantization, range.
+    ("flow_sensor_noise_std", "m3/s", "flow sensor's white noise, standard deviation (0: none)", "flow",
+     "noise_std"),
+    ("flow_sensor_quantization", "m3/s", "flow sensor's quantization step (0: none)", "flow", "quantization"),
+    ("flow_sensor_range_min", "m3/s", "lower end of the flow sensor's range (saturation)", "flow", "range_min"),
+    ("flow_sensor_range_max", "m3/s", "upper end of the flow sensor's range (saturation)", "flow", "range_max"),
+    ("pressure_sensor_noise_std", "Pa", "pump-pressure sensor's white noise, standard deviation (0: none)",
+     "pressure", "noise_std"),
+    ("pressure_sensor_quantization", "Pa", "pump-pressure sensor's quantization step (0: none)", "pressure",
+     "quantization"),
+    ("pressure_sensor_range_min", "Pa", "lower end of the pump-pressure sensor's range (saturation)", "pressure",
+     "range_min"),
+    ("pressure_sensor_range_max", "Pa", "upper end of the pump-pressure sensor's range (saturation)", "pressure",
+     "range_max"),
 )
 VR_FIRST_SENSOR = VR_FIRST_INTEGER_OUTPUT + len(INTEGER_OUTPUTS)
+#: Real outputs after the sensor parameters: (name, unit, description, the value in the C).
+READING_OUTPUTS = (
+    ("flow_sensor_reading", "m3/s", "the flow sensor's latest sample as the transducer reads it: filtered + noise, "
+     "quantized, clipped to the range (the FMU's own generator, not numpy's; 0: none)", "o->flow_sensor_reading"),
+    ("pressure_sensor_reading", "Pa", "the pump-pressure sensor's latest sample as the transducer reads it "
+     "(0: none)", "o->pressure_sensor_reading"),
+)
+VR_FIRST_READING_OUTPUT = VR_FIRST_SENSOR + len(SENSOR_PARAMETERS)
+#: The Integer fixed parameter after them: the seed of the sensors' generators (flow: seed, pressure: seed + 1).
+VR_SENSOR_SEED = VR_FIRST_READING_OUTPUT + len(READING_OUTPUTS)
 SOURCES = ("pwmctl_plant_fmu.c", "pwmctl_plant.c")
 
 
@@ -170,10 +209,11 @@ def sensor_starts(flow_sensor: SensorParams | None, pressure_sensor: SensorParam
 
 
 def model_description(params: ValveParams, model_name: str, guid: str,
-                      sensors: Sequence[float] | None = None) -> str:
+                      sensors: Sequence[float] | None = None, sensor_seed: int = 0) -> str:
     """Return the plant FMU's ``modelDescription.xml`` (see the module docstring for the variables).
 
-    ``sensors``: the sensor parameters' start values (:func:`sensor_starts`; None: the default sensors').
+    ``sensors``: the sensor parameters' start values (:func:`sensor_starts`; None: the default sensors');
+    ``sensor_seed``: ``sensor_seed``'s start value.
     """
     sensors = sensor_starts(None, None) if sensors is None else tuple(sensors)
     root = ET.Element("fmiModelDescription", {
@@ -191,7 +231,7 @@ def model_description(params: ValveParams, model_name: str, guid: str,
     for name in SOURCES:
         ET.SubElement(sources, "File", {"name": name})
     units = ET.SubElement(root, "UnitDefinitions")
-    more = [("", u, "") for _, u, *_ in (*REAL_OUTPUTS, *SENSOR_PARAMETERS)]
+    more = [("", u, "") for _, u, *_ in (*REAL_OUTPUTS, *SENSOR_PARAMETERS, *READING_OUTPUTS)]
     for unit in dict.fromkeys(u for _, u, _ in (*INPUTS, *OUTPUTS, ("", "1", ""), ("", "Pa", ""), ("", "s", ""),
                                                 *more)):
         ET.SubElement(ET.SubElement(units, "Unit", {"name": unit}), "BaseUnit",
@@ -236,6 +276,12 @@ def model_description(params: ValveParams, model_name: str, guid: str,
     for j, ((name, unit, text, _, _), start) in enumerate(zip(SENSOR_PARAMETERS, sensors, strict=True)):
         variable(name, VR_FIRST_SENSOR + j, text, "parameter", "fixed", "Real",
                  {"unit": unit, "start": repr(float(start))}, "exact")
+    for j, (name, unit, text, _) in enumerate(READING_OUTPUTS):
+        variable(name, VR_FIRST_READING_OUTPUT + j, text, "output", "discrete", "Real", {"unit": unit},
+                 "calculated")
+    variable("sensor_seed", VR_SENSOR_SEED, "seed of the sensors' noise generators (xoshiro256** through "
+             "splitmix64): the flow sensor's from it, the pressure sensor's from it + 1", "parameter", "fixed",
+             "Integer", {"start": str(sensor_seed)}, "exact")
     structure = ET.SubElement(root, "ModelStructure")
     positions = [i + 1 for i, v in enumerate(variables) if v.get("causality") == "output"]  # 1-based
     for section in ("Outputs", "InitialUnknowns"):
@@ -246,12 +292,16 @@ def model_description(params: ValveParams, model_name: str, guid: str,
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
 
 
-def wrapper_source(params: ValveParams, guid: str, sensors: Sequence[float] | None = None) -> str:
+def wrapper_source(params: ValveParams, guid: str, sensors: Sequence[float] | None = None,
+                   sensor_seed: int = 0) -> str:
     """Return ``pwmctl_plant_fmu.c``, the FMI 2.0 co-simulation functions around ``pwmctl_plant_advance``."""
     sensors = sensor_starts(None, None) if sensors is None else tuple(sensors)
     cases = "".join(f'    case PWMCTL_PLANT_{name}: return "{name}";\n' for name in STATUS)
     real = "".join(f"        case {VR_FIRST_REAL_OUTPUT + j}: value[i] = {expr}; break;\n"
                    for j, (*_, expr) in enumerate(REAL_OUTPUTS))
+    real += "".join(f"        case {VR_FIRST_READING_OUTPUT + j}: value[i] = {expr}; break;\n"
+                    for j, (*_, expr) in enumerate(READING_OUTPUTS))
+    signed = ", ".join("1" if field.startswith("range_") else "0" for *_, field in SENSOR_PARAMETERS)
     integer = "".join(f"    case {VR_FIRST_INTEGER_OUTPUT + j}: return to_integer({expr});\n"
                       for j, (*_, expr) in enumerate(INTEGER_OUTPUTS))
     slots = "".join(f"    case {VR_FIRST_SENSOR + j}: return &s->{which}_sensor.{field};\n"
@@ -264,7 +314,10 @@ def wrapper_source(params: ValveParams, guid: str, sensors: Sequence[float] | No
             .replace("@VR_FIRST_REAL_OUTPUT@", str(VR_FIRST_REAL_OUTPUT))
             .replace("@VR_FIRST_INTEGER_OUTPUT@", str(VR_FIRST_INTEGER_OUTPUT))
             .replace("@VR_FIRST_SENSOR@", str(VR_FIRST_SENSOR))
-            .replace("@N_SENSOR_PARAMETERS@", str(len(SENSOR_PARAMETERS)))
+            .replace("@N_SENSOR_PARAMETERS@", str(len(SENSOR_PARAMETERS))).replace("@SENSOR_SIGNED@", signed)
+            .replace("@VR_FIRST_READING_OUTPUT@", str(VR_FIRST_READING_OUTPUT))
+            .replace("@N_READING_OUTPUTS@", str(len(READING_OUTPUTS)))
+            .replace("@VR_SENSOR_SEED@", str(VR_SENSOR_SEED)).replace("@SEED_START@", str(sensor_seed))
             .replace("@SLEEVE_START@", float(params.sleeve_position).hex())
             .replace("@STROKE@", float(params.full_stroke).hex())
             .replace("@MAX_STATUS@", str(max(STATUS.values()))))
@@ -272,7 +325,7 @@ def wrapper_source(params: ValveParams, guid: str, sensors: Sequence[float] | No
 
 def build_plant_fmu(params: ValveParams, path: str | Path, *, model_name: str = "pwmctl_plant",
                     periodic_state: Sequence[float] | None = None, flow_sensor: SensorParams | None = None,
-                    pressure_sensor: SensorParams | None = None) -> Path:
+                    pressure_sensor: SensorParams | None = None, sensor_seed: int = 0) -> Path:
     """Build the FMI 2.0 co-simulation FMU of the full plant ``params`` at ``path``, all or nothing; return it.
 
     Parameters
@@ -287,9 +340,13 @@ def build_plant_fmu(params: ValveParams, path: str | Path, *, model_name: str = 
         The start (a kernel state vector); None: :func:`pwmctl.export.plant_c.periodic_start` of ``params``, the
         periodic state at the preset's sleeve position, which is ``sleeve_command``'s start.
     flow_sensor, pressure_sensor
-        The start values of the sensor parameters (bandwidth, high-pass time constant, sample rate; their noise,
-        quantization and range are the master's); None: :data:`pwmctl.rig.sensors.TURBINE_FLOW_METER` and
+        The start values of the sensor parameters (bandwidth, high-pass time constant, sample rate, and the
+        reading's noise, quantization and range); None: :data:`pwmctl.rig.sensors.TURBINE_FLOW_METER` and
         :data:`pwmctl.rig.sensors.PUMP_PRESSURE_TRANSDUCER`.
+    sensor_seed
+        The start value of ``sensor_seed`` (an FMI Integer: within [-2**31, 2**31 - 1]): the flow sensor's
+        generator from it, the pressure sensor's from it + 1. The readings' noise is the FMU's generator's, not
+        numpy's: ``pwmctl cosim`` draws its own from the filtered values, as ``pwmctl run`` does.
 
     Returns
     -------
@@ -312,7 +369,12 @@ def build_plant_fmu(params: ValveParams, path: str | Path, *, model_name: str = 
     except PlantExportError as exc:
         raise FmuError(f"the plant cannot be exported: {exc}") from None
     sensors = sensor_starts(flow_sensor, pressure_sensor)
-    draft = {"modelDescription.xml": model_description(params, model_name, "@GUID@", sensors),
-             "sources/pwmctl_plant_fmu.c": wrapper_source(params, "@GUID@", sensors),
+    if isinstance(sensor_seed, bool) or not isinstance(sensor_seed, (int, np.integer)) \
+            or not -2**31 <= int(sensor_seed) < 2**31:
+        raise FmuError(f"sensor_seed = {sensor_seed!r}: must be an integer within [-2**31, 2**31 - 1] (an FMI "
+                       "Integer)")
+    seed = int(sensor_seed)
+    draft = {"modelDescription.xml": model_description(params, model_name, "@GUID@", sensors, seed),
+             "sources/pwmctl_plant_fmu.c": wrapper_source(params, "@GUID@", sensors, seed),
              **{f"sources/{name}": text for name, text in sorted(sources.items())}}
     return package_fmu(draft, path, model_name=model_name, compile_sources=SOURCES, flags=PLANT_FLAGS)

@@ -3,8 +3,10 @@
 :func:`pwmctl.export.plant_fmu.build_plant_fmu` fills in ``@GUID@``, ``@SLEEVE_START@`` (the preset's sleeve
 position, a hex float), ``@STROKE@``, ``@STATUS_CASES@`` (the names of :data:`pwmctl.export.plant_c.STATUS`) and
 ``@MAX_STATUS@`` (its largest code), and from the tables of :mod:`pwmctl.export.plant_fmu` the cases of the
-outputs from 14 on (``@REAL_OUTPUT_CASES@``, ``@INTEGER_OUTPUT_CASES@``) and of the sensor parameters
-(``@SENSOR_SLOTS@``, ``@SENSOR_NAMES@``, ``@SENSOR_STARTS@``) with their value references. The wrapper follows
+outputs from 14 on (``@REAL_OUTPUT_CASES@``, ``@INTEGER_OUTPUT_CASES@``), of the sensor parameters
+(``@SENSOR_SLOTS@``, ``@SENSOR_NAMES@``, ``@SENSOR_STARTS@``, ``@SENSOR_SIGNED@``: the range ends, which may be
+negative) with their value references, the readings' (``@VR_FIRST_READING_OUTPUT@``) and ``sensor_seed``'s
+(``@VR_SENSOR_SEED@``, its start ``@SEED_START@``). The wrapper follows
 the controller FMU's (:mod:`pwmctl.export.fmu`): the same
 modes, argument checks, logger messages and state functions.
 """
@@ -18,7 +20,8 @@ PLANT_WRAPPER = r'''/* pwmctl_plant_fmu.c: FMI 2.0 co-simulation interface of th
    (status), Real parameters 10-11 (rtol, atol) and 13 (fixed_step), Integer parameter 12 (max_steps); then
    Real outputs from VR_FIRST_REAL_OUTPUT (the last step's sums, the last and the open cycle, the sensors' latest
    samples), Integer outputs from VR_FIRST_INTEGER_OUTPUT (cycle and sample counts, cycle indices) and the
-   sensors' Real parameters from VR_FIRST_SENSOR (see modelDescription.xml).
+   sensors' Real parameters from VR_FIRST_SENSOR (filters, then readings), the readings (Real outputs from
+   VR_FIRST_READING_OUTPUT) and the Integer parameter sensor_seed (VR_SENSOR_SEED; see modelDescription.xml).
    fmi2DoStep(c, h): one pwmctl_plant_advance from the plant's time to c + h, with the inputs held as set.
    Build as a shared library against the FMI 2.0 headers, with the plant's own symbols hidden:
    gcc -std=c99 -Wall -Wextra -Werror -O2 -fPIC -shared -fvisibility=hidden -pedantic -ffp-contract=off
@@ -46,6 +49,10 @@ PLANT_WRAPPER = r'''/* pwmctl_plant_fmu.c: FMI 2.0 co-simulation interface of th
 #define VR_FIRST_SENSOR @VR_FIRST_SENSOR@
 #define N_SENSOR_PARAMETERS @N_SENSOR_PARAMETERS@
 #define VR_LAST_SENSOR (VR_FIRST_SENSOR + N_SENSOR_PARAMETERS - 1)
+#define VR_FIRST_READING_OUTPUT @VR_FIRST_READING_OUTPUT@
+#define VR_LAST_READING_OUTPUT (VR_FIRST_READING_OUTPUT + @N_READING_OUTPUTS@ - 1)
+#define VR_SENSOR_SEED @VR_SENSOR_SEED@
+#define SEED_START @SEED_START@
 #define STATE_HEADER (sizeof FMU_GUID - 1) /* a serialized state starts with the GUID */
 
 static const double SLEEVE_START = @SLEEVE_START@; /* [m] the preset's sleeve position, the periodic start's */
@@ -54,6 +61,10 @@ static const char *const INPUT_NAMES[N_IN] = {"sleeve_command", "valve_speed", "
 static const char *const SENSOR_NAMES[N_SENSOR_PARAMETERS] = {@SENSOR_NAMES@};
 /* The sensor parameters' start values: flow bandwidth, high-pass, rate, then the pressure sensor's. */
 static const double SENSOR_STARTS[N_SENSOR_PARAMETERS] = {@SENSOR_STARTS@};
+/* Which of them may be negative (the range ends: finite); the others must be finite and >= 0. Their order: flow
+   bandwidth, high-pass, rate, the pressure sensor's, then flow noise, quantization, range min, max, and the
+   pressure sensor's (see SENSOR_NAMES). */
+static const int SENSOR_SIGNED[N_SENSOR_PARAMETERS] = {@SENSOR_SIGNED@};
 
 enum { MODE_INSTANTIATED = 1, MODE_INITIALIZATION = 2, MODE_STEP = 4, MODE_TERMINATED = 8 };
 #define MODE_ANY (MODE_INSTANTIATED | MODE_INITIALIZATION | MODE_STEP | MODE_TERMINATED)
@@ -69,6 +80,7 @@ typedef struct {
     double stop_time; /* [s], if stop_defined */
     long long calls;  /* advances that returned OK */
     int status;       /* what the last pwmctl_plant_advance returned (0 before any) */
+    fmi2Integer sensor_seed; /* the flow sensor's generator from it, the pressure sensor's from it + 1 */
     int stop_defined;
     int mode;
 } fmu_dynamic;
@@ -153,6 +165,24 @@ static fmu_instance *instance(fmi2Component c, const char *function, int modes)
     return m;
 }
 
+/* The sensors' generators from sensor_seed (sign-extended to 64 bits; the pressure sensor's from it + 1) and
+   their readings' settings as held in the plant's sensors: what fmi2ExitInitializationMode makes final. */
+static int set_readings(pwmctl_plant_state *s, fmi2Integer seed)
+{
+    const uint64_t base = (uint64_t)(long long)seed;
+    const pwmctl_plant_sensor flow = s->flow_sensor, pressure = s->pressure_sensor;
+    if (pwmctl_plant_set_sensor_reading(s, PWMCTL_PLANT_FLOW_SENSOR, flow.noise_std, flow.quantization,
+                                        flow.range_min, flow.range_max, base) != PWMCTL_PLANT_OK
+        || pwmctl_plant_set_sensor_reading(s, PWMCTL_PLANT_PRESSURE_SENSOR, pressure.noise_std,
+                                           pressure.quantization, pressure.range_min, pressure.range_max,
+                                           base + 1u) != PWMCTL_PLANT_OK) {
+        s->flow_sensor = flow;
+        s->pressure_sensor = pressure;
+        return 0;
+    }
+    return 1;
+}
+
 /* Back to the periodic start, the inputs' and parameters' start values and the instantiated state. */
 static int restart(fmu_instance *m)
 {
@@ -170,6 +200,18 @@ static int restart(fmu_instance *m)
                                 SENSOR_STARTS[2]) != PWMCTL_PLANT_OK
         || pwmctl_plant_set_sensor(&m->d.plant, PWMCTL_PLANT_PRESSURE_SENSOR, SENSOR_STARTS[3], SENSOR_STARTS[4],
                                    SENSOR_STARTS[5]) != PWMCTL_PLANT_OK) {
+        return 0;
+    }
+    m->d.plant.flow_sensor.noise_std = SENSOR_STARTS[6];
+    m->d.plant.flow_sensor.quantization = SENSOR_STARTS[7];
+    m->d.plant.flow_sensor.range_min = SENSOR_STARTS[8];
+    m->d.plant.flow_sensor.range_max = SENSOR_STARTS[9];
+    m->d.plant.pressure_sensor.noise_std = SENSOR_STARTS[10];
+    m->d.plant.pressure_sensor.quantization = SENSOR_STARTS[11];
+    m->d.plant.pressure_sensor.range_min = SENSOR_STARTS[12];
+    m->d.plant.pressure_sensor.range_max = SENSOR_STARTS[13];
+    m->d.sensor_seed = SEED_START;
+    if (!set_readings(&m->d.plant, m->d.sensor_seed)) {
         return 0;
     }
     m->d.mode = MODE_INSTANTIATED;
@@ -217,12 +259,14 @@ static int is_real(fmi2ValueReference vr)
 {
     return vr <= VR_LAST_OUT || vr == VR_RTOL || vr == VR_ATOL || vr == VR_FIXED_STEP
            || (vr >= VR_FIRST_REAL_OUTPUT && vr < VR_FIRST_INTEGER_OUTPUT)
-           || (vr >= VR_FIRST_SENSOR && vr <= VR_LAST_SENSOR);
+           || (vr >= VR_FIRST_SENSOR && vr <= VR_LAST_SENSOR)
+           || (vr >= VR_FIRST_READING_OUTPUT && vr <= VR_LAST_READING_OUTPUT);
 }
 
 static int is_real_output(fmi2ValueReference vr)
 {
-    return (vr >= VR_FIRST_OUT && vr <= VR_LAST_OUT) || (vr >= VR_FIRST_REAL_OUTPUT && vr < VR_FIRST_INTEGER_OUTPUT);
+    return (vr >= VR_FIRST_OUT && vr <= VR_LAST_OUT) || (vr >= VR_FIRST_REAL_OUTPUT && vr < VR_FIRST_INTEGER_OUTPUT)
+           || (vr >= VR_FIRST_READING_OUTPUT && vr <= VR_LAST_READING_OUTPUT);
 }
 
 static int is_sensor(fmi2ValueReference vr)
@@ -278,10 +322,15 @@ static const char *invalid_plant(const pwmctl_plant_state *s)
         for (i = 0; i < 2; i++) {
             const double v[] = {f[i]->bandwidth, f[i]->highpass_time_constant, f[i]->sample_rate, f[i]->t_last,
                                 f[i]->signal_last, f[i]->lowpass, f[i]->highpass, f[i]->next_index, f[i]->samples,
-                                f[i]->sample_time, f[i]->filtered};
+                                f[i]->sample_time, f[i]->filtered, f[i]->noise_std, f[i]->quantization,
+                                f[i]->range_min, f[i]->range_max, f[i]->reading};
             if (!all_finite(v, sizeof v / sizeof v[0]) || f[i]->bandwidth < 0.0 || f[i]->highpass_time_constant < 0.0
                 || f[i]->sample_rate < 0.0 || (f[i]->started != 0 && f[i]->started != 1)) {
                 return "a sensor's settings or filter state are not finite, or negative";
+            }
+            if (f[i]->noise_std < 0.0 || f[i]->quantization < 0.0 || !(f[i]->range_min < f[i]->range_max)
+                || (f[i]->rng[0] == 0 && f[i]->rng[1] == 0 && f[i]->rng[2] == 0 && f[i]->rng[3] == 0)) {
+                return "a sensor's reading settings are not usable, or its generator's state is all zero";
             }
         }
     }
@@ -470,6 +519,13 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c)
                     flow.bandwidth, flow.highpass_time_constant, flow.sample_rate, pressure.bandwidth,
                     pressure.highpass_time_constant, pressure.sample_rate);
     }
+    if (!set_readings(s, m->d.sensor_seed)) {
+        s->flow_sensor = flow;
+        s->pressure_sensor = pressure;
+        return fail(m, "fmi2ExitInitializationMode: the sensor parameters are refused (flow: range [%g, %g] m3/s; "
+                    "pressure: range [%g, %g] Pa): a range needs range_min < range_max", flow.range_min,
+                    flow.range_max, pressure.range_min, pressure.range_max);
+    }
     m->d.time = m->d.t_start;
     m->d.mode = MODE_STEP;
     return fmi2OK;
@@ -522,9 +578,10 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
     }
     for (i = 0; i < nvr; i++) {
         if (!is_real(vr[i])) {
-            return fail(m, "fmi2GetReal: no Real variable has value reference %u (0 to %d, %d, %d, %d, %d to %d "
-                        "and %d to %d)", (unsigned)vr[i], VR_LAST_OUT, VR_RTOL, VR_ATOL, VR_FIXED_STEP,
-                        VR_FIRST_REAL_OUTPUT, VR_FIRST_INTEGER_OUTPUT - 1, VR_FIRST_SENSOR, VR_LAST_SENSOR);
+            return fail(m, "fmi2GetReal: no Real variable has value reference %u (0 to %d, %d, %d, %d, %d to %d, "
+                        "%d to %d and %d to %d)", (unsigned)vr[i], VR_LAST_OUT, VR_RTOL, VR_ATOL, VR_FIXED_STEP,
+                        VR_FIRST_REAL_OUTPUT, VR_FIRST_INTEGER_OUTPUT - 1, VR_FIRST_SENSOR, VR_LAST_SENSOR,
+                        VR_FIRST_READING_OUTPUT, VR_LAST_READING_OUTPUT);
         }
     }
     s = &m->d.plant;
@@ -557,16 +614,16 @@ fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t
         return fmi2Error;
     }
     for (i = 0; i < nvr; i++) {
-        if (vr[i] != VR_STATUS && vr[i] != VR_MAX_STEPS
+        if (vr[i] != VR_STATUS && vr[i] != VR_MAX_STEPS && vr[i] != VR_SENSOR_SEED
             && !(vr[i] >= VR_FIRST_INTEGER_OUTPUT && vr[i] < VR_FIRST_SENSOR)) {
             return fail(m, "fmi2GetInteger: no Integer variable has value reference %u (status is %d, max_steps "
-                        "%d, outputs %d to %d)", (unsigned)vr[i], VR_STATUS, VR_MAX_STEPS, VR_FIRST_INTEGER_OUTPUT,
-                        VR_FIRST_SENSOR - 1);
+                        "%d, sensor_seed %d, outputs %d to %d)", (unsigned)vr[i], VR_STATUS, VR_MAX_STEPS,
+                        VR_SENSOR_SEED, VR_FIRST_INTEGER_OUTPUT, VR_FIRST_SENSOR - 1);
         }
     }
     for (i = 0; i < nvr; i++) {
         value[i] = vr[i] == VR_STATUS ? m->d.status : vr[i] == VR_MAX_STEPS ? (fmi2Integer)m->d.plant.max_steps
-                   : integer_output(&m->d.out, vr[i]);
+                   : vr[i] == VR_SENSOR_SEED ? m->d.sensor_seed : integer_output(&m->d.out, vr[i]);
     }
     return fmi2OK;
 }
@@ -615,8 +672,9 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
             return fail(m, "fmi2SetReal: %s (value reference %u) is a fixed parameter: set it before "
                         "fmi2ExitInitializationMode", parameter_name(vr[i]), (unsigned)vr[i]);
         }
-        if (is_sensor(vr[i]) && !(isfinite(value[i]) && value[i] >= 0.0)) {
-            return fail(m, "fmi2SetReal: %s = %g: must be finite and >= 0", parameter_name(vr[i]), value[i]);
+        if (is_sensor(vr[i]) && !(isfinite(value[i]) && (SENSOR_SIGNED[vr[i] - VR_FIRST_SENSOR] || value[i] >= 0.0))) {
+            return fail(m, "fmi2SetReal: %s = %g: must be finite%s", parameter_name(vr[i]), value[i],
+                        SENSOR_SIGNED[vr[i] - VR_FIRST_SENSOR] ? "" : " and >= 0");
         }
         if (is_sensor(vr[i])) {
             continue;
@@ -655,20 +713,24 @@ fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t
             return fail(m, "fmi2SetInteger: value reference %u (%s) is an output", (unsigned)vr[i],
                         vr[i] == VR_STATUS ? "status" : "a count or a cycle index");
         }
-        if (vr[i] != VR_MAX_STEPS) {
-            return fail(m, "fmi2SetInteger: no Integer variable has value reference %u (max_steps is %d)",
-                        (unsigned)vr[i], VR_MAX_STEPS);
+        if (vr[i] != VR_MAX_STEPS && vr[i] != VR_SENSOR_SEED) {
+            return fail(m, "fmi2SetInteger: no Integer variable has value reference %u (max_steps is %d, "
+                        "sensor_seed %d)", (unsigned)vr[i], VR_MAX_STEPS, VR_SENSOR_SEED);
         }
         if (!(m->d.mode & MODE_BEFORE_STEP)) {
-            return fail(m, "fmi2SetInteger: max_steps is a fixed parameter: set it before "
-                        "fmi2ExitInitializationMode");
+            return fail(m, "fmi2SetInteger: %s is a fixed parameter: set it before fmi2ExitInitializationMode",
+                        vr[i] == VR_MAX_STEPS ? "max_steps" : "sensor_seed");
         }
-        if (value[i] < 1) {
+        if (vr[i] == VR_MAX_STEPS && value[i] < 1) {
             return fail(m, "fmi2SetInteger: max_steps = %d: must be >= 1", (int)value[i]);
         }
     }
     for (i = 0; i < nvr; i++) {
-        m->d.plant.max_steps = value[i];
+        if (vr[i] == VR_MAX_STEPS) {
+            m->d.plant.max_steps = value[i];
+        } else {
+            m->d.sensor_seed = value[i]; /* any Integer: the generators are seeded from it at initialization's end */
+        }
     }
     return fmi2OK;
 }
