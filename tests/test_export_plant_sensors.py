@@ -432,3 +432,109 @@ def test_hostile_reading_settings_are_refused(harness, bad):
     for readings in ((*bad, 0, 0.0, 0.0, *WIDE, 1), (0.0, 0.0, *WIDE, 0, *bad, 1)):
         with pytest.raises(PlantHarnessError, match="set_sensor_reading refuses"):
             harness.run(periodic_start(RIG, LEVELS[0]), rows, readings=readings)
+
+
+NOISY = {"flow_sensor_noise_std": 1e-5, "flow_sensor_quantization": 1e-6, "pressure_sensor_noise_std": 2e4,
+         "pressure_sensor_quantization": 1e3}
+
+
+def start_noisy(path, tmp_path, seed=None):
+    slave, vr, calls = open_fmu(path, tmp_path)
+    slave.setupExperiment(startTime=0.0)
+    slave.enterInitializationMode()
+    slave.setReal([vr[n] for n in NOISY], list(NOISY.values()))
+    if seed is not None:
+        slave.setInteger([vr["sensor_seed"]], [seed])
+    slave.exitInitializationMode()
+    slave.setReal([vr["sleeve_command"]], [LEVELS[1]])
+    return slave, vr, calls
+
+
+def step_readings(slave, vr, t, n, h=0.004):
+    names = ["flow_sensor_reading", "pressure_sensor_reading", "flow_sensor_filtered", "pressure_sensor_filtered"]
+    out = []
+    for _ in range(n):
+        slave.doStep(t, h)
+        t += h
+        out.append(slave.getReal([vr[name] for name in names]))
+    return np.array(out), t
+
+
+def test_the_fmus_readings_follow_its_seed_and_repeat_after_a_restored_state(sensor_fmu, tmp_path):
+    """100 Hz sensors, a step of 4 ms (a sample in most steps): the readings are noisy, quantized and the seed's;
+    a state got and set again, or serialized and deserialized, gives the same readings after it."""
+    slave, vr, _ = start_noisy(sensor_fmu, tmp_path)
+    first, t = step_readings(slave, vr, 0.0, 20)
+    assert np.any(first[:, 0] != first[:, 2]) and np.any(first[:, 1] != first[:, 3])
+    q = first[:, 0] / 1e-6
+    assert np.array_equal(q, np.round(q))
+    state = slave.getFMUstate()
+    blob = slave.serializeFMUstate(state)
+    after, _ = step_readings(slave, vr, t, 30)
+    slave.setFMUstate(state)
+    again, _ = step_readings(slave, vr, t, 30)
+    assert np.array_equal(again, after)
+    slave.setFMUstate(slave.deSerializeFMUstate(blob))
+    again, _ = step_readings(slave, vr, t, 30)
+    assert np.array_equal(again, after)
+    slave.freeFMUstate(state)
+    slave.freeInstance()
+    # The same seed: the same readings; another: others (the filtered values the same).
+    for seed, equal in ((0, True), (9, False)):
+        other, vr2, _ = start_noisy(sensor_fmu, tmp_path / f"s{seed}", seed=seed)
+        got, _ = step_readings(other, vr2, 0.0, 20)
+        assert np.array_equal(got[:, 2:], first[:, 2:])
+        assert np.array_equal(got[:, :2], first[:, :2]) == equal
+        other.freeInstance()
+
+
+@pytest.mark.parametrize("name", ["flow_sensor_noise_std", "flow_sensor_quantization", "flow_sensor_range_min",
+                                  "pressure_sensor_range_max", "pressure_sensor_noise_std"])
+def test_hostile_reading_parameters_are_refused_by_the_fmu(sensor_fmu, tmp_path, name):
+    from fmpy.fmi1 import FMICallException
+
+    slave, vr, calls = open_fmu(sensor_fmu, tmp_path)
+    slave.setupExperiment(startTime=0.0)
+    slave.enterInitializationMode()
+    before = slave.getReal([vr[name]])
+    bad = (math.nan, math.inf, -math.inf) + ((-1.0,) if not name.endswith(("_min", "_max")) else ())
+    for value in bad:
+        with pytest.raises(FMICallException):
+            slave.setReal([vr[name]], [value])
+        assert name in calls.messages[-1][2]
+    assert slave.getReal([vr[name]]) == before
+    if name.endswith(("_min", "_max")):  # an empty range: refused when initialization ends
+        prefix = name.rsplit("_", 2)[0]
+        lo, hi = slave.getReal([vr[f"{prefix}_range_min"], vr[f"{prefix}_range_max"]])
+        slave.setReal([vr[name]], [hi if name.endswith("_min") else lo])
+        with pytest.raises(FMICallException):
+            slave.exitInitializationMode()
+        assert "range_min < range_max" in calls.messages[-1][2]
+        slave.setReal([vr[name]], [before[0]])
+    slave.setInteger([vr["sensor_seed"]], [-5])  # any Integer is a seed
+    slave.exitInitializationMode()
+    with pytest.raises(FMICallException):  # fixed parameters: not in step mode
+        slave.setReal([vr[name]], [1.0])
+    with pytest.raises(FMICallException):
+        slave.setInteger([vr["sensor_seed"]], [3])
+    assert slave.getInteger([vr["sensor_seed"]]) == [-5]
+    slave.doStep(0.0, 0.05)
+    slave.freeInstance()
+
+
+def test_cli_export_plant_takes_the_reading_settings_and_the_seed(tmp_path):
+    import json
+
+    import fmpy
+
+    from pwmctl.cli import main
+
+    main(["export-plant", "--target", "fmu", "--preset", "omara-rig", "--set", "sensors.flow.noise_std_lpm=0.05",
+          "--seed", "42", "--out", str(tmp_path / "fmu")])
+    md = fmpy.read_model_description(str(tmp_path / "fmu" / "pwmctl_plant.fmu"))
+    starts = {v.name: v.start for v in md.modelVariables}
+    assert float(starts["flow_sensor_noise_std"]) == pytest.approx(0.05e-3 / 60) and starts["sensor_seed"] == "42"
+    main(["export-plant", "--target", "c", "--preset", "omara-rig", "--seed", "7", "--out", str(tmp_path / "c")])
+    sensors = json.loads((tmp_path / "c" / "plant.json").read_text())["sensors"]
+    assert sensors["flow"]["seed"] == 7 and sensors["pressure"]["seed"] == 8
+    assert sensors["pressure"]["noise_std_Pa"] == PressureSensorParams().noise_std
