@@ -25,6 +25,13 @@ the replay refuses too, a state struct that is not one ``init`` and ``advance`` 
 ``PWMCTL_PLANT_BAD_INPUT``. Besides the sleeve command a call holds what a replay's command row may hold: the
 valve and pump shaft speeds and the needle valve's opening (0: the preset's), which set the call's constants as
 :func:`pwmctl.rig.plant.plant_constants` does.
+
+Two sensors (``pwmctl_plant_set_sensor``, ``pwmctl_plant_set_sensor_reading``; :mod:`pwmctl.export.plant_c_sensors`)
+sample the load flow and the pump pressure: each advance outputs the latest sample's noise-free ``*_filtered``
+value (:class:`pwmctl.rig.sensors.SensorStream`'s, bit for bit) and its ``*_reading``, clip(quantize(filtered +
+noise_std z)), z from the sensor's own xoshiro256** generator (seeded by splitmix64; one standard normal per
+sample), which is part of the state. The readings' noise is not numpy's sequence: a master that must match
+``pwmctl run`` draws its own on the filtered values (:mod:`pwmctl.export.cosim`).
 """
 
 from __future__ import annotations
