@@ -65,7 +65,7 @@ def test_the_cosimulation_meets_the_delayed_loop(pair):
         assert row["difference"] <= metric_bound(key, row["run"]), (scenario.name, key, row)
     assert any(key.startswith(("steps[", "disturbances[")) for key in c["metrics"]), "the nested metrics compared"
     # the controller FMU against its Python twin, fed the same samples: a few ulps (the NMPC: 5e-17 m)
-    assert cosim.metrics["cosim"]["command_vs_python_max_mm"] <= 1e-11
+    assert cosim.metrics["cosim"]["command_vs_python_max_mm"] <= 5e-13
     assert cosim.metrics["feedback_delay_samples"] == 1 and delayed.metrics["feedback_delay_samples"] == 1
 
 
