@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
-matplotlib.use("Agg")
+if "matplotlib.pyplot" not in sys.modules:  # headless for files; a notebook's own backend (inline) is left alone
+    matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from pwmctl.params import BAR, LPM, MM, RPM  # noqa: E402

@@ -17,13 +17,15 @@ import io
 import math
 import platform
 import re
+import sys
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import matplotlib
 
-matplotlib.use("Agg")
+if "matplotlib.pyplot" not in sys.modules:  # headless for files; a notebook's own backend (inline) is left alone
+    matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 #: The packages whose versions a report lists (distribution names).
