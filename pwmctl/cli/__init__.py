@@ -13,6 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from pwmctl.cli.common import CliError, _number, _number_list, _Parser, _plant_options, _SubParser
+from pwmctl.cli.compare_command import add_compare_parser
 from pwmctl.cli.loop_commands import _cmd_cosim, _cmd_export, _cmd_limit, _cmd_report, _cmd_run, _cmd_scenario
 from pwmctl.cli.plant_commands import (
     _cmd_calibrate,
@@ -76,6 +77,11 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
     "report": (
         "pwmctl report --scenario scenarios/setpoint-step.toml --out out/loop",
         "pwmctl report --model M.json --controller out/step/controller.json --run out/step --out out/loop",
+    ),
+    "compare": (
+        "pwmctl compare out/step out/step-mpc --out out/compare",
+        "pwmctl compare out/step out/cosim --label run --label cosim --out out/run-vs-cosim",
+        "pwmctl compare --scenario setpoint-step out/step/controller.json out/step-mpc/controller.json --out out/c2",
     ),
     "export": (
         "pwmctl export out/step/controller.json --out out/c",
@@ -307,6 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder: report.html, loop.json, PNG and SVG figures")
     p.set_defaults(func=_cmd_report)
     # --- end of pwmctl report ---
+    add_compare_parser(sub, _examples("compare"))
 
     p = sub.add_parser("export", epilog=_examples("export"),
                        help="export a controller file as C99 (pwmctl_ctrl.c/.h) or as an FMI 2.0 "
@@ -367,7 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: The arguments that name files or folders (by their dest), and how a message names each.
 _PATH_ARGUMENTS = {"scenario": "scenario", "model": "--model", "controller": "controller", "run": "--run",
-                   "to": "--to", "name": "name", "data": "--data"}
+                   "to": "--to", "name": "name", "data": "--data", "designs": "design"}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -391,8 +398,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         previous = None
     try:
         for dest, flag in _PATH_ARGUMENTS.items():  # every path given, checked once, before any use
-            if isinstance(getattr(args, dest, None), str):
-                check_path(getattr(args, dest), flag)
+            value = getattr(args, dest, None)
+            for path in [value] if isinstance(value, str) else value if isinstance(value, list) else []:
+                check_path(path, flag)
         if getattr(args, "out", None) is not None:
             check_output_folder(args.out)  # before the work: a refusal after a minute of work helps nobody
         code = single_threaded_blas(args.func)(args)

@@ -307,6 +307,7 @@ def _cmd_report(args: argparse.Namespace) -> None:
     from controllers.model import load_linear_model
     from pwmctl.closedloop.loop_analysis import (
         analyze_loop,
+        controller_file_lag,
         describe_controller,
         load_ac_sweep,
         load_run_step,
@@ -342,18 +343,9 @@ def _cmd_report(args: argparse.Namespace) -> None:
     if scenario is not None:
         lag = scenario.flow_sensor.time_constant
     elif args.controller is not None:
-        # The loop that ran: y is the turbine meter's sample, so its lag is in the feedback path. The file
-        # says what that lag was: an estimator models it (flow_time_constant); a PI/PID on the raw meter was
-        # tuned with it (tuning.spec.sensor_time_constant_s).
-        from controllers.kalman import EstimatedController
+        from pwmctl.output import read_json
 
-        if isinstance(controller, EstimatedController):
-            lag = controller.estimator.flow_time_constant
-        else:
-            from pwmctl.output import read_json
-
-            spec = (read_json(args.controller, "controller").get("tuning") or {}).get("spec") or {}
-            lag = float(spec.get("sensor_time_constant_s") or 0.0)
+        lag = controller_file_lag(controller, read_json(args.controller, "controller"))
     if args.meter_lag_ms is not None:
         lag = args.meter_lag_ms * 1e-3
     run = None

@@ -445,6 +445,22 @@ def describe_controller(block: Block) -> str:
     return block.kind
 
 
+def controller_file_lag(controller: Block, data: Mapping[str, Any]) -> float:
+    """Return the meter lag [s] in the feedback path of the loop a controller file ran in.
+
+    y is the turbine meter's sample, so its lag is in the loop. The file says what that lag was: an estimator
+    models it (``flow_time_constant``); a PI/PID on the raw meter was tuned with it
+    (``tuning.spec.sensor_time_constant_s``); else none.
+    """
+    from controllers.kalman import EstimatedController
+
+    if isinstance(controller, EstimatedController):
+        return float(controller.estimator.flow_time_constant)
+    tuning = data.get("tuning") if isinstance(data, Mapping) else None
+    spec = (tuning.get("spec") if isinstance(tuning, Mapping) else None) or {}
+    return float(spec.get("sensor_time_constant_s") or 0.0) if isinstance(spec, Mapping) else 0.0
+
+
 def python_control_margins(analysis: LoopAnalysis) -> dict[str, Any]:
     """Return ``control.stability_margins`` of the same loop (all crossings), frequencies in Hz, to cross-check.
 
