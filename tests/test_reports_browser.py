@@ -4,6 +4,7 @@ Chromium is Debian's package (``/usr/bin/chromium`` with ``/usr/bin/chromedriver
 Without it these tests fail, they do not skip. Screenshots go to ``tests/artifacts/`` (not committed).
 """
 
+import json
 import os
 import shutil
 import tempfile
@@ -82,7 +83,18 @@ def reports(tmp_path_factory):
                                ac_sweep=la.load_ac_sweep(MODEL_FILE), run=la.run_step_from_loop(result.loop),
                                label=la.describe_controller(result.design.controller))
     lr.write_loop_report(analysis, out / "loop")
-    return {"scenario": out / "scenario.html", "loop": out / "loop" / "report.html"}
+    # pwmctl compare's page: the run's folder, as pwmctl run writes it, against itself
+    from pwmctl.output import readable
+    from pwmctl.reports import compare as cr
+
+    run = out / "run"
+    run.mkdir()
+    result.loop.write_csv(str(run / "timeseries.csv"))
+    (run / "metrics.json").write_text(json.dumps(readable(result.metrics)))
+    (run / "controller.json").write_text(json.dumps(result.controller_file))
+    designs = cr.analyze_designs(cr.labelled([cr.load_run(run), cr.load_run(run)]), MODEL_FILE)
+    (out / "compare.html").write_text(cr.compare_page(designs, cr.DEFAULT_SPEC))
+    return {"scenario": out / "scenario.html", "loop": out / "loop" / "report.html", "compare": out / "compare.html"}
 
 
 def open_page(driver, path):
@@ -105,6 +117,7 @@ def screenshot(driver, name, height):
 @pytest.mark.parametrize("name, figures, tables", [
     ("scenario", sr.FIGURES, ("metrics", "metrics.steps", "metrics.status_counts", "metrics.tuning", "versions")),
     ("loop", lr.FIGURES, lr.TABLES),
+    ("compare", ("flow", "sleeve", "pressure", "loop-bode", "nyquist"), ("comparison", "designs", "versions")),
 ])
 def test_report_renders_completely(browser, reports, name, figures, tables):
     state, log = open_page(browser, reports[name])
@@ -125,6 +138,16 @@ def test_report_renders_completely(browser, reports, name, figures, tables):
     severe = [e for e in log if e.get("level") == "SEVERE"]
     assert not severe, f"browser log: {severe}"
     assert screenshot(browser, f"{name}-report", state["height"]).stat().st_size > 10_000
+
+
+def test_the_compare_page_shows_one_column_per_design(browser, reports):
+    state, log = open_page(browser, reports["compare"])
+    columns = browser.execute_script(
+        "return [...document.querySelectorAll('#tab-comparison th[data-design]')].map(th => th.textContent);")
+    assert columns == ["run", "run (2)"]
+    best = browser.execute_script("return document.querySelectorAll('#tab-comparison td[data-best]').length;")
+    assert best >= 20  # a run against itself: both cells of every ranked row
+    assert not [e for e in log if e.get("level") == "SEVERE"]
 
 
 def test_the_log_check_sees_a_failed_load(browser, tmp_path):
