@@ -158,6 +158,13 @@ def test_refusals_are_one_line_and_write_nothing(runs, tmp_path, capsys):
     _refused(["compare", pi, mpc, "--label", "one", "--out", str(out)], capsys, "--label: 1 labels for 2 designs")
     _refused(["compare", pi, str(tmp_path / "missing"), "--out", str(out)], capsys, "missing")
     _refused(["compare", pi, mpc, "--model", str(tmp_path / "nope.json"), "--out", str(out)], capsys, "nope.json")
+    broken = tmp_path / "broken"
+    shutil.copytree(runs / "mpc", broken)
+    (broken / "metrics.json").write_text(json.dumps({**m, "steps": ["x"]}))
+    _refused(["compare", pi, str(broken), "--out", str(out)], capsys, "steps = ['x']: must be a list of objects")
+    (broken / "metrics.json").write_text(json.dumps(m))
+    (broken / "timeseries.csv").write_text("time_s,reference_lpm\n0,4.5\n")
+    _refused(["compare", pi, str(broken), "--out", str(out)], capsys, "no column 'load_flow_true_lpm'")
     assert not out.exists()
     before = sorted(p.name for p in (runs / "mpc").iterdir())
     _refused(["compare", pi, mpc, "--out", mpc], capsys, "would replace the run it reads")

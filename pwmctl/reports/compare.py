@@ -118,6 +118,13 @@ def load_run(directory: str | Path, label: str | None = None) -> Design:
     metrics = read_json(folder / "metrics.json", "run's metrics")
     if not isinstance(metrics, dict) or "controller" not in metrics:
         raise ParameterError(f"{folder / 'metrics.json'}: not a pwmctl run's metrics (no key 'controller')")
+    for key, fields in (("steps", ("at_s", "from_lpm", "to_lpm")), ("disturbances", ("at_s",))):
+        items = metrics.get(key) or []
+        if not isinstance(items, list) or not all(
+                isinstance(x, dict) and all(isinstance(x.get(f), (int, float)) and not isinstance(x.get(f), bool)
+                                            for f in fields) for x in items):
+            raise ParameterError(f"{folder / 'metrics.json'}: {key} = {str(items)[:60]}: must be a list of objects "
+                                 f"with numbers {', '.join(fields)} (as pwmctl run writes it)")
     controller = read_json(folder / "controller.json", "controller")
     if not isinstance(controller, dict):
         raise ParameterError(f"{folder / 'controller.json'}: cannot read a controller (not a JSON object)")
