@@ -183,7 +183,8 @@ def test_cli_run_writes_its_files_and_the_controller_loads_back(tmp_path, capsys
     assert main(["run", str(SCENARIOS[0].parent / "setpoint-step.toml"), "--out", str(out), "--quiet"]) == 0
     figures = [f"{k}.{ext}" for k in ("flow", "pressure", "sleeve") for ext in ("png", "svg")]
     names = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
-    assert names == sorted(["controller.json", "metrics.json", "report.html", "timeseries.csv", *figures])
+    assert names == sorted(["controller.json", "metrics.json", "report.html", "timeseries.csv",
+                            "limit_timeseries.csv", *figures])
     assert sorted(json.loads((out / ".pwmctl-outputs.json").read_text())["files"]) == names  # the set, named
     html = (out / "report.html").read_text()
     assert html.count("data-figure=") >= 3 and 'data-table="metrics"' in html

@@ -98,6 +98,10 @@ def test_a_run_with_a_physical_limit_shows_it(runs):
     fig = cr.flow_compare_figure(designs)
     labels = [line.get_label() for line in fig.axes[0].lines]
     assert any(lab.startswith("physical limit settled") for lab in labels)
+    # and its trajectory, from the limit_timeseries.csv pwmctl run wrote beside the run
+    assert any(lab.startswith("physical limit (its commands") for lab in labels)
+    assert json.loads((runs / "cmp" / "compare.json").read_text())["physical_limit_trajectory_from"] == "pi"
+    assert "limit_series" not in cr.load_run(runs / "mpc").extra  # --no-limit: none written
 
 
 def test_the_time_plots_are_on_common_axes(runs):

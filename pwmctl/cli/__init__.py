@@ -270,7 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="run a scenario (TOML): tune, close the loop on the switched plant, measure")
     p.add_argument("scenario", help="scenario file, e.g. scenarios/setpoint-step.toml, or a built-in scenario's name "
                    "(setpoint-step; `pwmctl scenario list`)")
-    p.add_argument("--out", help="output folder: timeseries.csv, metrics.json, controller.json, report.html")
+    p.add_argument("--out", help="output folder: timeseries.csv, metrics.json, controller.json, report.html (and "
+                   "limit_timeseries.csv, the physical limit's trajectory, unless --no-limit)")
     # the kinds of pwmctl.closedloop.scenario.CONTROLLER_KINDS (not imported: the CLI starts without numpy)
     p.add_argument("--controller", choices=["pi", "pid", "scheduled-pi", "scheduled-pid", "mpc", "nmpc"],
                    help="override the scenario's controller.kind")

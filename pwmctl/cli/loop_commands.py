@@ -165,10 +165,14 @@ def _cmd_run(args: argparse.Namespace) -> int | None:
 
     if args.out:
         progress("report", 0, 1)
-        files = write_outputs(args.out, {"timeseries.csv": result.loop.write_csv,
-                                         "metrics.json": _json_writer(m, exact=False),
-                                         "controller.json": _json_writer(result.controller_file, exact=True),
-                                         **scenario_report_writers(result)})
+        writers = {"timeseries.csv": result.loop.write_csv, "metrics.json": _json_writer(m, exact=False),
+                   "controller.json": _json_writer(result.controller_file, exact=True),
+                   **scenario_report_writers(result)}
+        if result.limit is not None:  # its trajectory, which pwmctl compare draws beside the run's
+            from pwmctl.output import write_columns_csv
+
+            writers["limit_timeseries.csv"] = lambda path: write_columns_csv(path, result.limit.columns())
+        files = write_outputs(args.out, writers)
         progress("report", 1, 1)
     if args.json:
         _print_json(m)

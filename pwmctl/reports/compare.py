@@ -94,16 +94,20 @@ class Design:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _read_series(path: Path) -> dict[str, np.ndarray]:
+#: The columns of the physical limit's trajectory (``limit_timeseries.csv``) that the flow plot draws.
+LIMIT_SERIES = ("time_s", "load_flow_true_lpm")
+
+
+def _read_series(path: Path, columns: Sequence[str] = SERIES) -> dict[str, np.ndarray]:
     try:
         with open(path, newline="", encoding="utf-8") as fh:
             rows = list(csv.DictReader(fh))
         if not rows:
             raise ValueError("no rows")
-        return {k: np.array([float(r[k]) for r in rows]) for k in SERIES}
+        return {k: np.array([float(r[k]) for r in rows]) for k in columns}
     except (OSError, UnicodeDecodeError, csv.Error, KeyError, ValueError, TypeError) as exc:
         why = f"no column {exc}" if isinstance(exc, KeyError) else str(exc)
-        raise ParameterError(f"{path}: not a pwmctl run's timeseries.csv ({why})") from None
+        raise ParameterError(f"{path}: not a pwmctl run's {path.name} ({why})") from None
 
 
 def load_run(directory: str | Path, label: str | None = None) -> Design:
@@ -128,8 +132,11 @@ def load_run(directory: str | Path, label: str | None = None) -> Design:
     controller = read_json(folder / "controller.json", "controller")
     if not isinstance(controller, dict):
         raise ParameterError(f"{folder / 'controller.json'}: cannot read a controller (not a JSON object)")
+    extra = {}
+    if (folder / "limit_timeseries.csv").is_file():  # pwmctl run wrote the limit's trajectory beside its own
+        extra["limit_series"] = _read_series(folder / "limit_timeseries.csv", LIMIT_SERIES)
     return Design(label=label or folder.resolve().name, source=str(directory), metrics=metrics,
-                  controller_file=controller, series=_read_series(folder / "timeseries.csv"))
+                  controller_file=controller, series=_read_series(folder / "timeseries.csv"), extra=extra)
 
 
 def design_on_scenario(scenario: Any, controller_path: str | Path, label: str | None = None) -> Design:
@@ -350,6 +357,11 @@ def flow_compare_figure(designs: Sequence[Design]) -> Any:
         if settle is not None:
             ax.axvline(at + settle, color="0.35", lw=1.2, ls=(0, (1, 1)),
                        label=f"physical limit settled (2 %) at {at + settle:.3g} s (rise {limit['rise_time_s']:.3g} s)")
+    traced = next((d for d in designs if "limit_series" in d.extra), None)
+    if traced is not None:
+        ls = traced.extra["limit_series"]
+        ax.step(ls["time_s"], ls["load_flow_true_lpm"], where="pre", color="0.2", lw=1.0, ls=":",
+                label=f"physical limit (its commands on the switched plant; from {traced.label})")
     for k, d in enumerate(designs):
         color = f"C{k % 10}" if k % 10 != 2 else "C9"
         ax.step(d.series["time_s"], d.series["load_flow_true_lpm"], where="pre", color=color, lw=1.3,
@@ -490,8 +502,10 @@ def analyze_designs(designs: Sequence[Design], model_path: str | Path) -> list[D
 
 def comparison_data(designs: Sequence[Design], rows: Sequence[Row], spec: SweepCriteria) -> dict[str, Any]:
     """Return ``compare.json``: the designs, each row's values and best, the spec."""
+    traced = next((d.label for d in designs if "limit_series" in d.extra), None)
     return {"designs": [{"label": d.label, "source": d.source, "analysis_note": d.analysis_note or None}
                         for d in designs],
+            "physical_limit_trajectory_from": traced,
             "spec": {k: list(v) for k, v in spec.tests().items()} | {"rise_vs_limit": RISE_VS_LIMIT},
             "rows": [{"key": r.key, "name": r.name, "better": r.better,
                       "values": dict(zip((d.label for d in designs), r.values, strict=True)),
