@@ -156,6 +156,18 @@ def test_refusals_are_one_line_and_write_nothing(runs, tmp_path, capsys):
     pi, mpc = str(runs / "pi"), str(runs / "mpc")
     line = _refused(["compare", pi, str(other), "--out", str(out)], capsys, "not a run of")
     assert "reference steps" in line and "6.0" in line and str(other) in line
+    plant = tmp_path / "plant"  # the same reference on another plant: the runs record which plant ran
+    shutil.copytree(runs / "mpc", plant)
+    assert _metrics(plant)["plant"] == {"preset": "omara-rig", "overrides": {}}
+    (plant / "metrics.json").write_text(json.dumps({**_metrics(plant), "plant": {
+        "preset": "omara-rig", "overrides": {"load.needle_valve_area_mm2": 1.2}}}))
+    line = _refused(["compare", pi, str(plant), "--out", str(out)], capsys, "not a run of")
+    assert "its plant is" in line and "needle_valve_area_mm2" in line
+    older = tmp_path / "older"  # a run folder from before pwmctl recorded the plant: not refused for that
+    shutil.copytree(runs / "mpc", older)
+    (older / "metrics.json").write_text(json.dumps({k: v for k, v in _metrics(older).items() if k != "plant"}))
+    assert main(["compare", pi, str(older), "--out", str(tmp_path / "fine")]) == 0
+    capsys.readouterr()
     _refused(["compare", pi, "--out", str(out)], capsys, "at least two designs")
     _refused(["compare", pi, str(empty), "--out", str(out)], capsys, "no metrics.json")
     _refused(["compare", pi, str(runs / "pi" / "controller.json"), "--out", str(out)], capsys, "needs --scenario")

@@ -353,6 +353,7 @@ def scenario_metrics(scenario: Any, design: Design, point: Any, loop: LoopResult
     metrics["estimator_sensors"] = list(scenario.estimator.sensors) if scenario.estimator.enabled else []
     metrics["initial_flow_lpm"] = point.load_flow / LPM
     metrics["tuning"] = design.tuning.to_dict() if design.tuning is not None else None
+    metrics["plant"] = {"preset": str(scenario.preset), "overrides": dict(scenario.overrides)}  # which plant ran
     return metrics
 
 

@@ -157,7 +157,8 @@ def design_on_scenario(scenario: Any, controller_path: str | Path, label: str | 
     times = [(d.kind, d.start) for d in scenario.disturbances if d.kind in PLANT_DISTURBANCES]
     metrics = loop_metrics(loop, steps, times, ref.value)
     metrics.update(controller=block.kind, feedback="estimate" if block.kind == "estimated" else "measurement",
-                   tuning=data.get("tuning"))
+                   tuning=data.get("tuning"),
+                   plant={"preset": str(scenario.preset), "overrides": dict(scenario.overrides)})
     s = loop.samples
     series = {"time_s": s["t"], "reference_lpm": s["reference"] / LPM, "load_flow_true_lpm": s["flow_true"] / LPM,
               "sleeve_command_mm": s["command"] / MM, "sleeve_position_mm": s["sleeve_position"] / MM,
@@ -187,17 +188,24 @@ def _fingerprint(d: Design) -> dict[str, Any]:
             "initial reference": round(float(d.series["reference_lpm"][0]), 6),
             "reference steps": [(round(s.get("at_s", 0), 6), round(s.get("to_lpm", 0), 6))
                                 for s in m.get("steps") or []],
-            "plant disturbances": [(x.get("kind"), round(x.get("at_s", 0), 6)) for x in m.get("disturbances") or []]}
+            "plant disturbances": [(x.get("kind"), round(x.get("at_s", 0), 6)) for x in m.get("disturbances") or []],
+            "plant": m.get("plant")}  # preset and overrides; None in a run folder written before pwmctl recorded it
 
 
 def check_comparable(designs: Sequence[Design]) -> None:
-    """Refuse designs that are not of one scenario: another duration, reference or set of plant disturbances."""
+    """Refuse designs that are not of one scenario.
+
+    Another duration, reference, set of plant disturbances or plant (preset and overrides, where both runs
+    recorded them) is refused.
+    """
     if len(designs) < 2:
         raise ParameterError(f"give at least two designs to compare ({len(designs)} given)")
     first = _fingerprint(designs[0])
     for d in designs[1:]:
         other = _fingerprint(d)
         for what, value in first.items():
+            if what == "plant" and (value is None or other[what] is None):
+                continue
             if other[what] != value:
                 raise ParameterError(f"{d.source}: not a run of {designs[0].source}'s scenario: its {what} is "
                                      f"{other[what]}, against {value}; compare designs of one scenario (runs of "
