@@ -27,6 +27,7 @@ from pwmctl.cli.plant_commands import (
     _cmd_simulate,
     _cmd_study,
 )
+from pwmctl.cli.tune_command import add_tune_parser
 from pwmctl.params import ParameterError
 
 #: Examples shown by ``pwmctl COMMAND --help``.
@@ -82,6 +83,10 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
         "pwmctl compare out/step out/step-mpc --out out/compare",
         "pwmctl compare out/step out/cosim --label run --label cosim --out out/run-vs-cosim",
         "pwmctl compare --scenario setpoint-step out/step/controller.json out/step-mpc/controller.json --out out/c2",
+    ),
+    "tune": (
+        "pwmctl tune setpoint-step --out out/tuned",
+        "pwmctl tune scenarios/setpoint-step-mpc.toml --port 5007 --out out/tuned-mpc",
     ),
     "export": (
         "pwmctl export out/step/controller.json --out out/c",
@@ -314,6 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_report)
     # --- end of pwmctl report ---
     add_compare_parser(sub, _examples("compare"))
+    add_tune_parser(sub, _examples("tune"))
 
     p = sub.add_parser("export", epilog=_examples("export"),
                        help="export a controller file as C99 (pwmctl_ctrl.c/.h) or as an FMI 2.0 "

@@ -390,7 +390,8 @@ def controller_view(controller: Block, model: LinearModel) -> LinearView:
 @single_threaded_blas
 def analyze_loop(controller: Block, model: LinearModel, *, sensor_time_constant: float = 0.0,
                  ac_sweep: Sequence[Mapping[str, float]] = (), run: RunStep | None = None,
-                 label: str | None = None, view: LinearView | None = None) -> LoopAnalysis:
+                 label: str | None = None, view: LinearView | None = None,
+                 encirclements: bool = True) -> LoopAnalysis:
     """Linearize ``controller`` at the model's operating point and analyse the sampled loop.
 
     Parameters
@@ -411,6 +412,10 @@ def analyze_loop(controller: Block, model: LinearModel, *, sensor_time_constant:
         The controller's linear view (:func:`controller_view`), where the caller has it already: the same
         controller on many plants (a robustness study) is linearized once. Its deviations do not depend on the
         plant's operating point: the controller's own model, gains and covariances set them.
+    encirclements
+        Count the Nyquist curve's encirclements of -1 (python-control's count, a tenth of a second); False leaves
+        ``margins["nyquist_encirclements"]`` None (``pwmctl tune`` redraws on every change; the poles give
+        ``stable`` either way).
 
     """
     model = _at_controller_rate(controller, model)
@@ -425,10 +430,12 @@ def analyze_loop(controller: Block, model: LinearModel, *, sensor_time_constant:
     L = C * H * G
     poles, f, margins = _loop_margins(L, model)
     margins["stable"] = bool(np.max(np.abs(poles)) < 1.0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        nyq = control.nyquist_response(L, omega=2 * math.pi * f)
-    margins["nyquist_encirclements"] = int(nyq.count)
+    margins["nyquist_encirclements"] = None
+    if encirclements:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            nyq = control.nyquist_response(L, omega=2 * math.pi * f)
+        margins["nyquist_encirclements"] = int(nyq.count)
     margins["open_loop_poles_outside_unit_circle"] = int(np.sum(np.abs(np.linalg.eigvals(np.asarray(G.A))) > 1))
     closed = _closed_loop(view.controller_system(), model, sensor_time_constant)
     name = label or controller.kind

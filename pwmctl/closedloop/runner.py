@@ -87,10 +87,15 @@ def run_from_point(scenario: Any, point: Any, controller: Any, *, estimator: Any
 
 
 @single_threaded_blas
-def design_controller(scenario: Any) -> Design:
-    """Build the scenario's controller (and estimator) on its identified model."""
+def design_controller(scenario: Any, *, model: LinearModel | None = None) -> Design:
+    """Build the scenario's controller (and estimator) on its identified model.
+
+    ``model``: the scenario's model file already read (:func:`controllers.model.load_linear_model`), for a caller
+    that designs many times on it (``pwmctl tune``).
+    """
     spec = scenario.controller
-    model = load_linear_model(scenario.model_path)
+    if model is None:
+        model = load_linear_model(scenario.model_path)
     if abs(model.sample_time - scenario.params.cycle_period) > 1e-9 * model.sample_time:
         raise ParameterError(f"{scenario.path}: model.file {scenario.model_path.name} was identified at a PWM cycle "
                              f"of {model.sample_time * 1e3:.4g} ms; this plant's is "

@@ -545,3 +545,55 @@ def scenario_to_dict(s: Scenario) -> dict[str, Any]:
                                        for p in s.sweep.parameters],
                         "spec": _dump(s.sweep.spec)}
     return out
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ScenarioError(f"cannot write {value!r} in a scenario file")
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(value, Mapping):
+        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise ScenarioError(f"cannot write a {type(value).__name__} in a scenario file")
+
+
+def _toml_table(data: Mapping[str, Any], name: str, lines: list[str]) -> None:
+    scalars = {k: v for k, v in data.items() if not isinstance(v, Mapping)
+               and not (isinstance(v, list) and v and all(isinstance(x, Mapping) for x in v) and name == ""
+                        and k == "disturbances")}
+    if name and (scalars or not data):
+        lines += ["", f"[{name}]"]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in scalars.items()]
+    for k, v in data.items():
+        if isinstance(v, Mapping):
+            _toml_table(v, f"{name}.{k}" if name else k, lines)
+    for item in data.get("disturbances", []) if name == "" else []:
+        lines += ["", "[[disturbances]]"] + [f"{k} = {_toml_value(v)}" for k, v in item.items()]
+
+
+def scenario_to_toml(s: Scenario, header: str = "") -> str:
+    """Write a scenario as the TOML text :func:`load_scenario` reads (:func:`scenario_to_dict`'s keys).
+
+    Parameters
+    ----------
+    s
+        A scenario; its ``path`` should be where the text will be written, so that a model file is named
+        relative to it.
+    header
+        A comment for the top of the file (each line is prefixed with ``#``).
+
+    Returns
+    -------
+    str
+        The file's text; ``scenario_from_text`` of it equals ``s``.
+
+    """
+    lines = [f"# {line}".rstrip() for line in header.splitlines()]
+    _toml_table(scenario_to_dict(s), "", lines)
+    return "\n".join(lines).lstrip("\n") + "\n"
