@@ -1,13 +1,11 @@
 """Both HTML reports in headless Chromium (selenium): every figure drawn, every table there, nothing failed to load.
 
 Chromium is Debian's package (``/usr/bin/chromium`` with ``/usr/bin/chromedriver``); ``.ci/run`` installs it.
-Without it these tests fail, they do not skip. Screenshots go to ``tests/artifacts/`` (not committed).
+Without it these tests fail, they do not skip (the ``browser`` fixture is in ``conftest.py``). Screenshots go to
+``tests/artifacts/`` (not committed).
 """
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import pytest
@@ -19,12 +17,7 @@ from pwmctl.reports import scenario as sr
 
 ROOT = Path(__file__).parents[1]
 MODEL_FILE = ROOT / "scenarios" / "models" / "omara-rig.json"
-CHROMIUM = "/usr/bin/chromium"
-CHROMEDRIVER = "/usr/bin/chromedriver"
 ARTIFACTS = Path(__file__).parent / "artifacts"
-# The machine's network is closed: no QUIC, no background requests, no component or sync traffic.
-FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync")
 
 PAGE_STATE = """
 const box = e => { const r = e.getBoundingClientRect(); return [r.width, r.height]; };
@@ -42,32 +35,6 @@ return {
   height: document.documentElement.scrollHeight,
 };
 """
-
-
-@pytest.fixture(scope="module")
-def browser():
-    missing = [p for p in (CHROMIUM, CHROMEDRIVER) if not os.path.exists(p)]
-    if missing:
-        pytest.fail(f"{', '.join(missing)} not found: the browser tests need Debian's chromium and chromium-driver "
-                    "(apt-get install -y chromium chromium-driver; .ci/run installs them)")
-    try:
-        from selenium import webdriver
-    except ImportError:
-        pytest.fail("selenium is not installed: pip install '.[test]'")
-    profile = tempfile.mkdtemp(prefix="pwmctl-chromium-")
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
-    for flag in FLAGS:
-        options.add_argument(flag)
-    options.add_argument(f"--user-data-dir={profile}")
-    options.add_argument("--window-size=1200,900")
-    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(service=webdriver.ChromeService(executable_path=CHROMEDRIVER), options=options)
-    try:
-        yield driver
-    finally:
-        driver.quit()
-        shutil.rmtree(profile, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")

@@ -216,7 +216,8 @@ class Tuner:
                                     label=scenario.controller.kind, encirclements=False)
             views = self.views(analysis)
         except (ParameterError, SimulationError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
-            return Refusal(" ".join(str(exc).split()) or type(exc).__name__)
+            text = " ".join(str(exc).split()).removeprefix(f"{self.scenario.path}: ")
+            return Refusal(text or type(exc).__name__)
         return Candidate(values=dict(values), scenario=scenario, design=design, analysis=analysis, views=views)
 
     def views(self, analysis: LoopAnalysis) -> Views:

@@ -1,0 +1,125 @@
+"""pwmctl tune without a browser: the model layer (control values in; a design, its views and margins out, or a
+message), saving what pwmctl run and pwmctl export read, the TOML writer, and the command's refusals."""
+
+import socket
+
+import numpy as np
+import pytest
+
+from controllers.base import load_controller
+from pwmctl.cli import main
+from pwmctl.closedloop.builtin import builtin_scenario, builtin_scenarios
+from pwmctl.closedloop.scenario_file import load_scenario, scenario_from_text, scenario_to_dict, scenario_to_toml
+from pwmctl.reports.tune import CONTROLS, Candidate, Refusal, Tuner, margins_rows
+
+
+@pytest.fixture(scope="module")
+def tuner():
+    return Tuner(load_scenario(builtin_scenario("setpoint-step")))
+
+
+@pytest.fixture(scope="module")
+def first(tuner):
+    candidate = tuner.evaluate(tuner.initial_values())
+    assert isinstance(candidate, Candidate)
+    return candidate
+
+
+@pytest.mark.parametrize("name", builtin_scenarios())
+def test_a_scenario_written_as_toml_reads_back_the_same(name):
+    s = load_scenario(builtin_scenario(name))
+    text = scenario_to_toml(s, "a header\nof two lines")
+    assert text.startswith("# a header\n# of two lines\n")
+    assert scenario_to_dict(scenario_from_text(text, s.path)) == scenario_to_dict(s)
+
+
+def test_the_controls_start_at_the_scenarios_values(tuner):
+    values = tuner.initial_values()
+    assert set(values) == {c.name for c in CONTROLS}
+    assert values["kind"] == "pi" and values["tuning.max_sensitivity"] == 1.4 and values["mpc.horizon"] == 40
+
+
+def test_the_views_are_the_loops(first):
+    v = first.views
+    n = v.frequency_hz.size
+    assert n > 100 and v.magnitude_db.shape == v.phase_deg.shape == v.nyquist.shape == (n,)
+    assert np.all(np.isfinite(v.magnitude_db)) and len(v.locus) == v.open_poles.size == v.loop_poles.size
+    assert v.step_t.shape == v.step_flow_lpm.shape and v.step_lpm == pytest.approx(1.0)
+    assert abs(v.step_flow_lpm[-1] - 1.0) < 0.05  # integral action: the linear step settles on the reference
+    assert first.margins["stable"] and 1.0 < first.margins["max_sensitivity"] < 1.4 + 1e-6
+    assert dict(margins_rows(first.margins))["stable (closed-loop poles in the unit disk)"] == "yes"
+
+
+def test_changing_ms_changes_the_design_and_its_margins(tuner, first):
+    other = tuner.evaluate({**first.values, "tuning.max_sensitivity": 1.8})
+    assert isinstance(other, Candidate)
+    assert other.margins["max_sensitivity"] != pytest.approx(first.margins["max_sensitivity"], rel=1e-3)
+    assert other.design.law.kp != first.design.law.kp
+    assert not np.allclose(other.views.magnitude_db, first.views.magnitude_db)
+
+
+@pytest.mark.parametrize(("change", "words"), [
+    ({"tuning.max_sensitivity": 0.5}, "controller.tuning.max_sensitivity = 0.5: must be a number in (1, 4]"),
+    ({"tuning.max_sensitivity": "abc"}, "'abc' is not a number"),
+    ({"tuning.max_sensitivity": None}, "no value"),
+    ({"tuning.setpoint_weight": float("nan")}, "controller.tuning.setpoint_weight"),
+    ({"mpc.horizon": 3.5, "kind": "mpc"}, "controller.mpc.horizon = 3.5: must be an integer"),
+    ({"kind": "fuzzy"}, "controller.kind"),
+    ({"tuning.method": "loop-shaping", "tuning.crossover_hz": 20.0}, "not reachable with a PI"),
+])
+def test_a_bad_value_is_a_one_line_message(tuner, first, change, words):
+    result = tuner.evaluate({**first.values, **change})
+    assert isinstance(result, Refusal)
+    assert words in result.message and "\n" not in result.message
+    assert not result.message.startswith("/")  # the scenario's path is not repeated on the page
+
+
+def test_the_mpc_kind_is_designed_with_its_horizons(tuner, first):
+    a = tuner.evaluate({**first.values, "kind": "mpc"})
+    b = tuner.evaluate({**first.values, "kind": "mpc", "mpc.move_weight": 0.5})
+    assert isinstance(a, Candidate) and isinstance(b, Candidate)
+    assert a.scenario.controller.kind == "mpc" and a.design.law.kind == "mpc"
+    assert a.margins["crossover_hz"] != pytest.approx(b.margins["crossover_hz"], rel=1e-3)
+
+
+def test_a_run_and_a_save_are_what_pwmctl_run_and_export_read(tuner, first, tmp_path, capsys):
+    candidate = tuner.evaluate({**first.values, "tuning.max_sensitivity": 1.6})
+    overlay = tuner.run(candidate)
+    assert overlay.t.size == overlay.flow_lpm.size > 100
+    assert abs(np.mean(overlay.flow_lpm[-20:]) - 1.0) < 0.1  # the switched plant follows the 1 L/min step
+    assert overlay.metrics["rise_time_s"] > 0
+    out = tmp_path / "tuned"
+    files = tuner.save(candidate, out)
+    assert sorted(p.name for p in files) == ["controller.json", "scenario.toml"]
+    saved = load_scenario(out / "scenario.toml")
+    assert saved.controller.tuning.max_sensitivity == 1.6
+    assert "tuning.max_sensitivity = 1.6" in (out / "scenario.toml").read_text().splitlines()[0]
+    block = load_controller(out / "controller.json")
+    assert block.to_dict()["kind"] == candidate.design.controller.to_dict()["kind"]
+    assert main(["export", str(out / "controller.json"), "--out", str(tmp_path / "c")]) == 0
+    assert (tmp_path / "c" / "pwmctl_ctrl.c").exists()
+    assert main(["run", str(out / "scenario.toml"), "--no-limit", "--quiet", "--json"]) in (0, None)
+    capsys.readouterr()
+
+
+def _busy_port():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen()
+    return s
+
+
+def test_the_command_refuses_a_bad_port_a_taken_port_and_a_sweep_in_one_line(tmp_path, capsys):
+    assert main(["tune", "setpoint-step", "--port", "80", "--out", str(tmp_path / "o")]) == 2
+    assert "argument --port: 80 is outside the allowed range [1024, 65535]" in capsys.readouterr().err
+    with _busy_port() as s:
+        port = s.getsockname()[1]
+        assert main(["tune", "setpoint-step", "--port", str(port), "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"--port {port}: cannot listen" in err[0]
+    with _busy_port() as s:
+        port = s.getsockname()[1]  # free again below
+    assert main(["tune", "monte-carlo-robustness", "--port", str(port), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "[sweep]" in err[0]
+    assert not (tmp_path / "o").exists()
