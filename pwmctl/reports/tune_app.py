@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 from bokeh.layouts import column, row
-from bokeh.models import Button, ColumnDataSource, Div, Select, Spinner
+from bokeh.models import Button, ColumnDataSource, Div, Select, Span, Spinner
 from bokeh.palettes import Category10_10
 from bokeh.plotting import figure
 
@@ -114,29 +114,29 @@ def make_document(doc: Any, tuner: Tuner, first: Candidate, out: Path) -> None:
     runs_src = ColumnDataSource(name="runs", data={"xs": [], "ys": [], "color": [], "label": []})
 
     tools = "pan,wheel_zoom,box_zoom,reset,save"
-    mag = figure(title="Loop L = C H G: magnitude", x_axis_type="log", width=560, height=230, tools=tools,
+    mag = figure(title="Loop L = C H G: magnitude", x_axis_type="log", width=500, height=230, tools=tools,
                  y_axis_label="|L| [dB]")
     mag.line("f", "mag", source=bode_src, line_width=1.5)
-    mag.line([1e-3, 1e3], [0, 0], color="black", line_width=0.6)
-    phase = figure(title="Loop L: phase", x_axis_type="log", width=560, height=230, tools=tools,
+    mag.add_layout(Span(location=0, dimension="width", line_color="black", line_width=0.6))
+    phase = figure(title="Loop L: phase", x_axis_type="log", width=500, height=230, tools=tools,
                    x_range=mag.x_range, x_axis_label="frequency [Hz]", y_axis_label="phase [deg]")
     phase.line("f", "phase", source=bode_src, line_width=1.5)
-    phase.line([1e-3, 1e3], [-180, -180], color="black", line_width=0.6)
-    nyq = figure(title="Nyquist of L near -1 (dotted: the 1/Ms circle)", width=420, height=420, tools=tools,
+    phase.add_layout(Span(location=-180, dimension="width", line_color="black", line_width=0.6))
+    nyq = figure(title="Nyquist of L near -1 (dotted: the 1/Ms circle)", width=400, height=400, tools=tools,
                  x_range=(-3, 1.5), y_range=(-2.5, 2.5), x_axis_label="Re L", y_axis_label="Im L")
     nyq.line("re", "im", source=nyq_src, line_width=1.5, legend_label="L")
     nyq.line("re", "mirror", source=nyq_src, line_width=0.8, line_dash="dashed", alpha=0.6, legend_label="mirror")
     nyq.line(np.cos(_CIRCLE), np.sin(_CIRCLE), color="grey", line_width=0.6)
     nyq.line("x", "y", source=ms_src, color="firebrick", line_dash="dotted", line_width=1.2)
     nyq.scatter([-1], [0], marker="cross", size=12, color="firebrick")
-    locus = figure(title="Root locus of 1 + k L = 0 over the gain multiplier k", width=420, height=420,
+    locus = figure(title="Root locus of 1 + k L = 0 over the gain multiplier k", width=400, height=400,
                    tools=tools, x_range=(-1.3, 1.3), y_range=(-1.3, 1.3), x_axis_label="Re z", y_axis_label="Im z")
     locus.line(np.cos(_CIRCLE), np.sin(_CIRCLE), color="grey", line_width=0.6)
     locus.multi_line("xs", "ys", source=locus_src, line_width=1.0)
     locus.scatter("x", "y", source=open_src, marker="x", size=9, color="black", legend_label="k = 0")
     locus.scatter("x", "y", source=poles_src, marker="square", size=8, fill_alpha=0, line_color="firebrick",
                   line_width=1.5, legend_label="k = 1 (the loop)")
-    step = figure(title="Reference step: linear closed loop (and the switched-plant runs)", width=560, height=300,
+    step = figure(title="Reference step: linear closed loop (and the switched-plant runs)", width=500, height=300,
                   tools=tools, x_axis_label="time from the step [s]", y_axis_label="flow − before the step [L/min]")
     step.step("t", "y", source=step_src, mode="after", line_width=1.5, legend_label="linear (identified model)")
     step.line("t", "ref", source=step_src, line_dash="dotted", color="black", legend_label="reference step")
