@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.optimize import brentq, minimize
@@ -90,7 +90,17 @@ def loop_response(controller: PIDController, model: LinearModel, f: np.ndarray,
             * feedback_response(z, model.sample_time, sensor_time_constant))
 
 
-def _closed_loop_stable(controller: PIDController, model: LinearModel, sensor_time_constant: float) -> bool:
+class _Gains(NamedTuple):
+    """What :func:`_closed_loop_stable` reads of a controller: a PI's gains (no derivative)."""
+
+    kp: float
+    ki: float
+    kd: float = 0.0
+    filter_time: float = 0.0
+
+
+def _closed_loop_stable(controller: PIDController | _Gains, model: LinearModel, sensor_time_constant: float
+                        ) -> bool:
     """Closed-loop poles of the sampled loop (state space, scaled units) inside the unit circle."""
     Ts = model.sample_time
     s = OUTPUT_SCALE / INPUT_SCALE
@@ -283,7 +293,9 @@ def tune_pid(model: LinearModel, *, kind: str = "pi", method: str = "ms-constrai
             # feasible ki by bisection (feasible = the bounds hold and the sampled loop is stable), and polish
             # the best with SLSQP.
             def feasible(p: np.ndarray) -> bool:
-                return margins(p).min() >= 0.0 and _closed_loop_stable(make(p), model, sensor_time_constant)
+                # the gains make(p) would give, without building a controller for each of the ~2500 checks
+                gains = _Gains(sign * p[0] * s, sign * p[1] * s)
+                return margins(p).min() >= 0.0 and _closed_loop_stable(gains, model, sensor_time_constant)
 
             scan = []
             for kp in np.geomspace(1e-3, 1e2, 61) / g0:
