@@ -55,11 +55,13 @@ class Control:
 
 CONTROLS = (
     Control("kind", "", "controller kind", options=TUNE_KINDS),
-    Control("method", "tuning", "PI/PID tuning method", options=("ms-constrained", "loop-shaping")),
-    Control("max_sensitivity", "tuning", "Ms bound (ms-constrained)", 0.05),
-    Control("max_complementary_sensitivity", "tuning", "Mt bound (ms-constrained)", 0.05),
-    Control("crossover_hz", "tuning", "crossover [Hz] (loop-shaping)", 0.1),
-    Control("phase_margin_deg", "tuning", "phase margin [deg] (loop-shaping)", 5.0),
+    # (the MPC's fallback PI is tuned with these too, but the MPC's loop does not depend on them)
+    Control("method", "tuning", "PI/PID tuning method", options=("ms-constrained", "loop-shaping"),
+            kinds=("pi", "pid")),
+    Control("max_sensitivity", "tuning", "Ms bound (ms-constrained)", 0.05, kinds=("pi", "pid")),
+    Control("max_complementary_sensitivity", "tuning", "Mt bound (ms-constrained)", 0.05, kinds=("pi", "pid")),
+    Control("crossover_hz", "tuning", "crossover [Hz] (loop-shaping)", 0.1, kinds=("pi", "pid")),
+    Control("phase_margin_deg", "tuning", "phase margin [deg] (loop-shaping)", 5.0, kinds=("pi", "pid")),
     Control("setpoint_weight", "tuning", "setpoint weight b", 0.05, kinds=("pi", "pid")),
     Control("derivative_weight", "tuning", "derivative setpoint weight c", 0.05, kinds=("pid",)),
     Control("derivative_filter", "tuning", "derivative filter N", 1.0, kinds=("pid",)),

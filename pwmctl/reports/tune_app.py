@@ -38,6 +38,7 @@ class _Latest:
         self._work = work
         self._cv = threading.Condition()
         self._pending: Any = None
+        self._stopped = False
         threading.Thread(target=self._loop, daemon=True, name="pwmctl-tune-design").start()
 
     def submit(self, item: Any) -> None:
@@ -45,11 +46,18 @@ class _Latest:
             self._pending = item
             self._cv.notify()
 
+    def stop(self) -> None:
+        with self._cv:
+            self._stopped = True
+            self._cv.notify()
+
     def _loop(self) -> None:
         while True:
             with self._cv:
-                while self._pending is None:
+                while self._pending is None and not self._stopped:
                     self._cv.wait()
+                if self._stopped:
+                    return
                 item, self._pending = self._pending, None
             self._work(item)
 
@@ -179,6 +187,7 @@ def make_document(doc: Any, tuner: Tuner, first: Candidate, out: Path) -> None:
         doc.add_next_tick_callback(lambda: show(generation, result))
 
     worker = _Latest(design)
+    doc.on_session_destroyed(lambda context: worker.stop())  # the page closed: its design thread ends
 
     def changed(attr: str, old: Any, new: Any) -> None:
         state["generation"] += 1
