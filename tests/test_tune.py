@@ -123,3 +123,19 @@ def test_the_command_refuses_a_bad_port_a_taken_port_and_a_sweep_in_one_line(tmp
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "[sweep]" in err[0]
     assert not (tmp_path / "o").exists()
+
+
+def test_the_page_is_built_without_a_browser(tuner, first, tmp_path):
+    from bokeh.document import Document
+
+    from pwmctl.reports.tune_app import make_document
+
+    doc = Document()
+    make_document(doc, tuner, first, tmp_path / "o")
+    for name in ("margins", "message", "progress", "saved", "run", "save", "bode", "nyquist", "locus", "step",
+                 "runs", *(c.name for c in CONTROLS)):
+        assert doc.get_model_by_name(name) is not None, name
+    assert len(doc.get_model_by_name("bode").data["mag"]) == first.views.frequency_hz.size
+    model = doc.get_model_by_name
+    assert model("mpc.horizon").disabled and not model("tuning.max_sensitivity").disabled
+    assert "phase margin" in doc.get_model_by_name("margins").text

@@ -119,6 +119,17 @@ def test_tune_moves_a_control_runs_and_saves(browser, served):
     assert block.sample_time > 0
     assert load_scenario(out / "scenario.toml").controller.tuning.max_sensitivity == 1.8
 
+    # the MPC: its weights are controls too, and the PI's are greyed
+    before = _text(browser, "margins")
+    browser.execute_script(set_value, "kind", "mpc")
+    _wait(browser, "return Bokeh.documents[0].get_model_by_name('margins').text.includes('(mpc');", what="the MPC")
+    assert browser.execute_script("return Bokeh.documents[0].get_model_by_name('tuning.max_sensitivity').disabled;")
+    mpc = _text(browser, "margins")
+    assert mpc != before
+    browser.execute_script(set_value, "mpc.move_weight", 0.5)
+    _wait(browser, "return Bokeh.documents[0].get_model_by_name('margins').text !== arguments[0];", mpc,
+          what="the MPC's margins to change with its move weight")
+
     ARTIFACTS.mkdir(exist_ok=True)
     browser.save_screenshot(str(ARTIFACTS / "tune.png"))
     severe = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
