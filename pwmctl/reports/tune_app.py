@@ -108,7 +108,7 @@ def make_document(doc: Any, tuner: Tuner, first: Candidate, out: Path) -> None:
     margins = Div(text=_margins_html(first), name="margins", width=270)
     progress = Div(text="", name="progress", width=270)
     saved = Div(text="", name="saved", width=270)
-    run_info = Div(text="", name="run_info", width=560)
+    run_info = Div(text="", name="run_info", width=800)
     run_button = Button(label="Run on the switched plant", button_type="primary", name="run", width=260)
     save_button = Button(label=f"Save controller.json and scenario.toml to {out}", name="save", width=260)
 
@@ -122,11 +122,11 @@ def make_document(doc: Any, tuner: Tuner, first: Candidate, out: Path) -> None:
     runs_src = ColumnDataSource(name="runs", data={"xs": [], "ys": [], "color": [], "label": []})
 
     tools = "pan,wheel_zoom,box_zoom,reset,save"
-    mag = figure(title="Loop L = C H G: magnitude", x_axis_type="log", width=500, height=230, tools=tools,
+    mag = figure(title="Loop L = C H G: magnitude", x_axis_type="log", width=460, height=230, tools=tools,
                  y_axis_label="|L| [dB]")
     mag.line("f", "mag", source=bode_src, line_width=1.5)
     mag.add_layout(Span(location=0, dimension="width", line_color="black", line_width=0.6))
-    phase = figure(title="Loop L: phase", x_axis_type="log", width=500, height=230, tools=tools,
+    phase = figure(title="Loop L: phase", x_axis_type="log", width=460, height=230, tools=tools,
                    x_range=mag.x_range, x_axis_label="frequency [Hz]", y_axis_label="phase [deg]")
     phase.line("f", "phase", source=bode_src, line_width=1.5)
     phase.add_layout(Span(location=-180, dimension="width", line_color="black", line_width=0.6))
@@ -144,7 +144,7 @@ def make_document(doc: Any, tuner: Tuner, first: Candidate, out: Path) -> None:
     locus.scatter("x", "y", source=open_src, marker="x", size=9, color="black", legend_label="k = 0")
     locus.scatter("x", "y", source=poles_src, marker="square", size=8, fill_alpha=0, line_color="firebrick",
                   line_width=1.5, legend_label="k = 1 (the loop)")
-    step = figure(title="Reference step: linear closed loop (and the switched-plant runs)", width=500, height=300,
+    step = figure(title="Reference step: linear closed loop (and the switched-plant runs)", width=440, height=300,
                   tools=tools, x_axis_label="time from the step [s]", y_axis_label="flow − before the step [L/min]")
     step.step("t", "y", source=step_src, mode="after", line_width=1.5, legend_label="linear (identified model)")
     step.line("t", "ref", source=step_src, line_dash="dotted", color="black", legend_label="reference step")
@@ -258,7 +258,7 @@ def make_document(doc: Any, tuner: Tuner, first: Candidate, out: Path) -> None:
 
     name, about = html.escape(tuner.scenario.name), html.escape(tuner.scenario.description)
     title = Div(text=f"<h2>pwmctl tune: {name}</h2><p>{about}</p>", width=1000)
-    controls = column(*widgets.values(), message, run_button, progress, save_button, saved, margins)
+    controls = column(message, margins, run_button, progress, save_button, saved, *widgets.values())
     plots = column(row(column(mag, phase), step), row(nyq, locus), run_info)
     doc.add_root(column(title, row(controls, plots)))
     doc.title = f"pwmctl tune {tuner.scenario.name}"
