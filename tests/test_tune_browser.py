@@ -114,7 +114,7 @@ def test_tune_moves_a_control_runs_and_saves(browser, served):
     assert n > 100
 
     assert browser.execute_script(CLICK, "Save controller.json")
-    _wait(browser, "return Bokeh.documents[0].get_model_by_name('saved').text.includes('saved');", what="the save")
+    _wait(browser, "return Bokeh.documents[0].get_model_by_name('saved').text.includes('data-saved');", what="the save")
     block = load_controller(out / "controller.json")
     assert block.sample_time > 0
     assert load_scenario(out / "scenario.toml").controller.tuning.max_sensitivity == 1.8

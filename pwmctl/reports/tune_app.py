@@ -107,10 +107,10 @@ def make_document(doc: Any, tuner: Tuner, first: Candidate, out: Path) -> None:
     message = Div(text="", name="message", width=270)
     margins = Div(text=_margins_html(first), name="margins", width=270)
     progress = Div(text="", name="progress", width=270)
-    saved = Div(text="", name="saved", width=270)
+    saved = Div(text=f"Save writes to {html.escape(str(out))}", name="saved", width=270)
     run_info = Div(text="", name="run_info", width=800)
     run_button = Button(label="Run on the switched plant", button_type="primary", name="run", width=260)
-    save_button = Button(label=f"Save controller.json and scenario.toml to {out}", name="save", width=260)
+    save_button = Button(label="Save controller.json and scenario.toml", name="save", width=260)
 
     bode_src = ColumnDataSource(name="bode", data={})
     nyq_src = ColumnDataSource(name="nyquist", data={})
