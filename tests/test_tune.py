@@ -139,3 +139,19 @@ def test_the_page_is_built_without_a_browser(tuner, first, tmp_path):
     model = doc.get_model_by_name
     assert model("mpc.horizon").disabled and not model("tuning.max_sensitivity").disabled
     assert "phase margin" in doc.get_model_by_name("margins").text
+
+
+def test_a_saved_scenario_names_its_model_file_from_where_it_is_saved(tmp_path):
+    from pwmctl.closedloop.builtin import builtin_model
+
+    text = builtin_scenario("setpoint-step").read_text().replace('builtin = "omara-rig"',
+                                                                 f'file = "{builtin_model("omara-rig")}"')
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "s.toml").write_text(text)
+    scenario = load_scenario(tmp_path / "a" / "s.toml")
+    assert scenario.model_builtin is None
+    tuner = Tuner(scenario)
+    candidate = tuner.evaluate(tuner.initial_values())
+    tuner.save(candidate, tmp_path / "b" / "out")
+    saved = load_scenario(tmp_path / "b" / "out" / "scenario.toml")
+    assert saved.model_path.resolve() == builtin_model("omara-rig").resolve()
