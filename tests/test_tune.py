@@ -1,6 +1,7 @@
 """pwmctl tune without a browser: the model layer (control values in; a design, its views and margins out, or a
 message), saving what pwmctl run and pwmctl export read, the TOML writer, and the command's refusals."""
 
+import json
 import socket
 
 import numpy as np
@@ -98,8 +99,11 @@ def test_a_run_and_a_save_are_what_pwmctl_run_and_export_read(tuner, first, tmp_
     assert block.to_dict()["kind"] == candidate.design.controller.to_dict()["kind"]
     assert main(["export", str(out / "controller.json"), "--out", str(tmp_path / "c")]) == 0
     assert (tmp_path / "c" / "pwmctl_ctrl.c").exists()
-    assert main(["run", str(out / "scenario.toml"), "--no-limit", "--quiet", "--json"]) in (0, None)
     capsys.readouterr()
+    assert main(["run", str(out / "scenario.toml"), "--no-limit", "--quiet", "--json"]) in (0, None)
+    ran = json.loads(capsys.readouterr().out)  # pwmctl run of the saved scenario is the page's run
+    for key in ("rise_time_s", "overshoot_pct", "settling_time_s", "iae"):
+        assert ran[key] == pytest.approx(overlay.metrics[key], rel=1e-3), key
 
 
 def _busy_port():
