@@ -59,6 +59,21 @@ def test_changing_ms_changes_the_design_and_its_margins(tuner, first):
     assert not np.allclose(other.views.magnitude_db, first.views.magnitude_db)
 
 
+def test_the_estimators_settled_state_reused_gives_the_settled_analysis_to_the_bit(tuner, first):
+    """The page keeps a Kalman estimator's settled state while only the law changes: the margins and views are
+    those of pwmctl.closedloop.loop_analysis.controller_view, which settles it afresh each time."""
+    from pwmctl.closedloop.loop_analysis import analyze_loop
+
+    for ms in (1.3, 1.9):
+        c = tuner.evaluate({**first.values, "tuning.max_sensitivity": ms})
+        fresh = analyze_loop(c.design.controller, tuner.model, sensor_time_constant=tuner.sensor_time_constant,
+                             encirclements=False)
+        assert c.analysis.margins == fresh.margins
+        np.testing.assert_array_equal(c.analysis.loop_response(c.analysis.frequency),
+                                      fresh.loop_response(fresh.frequency))
+    assert len(tuner._settled) == 1  # one estimator, settled once
+
+
 @pytest.mark.parametrize(("change", "words"), [
     ({"tuning.max_sensitivity": 0.5}, "controller.tuning.max_sensitivity = 0.5: must be a number in (1, 4]"),
     ({"tuning.max_sensitivity": "abc"}, "'abc' is not a number"),

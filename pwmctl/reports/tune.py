@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from controllers.base import block_from_dict
+from controllers.linear import LinearView, linearize, settle
 from controllers.model import load_linear_model
 from pwmctl.closedloop.loop_analysis import LoopAnalysis, analyze_loop, run_step_from_loop
 from pwmctl.closedloop.runner import Design, design_controller, initial_point, run_from_point, scenario_metrics
@@ -171,6 +173,7 @@ class Tuner:
         self._base = scenario_to_dict(scenario)
         self._point: Any = None
         self._point_lock = threading.Lock()
+        self._settled: dict[str, np.ndarray] = {}  # an estimator's settled state, by its parameters
         on_estimate = scenario.controller.feedback == "estimate"
         # the loop's feedback path: the scenario's flow meter, as pwmctl report --scenario analyses it
         self.sensor_time_constant = scenario.flow_sensor.time_constant
@@ -215,12 +218,39 @@ class Tuner:
             scenario = self.scenario_for(values)
             design = design_controller(scenario, model=self.model)
             analysis = analyze_loop(design.controller, self.model, sensor_time_constant=self.sensor_time_constant,
-                                    label=scenario.controller.kind, encirclements=False)
+                                    label=scenario.controller.kind, encirclements=False,
+                                    view=self.controller_view(design.controller))
             views = self.views(analysis)
         except (ParameterError, SimulationError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
             text = " ".join(str(exc).split()).removeprefix(f"{self.scenario.path}: ")
             return Refusal(text or type(exc).__name__)
         return Candidate(values=dict(values), scenario=scenario, design=design, analysis=analysis, views=views)
+
+    def controller_view(self, controller: Any) -> LinearView:
+        """Return the controller's linear view at the model's operating point, as ``controller_view`` finds it.
+
+        Settling a Kalman estimator's covariance takes 200 steps and two linearizations (48 ms of a change's
+        270). At the operating point the law's error is zero, so the estimator settles the same whatever the
+        law's gains: its settled state is kept by its parameters and reused while only the law changes.
+        """
+        block = block_from_dict(controller.to_dict(), source="controller")
+        y = [self.model.flow0, 0.0]  # the AC-coupled pressure transducer reads 0 at rest
+        block.reset(self.model.command0, y)
+        estimator = getattr(block, "estimator", None)
+        if estimator is None:
+            settle(block, self.model.flow0, y)
+            return linearize(block, self.model.flow0, y)
+        key = json.dumps({"kind": estimator.kind, "params": estimator.to_dict()["params"]}, sort_keys=True,
+                         default=str)
+        if key not in self._settled:
+            settle(block, self.model.flow0, y)
+            self._settled[key] = np.array(estimator.state, dtype=float)
+        else:
+            state = np.array(block.state, dtype=float)
+            nl = len(block.law.state_names)
+            state[nl:nl + len(estimator.state_names)] = self._settled[key]
+            block.set_state(state)
+        return linearize(block, self.model.flow0, y)
 
     def views(self, analysis: LoopAnalysis) -> Views:
         """Return the figures' data of a loop: Bode and Nyquist of L, the root locus over k, the linear step."""
