@@ -64,8 +64,8 @@ def test_no_lower_wing_imports_a_higher_one():
 
 
 def test_no_module_is_past_a_screenful_of_screens():
-    # About 800 lines at most, unless the module is one thing: the C and FMU generators are mostly C templates.
-    one_thing = {"pwmctl/export/c.py", "pwmctl/export/fmu.py", "pwmctl/export/plant_fmu_wrapper.py"}
+    # About 800 lines at most, unless the module is one thing: the C generator is mostly C templates.
+    one_thing = {"pwmctl/export/c.py"}
     files = list((ROOT / "pwmctl").rglob("*.py")) + list((ROOT / "controllers").glob("*.py"))
     long = [f"{p.relative_to(ROOT)}: {n}" for p in files
             if (n := len(p.read_text().splitlines())) > 800 and str(p.relative_to(ROOT)) not in one_thing]

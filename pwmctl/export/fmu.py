@@ -73,6 +73,7 @@ from typing import Any
 from controllers.base import STATUS_BITS
 
 from .c import CExport, ExportError
+from .fmu_wrapper_common import with_shared_functions
 from .harness import STRICT_FLAGS
 
 #: The headers :func:`build_fmu` compiles against, from FMPy's ``c-code`` folder.
@@ -200,7 +201,7 @@ def model_description(export: CExport, model_name: str, guid: str, initial: Sequ
 
 def wrapper_source(export: CExport, guid: str, initial: Sequence[float]) -> str:
     """Return ``pwmctl_fmu.c``, the FMI 2.0 co-simulation functions around ``pwmctl_ctrl_step``."""
-    return (_WRAPPER.replace("@GUID@", guid)
+    return (with_shared_functions(_WRAPPER).replace("@GUID@", guid)
             .replace("@KIND@", export.kind)
             .replace("@INITIAL@", ", ".join(float(v).hex() for v in initial)))
 
@@ -495,44 +496,7 @@ static const char *invalid_state(const fmu_dynamic *d)
     return NULL;
 }
 
-/* --- common functions ------------------------------------------------------------------------------------- */
-
-const char *fmi2GetTypesPlatform(void)
-{
-    return fmi2TypesPlatform;
-}
-
-const char *fmi2GetVersion(void)
-{
-    return fmi2Version;
-}
-
-fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
-                               const fmi2String categories[])
-{
-    fmu_instance *m = instance(c, "fmi2SetDebugLogging", MODE_ANY);
-    size_t i;
-    int events = -1;
-    if (m == NULL) {
-        return fmi2Error;
-    }
-    if (nCategories > 0 && categories == NULL) {
-        return fail(m, "fmi2SetDebugLogging: categories is NULL with nCategories = %lu", (unsigned long)nCategories);
-    }
-    for (i = 0; i < nCategories; i++) {
-        if (categories[i] == NULL) {
-            return fail(m, "fmi2SetDebugLogging: category %lu is NULL", (unsigned long)i);
-        }
-        if (strcmp(categories[i], "logEvents") == 0) {
-            events = loggingOn ? 1 : 0;
-        } else if (strcmp(categories[i], "logStatusError") != 0 && strcmp(categories[i], "logStatusDiscard") != 0) {
-            return fail(m, "fmi2SetDebugLogging: unknown category \"%s\" (logEvents, logStatusDiscard, "
-                        "logStatusError)", categories[i]);
-        }
-    }
-    m->log_events = nCategories == 0 ? (loggingOn ? 1 : 0) : (events >= 0 ? events : m->log_events);
-    return fmi2OK;
-}
+@COMMON_FUNCTIONS@
 
 fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
                               fmi2String fmuResourceLocation, const fmi2CallbackFunctions *functions,
@@ -773,162 +737,7 @@ fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t 
     return none_of_type(c, "fmi2SetString", vr, nvr, value);
 }
 
-/* --- FMU state: a copy of fmu_dynamic ----------------------------------------------------------------------- */
-
-fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate)
-{
-    fmu_instance *m = instance(c, "fmi2GetFMUstate", MODE_ANY);
-    if (m == NULL) {
-        return fmi2Error;
-    }
-    if (FMUstate == NULL) {
-        return fail(m, "fmi2GetFMUstate: FMUstate is NULL");
-    }
-    if (*FMUstate == NULL) {
-        *FMUstate = m->cb.allocateMemory(1, sizeof(fmu_dynamic));
-        if (*FMUstate == NULL) {
-            return fail(m, "fmi2GetFMUstate: out of memory");
-        }
-    }
-    memcpy(*FMUstate, &m->d, sizeof(fmu_dynamic));
-    return fmi2OK;
-}
-
-fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate)
-{
-    fmu_instance *m = instance(c, "fmi2SetFMUstate", MODE_ANY);
-    const char *why;
-    if (m == NULL) {
-        return fmi2Error;
-    }
-    if (FMUstate == NULL) {
-        return fail(m, "fmi2SetFMUstate: FMUstate is NULL");
-    }
-    why = invalid_state((const fmu_dynamic *)FMUstate);
-    if (why != NULL) {
-        return fail(m, "fmi2SetFMUstate: not a state of this FMU: %s; the instance is unchanged", why);
-    }
-    memcpy(&m->d, FMUstate, sizeof(fmu_dynamic));
-    return fmi2OK;
-}
-
-fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate)
-{
-    fmu_instance *m = instance(c, "fmi2FreeFMUstate", MODE_ANY);
-    if (m == NULL) {
-        return fmi2Error;
-    }
-    if (FMUstate == NULL) {
-        return fail(m, "fmi2FreeFMUstate: FMUstate is NULL");
-    }
-    if (*FMUstate != NULL) {
-        m->cb.freeMemory(*FMUstate);
-        *FMUstate = NULL;
-    }
-    return fmi2OK;
-}
-
-fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size)
-{
-    fmu_instance *m = instance(c, "fmi2SerializedFMUstateSize", MODE_ANY);
-    if (m == NULL) {
-        return fmi2Error;
-    }
-    if (FMUstate == NULL || size == NULL) {
-        return fail(m, "fmi2SerializedFMUstateSize: FMUstate or size is NULL");
-    }
-    *size = STATE_HEADER + sizeof(fmu_dynamic);
-    return fmi2OK;
-}
-
-fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size)
-{
-    fmu_instance *m = instance(c, "fmi2SerializeFMUstate", MODE_ANY);
-    if (m == NULL) {
-        return fmi2Error;
-    }
-    if (FMUstate == NULL || serializedState == NULL) {
-        return fail(m, "fmi2SerializeFMUstate: FMUstate or serializedState is NULL");
-    }
-    if (size != STATE_HEADER + sizeof(fmu_dynamic)) {
-        return fail(m, "fmi2SerializeFMUstate: size = %lu, need %lu", (unsigned long)size,
-                    (unsigned long)(STATE_HEADER + sizeof(fmu_dynamic)));
-    }
-    memcpy(serializedState, FMU_GUID, STATE_HEADER);
-    memcpy(serializedState + STATE_HEADER, FMUstate, sizeof(fmu_dynamic));
-    return fmi2OK;
-}
-
-fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size,
-                                   fmi2FMUstate *FMUstate)
-{
-    fmu_instance *m = instance(c, "fmi2DeSerializeFMUstate", MODE_ANY);
-    fmu_dynamic probe;
-    const char *why;
-    if (m == NULL) {
-        return fmi2Error;
-    }
-    if (serializedState == NULL || FMUstate == NULL) {
-        return fail(m, "fmi2DeSerializeFMUstate: serializedState or FMUstate is NULL");
-    }
-    if (size != STATE_HEADER + sizeof(fmu_dynamic) || memcmp(serializedState, FMU_GUID, STATE_HEADER) != 0) {
-        return fail(m, "fmi2DeSerializeFMUstate: not a state of this FMU (%lu bytes)", (unsigned long)size);
-    }
-    memcpy(&probe, serializedState + STATE_HEADER, sizeof(fmu_dynamic)); /* aligned, for the checks */
-    why = invalid_state(&probe);
-    if (why != NULL) {
-        return fail(m, "fmi2DeSerializeFMUstate: not a state of this FMU: %s", why);
-    }
-    if (*FMUstate == NULL) {
-        *FMUstate = m->cb.allocateMemory(1, sizeof(fmu_dynamic));
-        if (*FMUstate == NULL) {
-            return fail(m, "fmi2DeSerializeFMUstate: out of memory");
-        }
-    }
-    memcpy(*FMUstate, serializedState + STATE_HEADER, sizeof(fmu_dynamic));
-    return fmi2OK;
-}
-
-fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
-                                        const fmi2ValueReference vKnown_ref[], size_t nKnown,
-                                        const fmi2Real dvKnown[], fmi2Real dvUnknown[])
-{
-    fmu_instance *m = instance(c, "fmi2GetDirectionalDerivative", MODE_ANY);
-    (void)vUnknown_ref;
-    (void)nUnknown;
-    (void)vKnown_ref;
-    (void)nKnown;
-    (void)dvKnown;
-    (void)dvUnknown;
-    return m == NULL ? fmi2Error : fail(m, "fmi2GetDirectionalDerivative: not provided "
-                                        "(providesDirectionalDerivative = false)");
-}
-
-/* --- co-simulation ---------------------------------------------------------------------------------------- */
-
-fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
-                                       const fmi2Integer order[], const fmi2Real value[])
-{
-    fmu_instance *m = instance(c, "fmi2SetRealInputDerivatives", MODE_ANY);
-    (void)vr;
-    (void)nvr;
-    (void)order;
-    (void)value;
-    return m == NULL ? fmi2Error : fail(m, "fmi2SetRealInputDerivatives: the inputs are held over a step, "
-                                        "not interpolated (canInterpolateInputs = false)");
-}
-
-fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
-                                        const fmi2Integer order[], fmi2Real value[])
-{
-    fmu_instance *m = instance(c, "fmi2GetRealOutputDerivatives", MODE_ANY);
-    (void)vr;
-    (void)nvr;
-    (void)order;
-    (void)value;
-    return m == NULL ? fmi2Error : fail(m, "fmi2GetRealOutputDerivatives: not provided "
-                                        "(maxOutputDerivativeOrder = 0)");
-}
+@STATE_FUNCTIONS@
 
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
                       fmi2Boolean noSetFMUStatePriorToCurrentPoint)
@@ -982,71 +791,5 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     return fmi2OK;
 }
 
-fmi2Status fmi2CancelStep(fmi2Component c)
-{
-    fmu_instance *m = instance(c, "fmi2CancelStep", MODE_ANY);
-    return m == NULL ? fmi2Error : fail(m, "fmi2CancelStep: fmi2DoStep never runs asynchronously "
-                                        "(canRunAsynchronuously = false)");
-}
-
-static fmi2Status no_status(fmi2Component c, const char *function, fmi2StatusKind s)
-{
-    fmu_instance *m = instance(c, function, MODE_ANY);
-    if (m == NULL) {
-        return fmi2Error;
-    }
-    fmu_log(m, fmi2Discard, "logStatusDiscard", "%s: status kind %d is not available (fmi2DoStep never returns "
-            "fmi2Pending; after an fmi2Discard, fmi2LastSuccessfulTime says where it stopped)", function, (int)s);
-    return fmi2Discard;
-}
-
-fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value)
-{
-    (void)value;
-    return no_status(c, "fmi2GetStatus", s);
-}
-
-fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value)
-{
-    fmu_instance *m = instance(c, "fmi2GetRealStatus", MODE_ANY);
-    if (m == NULL) {
-        return fmi2Error;
-    }
-    if (s != fmi2LastSuccessfulTime) {
-        return no_status(c, "fmi2GetRealStatus", s);
-    }
-    if (value == NULL) {
-        return fail(m, "fmi2GetRealStatus: value is NULL");
-    }
-    *value = m->d.time;
-    return fmi2OK;
-}
-
-fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *value)
-{
-    (void)value;
-    return no_status(c, "fmi2GetIntegerStatus", s);
-}
-
-fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value)
-{
-    fmu_instance *m = instance(c, "fmi2GetBooleanStatus", MODE_ANY);
-    if (m == NULL) {
-        return fmi2Error;
-    }
-    if (s != fmi2Terminated) {
-        return no_status(c, "fmi2GetBooleanStatus", s);
-    }
-    if (value == NULL) {
-        return fail(m, "fmi2GetBooleanStatus: value is NULL");
-    }
-    *value = fmi2False; /* the FMU never asks to end the simulation */
-    return fmi2OK;
-}
-
-fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value)
-{
-    (void)value;
-    return no_status(c, "fmi2GetStringStatus", s);
-}
+@STATUS_FUNCTIONS@
 '''

@@ -74,6 +74,7 @@ from pwmctl.params import ValveParams
 from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER, SensorParams
 
 from .fmu import BASE_UNITS, FmuError, package_fmu
+from .fmu_wrapper_common import with_shared_functions
 from .plant_c import (
     DEFAULT_ATOL,
     DEFAULT_MAX_STEPS,
@@ -308,7 +309,7 @@ def wrapper_source(params: ValveParams, guid: str, sensors: Sequence[float] | No
                     for j, (_, _, _, which, field) in enumerate(SENSOR_PARAMETERS))
     names = ", ".join(f'"{name}"' for name, *_ in SENSOR_PARAMETERS)
     starts = ", ".join(float(v).hex() for v in sensors)
-    return (PLANT_WRAPPER.replace("@GUID@", guid).replace("@STATUS_CASES@", cases)
+    return (with_shared_functions(PLANT_WRAPPER).replace("@GUID@", guid).replace("@STATUS_CASES@", cases)
             .replace("@REAL_OUTPUT_CASES@", real).replace("@INTEGER_OUTPUT_CASES@", integer)
             .replace("@SENSOR_SLOTS@", slots).replace("@SENSOR_NAMES@", names).replace("@SENSOR_STARTS@", starts)
             .replace("@VR_FIRST_REAL_OUTPUT@", str(VR_FIRST_REAL_OUTPUT))
