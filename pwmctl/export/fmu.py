@@ -148,12 +148,14 @@ def _initial(export: CExport, initial_outputs: Sequence[float] | None) -> tuple[
     return values
 
 
-def model_description(export: CExport, model_name: str, guid: str, initial: Sequence[float]) -> str:
-    """Return ``modelDescription.xml`` of the FMU (see the module docstring for the variables)."""
+def co_simulation_root(model_name: str, guid: str, description: str, sources: Sequence[str]) -> ET.Element:
+    """Return an FMU's ``fmiModelDescription`` element with its ``CoSimulation`` capabilities and source files.
+
+    Both of pwmctl's FMUs (the controller's, the plant's) have the same capabilities: variable communication steps,
+    no input interpolation, FMU state get/set and serialization, no directional derivatives.
+    """
     root = ET.Element("fmiModelDescription", {
-        "fmiVersion": "2.0", "modelName": model_name, "guid": guid,
-        "description": f"pwmctl {export.kind} block sampled every {export.sample_time!r} s"
-                       + (f" ({export.solver})" if export.solver else ""),
+        "fmiVersion": "2.0", "modelName": model_name, "guid": guid, "description": description,
         "generationTool": "pwmctl", "variableNamingConvention": "flat"})
     cs = ET.SubElement(root, "CoSimulation", {
         "modelIdentifier": model_name, "needsExecutionTool": "false",
@@ -161,9 +163,16 @@ def model_description(export: CExport, model_name: str, guid: str, initial: Sequ
         "maxOutputDerivativeOrder": "0", "canRunAsynchronuously": "false",
         "canBeInstantiatedOnlyOncePerProcess": "false", "canNotUseMemoryManagementFunctions": "false",
         "canGetAndSetFMUstate": "true", "canSerializeFMUstate": "true", "providesDirectionalDerivative": "false"})
-    sources = ET.SubElement(cs, "SourceFiles")
-    for name in ("pwmctl_fmu.c", "pwmctl_ctrl.c"):
-        ET.SubElement(sources, "File", {"name": name})
+    files = ET.SubElement(cs, "SourceFiles")
+    for name in sources:
+        ET.SubElement(files, "File", {"name": name})
+    return root
+
+
+def model_description(export: CExport, model_name: str, guid: str, initial: Sequence[float]) -> str:
+    """Return ``modelDescription.xml`` of the FMU (see the module docstring for the variables)."""
+    root = co_simulation_root(model_name, guid, f"pwmctl {export.kind} block sampled every {export.sample_time!r} s"
+                              + (f" ({export.solver})" if export.solver else ""), ("pwmctl_fmu.c", "pwmctl_ctrl.c"))
     units = ET.SubElement(root, "UnitDefinitions")
     for unit in dict.fromkeys(s.unit for s in (*export.inputs, *export.outputs)):
         element = ET.SubElement(units, "Unit", {"name": unit})

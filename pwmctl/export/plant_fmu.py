@@ -73,7 +73,7 @@ import numpy as np
 from pwmctl.params import ValveParams
 from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER, SensorParams
 
-from .fmu import BASE_UNITS, FmuError, package_fmu
+from .fmu import BASE_UNITS, FmuError, co_simulation_root, package_fmu
 from .fmu_wrapper_common import with_shared_functions
 from .plant_c import (
     DEFAULT_ATOL,
@@ -217,20 +217,8 @@ def model_description(params: ValveParams, model_name: str, guid: str,
     ``sensor_seed``: ``sensor_seed``'s start value.
     """
     sensors = sensor_starts(None, None) if sensors is None else tuple(sensors)
-    root = ET.Element("fmiModelDescription", {
-        "fmiVersion": "2.0", "modelName": model_name, "guid": guid,
-        "description": f"pwmctl full switched plant (PWM cycle {params.cycle_period!r} s, stroke "
-                       f"{params.full_stroke!r} m), from its periodic state",
-        "generationTool": "pwmctl", "variableNamingConvention": "flat"})
-    cs = ET.SubElement(root, "CoSimulation", {
-        "modelIdentifier": model_name, "needsExecutionTool": "false",
-        "canHandleVariableCommunicationStepSize": "true", "canInterpolateInputs": "false",
-        "maxOutputDerivativeOrder": "0", "canRunAsynchronuously": "false",
-        "canBeInstantiatedOnlyOncePerProcess": "false", "canNotUseMemoryManagementFunctions": "false",
-        "canGetAndSetFMUstate": "true", "canSerializeFMUstate": "true", "providesDirectionalDerivative": "false"})
-    sources = ET.SubElement(cs, "SourceFiles")
-    for name in SOURCES:
-        ET.SubElement(sources, "File", {"name": name})
+    root = co_simulation_root(model_name, guid, f"pwmctl full switched plant (PWM cycle {params.cycle_period!r} s, "
+                              f"stroke {params.full_stroke!r} m), from its periodic state", SOURCES)
     units = ET.SubElement(root, "UnitDefinitions")
     more = [("", u, "") for _, u, *_ in (*REAL_OUTPUTS, *SENSOR_PARAMETERS, *READING_OUTPUTS)]
     for unit in dict.fromkeys(u for _, u, _ in (*INPUTS, *OUTPUTS, ("", "1", ""), ("", "Pa", ""), ("", "s", ""),
