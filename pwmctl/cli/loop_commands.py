@@ -383,6 +383,7 @@ def _cmd_export(args: argparse.Namespace) -> None:
 
     if args.target == "fmu":
         from pwmctl.export.fmu import build_fmu, operating_outputs
+        from pwmctl.export.fmu_common import one_line
 
         name = f"{FMU_MODEL_NAME}.fmu"
 
@@ -392,8 +393,7 @@ def _cmd_export(args: argparse.Namespace) -> None:
         try:
             write_outputs(args.out, {name: write_fmu})
         except ExportError as exc:  # FmuError: FMPy's headers or gcc missing, gcc failed
-            problem = " | ".join(line.strip() for line in str(exc).splitlines() if line.strip())
-            raise CliError(f"{Path(args.out) / name}: {problem}") from None
+            raise CliError(f"{Path(args.out) / name}: {one_line(exc)}") from None
         print(f"wrote {name} to {args.out} (FMI 2.0 co-simulation of the {export.kind} block, "
               f"step {export.sample_time:g} s)")
         return
@@ -417,12 +417,7 @@ def _cmd_cosim(args: argparse.Namespace) -> int | None:
     from pwmctl.params import LPM, MM
     from pwmctl.reports.scenario import scenario_report_writers
 
-    if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
-        raise CliError(f"--out {args.out!r} exists and is not a directory")
-    scenario = load_scenario(_scenario_file(args.scenario))
-    if scenario.sweep is not None:
-        raise CliError(f"{args.scenario}: has a [sweep] table; pwmctl cosim runs one plant (give a scenario without "
-                       "[sweep])")
+    scenario = load_scenario(_scenario_file(args.scenario))  # --out is checked by main; a sweep by cosim_scenario
     _announce_compilation(args.quiet)
     progress = _Stages(f"cosim {scenario.name}", enabled=not args.quiet, bars=("co-simulation",))
     with tempfile.TemporaryDirectory(prefix="pwmctl-cosim-fmus-") as kept:

@@ -511,6 +511,7 @@ def _cmd_export_plant(args: argparse.Namespace) -> None:
         raise CliError(f"--preset {args.preset}: {exc}") from None
     if args.target == "fmu":
         from pwmctl.export.c import ExportError
+        from pwmctl.export.fmu_common import one_line
         from pwmctl.export.plant_fmu import build_plant_fmu
 
         name = f"{PLANT_FMU_NAME}.fmu"
@@ -522,8 +523,7 @@ def _cmd_export_plant(args: argparse.Namespace) -> None:
         try:
             write_outputs(args.out, {name: write_fmu})
         except ExportError as exc:  # FmuError: FMPy's headers or gcc missing, gcc failed
-            problem = " | ".join(line.strip() for line in str(exc).splitlines() if line.strip())
-            raise CliError(f"{Path(args.out) / name}: {problem}") from None
+            raise CliError(f"{Path(args.out) / name}: {one_line(exc)}") from None
         print(f"wrote {name} to {args.out} (FMI 2.0 co-simulation of the full plant from its periodic state at "
               f"{params.sleeve_position / MM:.4g} mm, step {params.cycle_period:g} s)")
         return

@@ -59,6 +59,7 @@ from pwmctl.rig.sensors import readout
 
 from .c import generate_c
 from .fmu import FmuError, build_fmu, fmi_headers, fmu_compiler, operating_outputs
+from .fmu_common import one_line
 from .plant_c import STATUS
 from .plant_fmu import VR_STATUS, build_plant_fmu
 
@@ -230,8 +231,7 @@ def cosim_scenario(scenario: Any, *, workdir: str | Path | None = None, keep_fmu
             build_plant_fmu(point.params, work / "plant.fmu", model_name="pwmctl_plant", periodic_state=point.state,
                             flow_sensor=scenario.flow_sensor, pressure_sensor=scenario.pressure_sensor)
         except FmuError as exc:
-            problem = " | ".join(line.strip() for line in str(exc).splitlines() if line.strip())
-            raise CosimError(f"building the FMUs: {problem}") from None
+            raise CosimError(f"building the FMUs: {one_line(exc)}") from None
         tick("build FMUs", 1, 1)
         loop, steps, twin_gap = _master(scenario, design, point, y0, work,
                                         lambda d, n: tick("co-simulation", d, n), commands_from)
@@ -281,13 +281,13 @@ class _Cycles:
         """Log the rows of the advance that ended at ``t`` and integrated ``duration``."""
         completed, now = self._read()
         closed = completed - self.completed
+        last = self._cycle("last") if closed in (1, 2) else None
         # A call that ends exactly on a cycle's end closes that cycle at the start of the next call: then the cycle
-        # open before this advance got nothing from it, and one more cycle than it crossed is completed.
-        untouched = (self.open["duration"] > 0 and closed >= 1
-                     and abs(duration - (self._cycle("last")["duration"] if closed == 2 else 0.0)
-                             - now["duration"]) <= 1e-12 * duration)
-        if closed == 1 or (closed == 2 and untouched):
-            last = self._cycle("last")
+        # open before this advance got nothing from it (the advance's time is the last cycle's and the open one's),
+        # and one more cycle than it crossed is completed.
+        deferred = (closed == 2 and self.open["duration"] > 0
+                    and abs(duration - last["duration"] - now["duration"]) <= 1e-12 * duration)
+        if closed == 1 or deferred:
             same = self.open["duration"] > 0 and self.open["index"] == last["index"]
             row = self._row(last, self.open if same else None)
             if row[kernel.F_DURATION] > 0:  # not the cycle that a call ended exactly on

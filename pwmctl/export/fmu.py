@@ -73,7 +73,7 @@ from typing import Any
 from controllers.base import STATUS_BITS
 
 from .c import CExport, ExportError
-from .fmu_wrapper_common import with_shared_functions
+from .fmu_common import co_simulation_root, with_shared_functions
 from .harness import STRICT_FLAGS
 
 #: The headers :func:`build_fmu` compiles against, from FMPy's ``c-code`` folder.
@@ -146,27 +146,6 @@ def _initial(export: CExport, initial_outputs: Sequence[float] | None) -> tuple[
         raise FmuError(f"initial_outputs = {list(values)!r}: need {len(export.outputs)} finite value(s), "
                        f"one per output ({', '.join(s.name for s in export.outputs)})")
     return values
-
-
-def co_simulation_root(model_name: str, guid: str, description: str, sources: Sequence[str]) -> ET.Element:
-    """Return an FMU's ``fmiModelDescription`` element with its ``CoSimulation`` capabilities and source files.
-
-    Both of pwmctl's FMUs (the controller's, the plant's) have the same capabilities: variable communication steps,
-    no input interpolation, FMU state get/set and serialization, no directional derivatives.
-    """
-    root = ET.Element("fmiModelDescription", {
-        "fmiVersion": "2.0", "modelName": model_name, "guid": guid, "description": description,
-        "generationTool": "pwmctl", "variableNamingConvention": "flat"})
-    cs = ET.SubElement(root, "CoSimulation", {
-        "modelIdentifier": model_name, "needsExecutionTool": "false",
-        "canHandleVariableCommunicationStepSize": "true", "canInterpolateInputs": "false",
-        "maxOutputDerivativeOrder": "0", "canRunAsynchronuously": "false",
-        "canBeInstantiatedOnlyOncePerProcess": "false", "canNotUseMemoryManagementFunctions": "false",
-        "canGetAndSetFMUstate": "true", "canSerializeFMUstate": "true", "providesDirectionalDerivative": "false"})
-    files = ET.SubElement(cs, "SourceFiles")
-    for name in sources:
-        ET.SubElement(files, "File", {"name": name})
-    return root
 
 
 def model_description(export: CExport, model_name: str, guid: str, initial: Sequence[float]) -> str:

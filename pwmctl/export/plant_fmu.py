@@ -73,8 +73,8 @@ import numpy as np
 from pwmctl.params import ValveParams
 from pwmctl.rig.sensors import PUMP_PRESSURE_TRANSDUCER, TURBINE_FLOW_METER, SensorParams
 
-from .fmu import BASE_UNITS, FmuError, co_simulation_root, package_fmu
-from .fmu_wrapper_common import with_shared_functions
+from .fmu import BASE_UNITS, FmuError, package_fmu
+from .fmu_common import co_simulation_root, with_shared_functions
 from .plant_c import (
     DEFAULT_ATOL,
     DEFAULT_MAX_STEPS,

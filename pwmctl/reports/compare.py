@@ -440,6 +440,8 @@ def loop_bode_compare_figure(designs: Sequence[Design]) -> Any:
 
 def nyquist_compare_figure(designs: Sequence[Design]) -> Any:
     """Plot the Nyquist curve of each analysed design's loop near -1, with the unit circle and each 1/Ms circle."""
+    from pwmctl.reports.linear import nyquist_axes
+
     plt = _plt()
     fig, ax = plt.subplots(figsize=(FIGURE_WIDTH, 6))
     th = np.linspace(0, 2 * math.pi, 361)
@@ -453,14 +455,7 @@ def nyquist_compare_figure(designs: Sequence[Design]) -> Any:
         ax.plot(L.real, L.imag, color=color, lw=1.2, label=f"{d.label} (1/Ms = {r:.3f}, dotted)")
         ax.plot(L.real, -L.imag, color=color, lw=0.7, ls="--", alpha=0.5)
         ax.plot(-1 + r * np.cos(th), r * np.sin(th), color=color, lw=0.8, ls=":")
-    ax.plot([-1], [0], "+", color="C3", ms=10, mew=1.5)
-    ax.set_xlim(-3, 1.5)
-    ax.set_ylim(-2.5, 2.5)
-    ax.set_aspect("equal")
-    ax.set_xlabel("Re L")
-    ax.set_ylabel("Im L")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
+    nyquist_axes(ax)
     fig.suptitle("Nyquist curves of the loops (dashed: the mirror)", fontsize=10)
     fig.tight_layout()
     return fig

@@ -204,6 +204,18 @@ def sensitivity_figure(analysis: LoopAnalysis) -> Any:
     return fig
 
 
+def nyquist_axes(ax: Any) -> None:
+    """Mark -1 and set a Nyquist plot's window (around -1, equal scales), labels, grid and legend."""
+    ax.plot([-1], [0], "+", color="C3", ms=10, mew=1.5)
+    ax.set_xlim(-3, 1.5)
+    ax.set_ylim(-2.5, 2.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("Re L")
+    ax.set_ylabel("Im L")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+
+
 def nyquist_figure(analysis: LoopAnalysis) -> Any:
     """Nyquist curve of L near -1, with the unit circle and the Ms circle."""
     plt = _plt()
@@ -217,14 +229,7 @@ def nyquist_figure(analysis: LoopAnalysis) -> Any:
     ax.plot(np.cos(th), np.sin(th), color="0.6", lw=0.6, label="unit circle")
     r = 1.0 / m["max_sensitivity"]
     ax.plot(-1 + r * np.cos(th), r * np.sin(th), color="C3", lw=0.8, ls=":", label=f"1/Ms = {r:.3f} around -1")
-    ax.plot([-1], [0], "+", color="C3", ms=10, mew=1.5)
-    ax.set_xlim(-3, 1.5)
-    ax.set_ylim(-2.5, 2.5)
-    ax.set_aspect("equal")
-    ax.set_xlabel("Re L")
-    ax.set_ylabel("Im L")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
+    nyquist_axes(ax)
     fig.suptitle(f"Nyquist: {m['nyquist_encirclements']} encirclement(s) of -1", fontsize=10)
     fig.tight_layout()
     return fig

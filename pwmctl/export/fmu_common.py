@@ -1,9 +1,10 @@
-"""The C text both FMUs' wrappers share.
+"""What both of pwmctl's FMUs share.
 
-Shared by the controller's wrapper (:mod:`pwmctl.export.fmu`) and the plant's
-(:mod:`pwmctl.export.plant_fmu_wrapper`): the platform and logging functions, the FMU state as a copy of the
-instance's ``fmu_dynamic`` (serialized behind the GUID, checked by the wrapper's own ``invalid_state`` before it is
-taken), the derivative stubs and the status queries.
+The controller's (:mod:`pwmctl.export.fmu`) and the plant's (:mod:`pwmctl.export.plant_fmu`) FMUs share the
+``fmiModelDescription`` root with their capabilities (:func:`co_simulation_root`), the one-line form of a build
+error (:func:`one_line`), and the C text of their wrappers: the platform and logging functions, the FMU state as a
+copy of the instance's ``fmu_dynamic`` (serialized behind the GUID, checked by the wrapper's own ``invalid_state``
+before it is taken), the derivative stubs and the status queries.
 
 Each wrapper defines what these use, under the same names: ``fmu_instance`` (with ``d``, ``cb``, ``log_events``),
 ``fmu_dynamic``, ``instance()``, ``fail()``, ``invalid_state()``, ``MODE_ANY``, ``STATE_HEADER`` and ``FMU_GUID``.
@@ -11,6 +12,9 @@ Each wrapper defines what these use, under the same names: ``fmu_instance`` (wit
 """
 
 from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from collections.abc import Sequence
 
 #: fmi2GetTypesPlatform, fmi2GetVersion, fmi2SetDebugLogging.
 COMMON_FUNCTIONS = r'''
@@ -294,3 +298,29 @@ def with_shared_functions(template: str) -> str:
     return (template.replace("@COMMON_FUNCTIONS@\n", COMMON_FUNCTIONS)
             .replace("@STATE_FUNCTIONS@\n", STATE_FUNCTIONS)
             .replace("@STATUS_FUNCTIONS@\n", STATUS_FUNCTIONS))
+
+
+def one_line(exc: BaseException) -> str:
+    """Return an error's message on one line: a gcc failure's lines joined by `` | ``."""
+    return " | ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+
+
+def co_simulation_root(model_name: str, guid: str, description: str, sources: Sequence[str]) -> ET.Element:
+    """Return an FMU's ``fmiModelDescription`` element with its ``CoSimulation`` capabilities and source files.
+
+    Both of pwmctl's FMUs (the controller's, the plant's) have the same capabilities: variable communication steps,
+    no input interpolation, FMU state get/set and serialization, no directional derivatives.
+    """
+    root = ET.Element("fmiModelDescription", {
+        "fmiVersion": "2.0", "modelName": model_name, "guid": guid, "description": description,
+        "generationTool": "pwmctl", "variableNamingConvention": "flat"})
+    cs = ET.SubElement(root, "CoSimulation", {
+        "modelIdentifier": model_name, "needsExecutionTool": "false",
+        "canHandleVariableCommunicationStepSize": "true", "canInterpolateInputs": "false",
+        "maxOutputDerivativeOrder": "0", "canRunAsynchronuously": "false",
+        "canBeInstantiatedOnlyOncePerProcess": "false", "canNotUseMemoryManagementFunctions": "false",
+        "canGetAndSetFMUstate": "true", "canSerializeFMUstate": "true", "providesDirectionalDerivative": "false"})
+    files = ET.SubElement(cs, "SourceFiles")
+    for name in sources:
+        ET.SubElement(files, "File", {"name": name})
+    return root
