@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -31,10 +32,22 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     server = serve(tuner, Path(args.out).resolve(), args.port)
     print(f"pwmctl tune {scenario.name}: http://127.0.0.1:{server.port}/ (Save writes to {args.out}; Ctrl-C stops)",
           flush=True)
+    # Ctrl-C and TERM stop the loop from the loop: raised as KeyboardInterrupt they could land inside a callback,
+    # where tornado logs an exception and serves on (seen with both cores busy: still serving 20 s after Ctrl-C).
+    stopped: list[int] = []
+
+    def stop(signum: int, frame: object) -> None:
+        stopped.append(signum)
+        server.io_loop.asyncio_loop.call_soon_threadsafe(server.io_loop.stop)
+
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         server.io_loop.start()
-    except KeyboardInterrupt:
-        server.stop()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    server.stop()
+    if stopped:
         print("pwmctl tune: stopped", file=sys.stderr)
         return 130
     return 0
