@@ -34,6 +34,7 @@ from scipy.optimize import brentq, minimize
 
 from pwmctl.params import ParameterError
 
+from .base import ControllerError
 from .model import INPUT_SCALE, OUTPUT_SCALE, LinearModel, lag_pole
 from .pid import PIController, PIDController, pid_response
 
@@ -99,9 +100,9 @@ class _Gains(NamedTuple):
     filter_time: float = 0.0
 
 
-def _closed_loop_stable(controller: PIDController | _Gains, model: LinearModel, sensor_time_constant: float
-                        ) -> bool:
-    """Closed-loop poles of the sampled loop (state space, scaled units) inside the unit circle."""
+def _closed_loop_matrix(controller: PIDController | _Gains, model: LinearModel, sensor_time_constant: float
+                        ) -> np.ndarray:
+    """Return the sampled loop's state matrix (scaled units) with r = 0: plant, measurement, integral, derivative."""
     Ts = model.sample_time
     s = OUTPUT_SCALE / INPUT_SCALE
     kp, ki, kd = controller.kp * s, controller.ki * s, controller.kd * s
@@ -137,7 +138,86 @@ def _closed_loop_stable(controller: PIDController | _Gains, model: LinearModel, 
         M[idd, im] = -kd * g
         M[idd, imp] = kd * g
     M[imp, im] = 1.0
+    return M
+
+
+def _closed_loop_stable(controller: PIDController | _Gains, model: LinearModel, sensor_time_constant: float
+                        ) -> bool:
+    """Closed-loop poles of the sampled loop (state space, scaled units) inside the unit circle."""
+    M = _closed_loop_matrix(controller, model, sensor_time_constant)
     return bool(np.max(np.abs(np.linalg.eigvals(M))) < 1.0)
+
+
+def _pi_loops_stable(kp: np.ndarray, ki: np.ndarray, model: LinearModel, sensor_time_constant: float
+                     ) -> np.ndarray:
+    """:func:`_closed_loop_stable` of many PIs (gains in SI, kd = 0) at once, element for element the same.
+
+    The PI's matrices differ from the one of kp = ki = 0 in two entries per row: the command row's kp, and the
+    integral's -ki*Ts. They are filled with the same products as :func:`_closed_loop_matrix` forms, and the
+    batched eigenvalue call runs the same LAPACK routine on each, so each answer is the one a single check gives.
+    """
+    s = OUTPUT_SCALE / INPUT_SCALE
+    kp_s, ki_s = kp * s, ki * s
+    n = model.order
+    im, ii = n, n + 1
+    base = _closed_loop_matrix(_Gains(0.0, 0.0), model, sensor_time_constant)
+    M = np.repeat(base[None, :, :], kp.size, axis=0)
+    u_im = -kp_s - 0.0  # the command row's measurement entry, -kp - kd*g with kd = 0
+    M[:, :n, im] = model.B[None, :] * u_im[:, None]
+    a = lag_pole(model.sample_time, sensor_time_constant)
+    M[:, im, im] = (1 - a) * (0.0 + model.D * u_im) + a
+    M[:, ii, im] = -ki_s * model.sample_time
+    return np.max(np.abs(np.linalg.eigvals(M)), axis=1) < 1.0
+
+
+def _pi_feasible(kp: np.ndarray, ki: np.ndarray, z: np.ndarray, G: np.ndarray, sign: float, s: float,
+                 max_sensitivity: float, max_complementary_sensitivity: float, model: LinearModel,
+                 sensor_time_constant: float) -> np.ndarray:
+    """Which PIs (scaled gains kp, ki; G in scaled units) meet max|S| <= Ms and max|T| <= Mt with a stable loop.
+
+    The loop is formed with the same operations, in the same order, as one PI's check in :func:`tune_pid`
+    (``sign * pid_response(z, kp, ki, 0, 0, Ts) * G``), one row per PI; stability is checked only where the
+    bounds hold, as the single check's ``and`` does.
+    """
+    Ts = model.sample_time
+    loop = sign * (kp[:, None] + (ki * Ts)[:, None] / (z - 1.0)[None, :]) * G[None, :]
+    ok = ((max_sensitivity - np.abs(1.0 / (1.0 + loop))).min(axis=1) >= 0.0) & (
+        (max_complementary_sensitivity - np.abs(loop / (1.0 + loop))).min(axis=1) >= 0.0)
+    if ok.any():
+        ok[ok] = _pi_loops_stable(sign * kp[ok] * s, sign * ki[ok] * s, model, sensor_time_constant)
+    return ok
+
+
+def _pi_scan(kps: np.ndarray, z: np.ndarray, G: np.ndarray, sign: float, s: float, max_sensitivity: float,
+             max_complementary_sensitivity: float, model: LinearModel, sensor_time_constant: float,
+             iterations: int = 40) -> np.ndarray | None:
+    """Return the (kp, ki) of the largest feasible ki over the gains ``kps`` (scaled units), or None.
+
+    For each kp, ki is bisected on [0, kp/Ts] (Ti >= Ts) for the largest value at which the bounds hold and the
+    sampled loop is stable (:func:`_pi_feasible`); a kp infeasible at a vanishing ki is skipped. All bisections
+    advance together, one batched check per step, and each (kp, ki) gets the answer a check of its own gives.
+    Only the largest ki is wanted, so a kp whose upper bound falls below the best ki found so far stops there:
+    its final ki could only be smaller. The winner's bisection runs through the same midpoints as one run
+    alone, so the result is the same, to the bit, as bisecting every kp in turn.
+    """
+    def feasible(kp: np.ndarray, ki: np.ndarray) -> np.ndarray:
+        return _pi_feasible(kp, ki, z, G, sign, s, max_sensitivity, max_complementary_sensitivity, model,
+                            sensor_time_constant)
+
+    hi = kps / model.sample_time
+    start = feasible(kps, 1e-9 * hi)
+    if not start.any():
+        return None
+    kps, lo, hi = kps[start], np.zeros(int(start.sum())), hi[start]
+    active = np.ones(kps.size, dtype=bool)
+    for _ in range(iterations):
+        mid = 0.5 * (lo[active] + hi[active])
+        ok = feasible(kps[active], mid)
+        lo[active] = np.where(ok, mid, lo[active])
+        hi[active] = np.where(ok, hi[active], mid)
+        active &= hi >= lo.max()
+    i = int(np.argmax(lo))  # the first of equal values, as max() over the kps in turn takes
+    return np.array([kps[i], lo[i]])
 
 
 def loop_properties(controller: PIDController, model: LinearModel, sensor_time_constant: float = 0.0
@@ -290,24 +370,10 @@ def tune_pid(model: LinearModel, *, kind: str = "pi", method: str = "ms-constrai
         if kind == "pi":
             # The feasible set is not convex and SLSQP from a few guesses can stall on an inactive constraint
             # (measured: Ms 1.12 against a bound of 1.4). So scan kp on a log grid, find each kp's largest
-            # feasible ki by bisection (feasible = the bounds hold and the sampled loop is stable), and polish
-            # the best with SLSQP.
-            def feasible(p: np.ndarray) -> bool:
-                # the gains make(p) would give, without building a controller for each of the ~2500 checks
-                gains = _Gains(sign * p[0] * s, sign * p[1] * s)
-                return margins(p).min() >= 0.0 and _closed_loop_stable(gains, model, sensor_time_constant)
-
-            scan = []
-            for kp in np.geomspace(1e-3, 1e2, 61) / g0:
-                lo, hi = 0.0, kp / Ts  # Ti >= Ts
-                if not feasible(np.array([kp, 1e-9 * hi])):
-                    continue
-                for _ in range(40):
-                    mid = 0.5 * (lo + hi)
-                    lo, hi = (mid, hi) if feasible(np.array([kp, mid])) else (lo, mid)
-                scan.append(np.array([kp, lo]))
-            if scan:
-                p_best = max(scan, key=lambda p: p[1])
+            # feasible ki by bisection, and polish the best with SLSQP.
+            p_best = _pi_scan(np.geomspace(1e-3, 1e2, 61) / g0, z, G, sign, s, max_sensitivity,
+                              max_complementary_sensitivity, model, sensor_time_constant)
+            if p_best is not None:
                 best = (np.r_[p_best, 0.0], make(p_best))
                 starts.append(p_best)
         else:
@@ -327,7 +393,10 @@ def tune_pid(model: LinearModel, *, kind: str = "pi", method: str = "ms-constrai
             if not (np.all(np.isfinite(p)) and p[1] > 0):
                 continue
             ok = margins(p[:n_p]).min() >= -1e-6
-            cand = make(p)
+            try:
+                cand = make(p)
+            except ControllerError:  # SLSQP can run off to kp = 0 with a huge kd: no controller, no candidate
+                continue
             if ok and _closed_loop_stable(cand, model, sensor_time_constant) and (best is None or p[1] > best[0][1]):
                 best = (p, cand)
         if best is None:

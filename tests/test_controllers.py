@@ -323,6 +323,66 @@ def test_estimator_round_trip_and_composition(model):
     assert ctrl.status & HELD
 
 
+@pytest.mark.parametrize("tau, ms, mt", [(0.0, 1.4, 1.0), (0.02, 1.7, 1.3)])
+def test_batched_pi_scan_is_the_one_at_a_time_bisection(model, tau, ms, mt):
+    """The tuner's batched, pruned scan gives, to the bit, what bisecting each kp in turn with single checks gives."""
+    from controllers.pid import pid_response
+    from controllers.tuning import (
+        _closed_loop_stable,
+        _Gains,
+        _pi_feasible,
+        _pi_scan,
+        feedback_response,
+        frequency_grid,
+    )
+
+    Ts = model.sample_time
+    f = frequency_grid(model)
+    z = np.exp(2j * np.pi * f * Ts)
+    s = INPUT_SCALE / OUTPUT_SCALE
+    G = model.frequency_response(f) * feedback_response(z, Ts, tau) * s
+    sign = -1.0 if model.dc_gain < 0 else 1.0
+
+    def feasible_one(kp, ki):  # one PI's check, as the scan made it before it was batched
+        loop = sign * pid_response(z, kp, ki, 0.0, 0.0, Ts) * G
+        margins = np.concatenate([ms - np.abs(1.0 / (1.0 + loop)), mt - np.abs(loop / (1.0 + loop))])
+        return margins.min() >= 0.0 and _closed_loop_stable(_Gains(sign * kp * s, sign * ki * s), model, tau)
+
+    kps = np.geomspace(1e-3, 1e2, 61) / (abs(model.dc_gain) * s)
+    best = None
+    for kp in kps:
+        lo, hi = 0.0, kp / Ts
+        if not feasible_one(kp, 1e-9 * hi):
+            continue
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if feasible_one(kp, mid) else (lo, mid)
+        if best is None or lo > best[1]:
+            best = (kp, lo)
+    scanned = _pi_scan(kps, z, G, sign, s, ms, mt, model, tau)
+    assert best is not None and scanned is not None
+    assert (scanned[0], scanned[1]) == best
+    # The batched check itself, on both sides of the boundary and at it, for every kp of the grid.
+    kp_grid, factor = np.meshgrid(kps, [0.5, 1 - 1e-9, 1.0, 1 + 1e-9, 2.0], indexing="ij")
+    ki_grid = best[1] * factor
+    batched = _pi_feasible(kp_grid.ravel(), ki_grid.ravel(), z, G, sign, s, ms, mt, model, tau)
+    single = [feasible_one(kp, ki) for kp, ki in zip(kp_grid.ravel(), ki_grid.ravel())]
+    assert batched.tolist() == single
+    assert any(single) and not all(single)
+
+
+def test_pid_tuning_skips_a_polish_that_runs_off_to_no_controller(model):
+    """SLSQP from the PI optimum ran off to kp = 0 with kd = -2.7e29 here, which no PID can be built from."""
+    r = tune_pid(model, kind="pid", max_sensitivity=2.0, max_complementary_sensitivity=1.3,
+                 sensor_time_constant=0.02, **LIMITS)
+    pi = tune_pid(model, kind="pi", max_sensitivity=2.0, max_complementary_sensitivity=1.3,
+                  sensor_time_constant=0.02, **LIMITS)
+    assert r.achieved["stable"]
+    assert r.achieved["max_sensitivity"] <= 2.0 * (1 + 1e-6)
+    assert r.achieved["max_complementary_sensitivity"] <= 1.3 * (1 + 1e-6)
+    assert abs(r.controller.ki) >= abs(pi.controller.ki) * (1 - 1e-9)  # never worse than the PI it starts from
+
+
 def test_ms_constrained_pi_is_the_best_on_a_brute_force_grid(model):
     """No feasible (kp, ki) on a grid around the optimum has a larger integral gain (the objective)."""
     r = tune_pid(model, **LIMITS)

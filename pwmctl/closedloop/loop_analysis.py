@@ -121,15 +121,32 @@ def feedback_path(sample_time: float, sensor_time_constant: float = 0.0) -> Any:
 
 def frequency_response_hz(system: Any, f: Any) -> np.ndarray:
     """Evaluate a SISO discrete state-space system at z = exp(j 2 pi f Ts), for frequencies ``f`` [Hz] (vectorized)."""
-    f = np.atleast_1d(np.asarray(f, dtype=float))
-    z = np.exp(2j * math.pi * f * system.dt)
+    return frequency_evaluator(system)(f)
+
+
+def frequency_evaluator(system: Any) -> Callable[[Any], np.ndarray]:
+    """Return :func:`frequency_response_hz` of ``system`` as a function of ``f`` alone, its matrices read once.
+
+    The margins' root finders evaluate one frequency at a time, some sixty times a change in ``pwmctl tune``;
+    reading python-control's matrices for each was a third of that time. The arithmetic is the same.
+    """
     A, B, C, D = (np.asarray(m, dtype=float) for m in (system.A, system.B, system.C, system.D))
     n = A.shape[0]
-    if n == 0:
-        return np.full(f.shape, complex(D[0, 0]))
-    M = z[:, None, None] * np.eye(n)[None] - A[None]
-    x = np.linalg.solve(M, np.broadcast_to(B[:, :1].astype(complex), (len(z), n, 1)))
-    return (C[:1] @ x)[:, 0, 0] + D[0, 0]
+    dt = system.dt
+    eye = np.eye(n)[None]
+    b = B[:, :1].astype(complex)
+    c = C[:1]
+
+    def response(f: Any) -> np.ndarray:
+        f = np.atleast_1d(np.asarray(f, dtype=float))
+        if n == 0:
+            return np.full(f.shape, complex(D[0, 0]))
+        z = np.exp(2j * math.pi * f * dt)
+        M = z[:, None, None] * eye - A[None]
+        x = np.linalg.solve(M, np.broadcast_to(b, (len(z), n, 1)))
+        return (c @ x)[:, 0, 0] + D[0, 0]
+
+    return response
 
 
 def _oscillatory_frequencies(poles: np.ndarray, sample_time: float) -> list[float]:
@@ -218,11 +235,9 @@ class LoopAnalysis:
     def root_locus(self, gains: Any) -> np.ndarray:
         """Closed-loop poles of 1 + k L = 0 for each gain multiplier k: shape (len(gains), loop order)."""
         A, B, C, D = (np.asarray(m) for m in (self.loop.A, self.loop.B, self.loop.C, self.loop.D))
-        out = []
-        for k in np.atleast_1d(np.asarray(gains, dtype=float)):
-            # e = -k y, y = C x + D e  =>  e = -k C x / (1 + k D)
-            out.append(np.linalg.eigvals(A - (k / (1.0 + k * D[0, 0])) * (B @ C)))
-        return np.array(out)
+        k = np.atleast_1d(np.asarray(gains, dtype=float))
+        # e = -k y, y = C x + D e  =>  e = -k C x / (1 + k D); one batched call, the same LAPACK routine per gain
+        return np.linalg.eigvals(A[None] - (k / (1.0 + k * D[0, 0]))[:, None, None] * (B @ C)[None])
 
     def step_response(self, duration: float = 3.0, step: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Return the linear closed loop's logged true flow after a reference step of ``step`` [m^3/s] at t = 0.
@@ -371,7 +386,7 @@ def _loop_margins(L: Any, model: LinearModel) -> tuple[np.ndarray, np.ndarray, d
     """Return the sampled loop's closed-loop poles, its refined frequency grid [Hz] and its margins on it."""
     poles = np.linalg.eigvals(np.asarray(L.A) - np.asarray(L.B) @ np.asarray(L.C) / (1.0 + float(L.D[0, 0])))
     f = _refined_grid(model, [np.linalg.eigvals(np.asarray(L.A)) if L.nstates else np.zeros(0), poles])
-    return poles, f, _margins(lambda fq: frequency_response_hz(L, fq), f, model.sample_time)
+    return poles, f, _margins(frequency_evaluator(L), f, model.sample_time)
 
 
 def controller_view(controller: Block, model: LinearModel) -> LinearView:
