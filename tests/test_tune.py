@@ -11,7 +11,7 @@ from controllers.base import load_controller
 from pwmctl.cli import main
 from pwmctl.closedloop.builtin import builtin_scenario, builtin_scenarios
 from pwmctl.closedloop.scenario_file import load_scenario, scenario_from_text, scenario_to_dict, scenario_to_toml
-from pwmctl.reports.tune import CONTROLS, Candidate, Refusal, Tuner, margins_rows
+from pwmctl.reports.tune import CONTROLS, CONTROLS_BY_NAME, Candidate, Refusal, Tuner, margins_rows
 
 
 @pytest.fixture(scope="module")
@@ -96,6 +96,30 @@ def test_the_mpc_kind_is_designed_with_its_horizons(tuner, first):
     assert isinstance(a, Candidate) and isinstance(b, Candidate)
     assert a.scenario.controller.kind == "mpc" and a.design.law.kind == "mpc"
     assert a.margins["crossover_hz"] != pytest.approx(b.margins["crossover_hz"], rel=1e-3)
+
+
+def test_a_scheduled_pi_is_tuned_by_the_pi_controls(tuner, first):
+    """The scheduled PI is offered, and Ms moves its design: each knot is tuned with the same controls."""
+    assert "scheduled-pi" in tuner.kinds() and "scheduled-pi" in CONTROLS_BY_NAME["tuning.max_sensitivity"].kinds
+    a = tuner.evaluate({**first.values, "kind": "scheduled-pi"})
+    b = tuner.evaluate({**first.values, "kind": "scheduled-pi", "tuning.max_sensitivity": 1.8})
+    assert isinstance(a, Candidate) and isinstance(b, Candidate)
+    assert a.design.law.kind == "scheduled-pi" and a.margins["stable"]
+    assert b.margins["max_sensitivity"] > a.margins["max_sensitivity"] * 1.01
+
+
+def test_an_nmpc_scenario_opens_with_its_own_kind_and_runs_on_the_switched_plant():
+    """A kind the tuner does not design (NMPC) is offered as the scenario's own: analysed, run, and left for PI."""
+    t = Tuner(load_scenario(builtin_scenario("setpoint-step-nmpc")))
+    assert t.kinds()[-1] == "nmpc"
+    c = t.evaluate(t.initial_values())
+    assert isinstance(c, Candidate) and c.design.law.kind == "nmpc"
+    assert np.all(np.isfinite(c.views.magnitude_db)) and c.margins["stable"]
+    overlay = t.run(c)
+    assert np.all(np.isfinite(overlay.flow_lpm)) and overlay.flow_lpm.size > 100
+    assert abs(overlay.flow_lpm[-1] - 1.0) < 0.05  # the 1 L/min step reached on the switched plant
+    pi = t.evaluate({**c.values, "kind": "pi"})
+    assert isinstance(pi, Candidate) and pi.design.law.kind == "pi"
 
 
 def test_a_run_and_a_save_are_what_pwmctl_run_and_export_read(tuner, first, tmp_path, capsys):

@@ -33,8 +33,12 @@ from pwmctl.closedloop.scenario_file import scenario_from_dict, scenario_to_dict
 from pwmctl.params import LPM, ParameterError
 from pwmctl.valve.simulate import SimulationError
 
-#: The controller kinds the tuner designs (its linear views are of these).
-TUNE_KINDS = ("pi", "pid", "mpc")
+#: The controller kinds the tuner designs (its linear views are of these). A scheduled PI/PID is tuned by the
+#: PI/PID controls at each knot of its schedule (a change costs a tuning per knot); its views are at the model's
+#: operating point.
+TUNE_KINDS = ("pi", "pid", "scheduled-pi", "scheduled-pid", "mpc")
+PI_KINDS = ("pi", "pid", "scheduled-pi", "scheduled-pid")
+PID_KINDS = ("pid", "scheduled-pid")
 
 
 @dataclass(frozen=True)
@@ -59,14 +63,14 @@ CONTROLS = (
     Control("kind", "", "controller kind", options=TUNE_KINDS),
     # (the MPC's fallback PI is tuned with these too, but the MPC's loop does not depend on them)
     Control("method", "tuning", "PI/PID tuning method", options=("ms-constrained", "loop-shaping"),
-            kinds=("pi", "pid")),
-    Control("max_sensitivity", "tuning", "Ms bound (ms-constrained)", 0.05, kinds=("pi", "pid")),
-    Control("max_complementary_sensitivity", "tuning", "Mt bound (ms-constrained)", 0.05, kinds=("pi", "pid")),
-    Control("crossover_hz", "tuning", "crossover [Hz] (loop-shaping)", 0.1, kinds=("pi", "pid")),
-    Control("phase_margin_deg", "tuning", "phase margin [deg] (loop-shaping)", 5.0, kinds=("pi", "pid")),
-    Control("setpoint_weight", "tuning", "setpoint weight b", 0.05, kinds=("pi", "pid")),
-    Control("derivative_weight", "tuning", "derivative setpoint weight c", 0.05, kinds=("pid",)),
-    Control("derivative_filter", "tuning", "derivative filter N", 1.0, kinds=("pid",)),
+            kinds=PI_KINDS),
+    Control("max_sensitivity", "tuning", "Ms bound (ms-constrained)", 0.05, kinds=PI_KINDS),
+    Control("max_complementary_sensitivity", "tuning", "Mt bound (ms-constrained)", 0.05, kinds=PI_KINDS),
+    Control("crossover_hz", "tuning", "crossover [Hz] (loop-shaping)", 0.1, kinds=PI_KINDS),
+    Control("phase_margin_deg", "tuning", "phase margin [deg] (loop-shaping)", 5.0, kinds=PI_KINDS),
+    Control("setpoint_weight", "tuning", "setpoint weight b", 0.05, kinds=PI_KINDS),
+    Control("derivative_weight", "tuning", "derivative setpoint weight c", 0.05, kinds=PID_KINDS),
+    Control("derivative_filter", "tuning", "derivative filter N", 1.0, kinds=PID_KINDS),
     Control("horizon", "mpc", "MPC prediction horizon [samples]", 1, kinds=("mpc",), integer=True),
     Control("control_horizon", "mpc", "MPC control horizon [samples]", 1, kinds=("mpc",), integer=True),
     Control("output_weight", "mpc", "MPC output weight", 0.1, kinds=("mpc",)),
