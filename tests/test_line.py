@@ -297,3 +297,35 @@ def test_bad_arguments():
         ln.segmented_line_matrix(S, 0, **LINE)
     with pytest.raises(ValueError, match="end accumulator"):
         ln.rig_node_compliances(OMARA_RIG.__class__(load=OMARA_RIG.load.__class__()), 65.0 * BAR)
+
+
+def test_time_domain_states_reproduce_the_impedance():
+    """The kernel's form: dy_i/dt = -(n_i nu/r^2) y_i + m_i dQ/dt, drop (R_lam/2) sum y_i, integrated in time.
+
+    Driven by Q = sin(w t) at 43 Hz from rest, after 3 s (over 100 times the slowest state's 29 ms time constant)
+    the drop's sine and cosine content matches (R_lam/2) sum m_i jw/(jw + n_i nu/r^2) of
+    model_series_impedance: measured 5e-10 (the integrator's rtol 1e-10; the start's transient has decayed by
+    e^-85). Bound 1e-6: a wrong factor or rate would be off by order one.
+    """
+    from scipy.integrate import solve_ivp
+
+    w = 2.0 * np.pi * 43.0
+    m = np.array([mi for mi, _ in ln.TRIKHA_TERMS])
+    rates = ln.weighting_rates(NU, DIAMETER)
+    r_lam = ln.laminar_resistance(RHO * NU, LENGTH, DIAMETER)
+    periods = 20
+    t_end = 3.0
+    t0 = t_end - periods * 2.0 * np.pi / w
+    sol = solve_ivp(lambda t, y: -rates * y + m * w * np.cos(w * t), (0.0, t_end), np.zeros(3), method="LSODA",
+                    rtol=1e-10, atol=1e-14, dense_output=True)
+    t = np.linspace(t0, t_end, 20001)
+    drop = 0.5 * r_lam * sol.sol(t).sum(axis=0)
+    # Project on sin and cos over whole periods (trapezoid on a uniform grid; the endpoints' half weights).
+    wt = np.full(t.size, 1.0)
+    wt[[0, -1]] = 0.5
+    a = 2.0 * np.sum(wt * drop * np.sin(w * t)) / (t.size - 1)
+    b = 2.0 * np.sum(wt * drop * np.cos(w * t)) / (t.size - 1)
+    s = 1j * w
+    z = (ln.model_series_impedance(s, friction="unsteady", **OIL)
+         - ln.model_series_impedance(s, friction="steady", **OIL)) * LENGTH  # the unsteady part, Q = Im e^{jwt}
+    assert abs(complex(a, b) / z - 1.0) < 1e-6

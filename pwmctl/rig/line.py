@@ -147,6 +147,16 @@ def _terms(terms: Sequence[tuple[float, float]]) -> tuple[np.ndarray, np.ndarray
     return arr[:, 0], arr[:, 1]
 
 
+def weighting_rates(nu: float, diameter: float,
+                    terms: Sequence[tuple[float, float]] = TRIKHA_TERMS) -> np.ndarray:
+    """Decay rates n_i nu/r^2 [1/s] of the unsteady-friction states y_i, dy_i/dt = -(n_i nu/r^2) y_i + m_i dQ/dt.
+
+    The states' pressure drop over a line of laminar resistance R_lam is (R_lam/2) sum y_i (see
+    :func:`model_series_impedance`).
+    """
+    return _terms(terms)[1] * nu / (diameter / 2.0) ** 2
+
+
 def model_series_impedance(s: np.ndarray | complex, *, rho: float, nu: float, diameter: float,
                            friction: str = "unsteady",
                            terms: Sequence[tuple[float, float]] = TRIKHA_TERMS) -> np.ndarray:
@@ -182,8 +192,8 @@ def model_series_impedance(s: np.ndarray | complex, *, rho: float, nu: float, di
     z = z + r_per_length
     if friction == "steady":
         return z
-    m, n = _terms(terms)
-    rate = n * nu / (diameter / 2.0) ** 2
+    m = _terms(terms)[0]
+    rate = weighting_rates(nu, diameter, terms)
     z = z + 0.5 * r_per_length * np.sum(m * s[..., None] / (s[..., None] + rate), axis=-1)
     return z
 
@@ -437,8 +447,8 @@ def load_line_mode(c1: float, c2: float, *, rho: float, nu: float, length: float
     omega = math.sqrt((1.0 / cl1 + 1.0 / cl2) / inertance)
     zeta = resistance / (2.0 * inertance * omega)
     analytic = LineMode(complex(-zeta * omega, omega * math.sqrt(max(1.0 - zeta * zeta, 0.0))))
-    m, n = _terms(terms)
-    rates = n * nu / (diameter / 2.0) ** 2
+    m = _terms(terms)[0]
+    rates = weighting_rates(nu, diameter, terms)
     none = _lumped_root(cl1, cl2, g1, g2, inertance, 0.0, np.empty(0), np.empty(0), 1j * omega)
     steady = _lumped_root(cl1, cl2, g1, g2, inertance, resistance, np.empty(0), np.empty(0), analytic.root)
     unsteady = _lumped_root(cl1, cl2, g1, g2, inertance, resistance, rates, m, analytic.root)
