@@ -41,6 +41,7 @@ UNITS: dict[str, tuple[str, float]] = {
     "cc_per_rev": ("cc/rev", CC / (2.0 * math.pi)),  # stored per radian
     "lpm_per_bar": ("(L/min)/bar", LPM / BAR),
     "mm2": ("mm^2", 1.0e-6),
+    "mm2_per_s": ("mm^2/s", 1.0e-6),  # kinematic viscosity: 1 mm^2/s = 1 cSt
     "": ("-", 1.0),
 }
 
@@ -71,6 +72,7 @@ PLAUSIBLE: dict[str, tuple[float, float]] = {
     "cc_per_rev": (1.0e-3, 1.0e4),
     "lpm_per_bar": (1.0e-12, 10.0),
     "mm2": (1.0e-6, 1.0e3),
+    "mm2_per_s": (1.0e-2, 1.0e5),
     "": (1.0e-9, 1.0e12),
 }
 
@@ -338,6 +340,25 @@ class LoadLine:
     end_precharge_pressure: float = _param(10.0 * BAR, "bar", "its precharge (assumed, as the other)")
     end_volume: float = _param(5.0 * CC, "cc", "oil volume at the needle valve's end, with that accumulator "
                                "(assumed)")
+    line_friction: int = _param(0, "", "line friction: 0 none (the lossless lumped line), 1 steady (laminar, "
+                                "Hagen-Poiseuille, blended to Blasius above Re 2300), 2 steady and frequency-"
+                                "dependent (Trikha's approximation of Zielke's laminar weighting function)",
+                                low_open=False, high=2, integer=True)
+    oil_viscosity: float = _param(32.0e-6, "mm2_per_s", "kinematic viscosity of the oil (ISO VG 32 at 40 deg C: "
+                                  "32 mm^2/s = 32 cSt)")
+    accumulator_ports: int = _param(0, "", "1: each accumulator joins its node through a port with laminar and "
+                                    "turbulent loss and inertance (geometry below); 0: no port loss",
+                                    low_open=False, high=1, integer=True)
+    accumulator_port_diameter: float = _param(8.0 * MM, "mm", "bore of the 250 cc accumulator's port (assumed: "
+                                              "a 1/2 in BSP fluid port)")
+    accumulator_port_length: float = _param(30.0 * MM, "mm", "length of that port, poppet seat to the node "
+                                            "(assumed)")
+    end_accumulator_port_diameter: float = _param(8.0 * MM, "mm", "bore of the end accumulator's port (assumed, "
+                                                  "as the other)")
+    end_accumulator_port_length: float = _param(30.0 * MM, "mm", "length of that port (assumed)")
+    port_loss_coefficient: float = _param(1.5, "", "turbulent loss coefficient K of each port, dp = K rho v^2/2 "
+                                          "(a sudden contraction and expansion: 0.5 + 1)", low_open=False,
+                                          high=100.0)
 
     def __post_init__(self) -> None:
         _validate_fields(self, "load")
@@ -345,6 +366,11 @@ class LoadLine:
     def line_inertance(self, density: float) -> float:
         """Fluid inertance rho*L/A of the line [kg/m^4]."""
         return density * self.line_length / (math.pi * self.line_diameter**2 / 4.0)
+
+    @property
+    def lossless(self) -> bool:
+        """True when the line has no friction and the accumulators no port (the model before issue 19)."""
+        return self.line_friction == 0 and self.accumulator_ports == 0
 
 
 @dataclass(frozen=True)

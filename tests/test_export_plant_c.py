@@ -248,7 +248,7 @@ def test_a_step_too_small_is_the_kernels_status_and_leaves_the_state(rig_start, 
     py = kernel_replay(RIG, rig_start, rows, rtol=1e-300, atol=1e-300)
     np.testing.assert_array_equal(py.status, [STATUS["STEP_TOO_SMALL"]])
     np.testing.assert_array_equal(c.status, [STATUS["STEP_TOO_SMALL"]] * 2)
-    np.testing.assert_array_equal(c.state, [rig_start, rig_start])
+    np.testing.assert_array_equal(c.state, [rig_start[:kernel.N_LOSSLESS_STATE]] * 2)
     assert not c.changed.any()
 
 
@@ -260,8 +260,10 @@ def test_the_constants_read_back_exactly_and_a_periodic_start_is_compiled_in(rig
         body = re.search(rf"static const double {name}\[\d+\] = \{{(.*?)\}};", source, re.S).group(1)
         return np.array([float(v) for v in body.replace("\n", " ").split(",")])
 
-    np.testing.assert_array_equal(array("K_PRESET"), plant_constants(RIG))
-    np.testing.assert_array_equal(array("PERIODIC_STATE"), rig_start)
+    # the lossless plant's constants and states: the losses' (issue 19) are 0 here and not in the C
+    np.testing.assert_array_equal(array("K_PRESET"), plant_constants(RIG)[:kernel.N_LOSSLESS_CONST])
+    assert not np.any(plant_constants(RIG)[kernel.N_LOSSLESS_CONST:])
+    np.testing.assert_array_equal(array("PERIODIC_STATE"), rig_start[:kernel.N_LOSSLESS_STATE])
     assert "pwmctl_plant_init_periodic" in files["pwmctl_plant.h"]
     assert "load.accumulator_volume_cc = 250" in source  # the preset's parameters, in the comment
     assert "pwmctl_plant_init_periodic" not in plant_c_sources(RIG)["pwmctl_plant.h"]

@@ -209,7 +209,7 @@ def _header(params_comment: str, has_periodic: bool) -> str:
 
 #include <stdint.h>
 
-#define PWMCTL_PLANT_N_STATE {kernel.N_STATE}
+#define PWMCTL_PLANT_N_STATE {kernel.N_LOSSLESS_STATE}
 #define PWMCTL_PLANT_N_OUT {len(OUTPUT_FIELDS)}
 #define PWMCTL_PLANT_N_CYCLE {len(CYCLE_FIELDS)}
 /* Status codes: the kernel's (pwmctl.valve.integrator), and BAD_INPUT (an argument refused) and NOT_FINITE (the
@@ -618,7 +618,7 @@ def plant_c_sources(params: ValveParams, *, periodic_state: Sequence[float] | No
         :func:`pwmctl.rig.plant.periodic_full`); None: none.
 
     """
-    for name, index in zip(_CONST_NAMES, range(kernel.N_CONST), strict=True):
+    for name, index in zip(_CONST_NAMES, range(kernel.N_LOSSLESS_CONST), strict=True):
         if getattr(kernel, name) != index:  # the generated indices are the kernel's
             raise PlantExportError(f"kernel constant {name} moved to {getattr(kernel, name)}")
     k = plant_constants(params)
@@ -628,6 +628,11 @@ def plant_c_sources(params: ValveParams, *, periodic_state: Sequence[float] | No
         raise PlantExportError("a load line needs a positive inertance, needle valve and line compliance")
     if k[kernel.HAS_END] and not k[kernel.C_END] > 0:
         raise PlantExportError("an end accumulator needs a positive end volume (its fixed compliance)")
+    if k[kernel.HAS_LOAD] and k[kernel.HAS_LOSSES]:
+        raise PlantExportError(f"load.line_friction = {params.load.line_friction}, load.accumulator_ports = "
+                               f"{params.load.accumulator_ports}: the exported C has the lossless load line only so "
+                               "far; set both to 0 to export (issue 19)")
+    k = k[:kernel.N_LOSSLESS_CONST]
     if k[kernel.HAS_SLEEVE] and not (k[kernel.MASS] > 0 and k[kernel.KP] > 0):
         raise PlantExportError("a sleeve needs a positive mass and servo stiffness")
     defines = "".join(f"#define {n} {getattr(kernel, n)}\n" for n in (*_CONST_NAMES, *_STATE_NAMES))
@@ -642,6 +647,7 @@ def plant_c_sources(params: ValveParams, *, periodic_state: Sequence[float] | No
         vec = np.asarray(periodic_state, dtype=float).reshape(-1)
         if vec.size != kernel.N_STATE or not np.all(np.isfinite(vec)):
             raise PlantExportError(f"periodic_state must be {kernel.N_STATE} finite numbers")
+        vec = vec[:kernel.N_LOSSLESS_STATE]  # the lossless plant's: the loss states are 0
         periodic = (_array("PERIODIC_STATE", list(vec)) + "\nint pwmctl_plant_init_periodic(pwmctl_plant_state *s)\n"
                     "{\n    return pwmctl_plant_init(s, PERIODIC_STATE);\n}\n")
     comment = _params_comment(params)
@@ -656,8 +662,8 @@ def plant_c_sources(params: ValveParams, *, periodic_state: Sequence[float] | No
 #include "pwmctl_plant.h"
 
 /* Indices of the constants and state vectors (pwmctl.rig.kernel). */
-{defines}#define N_STATE {kernel.N_STATE}
-#define N_CONST {kernel.N_CONST}
+{defines}#define N_STATE {kernel.N_LOSSLESS_STATE}
+#define N_CONST {kernel.N_LOSSLESS_CONST}
 
 /* pwmctl.rig.plant.plant_constants of the plant above, and what a call's inputs change in it. */
 {_array("K_PRESET", list(k))}{_regime_constants(params)}

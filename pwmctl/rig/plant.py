@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from pwmctl.params import BAR, LPM, ParameterError, ValveParams
-from pwmctl.rig import kernel
+from pwmctl.rig import kernel, line
 from pwmctl.threads import single_threaded_blas
 from pwmctl.valve import integrator
 
@@ -74,7 +74,38 @@ def plant_constants(params: ValveParams, *, valve_speed: float | None = None,
             k[kernel.END_V0] = load.end_accumulator_volume
             k[kernel.END_P0] = load.end_precharge_pressure
             k[kernel.C_END] = load.end_volume / c.bulk_modulus
+        if not load.lossless:
+            _loss_constants(k, load, c.oil_density, c.bulk_modulus)
     return k
+
+
+def _loss_constants(k: np.ndarray, load: Any, density: float, bulk_modulus: float) -> None:
+    """Fill the kernel's loss constants (issue 19) from the line's and the ports' geometry and the oil."""
+    mu = line.dynamic_viscosity(density, load.oil_viscosity)
+    d = load.line_diameter
+    k[kernel.HAS_LOSSES] = 1.0
+    if load.line_friction >= 1:
+        k[kernel.LINE_R] = line.laminar_resistance(mu, load.line_length, d)  # Hagen-Poiseuille
+        k[kernel.LINE_RE_PER_FLOW] = float(line.reynolds_number(1.0, d, load.oil_viscosity))  # Re per unit flow
+    if load.line_friction == 2:
+        k[kernel.UNSTEADY] = 1.0
+        rates = line.weighting_rates(load.oil_viscosity, d, line.TRIKHA_TERMS)
+        for i, ((m, _), a) in enumerate(zip(line.TRIKHA_TERMS, rates, strict=True)):
+            k[kernel.Y_M1 + i] = m
+            k[kernel.Y_A1 + i] = a
+    ports = ((kernel.PORT_R_A, kernel.PORT_KT_A, kernel.PORT_I_A, kernel.C_PORT_A, load.accumulator_port_diameter,
+              load.accumulator_port_length),
+             (kernel.PORT_R_B, kernel.PORT_KT_B, kernel.PORT_I_B, kernel.C_PORT_B, load.end_accumulator_port_diameter,
+              load.end_accumulator_port_length))
+    for i_r, i_kt, i_i, i_c, dp, lp in ports:
+        area = math.pi * dp**2 / 4.0
+        # The port's oil stays a compliance of the gas node (its only one below the precharge), with or without
+        # the port's losses.
+        k[i_c] = area * lp / bulk_modulus
+        if load.accumulator_ports:
+            k[i_r] = line.laminar_resistance(mu, lp, dp)
+            k[i_kt] = load.port_loss_coefficient * density / (2.0 * area**2)
+            k[i_i] = line.line_inertance(density, lp, dp)
 
 
 def initial_state(params: ValveParams, *, pump_pressure: float = 0.0) -> np.ndarray:
@@ -91,7 +122,24 @@ def initial_state(params: ValveParams, *, pump_pressure: float = 0.0) -> np.ndar
         st[kernel.S_Q] = k[kernel.NEEDLE_GAIN] * math.sqrt(pl)
         st[kernel.S_PB] = pl
         st[kernel.S_VB] = kernel.end_volume_compliance(pl, k)[0] if k[kernel.HAS_END] else 0.0
+        if k[kernel.HAS_LOSSES]:
+            _lossy_initial_state(st, k, pl)
     return st
+
+
+def _lossy_initial_state(st: np.ndarray, k: np.ndarray, pl: float) -> None:
+    """Set the load line of a lossy plant in steady flow with the load at ``pl``: the line's drop upstream of it."""
+    q = st[kernel.S_Q]
+    pa = pl + float(kernel.line_drop(q, k)[0])
+    st[kernel.S_PA] = pa
+    st[kernel.S_PGA] = pa
+    st[kernel.S_VGA] = kernel.gas_node(pa, k[kernel.ACC_V0], k[kernel.ACC_P0], k[kernel.ACC_N], k[kernel.C_PORT_A])[0]
+    st[kernel.S_VA] = k[kernel.C_LINE] * pa + st[kernel.S_VGA]
+    if k[kernel.HAS_END]:
+        st[kernel.S_PGB] = pl
+        st[kernel.S_VGB] = kernel.gas_node(pl, k[kernel.END_V0], k[kernel.END_P0], k[kernel.ACC_N],
+                                           k[kernel.C_PORT_B])[0]
+        st[kernel.S_VB] = k[kernel.C_END] * pl + st[kernel.S_VGB]
 
 
 @dataclass(frozen=True)
@@ -570,9 +618,22 @@ def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9,
     idx = [i for i in _SHOOTING_STATES if i not in (kernel.S_VA, kernel.S_Q, kernel.S_VB) or p.load is not None]
     if p.sleeve is None:
         idx = [i for i in idx if i not in (kernel.S_X, kernel.S_V)]
+    flows = [kernel.S_Q]
+    if k[kernel.HAS_LOAD] and k[kernel.HAS_LOSSES]:  # the losses' states that carry dynamics
+        # (without a port loss an accumulator's share of its side's oil is set by the side's: not a state)
+        extra = [i for i, port in ((kernel.S_VGA, kernel.PORT_R_A), (kernel.S_VGB, kernel.PORT_R_B))
+                 if k[port] > 0.0 and (i == kernel.S_VGA or k[kernel.HAS_END])]
+        if k[kernel.UNSTEADY]:
+            extra += [kernel.S_Y1, kernel.S_Y2, kernel.S_Y3]
+        if k[kernel.PORT_I_A] > 0.0:
+            extra.append(kernel.S_QPA)
+        if k[kernel.HAS_END] and k[kernel.PORT_I_B] > 0.0:
+            extra.append(kernel.S_QPB)
+        idx += extra
+        flows += [kernel.S_Y1, kernel.S_Y2, kernel.S_Y3, kernel.S_QPA, kernel.S_QPB]
     scale = np.array([max(abs(base[i]), 1e-12) for i in idx])
     scale[[j for j, i in enumerate(idx) if i == kernel.S_V]] = 1e-3  # m/s
-    scale[[j for j, i in enumerate(idx) if i == kernel.S_Q]] = k[kernel.PUMP_FLOW]
+    scale[[j for j, i in enumerate(idx) if i in flows]] = k[kernel.PUMP_FLOW]
 
     def start(z: np.ndarray) -> np.ndarray:
         st = base.copy()
