@@ -25,6 +25,137 @@ import math
 import numpy as np
 from numba import njit
 
+from pwmctl.rig.load_losses import (  # noqa: F401 - re-exported
+    BLASIUS_OVER_LAMINAR,
+    RE_LAMINAR,
+    RE_TURBULENT,
+    line_drop,
+    lossy_load_stage,
+    lossy_load_step,
+)
+from pwmctl.rig.nodes import (  # noqa: F401 - re-exported: kernel.S_VA and the rest are the plant's index API
+    ACC_N,
+    ACC_P0,
+    ACC_V0,
+    C_END,
+    C_LINE,
+    C_PORT_A,
+    C_PORT_B,
+    C_STOP,
+    CHECK_G,
+    CYCLES_PER_REV,
+    DAMPING,
+    DIAMOND,
+    END_P0,
+    END_V0,
+    F_CHECK_ENERGY,
+    F_CHECK_VOLUME,
+    F_CYCLE,
+    F_DURATION,
+    F_EVENTS,
+    F_INT_P,
+    F_INT_PA,
+    F_INT_PLOAD,
+    F_INT_X,
+    F_LEAK_VOLUME,
+    F_LOAD_ENERGY,
+    F_LOAD_VOLUME,
+    F_P_END,
+    F_P_MAX,
+    F_P_MIN,
+    F_P_START,
+    F_PA_MAX,
+    F_PA_MIN,
+    F_PUMP_ENERGY,
+    F_PUMP_VOLUME,
+    F_Q_MAX,
+    F_Q_MIN,
+    F_REJECTED,
+    F_STEPS,
+    F_VA_END,
+    F_VA_START,
+    F_VALVE_ENERGY,
+    F_VALVE_VOLUME,
+    F_VB_END,
+    F_VB_START,
+    FORCE_MAX,
+    HAS_END,
+    HAS_LOAD,
+    HAS_LOSSES,
+    HAS_SLEEVE,
+    INERTANCE,
+    INV_C,
+    K_STOP,
+    KD,
+    KP,
+    LEAK,
+    LINE_R,
+    LINE_RE_PER_FLOW,
+    LOAD_P,
+    MASS,
+    N_AUX,
+    N_CONST,
+    N_FULL_STATS,
+    N_LOSS_STATES,
+    N_LOSSLESS_CONST,
+    N_LOSSLESS_STATE,
+    N_REC,
+    N_STATE,
+    NEEDLE_GAIN,
+    ORIFICE_GAIN,
+    PORT_I_A,
+    PORT_I_B,
+    PORT_KT_A,
+    PORT_KT_B,
+    PORT_R_A,
+    PORT_R_B,
+    PUMP_FLOW,
+    R_AREA,
+    R_P,
+    R_PA,
+    R_PLOAD,
+    R_Q,
+    R_QC,
+    R_QV,
+    R_T,
+    R_X,
+    S_ANGLE,
+    S_MODE,
+    S_P,
+    S_PA,
+    S_PB,
+    S_PGA,
+    S_PGB,
+    S_Q,
+    S_QPA,
+    S_QPB,
+    S_V,
+    S_VA,
+    S_VB,
+    S_VGA,
+    S_VGB,
+    S_X,
+    S_Y1,
+    S_Y2,
+    S_Y3,
+    TRAVEL,
+    UNSTEADY,
+    VALVE_SPEED,
+    X_MAX,
+    Y_A1,
+    Y_A2,
+    Y_A3,
+    Y_M1,
+    Y_M2,
+    Y_M3,
+    end_volume_compliance,
+    gas_node,
+    gas_node_pressure,
+    node_compliance,
+    node_pressure,
+    node_volume,
+    node_volume_compliance,
+)
 from pwmctl.valve.integrator import (
     GAMMA,
     OK,
@@ -36,122 +167,6 @@ from pwmctl.valve.integrator import (
     step_factor,
 )
 from pwmctl.valve.porting import SQRT2, porting_area_scalar
-
-# Indices of the constants vector.
-TRAVEL, DIAMOND, CYCLES_PER_REV, ORIFICE_GAIN, INV_C, CHECK_G, LOAD_P, PUMP_FLOW, LEAK, VALVE_SPEED = range(10)
-HAS_SLEEVE, MASS, DAMPING, KP, KD, FORCE_MAX, K_STOP, C_STOP, X_MAX = range(10, 19)
-HAS_LOAD, ACC_V0, ACC_P0, ACC_N, C_LINE, INERTANCE, NEEDLE_GAIN = range(19, 26)
-HAS_END, END_V0, END_P0, C_END = range(26, 30)  # the optional accumulator node at the needle valve's end
-# The load line's losses (issue 19; all 0 for the lossless line, which then runs the code it always ran):
-# the line's steady friction (laminar resistance, Reynolds number per unit flow), Trikha's frequency-dependent
-# friction (weights m_i and rates n_i nu/r^2 of the three exponentials), and each accumulator's port
-# (laminar resistance, turbulent coefficient dp = K_T Q|Q|, inertance, and the port's oil compliance, which the
-# gas node keeps below its precharge).
-(HAS_LOSSES, LINE_R, LINE_RE_PER_FLOW, UNSTEADY, Y_M1, Y_M2, Y_M3, Y_A1, Y_A2, Y_A3,
- PORT_R_A, PORT_KT_A, PORT_I_A, C_PORT_A, PORT_R_B, PORT_KT_B, PORT_I_B, C_PORT_B) = range(30, 48)
-N_CONST = 48
-N_LOSSLESS_CONST = 30  # the constants of the lossless plant, all the exported C reads
-
-# State vector.
-# S_PA and S_PB: the node pressures belonging to the stored volumes S_VA and S_VB. With the losses on, S_VA and
-# S_VB are the oil stored on each side of the line, the accumulator's share included (their rates are the
-# lossless model's: check valve flow - line flow, line flow - load flow), S_VGA and S_VGB the accumulators'
-# shares, S_PGA and S_PGB the pressures behind the ports, S_QPA and S_QPB the port flows into the accumulators,
-# and S_Y1..S_Y3 the frequency-dependent friction's states (flows [m^3/s]: y_i' = -a_i y_i + m_i Q').
-S_P, S_VA, S_Q, S_X, S_V, S_ANGLE, S_MODE, S_PA, S_VB, S_PB = range(10)
-S_Y1, S_Y2, S_Y3, S_VGA, S_PGA, S_QPA, S_VGB, S_PGB, S_QPB = range(10, 19)
-N_STATE = 19
-N_LOSSLESS_STATE = 10  # the lossless plant's states (the rest stay 0), all the exported C keeps
-N_LOSS_STATES = 9  # S_Y1 .. S_QPB, the ones full_step returns in its ``aux`` argument (its first 9)
-N_AUX = 70  # aux: the loss states, then the lossy stages' scratch (so that a step allocates nothing)
-
-# Per-cycle statistics.
-(F_DURATION, F_VALVE_VOLUME, F_CHECK_VOLUME, F_LOAD_VOLUME, F_LEAK_VOLUME, F_PUMP_VOLUME, F_INT_P, F_VALVE_ENERGY,
- F_CHECK_ENERGY, F_LOAD_ENERGY, F_PUMP_ENERGY, F_INT_PA, F_INT_X, F_P_START, F_P_END, F_VA_START, F_VA_END,
- F_P_MAX, F_P_MIN, F_PA_MAX, F_PA_MIN, F_Q_MAX, F_Q_MIN, F_STEPS, F_REJECTED, F_EVENTS, F_CYCLE,
- F_INT_PLOAD, F_VB_START, F_VB_END) = range(30)
-N_FULL_STATS = 30
-# F_LOAD_VOLUME, F_Q_MAX/MIN, F_LOAD_ENERGY and F_INT_PLOAD are taken at the load itself: the needle valve (its
-# flow and inlet pressure), or with a constant load pressure the check valve's flow at PL. F_INT_PA is the
-# pressure just downstream of the check valve.
-
-# Recorded columns.
-R_T, R_P, R_AREA, R_QV, R_QC, R_Q, R_PA, R_X, R_PLOAD = range(9)  # R_Q: load flow; R_PLOAD: load pressure
-N_REC = 9
-
-
-@njit(cache=True, inline="always")
-def node_volume(pa, k):  # pragma: no cover - compiled
-    """Oil stored at the load node: line compliance plus the accumulator above its precharge (p*V^n = const)."""
-    v = k[C_LINE] * pa
-    if pa > k[ACC_P0] and k[ACC_V0] > 0.0:
-        v += k[ACC_V0] * (1.0 - (k[ACC_P0] / pa) ** (1.0 / k[ACC_N]))
-    return v
-
-
-@njit(cache=True, inline="always")
-def gas_node(p, v0, p0, n, c_fixed):  # pragma: no cover - compiled
-    """Return the stored oil and compliance of a node: fixed compliance plus an accumulator (p*V^n = const)."""
-    v = c_fixed * p
-    c = c_fixed
-    if p > p0 and v0 > 0.0:
-        ratio = (p0 / p) ** (1.0 / n)
-        v += v0 * (1.0 - ratio)
-        c += v0 / (n * p) * ratio
-    return v, c
-
-
-@njit(cache=True, inline="always")
-def node_volume_compliance(pa, k):  # pragma: no cover - compiled
-    """Both :func:`node_volume` and :func:`node_compliance` of the check valve's node, with one power."""
-    return gas_node(pa, k[ACC_V0], k[ACC_P0], k[ACC_N], k[C_LINE])
-
-
-@njit(cache=True, inline="always")
-def end_volume_compliance(pb, k):  # pragma: no cover - compiled
-    """Return the stored oil and compliance of the node at the needle valve's end of the line."""
-    return gas_node(pb, k[END_V0], k[END_P0], k[ACC_N], k[C_END])
-
-
-@njit(cache=True, inline="always")
-def node_compliance(pa, k):  # pragma: no cover - compiled
-    """dV/dP of the load node [m^3/Pa]."""
-    c = k[C_LINE]
-    if pa > k[ACC_P0] and k[ACC_V0] > 0.0:
-        c += k[ACC_V0] / (k[ACC_N] * pa) * (k[ACC_P0] / pa) ** (1.0 / k[ACC_N])
-    return c
-
-
-@njit(cache=True)
-def node_pressure(volume, k, guess):  # pragma: no cover - compiled
-    """Invert :func:`node_volume` (monotone) by safeguarded Newton."""
-    return gas_node_pressure(volume, k[ACC_V0], k[ACC_P0], k[ACC_N], k[C_LINE], guess)
-
-
-@njit(cache=True)
-def gas_node_pressure(volume, v0, p0, n, c_fixed, guess):  # pragma: no cover - compiled
-    """Invert :func:`gas_node` (monotone in p) by safeguarded Newton."""
-    if volume <= c_fixed * p0 or v0 <= 0.0:
-        return volume / c_fixed
-    lo = p0
-    hi = max(guess, lo) * 1.01 + 1.0
-    while gas_node(hi, v0, p0, n, c_fixed)[0] < volume:
-        hi *= 2.0
-    p = min(max(guess, lo), hi)
-    for _ in range(100):
-        vol, comp = gas_node(p, v0, p0, n, c_fixed)
-        r = vol - volume
-        if r > 0.0:
-            hi = p
-        else:
-            lo = p
-        p_new = p - r / comp
-        if not (lo < p_new < hi):
-            p_new = 0.5 * (lo + hi)
-        if abs(p_new - p) <= 1e-14 * p:
-            return p_new
-        p = p_new
-    return p
 
 
 @njit(cache=True, inline="always")
@@ -316,241 +331,6 @@ def load_stage(pb, vab, qb, vbb, hg, area, mode, pa_guess, q_guess, pe_guess, k,
         dq_dt = (pa - q * abs(q) / kn2) * inv_i
         dvb = 0.0
     return ok, y, f, df, qv, qc, pa, dva, q, dq_dt, pe, dvb, load_flow
-
-
-# Blasius's Darcy factor 0.3164 Re^-0.25 over the laminar 64/Re, without the Re^0.75; the blend's ends.
-BLASIUS_OVER_LAMINAR = 0.3164 / 64.0
-RE_LAMINAR = 2300.0
-RE_TURBULENT = 4000.0
-
-
-@njit(cache=True, inline="always")
-def line_drop(q, k):  # pragma: no cover - compiled
-    """Steady friction drop over the line and its derivative in Q: R Q phi(Re), phi = f/f_laminar.
-
-    Laminar (Hagen-Poiseuille, phi = 1) up to Re 2300, Blasius from Re 4000, and between them the Darcy factor
-    blended with a smoothstep weight in Re (continuous, with a continuous derivative).
-    """
-    r = k[LINE_R]
-    re = abs(q) * k[LINE_RE_PER_FLOW]
-    if re <= RE_LAMINAR:
-        return r * q, r
-    blasius = BLASIUS_OVER_LAMINAR * re**0.75
-    if re >= RE_TURBULENT:
-        return r * q * blasius, r * 1.75 * blasius  # d(q phi)/dq = phi + Re dphi/dRe
-    u = (re - RE_LAMINAR) / (RE_TURBULENT - RE_LAMINAR)
-    w = u * u * (3.0 - 2.0 * u)
-    dw = 6.0 * u * (1.0 - u) / (RE_TURBULENT - RE_LAMINAR)
-    phi = 1.0 - w + w * blasius
-    dphi = dw * (blasius - 1.0) + w * 0.75 * blasius / re
-    return r * q * phi, r * (phi + re * dphi)
-
-
-@njit(cache=True)
-def lossy_load_stage(pb, vab, qb, vbb, yb, vgab, qpab, vgbb, qpbb, hg, area, mode, g, k, ptol, qtol, x, ys,
-                     work):  # pragma: no cover - compiled
-    """Stage of the pump and a load line with losses (issue 19): Newton on the chain of load-side unknowns.
-
-    Unknowns, in chain order: the pressure behind accumulator A's port P_gA, its port flow Q_pA, the check
-    valve's node pressure P_A, the line flow Q, and with an end node its pressure P_B, port flow Q_pB and the
-    pressure behind it P_gB. Each residual couples only its neighbours (the Jacobian is tridiagonal, its
-    symmetric part positive definite: compliances and inertances on the diagonal, losses added to it, the
-    connections skew), so elimination without pivoting is stable. The friction states y_i enter linearly and
-    are eliminated: y_i = (yb_i + m_i (Q - qb)) / (1 + hg a_i). ``g`` holds the guesses (P_gA, Q_pA, P_A, Q,
-    P_B, Q_pB, P_gB). P is eliminated through the closed-form pump stage, as in :func:`load_stage`. The
-    solution goes to ``x`` (7) and the friction states to ``ys`` (3); ``work`` (4 x 7) is scratch, so that a
-    step allocates nothing.
-
-    Returns (ok, y, f, df, qv, qc, load flow, load pressure).
-    """
-    qp, leak, kv, gc, inv_c = k[PUMP_FLOW], k[LEAK], k[ORIFICE_GAIN], k[CHECK_G], k[INV_C]
-    inertance = k[INERTANCE]
-    kn = k[NEEDLE_GAIN]
-    kn2 = kn * kn
-    end = k[HAS_END] != 0.0
-    n = 7 if end else 4
-    x[:] = g
-    for i in (0, 2, 4, 6):
-        x[i] = max(x[i], 1.0)
-    # The unsteady friction drop as a function of Q: y0 + sy (Q - qb).
-    half_r = 0.5 * k[LINE_R] * k[UNSTEADY]
-    d1 = 1.0 / (1.0 + hg * k[Y_A1])
-    d2 = 1.0 / (1.0 + hg * k[Y_A2])
-    d3 = 1.0 / (1.0 + hg * k[Y_A3])
-    y0 = half_r * (yb[0] * d1 + yb[1] * d2 + yb[2] * d3)
-    sy = half_r * (k[Y_M1] * d1 + k[Y_M2] * d2 + k[Y_M3] * d3)
-    diag, low, up, res = work[0], work[1], work[2], work[3]
-    ok = True
-    converged = False
-    closed = mode == 0.0
-    y, f, df, qv, qc, dydc = pump_stage(pb, hg, area, mode, qp, leak, kv, gc, x[2], inv_c)
-    if y < 0.0:
-        ok = False
-    for _ in range(60):
-        if not ok:
-            break
-        pga, qpa, pa, q = x[0], x[1], x[2], x[3]
-        if not closed:
-            y, f, df, qv, qc, dydc = pump_stage(pb, hg, area, mode, qp, leak, kv, gc, pa, inv_c)
-            if y < 0.0:
-                ok = False
-                break
-        dqc_dpa = mode * gc * (dydc * hg * mode * gc * inv_c - 1.0)
-        vg, cg = gas_node(pga, k[ACC_V0], k[ACC_P0], k[ACC_N], k[C_PORT_A])
-        res[0] = vg - vgab - hg * qpa
-        diag[0] = cg
-        up[0] = -hg
-        kt = k[PORT_KT_A]
-        res[1] = k[PORT_I_A] * (qpa - qpab) - hg * (pa - pga - k[PORT_R_A] * qpa - kt * qpa * abs(qpa))
-        low[1] = hg
-        diag[1] = k[PORT_I_A] + hg * (k[PORT_R_A] + 2.0 * kt * abs(qpa))
-        up[1] = -hg
-        res[2] = k[C_LINE] * pa - (vab - vgab) - hg * (qc - q - qpa)
-        low[2] = hg
-        diag[2] = k[C_LINE] - hg * dqc_dpa
-        up[2] = hg
-        drop, ddrop = line_drop(q, k)
-        unsteady = y0 + sy * (q - qb)
-        low[3] = -hg
-        if end:
-            pe = x[4]
-            res[3] = inertance * (q - qb) - hg * (pa - pe - drop - unsteady)
-            diag[3] = inertance + hg * (ddrop + sy)
-            up[3] = hg
-            qpb, pgb = x[5], x[6]
-            root = math.sqrt(max(pe, 0.0))
-            res[4] = k[C_END] * pe - (vbb - vgbb) - hg * (q - kn * root - qpb)
-            low[4] = -hg
-            diag[4] = k[C_END] + hg * 0.5 * kn / max(root, 1e-3)
-            up[4] = hg
-            kt = k[PORT_KT_B]
-            res[5] = k[PORT_I_B] * (qpb - qpbb) - hg * (pe - pgb - k[PORT_R_B] * qpb - kt * qpb * abs(qpb))
-            low[5] = -hg
-            diag[5] = k[PORT_I_B] + hg * (k[PORT_R_B] + 2.0 * kt * abs(qpb))
-            up[5] = hg
-            vgb, cgb = gas_node(pgb, k[END_V0], k[END_P0], k[ACC_N], k[C_PORT_B])
-            res[6] = vgb - vgbb - hg * qpb
-            low[6] = -hg
-            diag[6] = cgb
-        else:
-            res[3] = inertance * (q - qb) - hg * (pa - q * abs(q) / kn2 - drop - unsteady)
-            diag[3] = inertance + hg * (2.0 * abs(q) / kn2 + ddrop + sy)
-        # Thomas elimination of J delta = -res (res becomes delta).
-        res[0] = -res[0]
-        for i in range(1, n):
-            w = low[i] / diag[i - 1]
-            diag[i] = diag[i] - w * up[i - 1]
-            res[i] = -res[i] - w * res[i - 1]
-        res[n - 1] = res[n - 1] / diag[n - 1]
-        for i in range(n - 2, -1, -1):
-            res[i] = (res[i] - up[i] * res[i + 1]) / diag[i]
-        done = True
-        for i in range(n):
-            new = x[i] + res[i]
-            if i % 2 == 0:  # a pressure: kept positive, its step bounded
-                if new <= 0.0:
-                    new = 0.5 * x[i]
-                if abs(new - x[i]) > ptol:
-                    done = False
-            elif abs(res[i]) > qtol:
-                done = False
-            x[i] = new
-        if done:
-            converged = True
-            break
-    if not converged:
-        ok = False
-    if not closed:
-        y, f, df, qv, qc, _ = pump_stage(pb, hg, area, mode, qp, leak, kv, gc, x[2], inv_c)
-        if y < 0.0:
-            ok = False
-    ys[0] = (yb[0] + k[Y_M1] * (x[3] - qb)) * d1
-    ys[1] = (yb[1] + k[Y_M2] * (x[3] - qb)) * d2
-    ys[2] = (yb[2] + k[Y_M3] * (x[3] - qb)) * d3
-    if end:
-        load_flow = kn * math.sqrt(max(x[4], 0.0))
-        load_p = x[4]
-    else:
-        load_flow = x[3]
-        load_p = x[3] * abs(x[3]) / kn2
-    return ok, y, f, df, qv, qc, load_flow, load_p
-
-
-@njit(cache=True)
-def lossy_load_step(p, st, h, a1, a2, mode, k, rtol, atol, aux):  # pragma: no cover - compiled
-    """Both SDIRK stages of the pump and a load line with losses; the new loss states go to ``aux``.
-
-    Returns what :func:`full_step`'s load branch forms: (ok, y1, f1, y2, f2, df2, qv1, qv2, qc1, qc2, pa1, pa2,
-    ql1, ql2, pl1, pl2, V_A, Q, V_B, error ratio of the load side).
-    """
-    gh = GAMMA * h
-    b1 = 1.0 - GAMMA
-    va, q, vb = st[S_VA], st[S_Q], st[S_VB]
-    pa0 = st[S_PA]
-    ptol = 1e-3 * (atol + rtol * pa0)
-    qtol = 1e-3 * rtol * (abs(q) + k[PUMP_FLOW])
-    # aux carries the scratch after the returned states: guess, x1, x2 (7 each), yb, ys1, ys2, yb2 (3 each), and
-    # the stages' 4 x 7 work rows
-    guess, x1, x2 = aux[9:16], aux[16:23], aux[23:30]
-    yb, ys1, ys2, yb2 = aux[30:33], aux[33:36], aux[36:39], aux[39:42]
-    work = aux[42:70].reshape((4, 7))
-    guess[0], guess[1], guess[2], guess[3] = st[S_PGA], st[S_QPA], pa0, q
-    guess[4], guess[5], guess[6] = st[S_PB], st[S_QPB], st[S_PGB]
-    yb[0], yb[1], yb[2] = st[S_Y1], st[S_Y2], st[S_Y3]
-    vga, qpa, vgb, qpb = st[S_VGA], st[S_QPA], st[S_VGB], st[S_QPB]
-    ok, y1, f1, _, qv1, qc1, ql1, pl1 = lossy_load_stage(
-        p, va, q, vb, yb, vga, qpa, vgb, qpb, gh, a1, mode, guess, k, ptol, qtol, x1, ys1, work)
-    if not ok:
-        return False, y1, f1, 0.0, 0.0, 0.0, qv1, 0.0, qc1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, va, q, vb, 0.0
-    # stage rates: dV_A = qc - Q, dQ from the stage, dV_B = Q - load flow, dV_g = Q_p, dQ_p, dy
-    dva1 = qc1 - x1[3]
-    dq1 = (x1[3] - q) / gh
-    dvb1 = x1[3] - ql1 if k[HAS_END] != 0.0 else 0.0
-    dvga1 = x1[1]
-    dvgb1 = x1[5] if k[HAS_END] != 0.0 else 0.0
-    dqpa1 = (x1[1] - qpa) / gh
-    dqpb1 = (x1[5] - qpb) / gh
-    for i in range(3):
-        yb2[i] = yb[i] + b1 * h * ((ys1[i] - yb[i]) / gh)
-    ok, y2, f2, df2, qv2, qc2, ql2, pl2 = lossy_load_stage(
-        p + b1 * h * f1, va + b1 * h * dva1, q + b1 * h * dq1, vb + b1 * h * dvb1, yb2, vga + b1 * h * dvga1,
-        qpa + b1 * h * dqpa1, vgb + b1 * h * dvgb1, qpb + b1 * h * dqpb1, gh, a2, mode, x1, k, ptol, qtol, x2, ys2,
-        work)
-    if not ok:
-        return False, y1, f1, y2, f2, df2, qv1, qv2, qc1, qc2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, va, q, vb, 0.0
-    dva2 = qc2 - x2[3]
-    dq2 = (x2[3] - (q + b1 * h * dq1)) / gh
-    dvb2 = x2[3] - ql2 if k[HAS_END] != 0.0 else 0.0
-    dvga2 = x2[1]
-    dvgb2 = x2[5] if k[HAS_END] != 0.0 else 0.0
-    va_new = va + h * (b1 * dva1 + GAMMA * dva2)
-    q_new = q + h * (b1 * dq1 + GAMMA * dq2)
-    vb_new = vb + h * (b1 * dvb1 + GAMMA * dvb2) if k[HAS_END] != 0.0 else vb
-    vga_new = vga + h * (b1 * dvga1 + GAMMA * dvga2)
-    vgb_new = vgb + h * (b1 * dvgb1 + GAMMA * dvgb2)
-    flow_scale = rtol * (abs(q_new) + k[PUMP_FLOW])
-    ratio = max(abs(h * b1 * (dva1 - dva2)) / (node_compliance(x2[2], k) * (atol + rtol * x2[2])),
-                abs(h * b1 * (dq1 - dq2)) / flow_scale,
-                abs(h * b1 * (dvga1 - dvga2)) / (gas_node(x2[0], k[ACC_V0], k[ACC_P0], k[ACC_N], k[C_PORT_A])[1]
-                                                 * (atol + rtol * x2[0])))
-    if k[PORT_I_A] > 0.0:
-        ratio = max(ratio, abs(h * b1 * (dqpa1 - (x2[1] - (qpa + b1 * h * dqpa1)) / gh)) / flow_scale)
-    if k[UNSTEADY] != 0.0:
-        for i in range(3):
-            dy1 = (ys1[i] - yb[i]) / gh
-            dy2 = (ys2[i] - yb2[i]) / gh
-            ratio = max(ratio, abs(h * b1 * (dy1 - dy2)) / (rtol * (abs(ys2[i]) + k[Y_M1 + i] * k[PUMP_FLOW])))
-    if k[HAS_END] != 0.0:
-        c_gas_b = gas_node(x2[6], k[END_V0], k[END_P0], k[ACC_N], k[C_PORT_B])[1]
-        ratio = max(ratio, abs(h * b1 * (dvb1 - dvb2)) / ((k[C_END] + c_gas_b) * (atol + rtol * x2[4])),
-                    abs(h * b1 * (dvgb1 - dvgb2)) / (c_gas_b * (atol + rtol * x2[6])))
-        if k[PORT_I_B] > 0.0:
-            ratio = max(ratio, abs(h * b1 * (dqpb1 - (x2[5] - (qpb + b1 * h * dqpb1)) / gh)) / flow_scale)
-    aux[0], aux[1], aux[2] = ys2[0], ys2[1], ys2[2]
-    aux[3], aux[4], aux[5] = vga_new, x2[0], x2[1]
-    aux[6], aux[7], aux[8] = vgb_new, x2[6], x2[5]
-    return (True, y1, f1, y2, f2, df2, qv1, qv2, qc1, qc2, x1[2], x2[2], ql1, ql2, pl1, pl2, va_new, q_new, vb_new,
-            ratio)
 
 
 @njit(cache=True)
