@@ -359,9 +359,19 @@ class LoadLine:
     port_loss_coefficient: float = _param(1.5, "", "turbulent loss coefficient K of each port, dp = K rho v^2/2 "
                                           "(a sudden contraction and expansion: 0.5 + 1)", low_open=False,
                                           high=100.0)
+    line_segments: int = _param(1, "", "lumped segments of the line: 1 (its oil at the check valve's node, its "
+                                "inertance and friction in one piece) or up to 8 pi segments, whose higher modes "
+                                "the one lacks", low=1, low_open=False, high=8, integer=True)
+    check_valve_node_volume: float = _param(5.0 * CC, "cc", "with segments, the oil at the check valve's outlet "
+                                            "where the 250 cc accumulator tees in, beside its half segment "
+                                            "(assumed, as the end's)")
 
     def __post_init__(self) -> None:
         _validate_fields(self, "load")
+        if self.line_segments > 1 and self.end_accumulator_volume == 0.0:
+            raise ParameterError(f"load.line_segments = {self.line_segments}: a segmented line needs its end node, "
+                                 "the end accumulator's (load.end_accumulator_volume_cc > 0, as the omara-rig "
+                                 "preset has); give 1 segment without it")
 
     def line_inertance(self, density: float) -> float:
         """Fluid inertance rho*L/A of the line [kg/m^4]."""
@@ -369,8 +379,8 @@ class LoadLine:
 
     @property
     def lossless(self) -> bool:
-        """True when the line has no friction and the accumulators no port (the model before issue 19)."""
-        return self.line_friction == 0 and self.accumulator_ports == 0
+        """True when the line has no friction, the accumulators no port and the line one segment (before issue 19)."""
+        return self.line_friction == 0 and self.accumulator_ports == 0 and self.line_segments == 1
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pwmctl.export.plant_c import PlantExportError, plant_c_sources
-from pwmctl.params import LPM, preset
+from pwmctl.params import LPM, ParameterError, preset
 from pwmctl.rig import kernel, line, plant
 
 RIG = preset("omara-rig")
@@ -42,20 +42,29 @@ def test_the_lossless_line_has_no_loss_constants_or_states():
     assert not np.any(plant.initial_state(RIG)[list(LOSS_STATES)])
 
 
-@pytest.mark.parametrize("friction, ports", [(1, 0), (2, 0), (0, 1), (2, 1)])
+@pytest.mark.parametrize("friction, ports, segments", [(1, 0, 1), (2, 0, 1), (0, 1, 1), (2, 1, 1), (0, 0, 3),
+                                                       (2, 0, 8), (2, 1, 4)])
 @pytest.mark.parametrize("end_accumulator", [True, False])
-def test_volume_is_conserved_with_every_loss(friction, ports, end_accumulator):
-    """Pumped = leaked + bled + delivered + stored (both sides, the accumulators behind their ports) to 1e-12."""
-    params = lossy(line_friction=friction, accumulator_ports=ports,
+def test_volume_is_conserved_with_every_loss(friction, ports, segments, end_accumulator):
+    """Pumped = leaked + bled + delivered + stored (both sides, inner nodes, the accumulators behind their ports)."""
+    if segments > 1 and not end_accumulator:
+        with pytest.raises(ParameterError, match=r"load\.line_segments = \d: a segmented line needs its end node"):
+            lossy(line_segments=segments, end_accumulator_volume=0.0)
+        return
+    params = lossy(line_friction=friction, accumulator_ports=ports, line_segments=segments,
                    **({} if end_accumulator else {"end_accumulator_volume": 0.0}))
     k = plant.plant_constants(params)
     assert k[kernel.HAS_LOSSES] == 1.0 and (k[kernel.HAS_END] == 1.0) == end_accumulator
     tr = plant.simulate_full(params, 0.3)
     assert abs(tr.volume_balance_error()) < 1e-12
     st = tr.final_state
-    assert st[kernel.S_VGA] > 0.0 and st[kernel.S_PGA] > params.load.precharge_pressure
-    if not ports:  # without a port loss the accumulator's pressure is its node's
-        assert st[kernel.S_PGA] == pytest.approx(st[kernel.S_PA], rel=1e-9)
+    if ports:  # the accumulator behind its port holds its share of the side's oil, at its own pressure
+        assert st[kernel.S_VGA] > 0.0 and st[kernel.S_PGA] > params.load.precharge_pressure
+    else:  # without ports the accumulator is part of its node, as before
+        assert not np.any(st[[kernel.S_VGA, kernel.S_PGA, kernel.S_QPA, kernel.S_VGB, kernel.S_PGB, kernel.S_QPB]])
+    assert np.any(st[[kernel.S_Y1, kernel.S_Y2, kernel.S_Y3]]) == (friction == 2)
+    inner = st[kernel.S_VSEG:kernel.S_VSEG + kernel.MAX_SEGMENTS - 1]
+    assert np.all(inner[:segments - 1] > 0.0) and not np.any(inner[segments - 1:])
 
 
 def test_the_mean_drop_over_the_line_is_hagen_poiseuille():
@@ -157,3 +166,102 @@ def test_the_periodic_search_converges_with_the_losses():
 def test_the_c_export_refuses_a_lossy_line_by_name():
     with pytest.raises(PlantExportError, match=r"load\.line_friction = 2.*set both to 0"):
         plant_c_sources(lossy(line_friction=2))
+
+
+def test_the_chain_and_the_lossless_stage_agree_on_one_frictional_segment(monkeypatch):
+    """Two implementations of the same line: the chain solver forced on one segment without ports, against the
+    lossless line's stage with friction (what that plant runs). Their step-size controls differ, so the bound is
+    the tolerance's: cycle means to 1e-5, and each cycle's load-flow swing (which the friction sets) to 1e-3."""
+    params = lossy(line_friction=2)
+    k = plant.plant_constants(params)
+    assert k[kernel.CHAIN] == 0.0
+    base = plant.simulate_full(params, 0.3)
+    real = plant.plant_constants
+
+    def chained(*args, **kwargs):
+        k = real(*args, **kwargs)
+        k[kernel.CHAIN] = 1.0
+        return k
+
+    monkeypatch.setattr(plant, "plant_constants", chained)
+    chain = plant.simulate_full(params, 0.3)
+    for col in (kernel.F_LOAD_VOLUME, kernel.F_INT_PLOAD, kernel.F_INT_P):
+        a, b = (tr.cycles[:, col] / tr.cycles[:, kernel.F_DURATION] for tr in (base, chain))
+        np.testing.assert_allclose(b, a, rtol=1e-5)
+    a, b = (tr.cycles[:, kernel.F_Q_MAX] - tr.cycles[:, kernel.F_Q_MIN] for tr in (base, chain))
+    np.testing.assert_allclose(b, a, rtol=1e-3)
+
+
+def test_segments_converge_and_keep_the_mean_drop():
+    """More pi segments: the ripple converges (without ports, where the line's oil barely matters: the gas holds
+    270 times more), and the mean drop over the whole line stays Hagen-Poiseuille's."""
+    ripple = {}
+    for n in (2, 4, 8):
+        params = lossy(line_friction=2, line_segments=n)
+        tr = plant.simulate_full(params, 0.5)
+        ripple[n] = tr.summary(window=0.2)["load_flow_ripple_lpm"]
+    assert abs(ripple[8] - ripple[4]) <= 0.01 * ripple[8]
+    assert abs(ripple[4] - ripple[2]) <= 0.01 * ripple[8]
+    params = lossy(line_friction=2, line_segments=4)
+    tr = periodic_run(params)
+    load = params.load
+    r_lam = line.laminar_resistance(params.circuit.oil_density * load.oil_viscosity, load.line_length,
+                                    load.line_diameter)
+    drop = run_mean(tr, kernel.R_PA) - run_mean(tr, kernel.R_PLOAD)
+    assert drop == pytest.approx(r_lam * run_mean(tr, kernel.R_Q), rel=0.005)
+
+
+def test_the_simulated_segmented_line_transmits_as_its_model_and_nears_the_exact_line():
+    """The switched plant's periodic cycle, Fourier-analysed at the PWM harmonics (60-360 Hz): the transmission
+    P_B/Q_c from the check valve's flow to the load pressure, through accumulator A, the line in 4 pi segments with
+    Trikha's friction, and the end node with its accumulator and the needle (linearized at the cycle's means).
+
+    Against the same network from pwmctl.rig.line's segmented matrix: 0.5 % where the gas's nonlinearity is
+    negligible, 5 % at 120 and 180 Hz, where it is not (its intermodulation falls with the ripple: at 120 Hz
+    6.2 %, 0.6 % and 0.14 % with a 250, 1000 and 4000 cc accumulator); measured 0.03-0.3 % and 3.8/2.2 %. Against
+    the exact (Bessel) line, 240-360 Hz: within 1.5 % (measured 0.5-1.2 %), where one lumped segment's
+    network is 3-10 % off: the segments are what brings the line's upper band in.
+    """
+    from pwmctl.valve.simulate import SolverOptions
+
+    base = lossy(line_friction=2, line_segments=4, accumulator_volume=1000e-6)
+    load = base.load
+    area = math.pi * load.line_diameter**2 / 4.0
+    params = lossy(base, line_volume=area * load.line_length)  # the library's line holds its bore's oil
+    s = plant.periodic_full(params, with_state=True, time_limit=120.0)
+    p = s["params"]
+    period = p.cycle_period
+    tr = plant.run_full(p, [plant.Hold(until=period)], state=s["state"], options=SolverOptions(rtol=1e-9, atol=1e-3))
+    t = tr.t - tr.t[0]
+    qc, pb = tr.column(kernel.R_QC), tr.column(kernel.R_PLOAD)
+    ks = np.arange(1, 7)
+
+    def coefficient(x, harmonic):
+        e = x * np.exp(-2j * math.pi * harmonic * t / period)
+        return np.sum(0.5 * (e[1:] + e[:-1]) * np.diff(t)) / period
+
+    simulated = np.array([coefficient(pb, h) / coefficient(qc, h) for h in ks])
+    c, load = p.circuit, p.load
+    pb_mean = float(np.real(coefficient(pb, 0)))
+    pa_mean = float(np.real(coefficient(tr.column(kernel.R_PA), 0)))
+    c_a = line.gas_compliance(load.accumulator_volume, load.precharge_pressure, pa_mean, load.polytropic_exponent)
+    c_a += load.check_valve_node_volume / c.bulk_modulus
+    c_b = line.gas_compliance(load.end_accumulator_volume, load.end_precharge_pressure, pb_mean,
+                              load.polytropic_exponent) + load.end_volume / c.bulk_modulus
+    needle = load.needle_discharge_coefficient * load.needle_valve_area * math.sqrt(2.0 / c.oil_density)
+    s_ = 2j * math.pi * ks / period
+    y_a, y_b = s_ * c_a, s_ * c_b + needle / (2.0 * math.sqrt(pb_mean))
+    geometry = dict(rho=c.oil_density, nu=load.oil_viscosity, length=load.line_length, diameter=load.line_diameter,
+                    bulk_modulus=c.bulk_modulus)
+
+    def transmission(m):
+        return 1.0 / (y_a * (m[:, 0, 0] + m[:, 0, 1] * y_b) + (m[:, 1, 0] + m[:, 1, 1] * y_b))
+
+    model = transmission(line.segmented_line_matrix(s_, 4, friction="unsteady", layout="pi", **geometry))
+    exact = transmission(line.exact_line_matrix(s_, **geometry))
+    one = transmission(line.segmented_line_matrix(s_, 1, friction="unsteady", layout="inlet", **geometry))
+    error = np.abs(simulated / model - 1.0)
+    assert np.all(error[[0, 3, 4, 5]] < 0.005), error
+    assert np.all(error[[1, 2]] < 0.05), error
+    assert np.all(np.abs(simulated / exact - 1.0)[3:] < 0.015)
+    assert np.all(np.abs(one / exact - 1.0)[3:] > 0.03)

@@ -29,9 +29,16 @@ from pwmctl.rig.load_losses import (  # noqa: F401 - re-exported
     BLASIUS_OVER_LAMINAR,
     RE_LAMINAR,
     RE_TURBULENT,
+    chain_layout,
+    chain_node,
+    chain_rates,
+    chain_stage,
+    chain_start,
+    friction_error,
+    friction_states,
     line_drop,
-    lossy_load_stage,
     lossy_load_step,
+    unsteady_drop,
 )
 from pwmctl.rig.nodes import (  # noqa: F401 - re-exported: kernel.S_VA and the rest are the plant's index API
     ACC_N,
@@ -39,9 +46,11 @@ from pwmctl.rig.nodes import (  # noqa: F401 - re-exported: kernel.S_VA and the 
     ACC_V0,
     C_END,
     C_LINE,
+    C_NODE_A,
     C_PORT_A,
     C_PORT_B,
     C_STOP,
+    CHAIN,
     CHECK_G,
     CYCLES_PER_REV,
     DAMPING,
@@ -82,6 +91,7 @@ from pwmctl.rig.nodes import (  # noqa: F401 - re-exported: kernel.S_VA and the 
     HAS_END,
     HAS_LOAD,
     HAS_LOSSES,
+    HAS_PORTS,
     HAS_SLEEVE,
     INERTANCE,
     INV_C,
@@ -93,13 +103,16 @@ from pwmctl.rig.nodes import (  # noqa: F401 - re-exported: kernel.S_VA and the 
     LINE_RE_PER_FLOW,
     LOAD_P,
     MASS,
+    MAX_SEGMENTS,
     N_AUX,
+    N_CHAIN,
     N_CONST,
     N_FULL_STATS,
     N_LOSS_STATES,
     N_LOSSLESS_CONST,
     N_LOSSLESS_STATE,
     N_REC,
+    N_SEGMENTS,
     N_STATE,
     NEEDLE_GAIN,
     ORIFICE_GAIN,
@@ -129,15 +142,18 @@ from pwmctl.rig.nodes import (  # noqa: F401 - re-exported: kernel.S_VA and the 
     S_Q,
     S_QPA,
     S_QPB,
+    S_QSEG,
     S_V,
     S_VA,
     S_VB,
     S_VGA,
     S_VGB,
+    S_VSEG,
     S_X,
     S_Y1,
     S_Y2,
     S_Y3,
+    S_YSEG,
     TRAVEL,
     UNSTEADY,
     VALVE_SPEED,
@@ -234,12 +250,17 @@ def sleeve_step(x0, v0, h, xc, k):  # pragma: no cover - compiled
 
 
 @njit(cache=True, inline="always")
-def load_stage(pb, vab, qb, vbb, hg, area, mode, pa_guess, q_guess, pe_guess, k, ptol, qtol):  # pragma: no cover
+def load_stage(pb, vab, qb, vbb, hg, area, mode, pa_guess, q_guess, pe_guess, k, ptol, qtol, fy0, fsy
+               ):  # pragma: no cover - compiled
     """Stage of the pump and the load line: Newton on the load-side unknowns, P from the closed-form pump stage.
 
     Unknowns: the check valve's node pressure P_A and the line flow Q, and with an end node its pressure P_B.
     The residuals are the stage equations of the node volumes and of the line's momentum
     I dQ/dt = P_A - (P_B, or the needle's drop Q|Q|/kn^2 without an end node); their Jacobian is tridiagonal.
+    With line friction (and no accumulator port) the momentum also loses the steady drop
+    (:func:`pwmctl.rig.load_losses.line_drop`) and the frequency-dependent one, fy0 + fsy (Q - qb) with the
+    friction states eliminated; without friction those terms are not formed, so the lossless line's arithmetic
+    is the one it always was.
     Converged to |dP| <= ptol and |dQ| <= qtol; the new state is formed from the stage rates, so this only sets
     how close the stage is to the method's exact stage, not the volume balance.
 
@@ -250,6 +271,7 @@ def load_stage(pb, vab, qb, vbb, hg, area, mode, pa_guess, q_guess, pe_guess, k,
     kn = k[NEEDLE_GAIN]
     kn2 = kn * kn
     end = k[HAS_END] != 0.0
+    friction = k[LINE_R] != 0.0
     pa = max(pa_guess, 1.0)
     q = q_guess
     pe = max(pe_guess, 1.0)
@@ -276,9 +298,14 @@ def load_stage(pb, vab, qb, vbb, hg, area, mode, pa_guess, q_guess, pe_guess, k,
         if end:
             root = math.sqrt(max(pe, 0.0))
             vol_e, comp_e = end_volume_compliance(pe, k)
-            r2 = q - qb - hg * (pa - pe) * inv_i
+            if friction:
+                drop, ddrop = line_drop(q, k)
+                r2 = q - qb - hg * (pa - pe - drop - (fy0 + fsy * (q - qb))) * inv_i
+                a2 = 1.0 + hg * (ddrop + fsy) * inv_i
+            else:
+                r2 = q - qb - hg * (pa - pe) * inv_i
+                a2 = 1.0
             c2 = -hg * inv_i
-            a2 = 1.0
             b2 = hg * inv_i
             r3 = vol_e - vbb - hg * (q - kn * root)
             c3 = -hg
@@ -294,9 +321,14 @@ def load_stage(pb, vab, qb, vbb, hg, area, mode, pa_guess, q_guess, pe_guess, k,
             d_q = (r2p - b2 * d_pe) / a2p
             d_pa = (-r1 - b1 * d_q) / a1
         else:
-            r2 = q - qb - hg * (pa - q * abs(q) / kn2) * inv_i
+            if friction:
+                drop, ddrop = line_drop(q, k)
+                r2 = q - qb - hg * (pa - q * abs(q) / kn2 - drop - (fy0 + fsy * (q - qb))) * inv_i
+                j22 = 1.0 + hg * (2.0 * abs(q) / kn2 + ddrop + fsy) * inv_i
+            else:
+                r2 = q - qb - hg * (pa - q * abs(q) / kn2) * inv_i
+                j22 = 1.0 + hg * 2.0 * abs(q) / kn2 * inv_i
             j21 = -hg * inv_i
-            j22 = 1.0 + hg * 2.0 * abs(q) / kn2 * inv_i
             det = a1 * j22 - b1 * j21
             d_pa = -(r1 * j22 - b1 * r2) / det
             d_q = -(a1 * r2 - j21 * r1) / det
@@ -330,6 +362,8 @@ def load_stage(pb, vab, qb, vbb, hg, area, mode, pa_guess, q_guess, pe_guess, k,
         pe = q * abs(q) / kn2  # the needle valve's inlet pressure: its drop to tank
         dq_dt = (pa - q * abs(q) / kn2) * inv_i
         dvb = 0.0
+    if friction:
+        dq_dt -= (line_drop(q, k)[0] + fy0 + fsy * (q - qb)) * inv_i
     return ok, y, f, df, qv, qc, pa, dva, q, dq_dt, pe, dvb, load_flow
 
 
@@ -371,7 +405,7 @@ def full_step(t, st, h, s_origin, t_origin, v_shaft, xc, k, rtol, atol, aux):  #
         va_new = va
         q_new = qc2
         ratio_load = 0.0
-    elif k[HAS_LOSSES] != 0.0:
+    elif k[CHAIN] != 0.0:
         (ok, y1, f1, y2, f2, df2, qv1, qv2, qc1, qc2, pa1, pa2, ql1, ql2, pl1, pl2, va_new, q_new, vb_new,
          ratio_load) = lossy_load_step(p, st, h, a1, a2, mode, k, rtol, atol, aux)
         if not ok:
@@ -380,13 +414,19 @@ def full_step(t, st, h, s_origin, t_origin, v_shaft, xc, k, rtol, atol, aux):  #
         pa0 = st[S_PA]
         ptol = 1e-3 * (atol + rtol * pa0)
         qtol = 1e-3 * rtol * (abs(q) + k[PUMP_FLOW])
+        unsteady = k[UNSTEADY] != 0.0
+        fy0, fsy = unsteady_drop(st[S_Y1], st[S_Y2], st[S_Y3], gh, k) if unsteady else (0.0, 0.0)
+        r_y = (0.0, 0.0, 0.0)
         ok, y1, f1, _, qv1, qc1, pa1, dva1, q1, dq1, pl1, dvb1, ql1 = load_stage(
-            p, va, q, vb, gh, a1, mode, pa0, q, st[S_PB], k, ptol, qtol)
+            p, va, q, vb, gh, a1, mode, pa0, q, st[S_PB], k, ptol, qtol, fy0, fsy)
         if not ok:
             return bad
+        if unsteady:  # stage 1's friction states, and stage 2's bases
+            r_y = friction_states(aux, st[S_Y1], st[S_Y2], st[S_Y3], q1 - q, gh, b1 * h, k)
+            fy0, fsy = unsteady_drop(aux[9], aux[10], aux[11], gh, k)
         ok, y2, f2, df2, qv2, qc2, pa2, dva2, q2, dq2, pl2, dvb2, ql2 = load_stage(
             p + b1 * h * f1, va + b1 * h * dva1, q + b1 * h * dq1, vb + b1 * h * dvb1, gh, a2, mode, pa1, q1, pl1,
-            k, ptol, qtol)
+            k, ptol, qtol, fy0, fsy)
         if not ok:
             return bad
         va_new = va + h * (b1 * dva1 + GAMMA * dva2)
@@ -395,6 +435,8 @@ def full_step(t, st, h, s_origin, t_origin, v_shaft, xc, k, rtol, atol, aux):  #
         e_q = h * b1 * (dq1 - dq2)
         ratio_load = max(abs(e_va) / (node_compliance(pa2, k) * (atol + rtol * pa2)),
                          abs(e_q) / (rtol * (abs(q_new) + k[PUMP_FLOW])))
+        if unsteady:  # stage 2's friction states are the new ones (aux[:3]); their error against stage 1's rates
+            ratio_load = max(ratio_load, friction_error(aux, r_y, q2 - (q + b1 * h * dq1), gh, b1 * h, rtol, k))
         if k[HAS_END] != 0.0:
             vb_new = vb + h * (b1 * dvb1 + GAMMA * dvb2)
             e_vb = h * b1 * (dvb1 - dvb2)
@@ -450,26 +492,11 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
     b2 = GAMMA
     total = 0
     ideal_sleeve = k[HAS_SLEEVE] == 0.0
-    lossy = k[HAS_LOAD] != 0.0 and k[HAS_LOSSES] != 0.0
+    lossy = k[HAS_LOAD] != 0.0 and k[CHAIN] != 0.0  # ports or segments: the load side is a chain
+    unsteady = k[HAS_LOAD] != 0.0 and k[UNSTEADY] != 0.0
     aux = np.zeros(N_AUX)
-    if lossy:  # each node's oil is what its side holds less its accumulator's share
-        if k[PORT_R_A] == 0.0 and k[PORT_KT_A] == 0.0 and k[PORT_I_A] == 0.0:
-            # No port loss: the accumulator's pressure is its node's, so the side's oil splits by one pressure
-            # (a split given otherwise, as by a perturbed state, would be an inconsistent start of the DAE).
-            pa = gas_node_pressure(st[S_VA], k[ACC_V0], k[ACC_P0], k[ACC_N], k[C_LINE] + k[C_PORT_A],
-                                   max(st[S_PA], k[ACC_P0]))
-            st[S_VGA] = gas_node(pa, k[ACC_V0], k[ACC_P0], k[ACC_N], k[C_PORT_A])[0]
-        st[S_PGA] = gas_node_pressure(st[S_VGA], k[ACC_V0], k[ACC_P0], k[ACC_N], k[C_PORT_A],
-                                      max(st[S_PGA], k[ACC_P0]))
-        st[S_PA] = (st[S_VA] - st[S_VGA]) / k[C_LINE]
-        if k[HAS_END] != 0.0:
-            if k[PORT_R_B] == 0.0 and k[PORT_KT_B] == 0.0 and k[PORT_I_B] == 0.0:
-                pb = gas_node_pressure(st[S_VB], k[END_V0], k[END_P0], k[ACC_N], k[C_END] + k[C_PORT_B],
-                                       max(st[S_PB], k[END_P0]))
-                st[S_VGB] = gas_node(pb, k[END_V0], k[END_P0], k[ACC_N], k[C_PORT_B])[0]
-            st[S_PGB] = gas_node_pressure(st[S_VGB], k[END_V0], k[END_P0], k[ACC_N], k[C_PORT_B],
-                                          max(st[S_PGB], k[END_P0]))
-            st[S_PB] = (st[S_VB] - st[S_VGB]) / k[C_END]
+    if lossy:  # the chain's pressures from its oil
+        chain_start(st, k)
     else:
         st[S_PA] = k[LOAD_P] if k[HAS_LOAD] == 0.0 else node_pressure(st[S_VA], k, max(st[S_PA], k[ACC_P0]))
         if k[HAS_END] != 0.0:
@@ -667,6 +694,8 @@ def integrate_full(state0, t0, t_end, xc, k, rtol, atol, capacity, max_steps):  
                         st[S_PB] = pl2
                     if lossy:
                         st[S_Y1:S_Y1 + N_LOSS_STATES] = aux[:N_LOSS_STATES]
+                    elif unsteady:
+                        st[S_Y1:S_Y1 + 3] = aux[:3]
                 if crossed:
                     st[S_MODE] = 1.0 - st[S_MODE]
                 h_prop = h_next

@@ -18,8 +18,13 @@ HAS_END, END_V0, END_P0, C_END = range(26, 30)  # the optional accumulator node 
 # (laminar resistance, turbulent coefficient dp = K_T Q|Q|, inertance, and the port's oil compliance, which the
 # gas node keeps below its precharge).
 (HAS_LOSSES, LINE_R, LINE_RE_PER_FLOW, UNSTEADY, Y_M1, Y_M2, Y_M3, Y_A1, Y_A2, Y_A3,
- PORT_R_A, PORT_KT_A, PORT_I_A, C_PORT_A, PORT_R_B, PORT_KT_B, PORT_I_B, C_PORT_B) = range(30, 48)
-N_CONST = 48
+ PORT_R_A, PORT_KT_A, PORT_I_A, C_PORT_A, PORT_R_B, PORT_KT_B, PORT_I_B, C_PORT_B, HAS_PORTS, N_SEGMENTS,
+ CHAIN, C_NODE_A) = range(30, 52)
+# N_SEGMENTS: the line's lumped segments (1: today's lumping, the line's oil at the check valve's node; more: pi
+# segments, half a segment's oil at each end); CHAIN: the load side is solved as a chain (ports, or segments);
+# C_NODE_A: with segments, the compliance of the check valve's node beside its half segment (its outlet's oil).
+N_CONST = 52
+MAX_SEGMENTS = 8
 N_LOSSLESS_CONST = 30  # the constants of the lossless plant, all the exported C reads
 
 # State vector.
@@ -30,10 +35,16 @@ N_LOSSLESS_CONST = 30  # the constants of the lossless plant, all the exported C
 # and S_Y1..S_Y3 the frequency-dependent friction's states (flows [m^3/s]: y_i' = -a_i y_i + m_i Q').
 S_P, S_VA, S_Q, S_X, S_V, S_ANGLE, S_MODE, S_PA, S_VB, S_PB = range(10)
 S_Y1, S_Y2, S_Y3, S_VGA, S_PGA, S_QPA, S_VGB, S_PGB, S_QPB = range(10, 19)
-N_STATE = 19
+# With segments: the flows of segments 2.., the oil of the inner nodes 1.. (S_VB holds all of the line's side
+# downstream of segment 1: inner nodes, the end node and its accumulator), and segments 2..'s friction states.
+S_QSEG = 19
+S_VSEG = S_QSEG + MAX_SEGMENTS - 1
+S_YSEG = S_VSEG + MAX_SEGMENTS - 1
+N_STATE = S_YSEG + 3 * (MAX_SEGMENTS - 1)
 N_LOSSLESS_STATE = 10  # the lossless plant's states (the rest stay 0), all the exported C keeps
-N_LOSS_STATES = 9  # S_Y1 .. S_QPB, the ones full_step returns in its ``aux`` argument (its first 9)
-N_AUX = 70  # aux: the loss states, then the lossy stages' scratch (so that a step allocates nothing)
+N_LOSS_STATES = N_STATE - S_Y1  # S_Y1 .. the end, the ones full_step returns in its ``aux`` argument (first)
+N_CHAIN = 2 * MAX_SEGMENTS + 5  # the chain's unknowns at most
+N_AUX = N_LOSS_STATES + 12 + 13 * N_CHAIN + 17 * MAX_SEGMENTS  # the loss states, then the chain's scratch
 
 # Per-cycle statistics.
 (F_DURATION, F_VALVE_VOLUME, F_CHECK_VOLUME, F_LOAD_VOLUME, F_LEAK_VOLUME, F_PUMP_VOLUME, F_INT_P, F_VALVE_ENERGY,

@@ -97,15 +97,20 @@ def _loss_constants(k: np.ndarray, load: Any, density: float, bulk_modulus: floa
               load.accumulator_port_length),
              (kernel.PORT_R_B, kernel.PORT_KT_B, kernel.PORT_I_B, kernel.C_PORT_B, load.end_accumulator_port_diameter,
               load.end_accumulator_port_length))
+    k[kernel.N_SEGMENTS] = load.line_segments
+    if load.line_segments > 1:
+        k[kernel.C_NODE_A] = load.check_valve_node_volume / bulk_modulus
+    if load.line_segments > 1 or load.accumulator_ports:  # the load side as a chain (else the lossless stage)
+        k[kernel.CHAIN] = 1.0
+    if not load.accumulator_ports:  # friction alone runs the lossless line's stage, its momentum with the losses
+        return
+    k[kernel.HAS_PORTS] = 1.0
     for i_r, i_kt, i_i, i_c, dp, lp in ports:
         area = math.pi * dp**2 / 4.0
-        # The port's oil stays a compliance of the gas node (its only one below the precharge), with or without
-        # the port's losses.
-        k[i_c] = area * lp / bulk_modulus
-        if load.accumulator_ports:
-            k[i_r] = line.laminar_resistance(mu, lp, dp)
-            k[i_kt] = load.port_loss_coefficient * density / (2.0 * area**2)
-            k[i_i] = line.line_inertance(density, lp, dp)
+        k[i_c] = area * lp / bulk_modulus  # the port's oil: the gas node's only compliance below the precharge
+        k[i_r] = line.laminar_resistance(mu, lp, dp)
+        k[i_kt] = load.port_loss_coefficient * density / (2.0 * area**2)
+        k[i_i] = line.line_inertance(density, lp, dp)
 
 
 def initial_state(params: ValveParams, *, pump_pressure: float = 0.0) -> np.ndarray:
@@ -122,24 +127,46 @@ def initial_state(params: ValveParams, *, pump_pressure: float = 0.0) -> np.ndar
         st[kernel.S_Q] = k[kernel.NEEDLE_GAIN] * math.sqrt(pl)
         st[kernel.S_PB] = pl
         st[kernel.S_VB] = kernel.end_volume_compliance(pl, k)[0] if k[kernel.HAS_END] else 0.0
-        if k[kernel.HAS_LOSSES]:
-            _lossy_initial_state(st, k, pl)
+        if k[kernel.CHAIN]:
+            _chain_initial_state(st, k, pl)
+        elif k[kernel.HAS_LOSSES]:  # friction alone: the check valve's node holds the line's drop more
+            st[kernel.S_PA] = pl + float(kernel.line_drop(st[kernel.S_Q], k)[0])
+            st[kernel.S_VA] = kernel.node_volume(st[kernel.S_PA], k)
     return st
 
 
-def _lossy_initial_state(st: np.ndarray, k: np.ndarray, pl: float) -> None:
-    """Set the load line of a lossy plant in steady flow with the load at ``pl``: the line's drop upstream of it."""
+def _chain_initial_state(st: np.ndarray, k: np.ndarray, pl: float) -> None:
+    """Set a chained load side (ports, segments) in steady flow with the load at ``pl``: each segment's drop."""
+    nseg = int(k[kernel.N_SEGMENTS])
     q = st[kernel.S_Q]
-    pa = pl + float(kernel.line_drop(q, k)[0])
+    drop = float(kernel.line_drop(q, k)[0]) / nseg  # each segment's
+    half = 0.0 if nseg == 1 else k[kernel.C_LINE] / (2.0 * nseg)
+    c_a = k[kernel.C_LINE] if nseg == 1 else k[kernel.C_NODE_A] + half
+    ports = bool(k[kernel.HAS_PORTS])
+    pa = pl + nseg * drop
     st[kernel.S_PA] = pa
-    st[kernel.S_PGA] = pa
-    st[kernel.S_VGA] = kernel.gas_node(pa, k[kernel.ACC_V0], k[kernel.ACC_P0], k[kernel.ACC_N], k[kernel.C_PORT_A])[0]
-    st[kernel.S_VA] = k[kernel.C_LINE] * pa + st[kernel.S_VGA]
+    if ports:
+        st[kernel.S_PGA] = pa
+        st[kernel.S_VGA] = kernel.gas_node(pa, k[kernel.ACC_V0], k[kernel.ACC_P0], k[kernel.ACC_N],
+                                           k[kernel.C_PORT_A])[0]
+        st[kernel.S_VA] = c_a * pa + st[kernel.S_VGA]
+    else:
+        st[kernel.S_VA] = kernel.gas_node(pa, k[kernel.ACC_V0], k[kernel.ACC_P0], k[kernel.ACC_N], c_a)[0]
+    inner = 0.0
+    for j in range(1, nseg):
+        st[kernel.S_QSEG + j - 1] = q
+        st[kernel.S_VSEG + j - 1] = k[kernel.C_LINE] / nseg * (pl + (nseg - j) * drop)
+        inner += st[kernel.S_VSEG + j - 1]
     if k[kernel.HAS_END]:
-        st[kernel.S_PGB] = pl
-        st[kernel.S_VGB] = kernel.gas_node(pl, k[kernel.END_V0], k[kernel.END_P0], k[kernel.ACC_N],
-                                           k[kernel.C_PORT_B])[0]
-        st[kernel.S_VB] = k[kernel.C_END] * pl + st[kernel.S_VGB]
+        st[kernel.S_PB] = pl
+        if ports:
+            st[kernel.S_PGB] = pl
+            st[kernel.S_VGB] = kernel.gas_node(pl, k[kernel.END_V0], k[kernel.END_P0], k[kernel.ACC_N],
+                                               k[kernel.C_PORT_B])[0]
+            st[kernel.S_VB] = (k[kernel.C_END] + half) * pl + st[kernel.S_VGB] + inner
+        else:
+            st[kernel.S_VB] = kernel.gas_node(pl, k[kernel.END_V0], k[kernel.END_P0], k[kernel.ACC_N],
+                                              k[kernel.C_END] + half)[0] + inner
 
 
 @dataclass(frozen=True)
@@ -620,17 +647,21 @@ def periodic_full(params: ValveParams, *, rtol: float = 1e-6, tol: float = 1e-9,
         idx = [i for i in idx if i not in (kernel.S_X, kernel.S_V)]
     flows = [kernel.S_Q]
     if k[kernel.HAS_LOAD] and k[kernel.HAS_LOSSES]:  # the losses' states that carry dynamics
-        # (without a port loss an accumulator's share of its side's oil is set by the side's: not a state)
-        extra = [i for i, port in ((kernel.S_VGA, kernel.PORT_R_A), (kernel.S_VGB, kernel.PORT_R_B))
-                 if k[port] > 0.0 and (i == kernel.S_VGA or k[kernel.HAS_END])]
+        extra = [i for i in (kernel.S_VGA, kernel.S_VGB)
+                 if k[kernel.HAS_PORTS] and (i == kernel.S_VGA or k[kernel.HAS_END])]
         if k[kernel.UNSTEADY]:
             extra += [kernel.S_Y1, kernel.S_Y2, kernel.S_Y3]
         if k[kernel.PORT_I_A] > 0.0:
             extra.append(kernel.S_QPA)
         if k[kernel.HAS_END] and k[kernel.PORT_I_B] > 0.0:
             extra.append(kernel.S_QPB)
+        inner = int(k[kernel.N_SEGMENTS]) - 1  # the segments' flows, inner nodes' oil and friction states
+        extra += [kernel.S_QSEG + j for j in range(inner)] + [kernel.S_VSEG + j for j in range(inner)]
+        if k[kernel.UNSTEADY]:
+            extra += [kernel.S_YSEG + j for j in range(3 * inner)]
         idx += extra
         flows += [kernel.S_Y1, kernel.S_Y2, kernel.S_Y3, kernel.S_QPA, kernel.S_QPB]
+        flows += [kernel.S_QSEG + j for j in range(inner)] + [kernel.S_YSEG + j for j in range(3 * inner)]
     scale = np.array([max(abs(base[i]), 1e-12) for i in idx])
     scale[[j for j, i in enumerate(idx) if i == kernel.S_V]] = 1e-3  # m/s
     scale[[j for j, i in enumerate(idx) if i in flows]] = k[kernel.PUMP_FLOW]
