@@ -130,6 +130,22 @@ def test_speed_and_needle_changes_agree_with_the_kernel(rig_start, rig_harness):
     assert np.ptp(c.cycles[:, 1]) > 0.05 * RIG.cycle_period  # the slower valve's cycles are longer
 
 
+@pytest.mark.parametrize("friction", [1, 2])
+def test_the_rig_with_line_friction_agrees_with_the_kernel(friction, tmp_path):
+    """The line's steady friction, and with it Trikha's frequency-dependent states (issue 19): the same history
+    through the C and the kernel, from the frictional plant's periodic state, to the same tolerance."""
+    params = dataclasses.replace(RIG, load=dataclasses.replace(RIG.load, line_friction=friction))
+    start = periodic_start(params)
+    assert np.any(start[kernel.S_Y1:kernel.S_Y3 + 1]) == (friction == 2)
+    harness = build_plant_harness(plant_c_sources(params), tmp_path)
+    rows = prbs_rows(params, duration=2.0, seed=11)
+    c = harness.run(start, rows)
+    py = kernel_replay(params, start, rows)
+    check_agree(c, py)
+    if friction == 2:
+        assert np.all(np.any(c.state[:, kernel.S_Y1:kernel.S_Y3 + 1] != 0.0, axis=1))  # the states are carried
+
+
 def test_the_thesis_plant_agrees_with_the_kernel(tmp_path):
     """omara1992: ideal sleeve, constant load pressure (no line), constant pump flow: Eq. 3.22 alone."""
     rows = prbs_rows(THESIS, duration=2.0, seed=3)
@@ -248,7 +264,7 @@ def test_a_step_too_small_is_the_kernels_status_and_leaves_the_state(rig_start, 
     py = kernel_replay(RIG, rig_start, rows, rtol=1e-300, atol=1e-300)
     np.testing.assert_array_equal(py.status, [STATUS["STEP_TOO_SMALL"]])
     np.testing.assert_array_equal(c.status, [STATUS["STEP_TOO_SMALL"]] * 2)
-    np.testing.assert_array_equal(c.state, [rig_start[:kernel.N_LOSSLESS_STATE]] * 2)
+    np.testing.assert_array_equal(c.state, [rig_start[:kernel.N_C_STATE]] * 2)
     assert not c.changed.any()
 
 
@@ -260,10 +276,10 @@ def test_the_constants_read_back_exactly_and_a_periodic_start_is_compiled_in(rig
         body = re.search(rf"static const double {name}\[\d+\] = \{{(.*?)\}};", source, re.S).group(1)
         return np.array([float(v) for v in body.replace("\n", " ").split(",")])
 
-    # the lossless plant's constants and states: the losses' (issue 19) are 0 here and not in the C
-    np.testing.assert_array_equal(array("K_PRESET"), plant_constants(RIG)[:kernel.N_LOSSLESS_CONST])
+    # the constants and states the C has: the lossless plant's and the friction's (0 here: issue 19)
+    np.testing.assert_array_equal(array("K_PRESET"), plant_constants(RIG)[:kernel.N_C_CONST])
     assert not np.any(plant_constants(RIG)[kernel.N_LOSSLESS_CONST:])
-    np.testing.assert_array_equal(array("PERIODIC_STATE"), rig_start[:kernel.N_LOSSLESS_STATE])
+    np.testing.assert_array_equal(array("PERIODIC_STATE"), rig_start[:kernel.N_C_STATE])
     assert "pwmctl_plant_init_periodic" in files["pwmctl_plant.h"]
     assert "load.accumulator_volume_cc = 250" in source  # the preset's parameters, in the comment
     assert "pwmctl_plant_init_periodic" not in plant_c_sources(RIG)["pwmctl_plant.h"]

@@ -163,9 +163,11 @@ def test_the_periodic_search_converges_with_the_losses():
     assert abs(tr.volume_balance_error()) < 1e-12
 
 
-def test_the_c_export_refuses_a_lossy_line_by_name():
-    with pytest.raises(PlantExportError, match=r"load\.line_friction = 2.*set both to 0"):
-        plant_c_sources(lossy(line_friction=2))
+def test_the_c_export_refuses_ports_and_segments_by_name():
+    for changes in ({"accumulator_ports": 1}, {"line_segments": 2}):
+        with pytest.raises(PlantExportError, match=r"load\.accumulator_ports = \d, load\.line_segments = \d"):
+            plant_c_sources(lossy(**changes))
+    assert "pwmctl_plant.c" in plant_c_sources(lossy(line_friction=2))  # friction is in the C
 
 
 def test_the_chain_and_the_lossless_stage_agree_on_one_frictional_segment(monkeypatch):

@@ -77,6 +77,9 @@ STATE_FIELDS = (
     ("pa", kernel.S_PA, "Pa", "pressure of the check valve's node, belonging to va"),
     ("vb", kernel.S_VB, "m^3", "oil stored at the needle valve's end node (0 without one)"),
     ("pb", kernel.S_PB, "Pa", "pressure of the end node, belonging to vb"),
+    ("y1", kernel.S_Y1, "m^3/s", "the line's frequency-dependent friction, Trikha's first state (0 without)"),
+    ("y2", kernel.S_Y2, "m^3/s", "its second state"),
+    ("y3", kernel.S_Y3, "m^3/s", "its third state"),
 )
 #: The outputs of a call, all doubles: (name, unit, meaning).
 OUTPUT_FIELDS = (
@@ -168,8 +171,10 @@ SENSORS = {"flow": 0, "pressure": 1}
 _CONST_NAMES = ("TRAVEL", "DIAMOND", "CYCLES_PER_REV", "ORIFICE_GAIN", "INV_C", "CHECK_G", "LOAD_P", "PUMP_FLOW",
                 "LEAK", "VALVE_SPEED", "HAS_SLEEVE", "MASS", "DAMPING", "KP", "KD", "FORCE_MAX", "K_STOP", "C_STOP",
                 "X_MAX", "HAS_LOAD", "ACC_V0", "ACC_P0", "ACC_N", "C_LINE", "INERTANCE", "NEEDLE_GAIN", "HAS_END",
-                "END_V0", "END_P0", "C_END")
-_STATE_NAMES = ("S_P", "S_VA", "S_Q", "S_X", "S_V", "S_ANGLE", "S_MODE", "S_PA", "S_VB", "S_PB")
+                "END_V0", "END_P0", "C_END", "HAS_LOSSES", "LINE_R", "LINE_RE_PER_FLOW", "UNSTEADY", "Y_M1", "Y_M2",
+                "Y_M3", "Y_A1", "Y_A2", "Y_A3")
+_STATE_NAMES = ("S_P", "S_VA", "S_Q", "S_X", "S_V", "S_ANGLE", "S_MODE", "S_PA", "S_VB", "S_PB", "S_Y1", "S_Y2",
+                "S_Y3")
 
 
 class PlantExportError(ValueError):
@@ -209,7 +214,7 @@ def _header(params_comment: str, has_periodic: bool) -> str:
 
 #include <stdint.h>
 
-#define PWMCTL_PLANT_N_STATE {kernel.N_LOSSLESS_STATE}
+#define PWMCTL_PLANT_N_STATE {kernel.N_C_STATE}
 #define PWMCTL_PLANT_N_OUT {len(OUTPUT_FIELDS)}
 #define PWMCTL_PLANT_N_CYCLE {len(CYCLE_FIELDS)}
 /* Status codes: the kernel's (pwmctl.valve.integrator), and BAD_INPUT (an argument refused) and NOT_FINITE (the
@@ -618,7 +623,7 @@ def plant_c_sources(params: ValveParams, *, periodic_state: Sequence[float] | No
         :func:`pwmctl.rig.plant.periodic_full`); None: none.
 
     """
-    for name, index in zip(_CONST_NAMES, range(kernel.N_LOSSLESS_CONST), strict=True):
+    for name, index in zip(_CONST_NAMES, range(kernel.N_C_CONST), strict=True):
         if getattr(kernel, name) != index:  # the generated indices are the kernel's
             raise PlantExportError(f"kernel constant {name} moved to {getattr(kernel, name)}")
     k = plant_constants(params)
@@ -628,11 +633,11 @@ def plant_c_sources(params: ValveParams, *, periodic_state: Sequence[float] | No
         raise PlantExportError("a load line needs a positive inertance, needle valve and line compliance")
     if k[kernel.HAS_END] and not k[kernel.C_END] > 0:
         raise PlantExportError("an end accumulator needs a positive end volume (its fixed compliance)")
-    if k[kernel.HAS_LOAD] and k[kernel.HAS_LOSSES]:
-        raise PlantExportError(f"load.line_friction = {params.load.line_friction}, load.accumulator_ports = "
-                               f"{params.load.accumulator_ports}: the exported C has the lossless load line only so "
-                               "far; set both to 0 to export (issue 19)")
-    k = k[:kernel.N_LOSSLESS_CONST]
+    if k[kernel.HAS_LOAD] and k[kernel.CHAIN]:
+        raise PlantExportError(f"load.accumulator_ports = {params.load.accumulator_ports}, load.line_segments = "
+                               f"{params.load.line_segments}: the exported C has the one-segment line (with its "
+                               "friction) only so far; set 0 ports and 1 segment to export (issue 19)")
+    k = k[:kernel.N_C_CONST]
     if k[kernel.HAS_SLEEVE] and not (k[kernel.MASS] > 0 and k[kernel.KP] > 0):
         raise PlantExportError("a sleeve needs a positive mass and servo stiffness")
     defines = "".join(f"#define {n} {getattr(kernel, n)}\n" for n in (*_CONST_NAMES, *_STATE_NAMES))
@@ -647,7 +652,7 @@ def plant_c_sources(params: ValveParams, *, periodic_state: Sequence[float] | No
         vec = np.asarray(periodic_state, dtype=float).reshape(-1)
         if vec.size != kernel.N_STATE or not np.all(np.isfinite(vec)):
             raise PlantExportError(f"periodic_state must be {kernel.N_STATE} finite numbers")
-        vec = vec[:kernel.N_LOSSLESS_STATE]  # the lossless plant's: the loss states are 0
+        vec = vec[:kernel.N_C_STATE]  # the states the C has (the rest are 0 for a plant it takes)
         periodic = (_array("PERIODIC_STATE", list(vec)) + "\nint pwmctl_plant_init_periodic(pwmctl_plant_state *s)\n"
                     "{\n    return pwmctl_plant_init(s, PERIODIC_STATE);\n}\n")
     comment = _params_comment(params)
@@ -662,14 +667,17 @@ def plant_c_sources(params: ValveParams, *, periodic_state: Sequence[float] | No
 #include "pwmctl_plant.h"
 
 /* Indices of the constants and state vectors (pwmctl.rig.kernel). */
-{defines}#define N_STATE {kernel.N_LOSSLESS_STATE}
-#define N_CONST {kernel.N_LOSSLESS_CONST}
+{defines}#define N_STATE {kernel.N_C_STATE}
+#define N_CONST {kernel.N_C_CONST}
 
 /* pwmctl.rig.plant.plant_constants of the plant above, and what a call's inputs change in it. */
 {_array("K_PRESET", list(k))}{_regime_constants(params)}
 static const double COMPLIANCE = {_lit(params.circuit.compliance)}; /* C [m^3/Pa] */
 static const double GAMMA = {_lit(integrator.GAMMA)}; /* SDIRK: 1 - 1/sqrt(2) */
 static const double SQRT2 = {_lit(SQRT2)};
+static const double RE_LAMINAR = {_lit(kernel.RE_LAMINAR)};
+static const double RE_TURBULENT = {_lit(kernel.RE_TURBULENT)};
+static const double BLASIUS_OVER_LAMINAR = {_lit(kernel.BLASIUS_OVER_LAMINAR)};
 static const double TWO_PI = {_lit(2.0 * math.pi)};
 {KERNEL_C}{PAIRWISE_C}{NOISE_C}{SENSOR_C}{INTEGRATE_C}{api}{periodic}"""
     return {"pwmctl_plant.h": _header(comment, periodic_state is not None), "pwmctl_plant.c": source}

@@ -360,6 +360,11 @@ static int integrate(const double *K, pwmctl_plant_state *w, double *st, double 
                     if (K[HAS_END] != 0.0) {
                         st[S_PB] = n.stage[G_PL2];
                     }
+                    if (K[UNSTEADY] != 0.0) {
+                        st[S_Y1] = n.y[0];
+                        st[S_Y2] = n.y[1];
+                        st[S_Y3] = n.y[2];
+                    }
                 }
                 if (crossed) {
                     st[S_MODE] = 1.0 - st[S_MODE];

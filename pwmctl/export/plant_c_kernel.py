@@ -222,24 +222,93 @@ static sleeve_out sleeve_step(const double *K, double x0, double v0, double h, d
     return o;
 }
 
+/* Steady friction drop over the line and its slope in Q (pwmctl.rig.load_losses.line_drop): laminar up to
+   Re 2300, Blasius from Re 4000, the Darcy factor blended between them. */
+static void line_drop(const double *K, double q, double *drop, double *slope)
+{
+    const double r = K[LINE_R];
+    const double re = fabs(q) * K[LINE_RE_PER_FLOW];
+    double blasius, u, w, dw, phi, dphi;
+    if (re <= RE_LAMINAR) {
+        *drop = r * q;
+        *slope = r;
+        return;
+    }
+    blasius = BLASIUS_OVER_LAMINAR * pow(re, 0.75);
+    if (re >= RE_TURBULENT) {
+        *drop = r * q * blasius;
+        *slope = r * 1.75 * blasius;
+        return;
+    }
+    u = (re - RE_LAMINAR) / (RE_TURBULENT - RE_LAMINAR);
+    w = u * u * (3.0 - 2.0 * u);
+    dw = 6.0 * u * (1.0 - u) / (RE_TURBULENT - RE_LAMINAR);
+    phi = 1.0 - w + w * blasius;
+    dphi = dw * (blasius - 1.0) + w * 0.75 * blasius / re;
+    *drop = r * q * phi;
+    *slope = r * (phi + re * dphi);
+}
+
+/* The frequency-dependent drop of a stage as y0 + sy (Q - qb), Trikha's states eliminated
+   (pwmctl.rig.load_losses.unsteady_drop). */
+static void unsteady_drop(const double *K, double y1b, double y2b, double y3b, double hg, double *y0, double *sy)
+{
+    const double half_r = 0.5 * K[LINE_R];
+    const double d1 = 1.0 / (1.0 + hg * K[Y_A1]);
+    const double d2 = 1.0 / (1.0 + hg * K[Y_A2]);
+    const double d3 = 1.0 / (1.0 + hg * K[Y_A3]);
+    *y0 = half_r * (y1b * d1 + y2b * d2 + y3b * d3);
+    *sy = half_r * (K[Y_M1] * d1 + K[Y_M2] * d2 + K[Y_M3] * d3);
+}
+
+/* Stage 1's friction states from its flow step dq: their rates, and stage 2's bases
+   (pwmctl.rig.load_losses.friction_states). */
+static void friction_states(const double *K, const double *yb, double dq, double hg, double b1h, double *rates,
+                            double *yb2)
+{
+    int i;
+    for (i = 0; i < 3; i++) {
+        const double y = (yb[i] + K[Y_M1 + i] * dq) / (1.0 + hg * K[Y_A1 + i]);
+        rates[i] = (y - yb[i]) / hg;
+        yb2[i] = yb[i] + b1h * rates[i];
+    }
+}
+
+/* Stage 2's friction states (the step's new ones) and their error ratio (pwmctl.rig.load_losses.friction_error). */
+static double friction_error(const double *K, const double *yb2, const double *rates1, double dq, double hg,
+                             double b1h, double rtol, double *y_new)
+{
+    double ratio = 0.0;
+    int i;
+    for (i = 0; i < 3; i++) {
+        const double y = (yb2[i] + K[Y_M1 + i] * dq) / (1.0 + hg * K[Y_A1 + i]);
+        const double err = b1h * (rates1[i] - (y - yb2[i]) / hg);
+        y_new[i] = y;
+        ratio = max2(ratio, fabs(err) / (rtol * (fabs(y) + K[Y_M1 + i] * K[PUMP_FLOW])));
+    }
+    return ratio;
+}
+
 typedef struct {
     int ok;
     double y, f, df, qv, qc, pa, dva, q, dq_dt, pe, dvb, load_flow;
 } load_out;
 
 /* A stage of the pump and the load line: Newton on P_A, Q (and P_B with an end node), with P from the
-   closed-form pump stage; the Jacobian is tridiagonal (pwmctl.rig.kernel.load_stage). */
+   closed-form pump stage; the Jacobian is tridiagonal (pwmctl.rig.kernel.load_stage). With line friction the
+   momentum loses the steady drop and the frequency-dependent one, fy0 + fsy (Q - qb). */
 static load_out load_stage(const double *K, double pb, double vab, double qb, double vbb, double hg, double area,
                            double mode, double pa_guess, double q_guess, double pe_guess, double ptol,
-                           double qtol)
+                           double qtol, double fy0, double fsy)
 {
     const double qp = K[PUMP_FLOW], leak = K[LEAK], kv = K[ORIFICE_GAIN], gc = K[CHECK_G], inv_c = K[INV_C];
     const double inv_i = 1.0 / K[INERTANCE];
     const double kn = K[NEEDLE_GAIN];
     const double kn2 = kn * kn;
     const int end = K[HAS_END] != 0.0;
+    const int friction = K[LINE_R] != 0.0;
     const int closed = mode == 0.0;
-    double pa = max2(pa_guess, 1.0), q = q_guess, pe = max2(pe_guess, 1.0);
+    double pa = max2(pa_guess, 1.0), q = q_guess, pe = max2(pe_guess, 1.0), drop, ddrop;
     int ok = 1, converged = 0, i;
     pump_out ps = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
     load_out o;
@@ -271,9 +340,15 @@ static load_out load_stage(const double *K, double pb, double vab, double qb, do
             const double root = sqrt(max2(pe, 0.0));
             double vol_e, comp_e, c2, a2, b2, r3, c3, a3, w, a2p, r2p, w3, a3p, r3p;
             gas_node(pe, K[END_V0], K[END_P0], K[ACC_N], K[C_END], &vol_e, &comp_e);
-            r2 = q - qb - hg * (pa - pe) * inv_i;
+            if (friction) {
+                line_drop(K, q, &drop, &ddrop);
+                r2 = q - qb - hg * (pa - pe - drop - (fy0 + fsy * (q - qb))) * inv_i;
+                a2 = 1.0 + hg * (ddrop + fsy) * inv_i;
+            } else {
+                r2 = q - qb - hg * (pa - pe) * inv_i;
+                a2 = 1.0;
+            }
             c2 = -hg * inv_i;
-            a2 = 1.0;
             b2 = hg * inv_i;
             r3 = vol_e - vbb - hg * (q - kn * root);
             c3 = -hg;
@@ -290,9 +365,15 @@ static load_out load_stage(const double *K, double pb, double vab, double qb, do
             d_pa = (-r1 - b1 * d_q) / a1;
         } else {
             double j21, j22, det;
-            r2 = q - qb - hg * (pa - q * fabs(q) / kn2) * inv_i;
+            if (friction) {
+                line_drop(K, q, &drop, &ddrop);
+                r2 = q - qb - hg * (pa - q * fabs(q) / kn2 - drop - (fy0 + fsy * (q - qb))) * inv_i;
+                j22 = 1.0 + hg * (2.0 * fabs(q) / kn2 + ddrop + fsy) * inv_i;
+            } else {
+                r2 = q - qb - hg * (pa - q * fabs(q) / kn2) * inv_i;
+                j22 = 1.0 + hg * 2.0 * fabs(q) / kn2 * inv_i;
+            }
             j21 = -hg * inv_i;
-            j22 = 1.0 + hg * 2.0 * fabs(q) / kn2 * inv_i;
             det = a1 * j22 - b1 * j21;
             d_pa = -(r1 * j22 - b1 * r2) / det;
             d_q = -(a1 * r2 - j21 * r1) / det;
@@ -344,6 +425,10 @@ static load_out load_stage(const double *K, double pb, double vab, double qb, do
         o.dq_dt = (pa - q * fabs(q) / kn2) * inv_i;
         o.dvb = 0.0;
     }
+    if (friction) {
+        line_drop(K, q, &drop, &ddrop);
+        o.dq_dt -= (drop + fy0 + fsy * (q - qb)) * inv_i;
+    }
     return o;
 }
 
@@ -353,6 +438,7 @@ enum { G_Y1, G_Y2, G_QV1, G_QV2, G_QC1, G_QC2, G_QL1, G_QL2, G_PA1, G_PA2, G_ARE
 typedef struct {
     double p, va, q, vb, x, v, ratio;
     double stage[N_STAGE];
+    double y[3]; /* the friction states after the step (with the frequency-dependent friction) */
 } step_out;
 
 /* One step of the full plant from st at time t (pwmctl.rig.kernel.full_step); ratio = inf: no valid stage. */
@@ -377,6 +463,9 @@ static step_out full_step(const double *K, double t, const double *st, double h,
     o.ratio = INFINITY;
     for (i = 0; i < N_STAGE; i++) {
         o.stage[i] = 0.0;
+    }
+    for (i = 0; i < 3; i++) {
+        o.y[i] = st[S_Y1 + i];
     }
     if (K[HAS_SLEEVE] == 0.0) {
         sl.x_new = x;
@@ -418,14 +507,22 @@ static step_out full_step(const double *K, double t, const double *st, double h,
         const double pa0 = st[S_PA];
         const double ptol = 1e-3 * (atol + rtol * pa0);
         const double qtol = 1e-3 * rtol * (fabs(q) + K[PUMP_FLOW]);
-        double vol, comp, e_va, e_q;
+        const int unsteady = K[UNSTEADY] != 0.0;
+        double vol, comp, e_va, e_q, fy0 = 0.0, fsy = 0.0, rates[3] = {0.0, 0.0, 0.0}, yb2[3] = {0.0, 0.0, 0.0};
         load_out l1, l2;
-        l1 = load_stage(K, p, va, q, vb, gh, a1, mode, pa0, q, st[S_PB], ptol, qtol);
+        if (unsteady) {
+            unsteady_drop(K, st[S_Y1], st[S_Y2], st[S_Y3], gh, &fy0, &fsy);
+        }
+        l1 = load_stage(K, p, va, q, vb, gh, a1, mode, pa0, q, st[S_PB], ptol, qtol, fy0, fsy);
         if (!l1.ok) {
             return o;
         }
+        if (unsteady) { /* stage 1's friction states, and stage 2's bases */
+            friction_states(K, st + S_Y1, l1.q - q, gh, b1 * h, rates, yb2);
+            unsteady_drop(K, yb2[0], yb2[1], yb2[2], gh, &fy0, &fsy);
+        }
         l2 = load_stage(K, p + b1 * h * l1.f, va + b1 * h * l1.dva, q + b1 * h * l1.dq_dt, vb + b1 * h * l1.dvb,
-                        gh, a2, mode, l1.pa, l1.q, l1.pe, ptol, qtol);
+                        gh, a2, mode, l1.pa, l1.q, l1.pe, ptol, qtol, fy0, fsy);
         if (!l2.ok) {
             return o;
         }
@@ -450,6 +547,10 @@ static step_out full_step(const double *K, double t, const double *st, double h,
         e_q = h * b1 * (l1.dq_dt - l2.dq_dt);
         gas_node(pa2, K[ACC_V0], K[ACC_P0], K[ACC_N], K[C_LINE], &vol, &comp);
         ratio_load = max2(fabs(e_va) / (comp * (atol + rtol * pa2)), fabs(e_q) / (rtol * (fabs(o.q) + K[PUMP_FLOW])));
+        if (unsteady) { /* stage 2's friction states are the new ones; their error against stage 1's rates */
+            ratio_load = max2(ratio_load, friction_error(K, yb2, rates, l2.q - (q + b1 * h * l1.dq_dt), gh, b1 * h,
+                                                         rtol, o.y));
+        }
         if (K[HAS_END] != 0.0) {
             double e_vb;
             o.vb = vb + h * (b1 * l1.dvb + GAMMA * l2.dvb);

@@ -204,7 +204,7 @@ class PlantHarnessError(RuntimeError):
 class PlantRun:
     """What the harness (or :func:`kernel_replay`) gives for a run of rows.
 
-    ``status`` (K,), ``t`` (K,), ``state`` (K, N_LOSSLESS_STATE), ``outputs`` (K, n_out) by :data:`OUTPUT_FIELDS` name,
+    ``status`` (K,), ``t`` (K,), ``state`` (K, N_C_STATE), ``outputs`` (K, n_out) by :data:`OUTPUT_FIELDS` name,
     ``cycles`` (n, len(CYCLE_FIELDS)) the completed cycles, ``changed`` (K,) whether a refused call changed the
     state struct, ``null_checks`` the statuses of the harness's NULL-pointer calls, ``seconds`` the calls' time
     and ``worst_call_seconds`` the longest call's.
@@ -237,7 +237,7 @@ class PlantHarness:
         :data:`READING_COLUMNS` (SI; the seeds integers, taken modulo 2**64; default init's).
         """
         rows = full_rows(rows)
-        x0 = np.asarray(initial_state, dtype=float).reshape(kernel.N_STATE)[:kernel.N_LOSSLESS_STATE]
+        x0 = np.asarray(initial_state, dtype=float).reshape(kernel.N_STATE)[:kernel.N_C_STATE]
         settings = np.asarray(sensors, dtype=float).reshape(len(SENSOR_COLUMNS))
         reading = np.asarray(readings, dtype=object).reshape(len(READING_COLUMNS))
         values = np.array([float(v) for v in reading])
@@ -252,13 +252,13 @@ class PlantHarness:
         data = np.frombuffer(done.stdout, dtype=float)
         n_checks = N_NULL_CHECKS + N_READING_CHECKS + 1
         null_checks, data = data[:n_checks], data[n_checks:]
-        width = 3 + kernel.N_LOSSLESS_STATE + len(OUTPUT_FIELDS)
+        width = 3 + kernel.N_C_STATE + len(OUTPUT_FIELDS)
         table = data[:rows.shape[0] * width].reshape(rows.shape[0], width)
         rest = data[rows.shape[0] * width:]
         n_cyc = int(rest[0])
         cycles = rest[1:1 + n_cyc * len(CYCLE_FIELDS)].reshape(n_cyc, len(CYCLE_FIELDS))
-        outputs = {name: table[:, 3 + kernel.N_LOSSLESS_STATE + i] for i, (name, _, _) in enumerate(OUTPUT_FIELDS)}
-        return PlantRun(status=table[:, 0].astype(int), t=table[:, 2], state=table[:, 3:3 + kernel.N_LOSSLESS_STATE],
+        outputs = {name: table[:, 3 + kernel.N_C_STATE + i] for i, (name, _, _) in enumerate(OUTPUT_FIELDS)}
+        return PlantRun(status=table[:, 0].astype(int), t=table[:, 2], state=table[:, 3:3 + kernel.N_C_STATE],
                         outputs=outputs, cycles=cycles, changed=table[:, 1].astype(bool), null_checks=null_checks,
                         seconds=float(rest[-2]) * 1e-9, worst_call_seconds=float(rest[-1]) * 1e-9)
 
@@ -377,7 +377,7 @@ def kernel_replay(params: ValveParams, initial_state: Sequence[float], rows: np.
         a = t_end
     # the C's states: the lossless plant's (the loss states, 0 there, are the kernel's alone)
     return PlantRun(status=np.array(status), t=np.array(times),
-                    state=np.array(states).reshape(len(states), -1)[:, :kernel.N_LOSSLESS_STATE],
+                    state=np.array(states).reshape(len(states), -1)[:, :kernel.N_C_STATE],
                     outputs={name: np.array(v) for name, v in out.items()}, cycles=merged_cycles(tables),
                     changed=np.zeros(len(status), dtype=bool), null_checks=np.empty(0), seconds=math.nan)
 

@@ -105,6 +105,8 @@ from pwmctl.rig.nodes import (  # noqa: F401 - re-exported: kernel.S_VA and the 
     MASS,
     MAX_SEGMENTS,
     N_AUX,
+    N_C_CONST,
+    N_C_STATE,
     N_CHAIN,
     N_CONST,
     N_FULL_STATS,

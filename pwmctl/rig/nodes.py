@@ -25,7 +25,8 @@ HAS_END, END_V0, END_P0, C_END = range(26, 30)  # the optional accumulator node 
 # C_NODE_A: with segments, the compliance of the check valve's node beside its half segment (its outlet's oil).
 N_CONST = 52
 MAX_SEGMENTS = 8
-N_LOSSLESS_CONST = 30  # the constants of the lossless plant, all the exported C reads
+N_LOSSLESS_CONST = 30  # the constants of the lossless plant
+N_C_CONST = Y_A3 + 1  # the ones the exported C reads: the lossless plant's and the line's friction
 
 # State vector.
 # S_PA and S_PB: the node pressures belonging to the stored volumes S_VA and S_VB. With the losses on, S_VA and
@@ -41,7 +42,8 @@ S_QSEG = 19
 S_VSEG = S_QSEG + MAX_SEGMENTS - 1
 S_YSEG = S_VSEG + MAX_SEGMENTS - 1
 N_STATE = S_YSEG + 3 * (MAX_SEGMENTS - 1)
-N_LOSSLESS_STATE = 10  # the lossless plant's states (the rest stay 0), all the exported C keeps
+N_LOSSLESS_STATE = 10  # the lossless plant's states (the rest stay 0)
+N_C_STATE = S_Y3 + 1  # the ones the exported C keeps: the lossless plant's and the friction's
 N_LOSS_STATES = N_STATE - S_Y1  # S_Y1 .. the end, the ones full_step returns in its ``aux`` argument (first)
 N_CHAIN = 2 * MAX_SEGMENTS + 5  # the chain's unknowns at most
 N_AUX = N_LOSS_STATES + 12 + 13 * N_CHAIN + 17 * MAX_SEGMENTS  # the loss states, then the chain's scratch
