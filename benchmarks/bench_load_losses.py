@@ -4,8 +4,9 @@
 
 The full rig (omara-rig) from its preset start, 2 s simulated at the preset command, wall time per simulated
 second: the median of 5 runs after a warm-up (numba's cache warm), for the lossless line (today's model), line
-friction steady and frequency-dependent, accumulator ports, and everything. Goal: within 1.5x of the lossless
-line. The steps taken per simulated second say where the time goes.
+friction steady and frequency-dependent (the goal's case), the segmented line, accumulator ports, and friction
+with ports. Goal: the plant with friction within 1.5x of the lossless line. The steps taken per simulated second
+say where the time goes.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ CASES = (
     ("lossless (today)", {}),
     ("line friction, steady", {"line_friction": 1}),
     ("line friction, + frequency-dependent", {"line_friction": 2}),
+    ("friction, 4 segments", {"line_friction": 2, "line_segments": 4}),
+    ("friction, 8 segments", {"line_friction": 2, "line_segments": 8}),
     ("accumulator ports", {"accumulator_ports": 1}),
     ("friction and ports", {"line_friction": 2, "accumulator_ports": 1}),
 )
