@@ -39,14 +39,23 @@ SCENARIOS = ("setpoint-step", "setpoint-step-mpc", "setpoint-step-nmpc", "load-d
 TOLERANCE = {"flow_true": 3e-10, "flow_estimated": 1e-15, "command": 5e-16, "sleeve_position": 3e-9,
              "pump_pressure": 100.0, "load_pressure": 100.0, "flow_measured": 0.0, "pressure_measured": 0.0}
 #: Metrics: times (rise, settling, recovery) are whole samples and equal; the rest within 5e-5 relative, ten times
-#: the largest measured (the MPC's steady-state error, 4.5e-6).
+#: the largest measured (the MPC's IAE and efficiencies, below 5e-6), except the steady-state errors (below).
 METRIC_RELATIVE = 5e-5
 
 
-def metric_bound(key: str, reference: float | None) -> float:
-    """How far a metric may move with the plant's last bits: 0 for times, else relative."""
+def metric_bound(key: str, reference: float | None, flow_difference: float, smallest_reference: float) -> float:
+    """How far a metric may move with the plant's last bits: 0 for times, else relative.
+
+    A steady-state error [%] is 100 |mean(y - r)| / |r| over a tail, a small difference of two flows (0.05-0.08 %
+    on the NMPC's scenarios): relative to itself it moves 1e3 times more than the flows do. It moves at most as
+    far as the true flows it averages do, 100 max|dy| / min|r|, with dy the run's largest measured difference
+    (itself bounded by TOLERANCE["flow_true"]). Seen: 5.3e-6 % against 1e-4 % on load-disturbance-nmpc, on a
+    machine whose last bits put it at 6.6e-5 of itself (the 5e-5 relative bound failed there).
+    """
     if reference is None or (key.endswith("_s") and key != "sample_time_s"):
         return 0.0
+    if key.endswith("steady_state_error_pct"):
+        return 100.0 * flow_difference / smallest_reference
     return METRIC_RELATIVE * max(abs(reference), 1e-12)
 
 
@@ -61,8 +70,10 @@ def test_the_cosimulation_meets_the_delayed_loop(pair):
     c = compare_runs(cosim, delayed)
     for name, bound in TOLERANCE.items():
         assert c["timeseries"][name] <= bound, (scenario.name, name, c["timeseries"][name])
+    smallest_reference = float(np.nanmin(np.abs(delayed.loop.samples["reference"])))
     for key, row in c["metrics"].items():
-        assert row["difference"] <= metric_bound(key, row["run"]), (scenario.name, key, row)
+        bound = metric_bound(key, row["run"], c["timeseries"]["flow_true"], smallest_reference)
+        assert row["difference"] <= bound, (scenario.name, key, row, bound)
     assert any(key.startswith(("steps[", "disturbances[")) for key in c["metrics"]), "the nested metrics compared"
     # the controller FMU against its Python twin, fed the same samples: a few ulps (the NMPC: 5e-17 m)
     assert cosim.metrics["cosim"]["command_vs_python_max_mm"] <= 5e-13
@@ -138,8 +149,13 @@ def test_pwmctl_cosim_writes_one_runs_complete_set(tmp_path, capsys):
     names = {p.name for p in out.iterdir()}
     assert {"timeseries.csv", "metrics.json", "controller.json", "report.html", "controller.fmu", "plant.fmu",
             "comparison.json"} <= names
-    comparison = json.loads((out / "comparison.json").read_text())
-    assert comparison["against_the_delayed_loop"]["max_relative_metric_difference"] <= 1e-9
+    comparison = json.loads((out / "comparison.json").read_text())["against_the_delayed_loop"]
+    # as close as the in-process comparison: the controller FMU's commands may differ from Python's by an ulp or
+    # two (on an AMD EPYC the PI's do, by 9e-18 m; on earlier machines they were the same bits), which moves the
+    # overshoot by 3e-6 of itself
+    for name, bound in TOLERANCE.items():
+        assert comparison["timeseries"][name] <= bound, name
+    assert comparison["max_relative_metric_difference"] <= METRIC_RELATIVE
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["feedback_delay_samples"] == 1
     # the FMUs written are the ones that ran: FMPy validates both

@@ -236,18 +236,25 @@ def nmpc_file():
 
 
 def well_conditioned_steps(data, rows, out, tolerance):
-    """How many leading steps of ``rows`` the Python NMPC itself reproduces (``out``), its start perturbed by 1e-13.
+    """How many leading steps of ``rows`` the Python NMPC itself reproduces (``out``), its start perturbed by
+    1e-13 up and down.
 
     Past that step no two implementations can agree: the controller's own rounding decides. (On open-loop stress
     sequences the EKF, fed flows that do not follow the commands, can be driven below the accumulator's
-    precharge, where the model's compliance switches 7000-fold and the plan follows the rounding.)
+    precharge, where the model's compliance switches 7000-fold and the plan follows the rounding.) One direction
+    is not enough: on an AMD EPYC's OpenBLAS, reference-path seed 9 reproduces itself to step 248 perturbed up and
+    only to step 233 perturbed down, at an outlier the gate rejects, and the C parts from Python there.
     """
-    twin = block_from_dict(data)
-    twin.state[:3] *= 1 + 1e-13
-    perturbed, _ = replay(twin, rows)
-    scale = output_scale(twin)
-    apart = np.abs(perturbed - out) / np.maximum(np.abs(out), 1e-9 * scale) > tolerance / 10
-    return int(np.argmax(apart)) if apart.any() else len(rows)
+    scale = output_scale(block_from_dict(data))
+    first = len(rows)
+    for sign in (1, -1):
+        twin = block_from_dict(data)
+        twin.state[:3] *= 1 + sign * 1e-13
+        perturbed, _ = replay(twin, rows)
+        apart = np.abs(perturbed - out) / np.maximum(np.abs(out), 1e-9 * scale) > tolerance / 10
+        if apart.any():
+            first = min(first, int(np.argmax(apart)))
+    return first
 
 
 #: The pump-pressure channel fused as pwmctl run fuses it (the rig's AC-coupled transducer).

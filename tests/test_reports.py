@@ -179,8 +179,13 @@ def test_margins_agree_with_python_control(analysis, pi, model):
     # python-control's polynomial method on the state-space loop: the gain margins, to round-off
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        gm_poly, *_ = control.stability_margins(analysis.loop, returnall=True, method="poly")
-    np.testing.assert_allclose([p["gain_margin"] for p in m["phase_crossovers"]], gm_poly, rtol=1e-7)
+        gm_poly, _, _, wpc_poly, *_ = control.stability_margins(analysis.loop, returnall=True, method="poly")
+    # where round-off leaves the numerator a root at z = 1, the integrator's pole on the unit circle, the poly
+    # method reports a "crossover" at w = 0 with a gain margin of ~1e-9 (seen on an AMD EPYC): the loop has no
+    # phase there, so it is not a crossover
+    at_dc = wpc_poly == 0
+    assert np.all(gm_poly[at_dc] < 1e-6)
+    np.testing.assert_allclose([p["gain_margin"] for p in m["phase_crossovers"]], gm_poly[~at_dc], rtol=1e-7)
     # and the tuner's own report of the same loop
     achieved = tune_pid(model, **LIMITS).achieved
     assert m["phase_margin_deg"] == pytest.approx(achieved["phase_margin_deg"], rel=1e-6)
