@@ -267,3 +267,29 @@ def test_the_simulated_segmented_line_transmits_as_its_model_and_nears_the_exact
     assert np.all(error[[1, 2]] < 0.05), error
     assert np.all(np.abs(simulated / exact - 1.0)[3:] < 0.015)
     assert np.all(np.abs(one / exact - 1.0)[3:] > 0.03)
+
+
+def test_the_shipped_frictional_model_was_identified_on_the_frictional_plant():
+    """``omara-rig-friction`` is ``pwmctl identify --preset omara-rig --set load.line_friction=2``: its operating
+    point is that plant's settled state (0.03 bar above the lossless plant's, the line's mean drop moving the
+    check valve's node), and the averaged plant it describes is the lossless one's to a few per cent (the
+    friction damps the line's mode; the cycle-mean flow is the valve's)."""
+    import json
+
+    from pwmctl.closedloop.builtin import builtin_model
+    from pwmctl.identify.experiments import settle_point
+    from pwmctl.params import BAR, MM
+
+    files = {name: json.loads(builtin_model(name).read_text()) for name in ("omara-rig", "omara-rig-friction")}
+    for name, params in (("omara-rig", RIG), ("omara-rig-friction", lossy(line_friction=2))):
+        point = settle_point(params)
+        shipped = files[name]["operating_point"]
+        assert shipped["sleeve_position_mm"] == pytest.approx(point.command / MM, rel=1e-12)
+        assert shipped["load_pressure_bar"] == pytest.approx(point.load_pressure / BAR, rel=1e-9), name
+        assert shipped["load_flow_lpm"] == pytest.approx(point.load_flow / LPM, rel=1e-9), name
+    pressures = [files[name]["operating_point"]["load_pressure_bar"] for name in files]
+    assert pressures[1] - pressures[0] > 0.01
+    gains = [files[name]["model"]["dc_gain_lpm_per_mm"] for name in files]
+    assert gains[1] == pytest.approx(gains[0], rel=0.03)
+    assert files["omara-rig-friction"]["validation"]["fit_percent"] >= 90
+    assert files["omara-rig-friction"]["quality"]["meets_2db_10deg"]

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_the_shipped_scenarios_are_the_builtins_and_work_copied_anywhere(tmp_path):
     names = builtin_scenarios()
     assert set(names) == {p.stem for p in (ROOT / "scenarios").glob("*.toml")} and "setpoint-step" in names
-    assert builtin_models() == ["omara-rig"]
+    assert builtin_models() == ["omara-rig", "omara-rig-friction"]
     for name in names:
         copy = tmp_path / f"{name}.toml"
         shutil.copy(builtin_scenario(name), copy)  # alone in a folder without models/
