@@ -69,8 +69,8 @@ class PIDController(Block):
         N: the derivative's filter time constant is Td/N.
     tracking_time
         Anti-windup time constant Tt [s], at least Ts (a larger discrete back-calculation gain Ts/Tt would
-        overshoot and, above 2, diverge); default sqrt(Ti*Td) for a PID, Ti for a PI (Ti = kp/ki, Td = kd/kp),
-        raised to Ts where smaller.
+        overshoot and, above 2, diverge); default sqrt(Ti*Td) for a PID whose Td is at least Ts, Ti for a PI
+        and for a PID whose Td is shorter than a sample (Ti = kp/ki, Td = kd/kp), raised to Ts where smaller.
 
     """
 
@@ -102,7 +102,13 @@ class PIDController(Block):
         if tracking_time is None:
             ti = self.kp / self.ki if self.ki != 0.0 else math.inf
             td = self.kd / self.kp if self.kp != 0.0 else 0.0
-            tracking_time = math.sqrt(ti * td) if td > 0 and math.isfinite(ti) else ti
+            # Astrom and Hagglund's sqrt(Ti*Td) is for a derivative that shapes the loop. One shorter than a sample
+            # only differences the last two samples, and with it the rule pulls Tt far below Ti: on the rig's
+            # friction model (Td = 2.9 ms, Ti = 1.2 s, the PI's zero on the plant's 1.2 s pole) Tt = 60 ms
+            # threw the integral off at every saturated sample of a 1 L/min step, and the loop crept the last
+            # 6 % in on the 1.2 s pole. Such a PID keeps the PI's Tt = Ti.
+            derivative_acts = td >= self.sample_time
+            tracking_time = math.sqrt(ti * td) if derivative_acts and math.isfinite(ti) else ti
             if not math.isfinite(tracking_time) or tracking_time <= 0:
                 tracking_time = 10.0 * self.sample_time
             tracking_time = max(tracking_time, self.sample_time)

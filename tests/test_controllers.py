@@ -420,6 +420,33 @@ def test_a_vanishing_derivative_cannot_destabilize_the_anti_windup(model):
         PIController(model.sample_time, -1.0, -1.0, tracking_time=0.1 * model.sample_time, **LIMITS)
 
 
+def test_a_pid_whose_derivative_is_shorter_than_a_sample_recovers_from_saturation_as_its_pi():
+    """On the friction model the Ms-constrained PID is the PI with a derivative of Td = 2.9 ms, a sixth of a
+    sample. A 1 L/min step saturates the stroke for a sample or two; with Tt = sqrt(Ti*Td) = 60 ms the
+    back-calculation threw the integral off there and the loop crept in on the plant's 1.2 s pole (94 % of the
+    step after 2.5 s). Such a PID keeps the PI's Tt = Ti and steps as the PI does; a PID whose derivative spans
+    samples keeps sqrt(Ti*Td)."""
+    from pwmctl.closedloop.builtin import builtin_model
+
+    friction = load_linear_model(builtin_model("omara-rig-friction"))
+    limits = {**LIMITS, "stroke_max": 30.0 * MM}
+    pi, pid = (tune_pid(friction, kind=kind, **limits).controller for kind in ("pi", "pid"))
+    td = pid.kd / pid.kp
+    assert 0 < td < friction.sample_time
+    assert pid.tracking_time == pytest.approx(pid.kp / pid.ki, rel=1e-12)
+
+    def step(c):
+        ys, us = linear_loop(friction, c, lambda k: friction.flow0 + (LPM if k >= 30 else 0.0), 180)
+        assert np.any(us[30:33] == limits["stroke_min"])  # the step saturates the stroke
+        return (ys - friction.flow0) / LPM
+
+    y_pi, y_pid = step(pi), step(pid)
+    np.testing.assert_allclose(y_pid[42:], y_pi[42:], atol=0.01)  # within 1 % of the step from 0.2 s on
+    assert abs(y_pid[60:] - 1.0).max() < 0.01
+    longer = PIDController(friction.sample_time, pid.kp, pid.ki, pid.kp * 2 * friction.sample_time, **limits)
+    assert longer.tracking_time == pytest.approx(math.sqrt(pid.kp / pid.ki * 2 * friction.sample_time), rel=1e-12)
+
+
 def test_pid_never_commands_nan_or_beyond_its_limits():
     rng = np.random.default_rng(5)
     c = PIDController(1 / 60, -400.0, -380.0, -3.0, derivative_weight=1.0, **LIMITS)
@@ -431,9 +458,16 @@ def test_pid_never_commands_nan_or_beyond_its_limits():
         u = c.step(r, [y, math.nan])
         assert math.isfinite(u) and 0.0 <= u <= 23.0 * MM
     assert np.all(np.isfinite(c.state))
-    for _ in range(200):  # and it still controls: back to a sane command after the storm
-        u = c.step(5 * LPM, [5 * LPM, math.nan])
-    assert c.status == 0
+    # and it still controls after the storm: the integral, clamped a stroke beyond the limits at worst, unwinds
+    # by back-calculation with the tracking time Tt (here Ti: this PID's derivative is shorter than a sample),
+    # and a steady error then moves the command off the stroke's end at the integral's rate
+    n = math.ceil(10 * c.tracking_time / c.sample_time)  # ten Tt: e^-10 of a stroke left
+    commands = []
+    for _ in range(n):
+        commands.append(c.step(5.2 * LPM, [5 * LPM, math.nan]))
+    assert c.status == 0 and 0.0 < commands[-1] < 23.0 * MM
+    rate = np.diff(commands[-10:]) / c.sample_time
+    np.testing.assert_allclose(rate, c.ki * 0.2 * LPM, rtol=1e-6)  # r > y: the flow's gain is negative
 
 
 def test_a_bad_parameter_is_told_what_it_is_and_the_real_range():
