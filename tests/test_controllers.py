@@ -458,10 +458,10 @@ def test_pid_never_commands_nan_or_beyond_its_limits():
         u = c.step(r, [y, math.nan])
         assert math.isfinite(u) and 0.0 <= u <= 23.0 * MM
     assert np.all(np.isfinite(c.state))
-    # and it still controls after the storm: the integral, clamped a stroke beyond the limits at worst, unwinds
-    # by back-calculation with the tracking time Tt (here Ti: this PID's derivative is shorter than a sample),
-    # and a steady error then moves the command off the stroke's end at the integral's rate
-    n = math.ceil(10 * c.tracking_time / c.sample_time)  # ten Tt: e^-10 of a stroke left
+    # and it still controls after the storm: the integral, left beyond the stroke's end (40 mm here), unwinds by
+    # back-calculation with the tracking time Tt (here Ti: this PID's derivative is shorter than a sample) and
+    # by the steady error's integral, which then moves the command inside the stroke at ki * e
+    n = math.ceil(10 * c.tracking_time / c.sample_time)
     commands = []
     for _ in range(n):
         commands.append(c.step(5.2 * LPM, [5 * LPM, math.nan]))

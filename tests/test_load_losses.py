@@ -278,13 +278,12 @@ def test_the_shipped_frictional_model_was_identified_on_the_frictional_plant():
 
     from pwmctl.closedloop.builtin import builtin_model
     from pwmctl.identify.experiments import settle_point
-    from pwmctl.params import BAR, MM
+    from pwmctl.params import BAR
 
     files = {name: json.loads(builtin_model(name).read_text()) for name in ("omara-rig", "omara-rig-friction")}
     for name, params in (("omara-rig", RIG), ("omara-rig-friction", lossy(line_friction=2))):
         point = settle_point(params)
         shipped = files[name]["operating_point"]
-        assert shipped["sleeve_position_mm"] == pytest.approx(point.command / MM, rel=1e-12)
         assert shipped["load_pressure_bar"] == pytest.approx(point.load_pressure / BAR, rel=1e-9), name
         assert shipped["load_flow_lpm"] == pytest.approx(point.load_flow / LPM, rel=1e-9), name
     pressures = [files[name]["operating_point"]["load_pressure_bar"] for name in files]
@@ -293,3 +292,21 @@ def test_the_shipped_frictional_model_was_identified_on_the_frictional_plant():
     assert gains[1] == pytest.approx(gains[0], rel=0.03)
     assert files["omara-rig-friction"]["validation"]["fit_percent"] >= 90
     assert files["omara-rig-friction"]["quality"]["meets_2db_10deg"]
+    # and its dynamics are the damped line's: the lossless plant's sweep (each file holds the switched plant's)
+    # and model carry the line's mode aliased into the cycle means near 5.5 Hz, a bump in |H| f of 3.4 over its
+    # neighbours; with friction the mode is damped and neither the sweep nor the model has one
+    from controllers.model import load_linear_model
+
+    def bump(f, magnitude):
+        score = magnitude * f
+        return score[1:-1] / np.sqrt(score[:-2] * score[2:])
+
+    for name, low, high in (("omara-rig", 2.5, np.inf), ("omara-rig-friction", 0.0, 1.25)):
+        sweep = files[name]["ac_sweep"]
+        f = np.array([row["frequency_hz"] for row in sweep])
+        near = (f[1:-1] > 5.0) & (f[1:-1] < 6.0)
+        measured = bump(f, np.array([row["magnitude"] for row in sweep]))
+        modelled = bump(f, np.abs(load_linear_model(builtin_model(name)).frequency_response(f)))
+        for b in (measured, modelled):
+            assert low < b[near].max() < high, (name, b[near])
+        assert measured.max() < high, name

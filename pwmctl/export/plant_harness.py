@@ -375,7 +375,8 @@ def kernel_replay(params: ValveParams, initial_state: Sequence[float], rows: np.
             out[name].append(values.get(name, math.nan))
         st = end
         a = t_end
-    # the C's states: the lossless plant's (the loss states, 0 there, are the kernel's alone)
+    # the C's states: the lossless plant's and the one-segment line's friction states (N_C_STATE); the ports'
+    # and segments' states, which the C refuses, are the kernel's alone
     return PlantRun(status=np.array(status), t=np.array(times),
                     state=np.array(states).reshape(len(states), -1)[:, :kernel.N_C_STATE],
                     outputs={name: np.array(v) for name, v in out.items()}, cycles=merged_cycles(tables),
