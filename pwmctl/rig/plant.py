@@ -93,10 +93,6 @@ def _loss_constants(k: np.ndarray, load: Any, density: float, bulk_modulus: floa
         for i, ((m, _), a) in enumerate(zip(line.TRIKHA_TERMS, rates, strict=True)):
             k[kernel.Y_M1 + i] = m
             k[kernel.Y_A1 + i] = a
-    ports = ((kernel.PORT_R_A, kernel.PORT_KT_A, kernel.PORT_I_A, kernel.C_PORT_A, load.accumulator_port_diameter,
-              load.accumulator_port_length),
-             (kernel.PORT_R_B, kernel.PORT_KT_B, kernel.PORT_I_B, kernel.C_PORT_B, load.end_accumulator_port_diameter,
-              load.end_accumulator_port_length))
     k[kernel.N_SEGMENTS] = load.line_segments
     if load.line_segments > 1:
         k[kernel.C_NODE_A] = load.check_valve_node_volume / bulk_modulus
@@ -105,6 +101,10 @@ def _loss_constants(k: np.ndarray, load: Any, density: float, bulk_modulus: floa
     if not load.accumulator_ports:  # friction alone runs the lossless line's stage, its momentum with the losses
         return
     k[kernel.HAS_PORTS] = 1.0
+    ports = ((kernel.PORT_R_A, kernel.PORT_KT_A, kernel.PORT_I_A, kernel.C_PORT_A, load.accumulator_port_diameter,
+              load.accumulator_port_length),
+             (kernel.PORT_R_B, kernel.PORT_KT_B, kernel.PORT_I_B, kernel.C_PORT_B, load.end_accumulator_port_diameter,
+              load.end_accumulator_port_length))
     for i_r, i_kt, i_i, i_c, dp, lp in ports:
         area = math.pi * dp**2 / 4.0
         k[i_c] = area * lp / bulk_modulus  # the port's oil: the gas node's only compliance below the precharge
