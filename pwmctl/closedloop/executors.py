@@ -80,12 +80,21 @@ def _stop_pool(pool: cf.ProcessPoolExecutor, futures: Sequence[cf.Future]) -> No
         terminate()
         return
     processes = list((getattr(pool, "_processes", None) or {}).values())  # CPython's table; shutdown clears it
+    call_queue = getattr(pool, "_call_queue", None)
     pool.shutdown(wait=False, cancel_futures=True)
     for proc in processes:
         if proc.is_alive():
             proc.terminate()
     for proc in processes:
         proc.join(timeout=2.0)
+    # CPython before 3.11.5 (gh-94777, Debian 12's 3.11.2 among them): a pool that breaks while its feeder thread
+    # writes a task into the call queue's full pipe leaves that write waiting for a reader forever, its manager
+    # thread joining the feeder, and the interpreter's exit joining the manager (seen: a script without a main
+    # guard raised ExecutorError and then never exited). Closing the parent's reading end, as CPython's fix does,
+    # makes the write fail; the workers, which read their own copies, are gone by now.
+    reader = getattr(call_queue, "_reader", None)
+    if reader is not None:
+        reader.close()
 
 
 def _run_serial(payload: Any, runs: Sequence[RunSpec], design: Any, done: Callable[[dict], None]) -> None:
